@@ -1,0 +1,328 @@
+"""Typed configuration: one dataclass per concern, the paper's per-game defaults, validated
+up front with messages that say what to do. Flattened into MLflow params as ``section.field``.
+
+Overrides use the same dotted names: ``--set train.lr=3e-4 --set inference.num_steps=5``.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+from dataclasses import asdict, dataclass, field, fields
+from typing import Any
+
+GAME_NAMES = ("coin", "recipe", "door")
+LEARNED_MODELS = ("som", "tog", "nom", "ipp", "spp")
+SCRIPTED_MODELS = {
+    "coin": ("random", "greedy-own", "greedy-both", "greedy-all"),
+    "recipe": ("random", "greedy-own"),
+    "door": ("random", "greedy-own", "greedy-both"),
+}
+HIDDEN_DEFAULT = {"coin": 64, "recipe": 64, "door": 128}  # paper §4 "Training Details"
+
+
+class ConfigError(ValueError):
+    """A configuration value a user must fix; the message says how."""
+
+
+@dataclass
+class GameConfig:
+    """Game variant options (the rules themselves are fixed by SPEC §3)."""
+
+    recipe_allow_same_recipe: bool = False
+    """Recipe: may the adversarial partner get the very same recipe (paper is silent)."""
+    door_pool_size: int = 5
+    """Door: number of agents in the pool; each episode draws two distinct ones."""
+
+    def validate(self) -> None:
+        if self.door_pool_size < 2:
+            raise ConfigError(f"game.door_pool_size must be >= 2, got {self.door_pool_size}")
+
+
+@dataclass
+class ModelConfig:
+    """Network and model options."""
+
+    hidden_size: int = 0
+    """LSTM/FC width; 0 = the paper's per-game value (64 Coin/Recipe, 128 Door)."""
+    action_pred_coef: float = 1.0
+    """IPP/SPP: weight of the other's-action cross-entropy in the loss (paper silent)."""
+    spp_detach_opponent: bool = True
+    """SPP: the opponent network is trained only by its cross-entropy (no policy gradient
+    flows into it through its hidden state), as a separate network."""
+
+    def validate(self) -> None:
+        if self.hidden_size < 0:
+            raise ConfigError(
+                f"model.hidden_size must be >= 0 (0 = paper default), got {self.hidden_size}"
+            )
+        if self.action_pred_coef < 0:
+            raise ConfigError("model.action_pred_coef must be >= 0")
+
+
+@dataclass
+class InferenceConfig:
+    """SOM goal inference (paper §3, §4 "Training Details")."""
+
+    num_steps: int = 10
+    """SGD iterations on z̃_other after each observed action (paper: 10)."""
+    lr: float = 0.1
+    """SGD learning rate on z̃_other (paper: 0.1)."""
+    temperature: float = 1.0
+    """Gumbel-softmax temperature (paper silent; 1.0)."""
+
+    def validate(self) -> None:
+        if not 0 <= self.num_steps <= 1000:
+            raise ConfigError(f"inference.num_steps must be in [0, 1000], got {self.num_steps}")
+        if not self.lr > 0:
+            raise ConfigError(f"inference.lr must be > 0, got {self.lr}")
+        if not self.temperature > 0:
+            raise ConfigError(f"inference.temperature must be > 0, got {self.temperature}")
+
+
+@dataclass
+class TrainConfig:
+    """The optimiser and the batched actor-critic update (SPEC §1).
+
+    Paper: A3C, entropy 0.01, value 0.5, γ 0.99, Adam(0.9, 0.999, 1e-8, wd 0), lr 1e-4. The
+    defaults differ only where measured learning efficiency required it on batched updates;
+    docs/DECISIONS.md gives the measurements.
+    """
+
+    algorithm: str = "ppo"
+    """"ppo" (clipped objective, several epochs per batch) or "a2c" (one gradient step)."""
+    batch_size: int = 128
+    """Episodes played in parallel and used for one update."""
+    lr: float = 1e-3
+    """Adam learning rate (paper: 1e-4 with one A3C update per episode)."""
+    adam_beta1: float = 0.9
+    adam_beta2: float = 0.999
+    adam_eps: float = 1e-8
+    weight_decay: float = 0.0
+    gamma: float = 0.99
+    """Discount per own turn."""
+    gae_lambda: float = 0.95
+    """GAE λ (1.0 = Monte-Carlo returns, as A3C with end-of-episode updates)."""
+    entropy_coef: float = 0.01
+    value_coef: float = 0.5
+    reward_scale: float = 0.1
+    """Rewards are multiplied by this for learning only (Coin's reward reaches 32)."""
+    normalize_advantages: bool = True
+    ppo_epochs: int = 4
+    ppo_minibatches: int = 4
+    ppo_clip: float = 0.2
+    max_grad_norm: float = 0.5
+    """Gradient-norm clip; 0 disables."""
+    device: str = "cpu"
+    """"cpu" or "cuda" (never required)."""
+    threads: int = 0
+    """torch intra-op threads; 0 = torch's default."""
+    log_every: int = 10_000
+    """Episodes between logged metric points."""
+    checkpoint_every: int = 100_000
+    """Episodes between checkpoints (one is always written at the end)."""
+    recipe_pretrain_episodes: int = 100_000
+    """Recipe: episodes on the no-overlap variant before the adversarial game."""
+    recipe_frozen_episodes: int = 0
+    """Recipe: adversarial episodes played without learning first (paper's figure: 100k)."""
+
+    def validate(self) -> None:
+        if self.algorithm not in ("ppo", "a2c"):
+            raise ConfigError(f"train.algorithm must be 'ppo' or 'a2c', got {self.algorithm!r}")
+        if self.batch_size < 1:
+            raise ConfigError(f"train.batch_size must be >= 1, got {self.batch_size}")
+        if not self.lr > 0:
+            raise ConfigError(f"train.lr must be > 0, got {self.lr}")
+        for name in ("gamma", "gae_lambda"):
+            if not 0 <= getattr(self, name) <= 1:
+                raise ConfigError(f"train.{name} must be in [0, 1], got {getattr(self, name)}")
+        if self.ppo_epochs < 1 or self.ppo_minibatches < 1:
+            raise ConfigError("train.ppo_epochs and train.ppo_minibatches must be >= 1")
+        if self.ppo_minibatches > self.batch_size:
+            raise ConfigError(
+                f"train.ppo_minibatches ({self.ppo_minibatches}) cannot exceed "
+                f"train.batch_size ({self.batch_size})"
+            )
+        if self.device not in ("cpu", "cuda") and not self.device.startswith("cuda:"):
+            raise ConfigError(f"train.device must be 'cpu' or 'cuda', got {self.device!r}")
+        for name in ("log_every", "checkpoint_every"):
+            if getattr(self, name) < 1:
+                raise ConfigError(f"train.{name} must be >= 1 episode")
+        for name in ("recipe_pretrain_episodes", "recipe_frozen_episodes", "threads"):
+            if getattr(self, name) < 0:
+                raise ConfigError(f"train.{name} must be >= 0")
+        for name in ("entropy_coef", "value_coef", "reward_scale", "ppo_clip", "max_grad_norm"):
+            if getattr(self, name) < 0:
+                raise ConfigError(f"train.{name} must be >= 0")
+
+
+@dataclass
+class RunConfig:
+    """One run: a game, the model(s) playing it, a seed and a budget."""
+
+    game: str = "coin"
+    model: str = "som"
+    opponent: str = ""
+    """Recipe: the model in slot 1 ("" = same type as ``model``)."""
+    seed: int = 0
+    episodes: int = 100_000
+    """Training episodes (Recipe: of the adversarial game, after pre-training)."""
+    game_options: GameConfig = field(default_factory=GameConfig)
+    net: ModelConfig = field(default_factory=ModelConfig)
+    inference: InferenceConfig = field(default_factory=InferenceConfig)
+    train: TrainConfig = field(default_factory=TrainConfig)
+
+    def __post_init__(self) -> None:
+        self.validate()
+
+    @property
+    def is_scripted(self) -> bool:
+        return self.model not in LEARNED_MODELS
+
+    @property
+    def opponent_model(self) -> str:
+        return self.opponent or self.model
+
+    @property
+    def hidden_size(self) -> int:
+        return self.net.hidden_size or HIDDEN_DEFAULT[self.game]
+
+    @property
+    def run_name(self) -> str:
+        if self.game == "recipe" and self.opponent_model != self.model:
+            return f"{self.model}-vs-{self.opponent_model}-s{self.seed}"
+        return f"{self.model}-s{self.seed}"
+
+    def validate(self) -> None:
+        if self.game not in GAME_NAMES:
+            raise ConfigError(f"unknown game {self.game!r}; choose one of {', '.join(GAME_NAMES)}")
+        valid = LEARNED_MODELS + SCRIPTED_MODELS[self.game]
+        for role, name in (("model", self.model), ("opponent", self.opponent_model)):
+            if name not in valid:
+                raise ConfigError(
+                    f"unknown {role} {name!r} for {self.game}; choose one of {', '.join(valid)}"
+                )
+        if self.opponent and self.game != "recipe":
+            raise ConfigError(
+                "--opponent is only for Recipe pairings; Coin plays two agents "
+                "of one model and Door a pool of one model"
+            )
+        if (self.model in LEARNED_MODELS) != (self.opponent_model in LEARNED_MODELS):
+            raise ConfigError("a learned model cannot be paired with a scripted player")
+        if self.seed < 0:
+            raise ConfigError(f"seed must be >= 0, got {self.seed}")
+        if self.episodes < 1:
+            raise ConfigError(f"episodes must be >= 1, got {self.episodes}")
+        for section in (self.game_options, self.net, self.inference, self.train):
+            section.validate()
+
+    # -- (de)serialisation -------------------------------------------------------
+    def to_dict(self) -> dict[str, Any]:
+        return asdict(self)
+
+    def flat(self) -> dict[str, Any]:
+        """``{"train.lr": 1e-3, ...}``: every field, for MLflow params."""
+        out: dict[str, Any] = {}
+        for key, value in self.to_dict().items():
+            if isinstance(value, dict):
+                out.update({f"{key}.{k}": v for k, v in value.items()})
+            else:
+                out[key] = value
+        return out
+
+    def to_json(self) -> str:
+        return json.dumps(self.to_dict(), indent=2, sort_keys=True)
+
+    @classmethod
+    def from_dict(cls, data: dict[str, Any]) -> RunConfig:
+        sections = {f.name: f.type for f in fields(cls)}
+        kwargs: dict[str, Any] = {}
+        known = {f.name: f for f in fields(cls)}
+        for key, value in data.items():
+            if key not in known:
+                raise ConfigError(f"unknown config field {key!r}")
+            if isinstance(value, dict):
+                section_cls = _SECTIONS[key]
+                names = {f.name for f in fields(section_cls)}
+                bad = set(value) - names
+                if bad:
+                    raise ConfigError(f"unknown config field {key}.{sorted(bad)[0]}")
+                kwargs[key] = section_cls(**value)
+            else:
+                kwargs[key] = value
+        del sections
+        return cls(**kwargs)
+
+
+_SECTIONS = {
+    "game_options": GameConfig,
+    "net": ModelConfig,
+    "inference": InferenceConfig,
+    "train": TrainConfig,
+}
+
+
+def _parse_value(text: str, current: Any, name: str) -> Any:
+    if isinstance(current, bool):
+        low = text.strip().lower()
+        if low in ("1", "true", "yes", "on"):
+            return True
+        if low in ("0", "false", "no", "off"):
+            return False
+        raise ConfigError(f"{name} expects true or false, got {text!r}")
+    try:
+        if isinstance(current, int):
+            as_float = float(text)
+            if not as_float.is_integer():
+                raise ValueError
+            return int(as_float)
+        if isinstance(current, float):
+            return float(text)
+    except ValueError:
+        raise ConfigError(f"{name} expects a {type(current).__name__}, got {text!r}") from None
+    return text
+
+
+def apply_overrides(config: RunConfig, overrides: dict[str, Any] | list[str]) -> RunConfig:
+    """A new, validated config with ``section.field`` overrides applied.
+
+    ``overrides`` is a dict (values already typed, as from Optuna) or ``["a.b=value", ...]``.
+    """
+    if isinstance(overrides, list):
+        parsed: dict[str, Any] = {}
+        for item in overrides:
+            if "=" not in item:
+                raise ConfigError(f"--set expects field=value, got {item!r}")
+            key, text = item.split("=", 1)
+            parsed[key.strip()] = text
+        overrides, from_text = parsed, True
+    else:
+        from_text = False
+    top: dict[str, Any] = {}
+    per_section: dict[str, dict[str, Any]] = {}
+    top_fields = {f.name for f in fields(RunConfig)}
+    for key, value in overrides.items():
+        if "." in key:
+            section, name = key.split(".", 1)
+            if section not in _SECTIONS:
+                raise ConfigError(
+                    f"unknown config section {section!r} in {key!r}; sections: "
+                    f"{', '.join(_SECTIONS)}"
+                )
+            sub = getattr(config, section)
+            if name not in {f.name for f in fields(sub)}:
+                valid = ", ".join(f.name for f in fields(sub))
+                raise ConfigError(f"unknown config field {key!r}; {section} has: {valid}")
+            current = getattr(sub, name)
+            per_section.setdefault(section, {})[name] = (
+                _parse_value(value, current, key) if from_text else value
+            )
+        elif key in top_fields and key not in _SECTIONS:
+            current = getattr(config, key)
+            top[key] = _parse_value(value, current, key) if from_text else value
+        else:
+            raise ConfigError(f"unknown config field {key!r}; use section.field, e.g. train.lr")
+    changes: dict[str, Any] = dict(top)
+    for section, values in per_section.items():
+        changes[section] = dataclasses.replace(getattr(config, section), **values)
+    return dataclasses.replace(config, **changes)

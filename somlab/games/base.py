@@ -1,0 +1,191 @@
+"""Shared machinery of the three turn-based games.
+
+Every game steps a batch of ``B`` independent episodes at once as torch tensors. Two agents
+(slots 0 and 1) alternate; which slot moves first is drawn per episode. Observations are
+few-hot vectors built for a given *viewer* slot: the viewer's location goes in the "self"
+channel and the other agent's in the "other" channel. That swap happens here, in
+:meth:`TurnBasedGame.observe`, and nowhere else.
+
+Observation layout (all games): ``[C, H, W]`` planes flattened channel-major, i.e. feature
+``c * H * W + row * W + col``; the planes are the game's object planes, then "self", "other"
+and "empty" (no object and no agent in the cell); then any per-agent features
+(viewer's first, then the other's).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import torch
+
+# Move deltas (row, col) for the movement actions; row 0 is the top of the grid.
+UP, DOWN, LEFT, RIGHT = (-1, 0), (1, 0), (0, -1), (0, 1)
+
+
+@dataclass
+class StepResult:
+    """What one call to :meth:`TurnBasedGame.step` returns. Shapes are ``[B, ...]``."""
+
+    rewards: torch.Tensor  # [B, 2] float: reward to each slot for this step
+    done: torch.Tensor  # [B] bool: the episode has ended (at this step or before)
+
+
+class TurnBasedGame:
+    """Base class: a batch of two-player, turn-based, fully observed grid games.
+
+    Subclasses define the grid, the object planes, the rules of one move and the rewards.
+    """
+
+    name: str = ""
+    height: int = 0
+    width: int = 0
+    num_goals: int = 0
+    num_actions: int = 0
+    max_steps: int = 0
+    num_object_planes: int = 0
+    num_agent_features: int = 0
+    action_names: tuple[str, ...] = ()
+
+    def __init__(
+        self,
+        batch_size: int,
+        device: str | torch.device = "cpu",
+        seed: int | None = 0,
+        generator: torch.Generator | None = None,
+    ) -> None:
+        if batch_size < 1:
+            raise ValueError(f"batch_size must be >= 1, got {batch_size}")
+        self.batch_size = batch_size
+        self.device = torch.device(device)
+        if generator is None:
+            generator = torch.Generator(device=self.device)
+            generator.manual_seed(0 if seed is None else int(seed))
+        self.generator = generator
+        self.t = 0
+        self._arange = torch.arange(batch_size, device=self.device)
+
+    # ----------------------------------------------------------------- sizes
+    @property
+    def obs_dim(self) -> int:
+        cells = self.height * self.width
+        return (self.num_object_planes + 3) * cells + 2 * self.num_agent_features
+
+    # ----------------------------------------------------------------- random helpers
+    def _rand(self, *shape: int) -> torch.Tensor:
+        return torch.rand(*shape, generator=self.generator, device=self.device)
+
+    def _randint(self, high: int, *shape: int) -> torch.Tensor:
+        return torch.randint(high, shape, generator=self.generator, device=self.device)
+
+    def _random_cells(self, allowed: torch.Tensor, count: int) -> torch.Tensor:
+        """``count`` distinct random cells per episode among the ``allowed`` cells.
+
+        ``allowed`` is ``[H*W]`` or ``[B, H*W]`` bool; returns flat cell indices ``[B, count]``,
+        a uniformly random ordered choice without replacement.
+        """
+        allowed = allowed.expand(self.batch_size, -1)
+        keys = self._rand(self.batch_size, allowed.shape[1]).masked_fill(~allowed, 2.0)
+        return keys.argsort(dim=1)[:, :count]
+
+    # ----------------------------------------------------------------- episode
+    def reset(self) -> None:
+        """Starts B new episodes: the game's layout, goals, positions and a random first mover."""
+        self.t = 0
+        self.first_mover = self._randint(2, self.batch_size)
+        self.done = torch.zeros(self.batch_size, dtype=torch.bool, device=self.device)
+        self.ended_at = torch.full(
+            (self.batch_size,), self.max_steps, dtype=torch.long, device=self.device
+        )
+        self._reset()
+
+    def _reset(self) -> None:
+        raise NotImplementedError
+
+    def acting_agent(self) -> torch.Tensor:
+        """Slot (0 or 1) that moves at the current step, ``[B]`` long."""
+        return (self.first_mover + self.t) % 2
+
+    def step(self, actions: torch.Tensor) -> StepResult:
+        """Applies the acting agent's ``actions`` ``[B]`` in every episode still running."""
+        if self.t >= self.max_steps:
+            raise RuntimeError("step() called after the last step; call reset()")
+        actor = self.acting_agent()
+        live = ~self.done
+        rewards = torch.zeros(self.batch_size, 2, device=self.device)
+        self._move(actor, actions.to(self.device).long(), live, rewards)
+        self.t += 1
+        if self.t >= self.max_steps:
+            self._finish(rewards, ~self.done)
+            self.done = torch.ones_like(self.done)
+        return StepResult(rewards=rewards, done=self.done.clone())
+
+    def _move(
+        self, actor: torch.Tensor, actions: torch.Tensor, live: torch.Tensor, rewards: torch.Tensor
+    ) -> None:
+        """Game rules of one move; may add to ``rewards`` and end episodes via ``_end``."""
+        raise NotImplementedError
+
+    def _finish(self, rewards: torch.Tensor, live: torch.Tensor) -> None:
+        """Terminal rewards of the episodes still running at the step limit."""
+
+    def _end(self, which: torch.Tensor) -> None:
+        """Marks the episodes in the bool mask ``which`` as ended at the current step."""
+        which = which & ~self.done
+        self.ended_at = torch.where(
+            which, torch.full_like(self.ended_at, self.t + 1), self.ended_at
+        )
+        self.done = self.done | which
+
+    # ----------------------------------------------------------------- observation
+    def _object_planes(self) -> torch.Tensor:
+        """``[B, num_object_planes, H, W]`` float planes of everything but the agents."""
+        raise NotImplementedError
+
+    def _agent_features(self) -> torch.Tensor:
+        """``[B, 2, num_agent_features]`` per-slot features (e.g. inventories)."""
+        return torch.zeros(self.batch_size, 2, 0, device=self.device)
+
+    def observe(self, viewer: torch.Tensor) -> torch.Tensor:
+        """Observation ``[B, obs_dim]`` from the point of view of slot ``viewer`` ``[B]``.
+
+        This is the single place where "self" and "other" are assigned.
+        """
+        viewer = viewer.to(self.device).long()
+        other = 1 - viewer
+        planes = self._object_planes()
+        self_pos = self.pos[self._arange, viewer]
+        other_pos = self.pos[self._arange, other]
+        self_plane = self._location_plane(self_pos)
+        other_plane = self._location_plane(other_pos)
+        occupied = planes.amax(dim=1) + self_plane + other_plane
+        empty = (occupied == 0).float()
+        grid = torch.cat([planes, self_plane[:, None], other_plane[:, None], empty[:, None]], dim=1)
+        feats = self._agent_features()
+        per_agent = torch.cat([feats[self._arange, viewer], feats[self._arange, other]], dim=1)
+        return torch.cat([grid.flatten(1), per_agent], dim=1)
+
+    def _location_plane(self, pos: torch.Tensor) -> torch.Tensor:
+        plane = torch.zeros(self.batch_size, self.height * self.width, device=self.device)
+        plane[self._arange, pos[:, 0] * self.width + pos[:, 1]] = 1.0
+        return plane.view(self.batch_size, self.height, self.width)
+
+    # ----------------------------------------------------------------- helpers for rules
+    def _deltas(self, actions: torch.Tensor, table: torch.Tensor) -> torch.Tensor:
+        """Row/col move ``[B, 2]`` for ``actions`` from a per-game ``[A, 2]`` delta table."""
+        return table.to(self.device)[actions]
+
+    def _inside(self, pos: torch.Tensor) -> torch.Tensor:
+        return (
+            (pos[:, 0] >= 0)
+            & (pos[:, 0] < self.height)
+            & (pos[:, 1] >= 0)
+            & (pos[:, 1] < self.width)
+        )
+
+    def episode_stats(self) -> dict[str, torch.Tensor]:
+        """Per-episode outcome tensors ``[B, ...]`` used for metrics (game-specific)."""
+        return {}
+
+    def render_text(self, index: int = 0) -> str:
+        """A text grid of episode ``index`` (for the PettingZoo ``ansi`` render mode)."""
+        raise NotImplementedError

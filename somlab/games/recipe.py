@@ -1,0 +1,171 @@
+"""Recipe game (SPEC §3, paper §4.2): adversarial, symmetric roles.
+
+4×6 grid, item types {sun, star, moon, lightning}, 8 items (2 of each). Recipes:
+{sun, sun, star}, {star, star, moon}, {moon, moon, lightning}, {lightning, lightning, sun}.
+One agent gets a random recipe, the other a random recipe sharing an item type with it, so
+the shared type is scarce (3 needed, 2 exist). Mirror-symmetric layout: agents in the
+leftmost and rightmost columns at the same random row (side random); one item of each type
+at random in columns 2–3 (1-based) and its mirror image of the same type in columns 4–5.
+Actions: pass, up, down, left, right, pick. An agent holding all items of its recipe crafts
+it. Reward at the end: +1 for crafting, −0.1 per picked item its recipe does not need. 50 steps.
+
+``overlap=False`` is the pre-training variant: the two recipes share no item type.
+
+Choices the paper leaves open (docs/DECISIONS.md): the adversarial partner recipe is one of
+the two recipes that share exactly one type (``allow_same_recipe=True`` also admits the same
+recipe); "not needed" counts every picked item beyond the recipe's requirement; crafting is
+permanent and the episode still runs its 50 steps; agents may share a cell.
+Observation: planes [sun, star, moon, lightning, self, other, empty] × 4 × 6 = 168, then per
+agent (viewer first) a thermometer of held items (type × {≥1, ≥2}) = 8 + 8 → 184.
+"""
+
+from __future__ import annotations
+
+import torch
+
+from somlab.games.base import DOWN, LEFT, RIGHT, UP, TurnBasedGame
+
+ITEM_NAMES = ("sun", "star", "moon", "lightning")
+RECIPE_NEEDS = torch.tensor(
+    [
+        [2, 1, 0, 0],  # sun, sun, star
+        [0, 2, 1, 0],  # star, star, moon
+        [0, 0, 2, 1],  # moon, moon, lightning
+        [1, 0, 0, 2],  # lightning, lightning, sun
+    ]
+)
+RECIPE_DELTAS = torch.tensor([(0, 0), UP, DOWN, LEFT, RIGHT, (0, 0)])
+PICK = 5
+
+
+def recipe_reward(
+    picked: torch.Tensor, crafted: torch.Tensor, recipes: torch.Tensor, penalty: float = 0.1
+) -> torch.Tensor:
+    """End-of-episode Recipe reward ``[B, 2]``.
+
+    picked: ``[B, 2, 4]`` items of each type picked by each slot; crafted: ``[B, 2]`` bool;
+    recipes: ``[B, 2]`` recipe index of each slot. ``+1`` for crafting, ``-penalty`` per picked
+    item beyond what the slot's recipe needs.
+    """
+    needs = RECIPE_NEEDS.to(recipes.device)[recipes]
+    unneeded = (picked - needs).clamp(min=0).sum(dim=2).float()
+    return crafted.float() - penalty * unneeded
+
+
+class RecipeGame(TurnBasedGame):
+    name = "recipe"
+    height = 4
+    width = 6
+    num_goals = 4
+    num_actions = 6
+    max_steps = 50
+    num_object_planes = 4
+    num_agent_features = 8
+    action_names = ("pass", "up", "down", "left", "right", "pick")
+
+    def __init__(
+        self,
+        batch_size: int,
+        device="cpu",
+        seed: int | None = 0,
+        generator=None,
+        overlap: bool = True,
+        allow_same_recipe: bool = False,
+        unneeded_penalty: float = 0.1,
+    ) -> None:
+        super().__init__(batch_size, device, seed, generator)
+        self.overlap = overlap
+        self.allow_same_recipe = allow_same_recipe
+        self.unneeded_penalty = unneeded_penalty
+
+    def _reset(self) -> None:
+        B = self.batch_size
+        first = self._randint(4, B)
+        if self.overlap:
+            # recipes r and r±1 (mod 4) share one type; the same recipe shares both.
+            choices = torch.tensor(
+                [-1, 1, 0] if self.allow_same_recipe else [-1, 1], device=self.device
+            )
+            shift = choices[self._randint(len(choices), B)]
+        else:
+            shift = torch.full((B,), 2, device=self.device)
+        second = (first + shift) % 4
+        swap = self._randint(2, B).bool()  # which slot draws first is random too
+        self.goals = torch.where(
+            swap[:, None], torch.stack([second, first], 1), torch.stack([first, second], 1)
+        )
+        # Mirror-symmetric layout. Agents: same random row, columns 0 and 5, side random.
+        row = self._randint(self.height, B)
+        left_slot = self._randint(2, B)
+        cols = torch.stack([torch.zeros_like(row), torch.full_like(row, self.width - 1)], 1)
+        cols = torch.where(left_slot[:, None] == 0, cols, cols.flip(1))
+        self.pos = torch.stack([row[:, None].expand(-1, 2), cols], dim=2).contiguous()
+        # One item of each type at random in columns 1-2 (0-based), mirrored into 4-3.
+        left_cells = self._random_cells(
+            torch.ones(self.height * 2, dtype=torch.bool, device=self.device), 4
+        )  # [B, 4 types]
+        r, c = left_cells // 2, 1 + left_cells % 2
+        self.items = torch.full(
+            (B, self.height, self.width), -1, dtype=torch.long, device=self.device
+        )
+        types = torch.arange(4, device=self.device).expand(B, -1)
+        bidx = self._arange[:, None].expand(-1, 4)
+        self.items[bidx, r, c] = types
+        self.items[bidx, r, self.width - 1 - c] = types
+        self.picked = torch.zeros(B, 2, 4, dtype=torch.long, device=self.device)
+        self.crafted = torch.zeros(B, 2, dtype=torch.bool, device=self.device)
+
+    def _move(self, actor, actions, live, rewards) -> None:
+        pos = self.pos[self._arange, actor]
+        new = pos + self._deltas(actions, RECIPE_DELTAS)
+        new = torch.where((self._inside(new) & live)[:, None], new, pos)
+        self.pos[self._arange, actor] = new
+        item = self.items[self._arange, new[:, 0], new[:, 1]]
+        got = (actions == PICK) & (item >= 0) & live
+        self.picked[self._arange[got], actor[got], item[got]] += 1
+        self.items[self._arange[got], new[got, 0], new[got, 1]] = -1
+        needs = RECIPE_NEEDS.to(self.device)[self.goals]
+        self.crafted |= (self.picked >= needs).all(dim=2)
+
+    def _finish(self, rewards, live) -> None:
+        r = recipe_reward(self.picked, self.crafted, self.goals, self.unneeded_penalty)
+        rewards += torch.where(live[:, None], r, torch.zeros_like(r))
+
+    def _object_planes(self) -> torch.Tensor:
+        return torch.stack([(self.items == k) for k in range(4)], dim=1).float()
+
+    def _agent_features(self) -> torch.Tensor:
+        levels = torch.stack([self.picked >= 1, self.picked >= 2], dim=3)  # [B, 2, 4, 2]
+        return levels.flatten(2).float()
+
+    def episode_stats(self) -> dict[str, torch.Tensor]:
+        """``crafted`` ``[B, 2]`` (a slot's win); ``unneeded`` ``[B, 2]`` picked items not needed;
+        ``reward`` ``[B, 2]``."""
+        needs = RECIPE_NEEDS.to(self.device)[self.goals]
+        return {
+            "crafted": self.crafted.float(),
+            "unneeded": (self.picked - needs).clamp(min=0).sum(2).float(),
+            "reward": recipe_reward(self.picked, self.crafted, self.goals, self.unneeded_penalty),
+        }
+
+    def render_text(self, index: int = 0) -> str:
+        symbols = "SRML"  # Sun, staR, Moon, Lightning
+        rows = []
+        for r in range(self.height):
+            line = ""
+            for col in range(self.width):
+                here = [s for s in (0, 1) if self.pos[index, s].tolist() == [r, col]]
+                item = int(self.items[index, r, col])
+                if here:
+                    line += "X" if len(here) == 2 else str(here[0])
+                elif item >= 0:
+                    line += symbols[item]
+                else:
+                    line += "."
+            rows.append(line)
+        g = self.goals[index].tolist()
+        rows.append(
+            f"t={self.t} recipes: 0->{g[0]} 1->{g[1]} picked={self.picked[index].tolist()}"
+            f" crafted={self.crafted[index].tolist()}"
+        )
+        return "\n".join(rows)
