@@ -29,12 +29,20 @@ class ConfigError(ValueError):
 class GameConfig:
     """Game variant options (the rules themselves are fixed by SPEC §3)."""
 
+    frame: str = "egocentric"
+    """Observation frame: "egocentric" (re-centred on the observing agent; the default
+    because it learns Coin ~2.5x faster per episode, docs/DECISIONS.md) or "absolute" (the
+    paper's layout, SPEC §3)."""
     recipe_allow_same_recipe: bool = False
     """Recipe: may the adversarial partner get the very same recipe (paper is silent)."""
     door_pool_size: int = 5
     """Door: number of agents in the pool; each episode draws two distinct ones."""
 
     def validate(self) -> None:
+        if self.frame not in ("absolute", "egocentric"):
+            raise ConfigError(
+                f"game_options.frame must be 'absolute' or 'egocentric', got {self.frame!r}"
+            )
         if self.door_pool_size < 2:
             raise ConfigError(f"game.door_pool_size must be >= 2, got {self.door_pool_size}")
 
@@ -117,6 +125,9 @@ class TrainConfig:
     """"cpu" or "cuda" (never required)."""
     threads: int = 0
     """torch intra-op threads; 0 = torch's default."""
+    time_limit_s: float = 0.0
+    """Stop training after this many seconds of wall clock (0 = no limit); the run ends
+    normally with a final log point and checkpoint, and ``perf/stopped_early`` = 1."""
     log_every: int = 10_000
     """Episodes between logged metric points."""
     checkpoint_every: int = 100_000
@@ -151,7 +162,14 @@ class TrainConfig:
         for name in ("recipe_pretrain_episodes", "recipe_frozen_episodes", "threads"):
             if getattr(self, name) < 0:
                 raise ConfigError(f"train.{name} must be >= 0")
-        for name in ("entropy_coef", "value_coef", "reward_scale", "ppo_clip", "max_grad_norm"):
+        for name in (
+            "time_limit_s",
+            "entropy_coef",
+            "value_coef",
+            "reward_scale",
+            "ppo_clip",
+            "max_grad_norm",
+        ):
             if getattr(self, name) < 0:
                 raise ConfigError(f"train.{name} must be >= 0")
 
@@ -235,7 +253,6 @@ class RunConfig:
 
     @classmethod
     def from_dict(cls, data: dict[str, Any]) -> RunConfig:
-        sections = {f.name: f.type for f in fields(cls)}
         kwargs: dict[str, Any] = {}
         known = {f.name: f for f in fields(cls)}
         for key, value in data.items():
@@ -250,7 +267,6 @@ class RunConfig:
                 kwargs[key] = section_cls(**value)
             else:
                 kwargs[key] = value
-        del sections
         return cls(**kwargs)
 
 

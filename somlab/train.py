@@ -187,9 +187,9 @@ def build_game(
     overlap: bool = True,
     batch_size: int | None = None,
 ) -> TurnBasedGame:
-    options: dict[str, Any] = {}
+    options: dict[str, Any] = {"frame": config.game_options.frame}
     if config.game == "recipe":
-        options = {
+        options |= {
             "overlap": overlap,
             "allow_same_recipe": config.game_options.recipe_allow_same_recipe,
         }
@@ -292,6 +292,8 @@ class Trainer:
         self.agents = build_agents(config, game, start)
         self.optimizers = [make_optimizer(a, config) for a in self.agents]
         self.episodes_done: dict[str, int] = defaultdict(int)
+        self.started = time.perf_counter()
+        self.stopped_early = False
         self.last_metrics: dict[str, float] = {}
 
     def phases(self) -> list[tuple[str, int, bool, bool]]:
@@ -321,9 +323,11 @@ class Trainer:
                 self.optimizers[i] = make_optimizer(som, self.config)
 
     def run(self) -> dict[str, float]:
-        tc = self.config.train
+        """Runs every phase; returns the last logged metrics."""
         frozen_offset = 0
         for name, episodes, overlap, learn in self.phases():
+            if self.stopped_early:
+                break
             if name != "pretrain" and any(
                 a.kind != k for a, k in zip(self.agents, self.kinds, strict=True)
             ):
@@ -334,7 +338,6 @@ class Trainer:
             self._run_phase(name, game, episodes, learn, namespace, offset)
             if name == "frozen":
                 frozen_offset = episodes
-        del tc
         return self.last_metrics
 
     def _run_phase(
@@ -349,24 +352,31 @@ class Trainer:
         tc = self.config.train
         done = 0
         window: dict[str, list[float]] = defaultdict(list)
-        next_log = tc.log_every
-        next_ckpt = tc.checkpoint_every
+        next_log, next_ckpt = tc.log_every, tc.checkpoint_every
         t0 = time.perf_counter()
+
+        def flush() -> None:
+            elapsed = time.perf_counter() - t0
+            logged = {namespace + k: sum(v) / len(v) for k, v in window.items()}
+            logged[namespace + "perf/episodes_per_s"] = done / max(elapsed, 1e-9)
+            logged[namespace + "perf/wall_s"] = elapsed
+            if self.stopped_early:
+                logged[namespace + "perf/stopped_early"] = 1.0
+            self.log(logged, step_offset + done)
+            self.last_metrics = logged
+            window.clear()
+
         while done < episodes:
+            if tc.time_limit_s and time.perf_counter() - self.started > tc.time_limit_s:
+                self.stopped_early = True
+                break
             ids = draw_agent_ids(self.config, game.batch_size, self.generator, self.device)
             for a in self.agents:
                 a.eval()
             ro = play_batch(game, self.agents, ids, self.generator, self.inference)
             metrics = batch_metrics(self.config.game, ro, [a.kind for a in self.agents])
             if learn:
-                for a in self.agents:
-                    a.train()
-                for i, (agent, opt) in enumerate(zip(self.agents, self.optimizers, strict=True)):
-                    seq = learner_sequences(ro, i, game.num_goals)
-                    if seq is None:
-                        continue
-                    for k, v in update_agent(agent, opt, seq, self.config, self.generator).items():
-                        metrics[k] = metrics.get(k, 0.0) + v / len(self.agents)
+                metrics.update(self._learn(ro, game.num_goals))
             for k, v in metrics.items():
                 if not math.isnan(v):
                     window[k].append(v)
@@ -377,17 +387,29 @@ class Trainer:
                 if "train/reward" in metrics:
                     self.progress.set_postfix(phase=phase, reward=f"{metrics['train/reward']:.2f}")
             if done >= next_log or done >= episodes:
-                elapsed = time.perf_counter() - t0
-                logged = {namespace + k: sum(v) / len(v) for k, v in window.items()}
-                logged[namespace + "perf/episodes_per_s"] = done / max(elapsed, 1e-9)
-                logged[namespace + "perf/wall_s"] = elapsed
-                self.log(logged, step_offset + done)
-                self.last_metrics = logged
-                window.clear()
+                flush()
                 next_log += tc.log_every
             if self.save is not None and learn and (done >= next_ckpt or done >= episodes):
                 self.save(self.state_dict())
                 next_ckpt += tc.checkpoint_every
+        if self.stopped_early:
+            if window:
+                flush()
+            if self.save is not None and learn:
+                self.save(self.state_dict())
+
+    def _learn(self, ro: Rollout, num_goals: int) -> dict[str, float]:
+        """One update of every learner on the episodes it played; mean loss stats."""
+        stats: dict[str, float] = defaultdict(float)
+        for a in self.agents:
+            a.train()
+        for i, (agent, opt) in enumerate(zip(self.agents, self.optimizers, strict=True)):
+            seq = learner_sequences(ro, i, num_goals)
+            if seq is None:
+                continue
+            for k, v in update_agent(agent, opt, seq, self.config, self.generator).items():
+                stats[k] += v / len(self.agents)
+        return dict(stats)
 
     def state_dict(self) -> dict[str, Any]:
         """Everything needed to rebuild the agents and continue: weights, optimisers, RNGs."""
@@ -409,3 +431,47 @@ def load_agents(state: dict[str, Any], config: RunConfig) -> list[Agent]:
     for agent, sd in zip(agents, state["agents"], strict=True):
         agent.load_state_dict(sd)
     return agents
+
+
+def run_scripted(config: RunConfig, log: Logger, progress: Any = None) -> dict[str, float]:
+    """Plays ``config.episodes`` with a scripted player in both slots (SPEC §4 yardsticks)
+    and logs the same metrics as training runs."""
+    from somlab.games.scripted import play_scripted
+
+    generator = make_generator(config)
+    game = build_game(config, generator, batch_size=min(config.train.batch_size, config.episodes))
+    done = 0
+    window: dict[str, list[float]] = defaultdict(list)
+    next_log = config.train.log_every
+    last: dict[str, float] = {}
+    while done < config.episodes:
+        stats = play_scripted(game, (config.model, config.opponent_model), generator)
+        ret = stats.pop("return")
+        metrics = _stats_metrics(config.game, stats, ret)
+        for k, v in metrics.items():
+            window[k].append(v)
+        done += game.batch_size
+        if progress is not None:
+            progress.update(game.batch_size)
+        if done >= next_log or done >= config.episodes:
+            last = {k: sum(v) / len(v) for k, v in window.items()}
+            log(last, done)
+            window.clear()
+            next_log += config.train.log_every
+    return last
+
+
+def _stats_metrics(
+    game: str, stats: dict[str, torch.Tensor], returns: torch.Tensor
+) -> dict[str, float]:
+    if game == "coin":
+        out = {"train/reward": stats["reward"].mean().item()}
+        out.update({f"coin/{k}": stats[k].mean().item() for k in ("self", "other", "neither")})
+        return out
+    if game == "recipe":
+        return {
+            "train/reward": returns[:, 0].mean().item(),
+            "recipe/win": stats["crafted"][:, 0].mean().item(),
+            "recipe/win_opponent": stats["crafted"][:, 1].mean().item(),
+        }
+    return {"train/reward": returns.mean().item(), "door/success": stats["success"].mean().item()}

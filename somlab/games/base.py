@@ -6,10 +6,12 @@ few-hot vectors built for a given *viewer* slot: the viewer's location goes in t
 channel and the other agent's in the "other" channel. That swap happens here, in
 :meth:`TurnBasedGame.observe`, and nowhere else.
 
-Observation layout (all games): ``[C, H, W]`` planes flattened channel-major, i.e. feature
-``c * H * W + row * W + col``; the planes are the game's object planes, then "self", "other"
-and "empty" (no object and no agent in the cell); then any per-agent features
-(viewer's first, then the other's).
+Observation layout (all games, ``frame="absolute"``, the paper's): ``[C, H, W]`` planes
+flattened channel-major, i.e. feature ``c * H * W + row * W + col``; the planes are the
+game's object planes, then "self", "other" and "empty" (no object and no agent in the cell);
+then any per-agent features (viewer's first, then the other's). ``frame="egocentric"`` (a
+config option, SPEC §3) re-centres the same planes on the viewer in a ``(2H-1) × (2W-1)``
+window, with the "self" plane replaced by an "inside the grid" plane.
 """
 
 from __future__ import annotations
@@ -52,7 +54,11 @@ class TurnBasedGame:
         device: str | torch.device = "cpu",
         seed: int | None = 0,
         generator: torch.Generator | None = None,
+        frame: str = "absolute",
     ) -> None:
+        if frame not in ("absolute", "egocentric"):
+            raise ValueError(f"frame must be 'absolute' or 'egocentric', got {frame!r}")
+        self.frame = frame
         if batch_size < 1:
             raise ValueError(f"batch_size must be >= 1, got {batch_size}")
         self.batch_size = batch_size
@@ -68,6 +74,8 @@ class TurnBasedGame:
     @property
     def obs_dim(self) -> int:
         cells = self.height * self.width
+        if self.frame == "egocentric":
+            cells = (2 * self.height - 1) * (2 * self.width - 1)
         return (self.num_object_planes + 3) * cells + 2 * self.num_agent_features
 
     # ----------------------------------------------------------------- random helpers
@@ -159,10 +167,26 @@ class TurnBasedGame:
         other_plane = self._location_plane(other_pos)
         occupied = planes.amax(dim=1) + self_plane + other_plane
         empty = (occupied == 0).float()
+        if self.frame == "egocentric":
+            # the "self" plane becomes "inside the grid"; the view is re-centred on self
+            self_plane = torch.ones_like(self_plane)
         grid = torch.cat([planes, self_plane[:, None], other_plane[:, None], empty[:, None]], dim=1)
+        if self.frame == "egocentric":
+            grid = self._recentre(grid, self_pos)
         feats = self._agent_features()
         per_agent = torch.cat([feats[self._arange, viewer], feats[self._arange, other]], dim=1)
         return torch.cat([grid.flatten(1), per_agent], dim=1)
+
+    def _recentre(self, grid: torch.Tensor, centre: torch.Tensor) -> torch.Tensor:
+        """``[B, C, H, W]`` -> ``[B, C, 2H-1, 2W-1]`` with ``centre`` ``[B, 2]`` in the middle;
+        cells beyond the grid are zero in every plane (so "inside" tells them apart)."""
+        H, W = self.height, self.width
+        padded = grid.new_zeros(grid.shape[0], grid.shape[1], 3 * H - 2, 3 * W - 2)
+        padded[:, :, H - 1 : 2 * H - 1, W - 1 : 2 * W - 1] = grid
+        rows = centre[:, 0, None] + torch.arange(2 * H - 1, device=self.device)  # [B, 2H-1]
+        cols = centre[:, 1, None] + torch.arange(2 * W - 1, device=self.device)  # [B, 2W-1]
+        view = padded[self._arange[:, None, None], :, rows[:, :, None], cols[:, None, :]]
+        return view.permute(0, 3, 1, 2)  # advanced indexing put C last
 
     def _location_plane(self, pos: torch.Tensor) -> torch.Tensor:
         plane = torch.zeros(self.batch_size, self.height * self.width, device=self.device)

@@ -41,10 +41,11 @@ class DoorGame(TurnBasedGame):
         device="cpu",
         seed: int | None = 0,
         generator=None,
+        frame: str = "absolute",
         goal_reward: float = 3.0,
         step_penalty: float = 0.1,
     ) -> None:
-        super().__init__(batch_size, device, seed, generator)
+        super().__init__(batch_size, device, seed, generator, frame)
         self.goal_reward = goal_reward
         self.step_penalty = step_penalty
         H, W = self.height, self.width

@@ -69,11 +69,12 @@ class RecipeGame(TurnBasedGame):
         device="cpu",
         seed: int | None = 0,
         generator=None,
+        frame: str = "absolute",
         overlap: bool = True,
         allow_same_recipe: bool = False,
         unneeded_penalty: float = 0.1,
     ) -> None:
-        super().__init__(batch_size, device, seed, generator)
+        super().__init__(batch_size, device, seed, generator, frame)
         self.overlap = overlap
         self.allow_same_recipe = allow_same_recipe
         self.unneeded_penalty = unneeded_penalty

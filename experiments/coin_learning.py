@@ -1,0 +1,158 @@
+"""Does it learn? TOG, NOM and SOM on Coin, each for a fixed wall-clock budget.
+
+Trains the three models with the default config (the one the core issue asks to learn),
+each as a normal MLflow-logged run (``somlab train``), ``--jobs`` at a time with one torch
+thread each, then prints every run's curve and the SPEC §4 yardsticks computed with the
+same game code (scripted greedy-both, greedy-own, random), with the ratios the issue asks
+for: TOG / greedy-both, NOM / greedy-own, SOM vs NOM at the same number of episodes.
+
+    .venv/bin/python experiments/coin_learning.py --minutes 30 --jobs 2
+
+Not a test: it takes ``minutes × ceil(3 / jobs)`` of wall clock.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import re
+import subprocess
+import sys
+from concurrent.futures import ThreadPoolExecutor
+
+import torch
+
+from somlab import tracking
+from somlab.games import make
+from somlab.games.scripted import play_scripted
+
+
+def yardsticks(episodes: int = 20_000, seed: int = 123) -> dict[str, float]:
+    out = {}
+    for name in ("random", "greedy-own", "greedy-both", "greedy-all"):
+        game = make("coin", batch_size=episodes, seed=seed)
+        gen = torch.Generator().manual_seed(seed)
+        out[name] = play_scripted(game, (name, name), gen)["reward"].mean().item()
+    return out
+
+
+def train(model: str, minutes: float, seed: int, extra: list[str]) -> str:
+    cmd = [
+        sys.executable,
+        "-m",
+        "somlab.cli",
+        "train",
+        "--game",
+        "coin",
+        "--model",
+        model,
+        "--seed",
+        str(seed),
+        "--episodes",
+        "100000000",
+        "--set",
+        f"train.time_limit_s={minutes * 60}",
+        "--set",
+        "train.threads=1",
+        "--set",
+        "train.log_every=20000",
+        "--set",
+        "train.checkpoint_every=200000",
+    ]
+    for item in extra:
+        cmd += ["--set", item]
+    env = dict(os.environ, TQDM_MININTERVAL="30")
+    out = subprocess.run(cmd, capture_output=True, text=True, env=env)
+    match = re.search(r"run id: (\w+)", out.stdout)
+    if out.returncode != 0 or not match:
+        raise RuntimeError(f"{model} failed:\n{out.stderr[-2000:]}")
+    return match.group(1)
+
+
+def curve(run_id: str) -> dict[int, dict[str, float]]:
+    from mlflow.tracking import MlflowClient
+
+    client = MlflowClient()
+    points: dict[int, dict[str, float]] = {}
+    for key in (
+        "train/reward",
+        "coin/self",
+        "coin/other",
+        "coin/neither",
+        "som/inference_acc",
+        "perf/wall_s",
+    ):
+        for m in client.get_metric_history(run_id, key):
+            points.setdefault(m.step, {})[key] = m.value
+    return dict(sorted(points.items()))
+
+
+def at_episodes(points: dict[int, dict[str, float]], episodes: int) -> float:
+    """Reward at the last logged point at or before ``episodes``."""
+    best = None
+    for step, values in points.items():
+        if step <= episodes:
+            best = values.get("train/reward")
+    return float("nan") if best is None else best
+
+
+def main() -> int:
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--minutes", type=float, default=30.0, help="wall clock per run")
+    p.add_argument("--jobs", type=int, default=2, help="runs at once (one thread each)")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--models", default="tog,nom,som")
+    p.add_argument("--set", action="append", default=[], help="extra config override")
+    args = p.parse_args()
+    tracking.setup()
+    models = args.models.split(",")
+    with ThreadPoolExecutor(args.jobs) as pool:
+        ids = dict(
+            zip(
+                models,
+                pool.map(lambda m: train(m, args.minutes, args.seed, args.set), models),
+                strict=True,
+            )
+        )
+    ys = yardsticks()
+    print("yardsticks (20k episodes):", {k: round(v, 2) for k, v in ys.items()})
+    curves = {m: curve(i) for m, i in ids.items()}
+    for model, points in curves.items():
+        print(f"\n{model} run {ids[model]}")
+        print(
+            f"{'episodes':>10} {'wall_s':>7} {'reward':>7} {'self':>5} {'other':>5} "
+            f"{'neither':>7} {'inf_acc':>7}"
+        )
+        for step, v in points.items():
+            print(
+                f"{step:>10} {v.get('perf/wall_s', float('nan')):>7.0f} "
+                f"{v.get('train/reward', float('nan')):>7.2f} {v.get('coin/self', 0):>5.2f} "
+                f"{v.get('coin/other', 0):>5.2f} {v.get('coin/neither', 0):>7.2f} "
+                f"{v.get('som/inference_acc', float('nan')):>7.2f}"
+            )
+
+    def final(m: str) -> float:
+        return list(curves[m].values())[-1]["train/reward"] if m in curves else float("nan")
+
+    print()
+    if "tog" in curves:
+        print(
+            f"TOG final {final('tog'):.2f} = {final('tog') / ys['greedy-both']:.0%} of "
+            f"greedy-both {ys['greedy-both']:.2f} (target 70%)"
+        )
+    if "nom" in curves:
+        print(
+            f"NOM final {final('nom'):.2f} = {final('nom') / ys['greedy-own']:.0%} of "
+            f"greedy-own {ys['greedy-own']:.2f} (target 70%)"
+        )
+    if "som" in curves and "nom" in curves:
+        som_eps = max(curves["som"])
+        print(
+            f"at {som_eps} episodes: SOM {at_episodes(curves['som'], som_eps):.2f} vs NOM "
+            f"{at_episodes(curves['nom'], som_eps):.2f}"
+        )
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,181 @@
+"""Everything that talks to MLflow: the store, runs, params, metrics, artifacts, loading.
+
+Embedded default: a SQLite store ``mlflow.db`` and artifacts under ``mlartifacts/`` in the
+project folder (``$SOMLAB_HOME``, else the current directory); no server. Any MLflow tracking
+URI works through ``MLFLOW_TRACKING_URI``. One experiment per game; run name
+``<model>-s<seed>``; tags game, model, seed, git commit, run type.
+"""
+
+from __future__ import annotations
+
+import io
+import json
+import os
+import subprocess
+import tempfile
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import mlflow
+import torch
+from mlflow.tracking import MlflowClient
+
+from somlab.config import RunConfig
+
+CHECKPOINT_PATH = "checkpoints/latest.pt"
+CONFIG_PATH = "config.json"
+
+
+class RunNotFound(LookupError):
+    """The requested MLflow run does not exist or has no somlab checkpoint."""
+
+
+def project_root() -> Path:
+    return Path(os.environ.get("SOMLAB_HOME", os.getcwd())).resolve()
+
+
+def tracking_uri() -> str:
+    return os.environ.get("MLFLOW_TRACKING_URI") or f"sqlite:///{project_root() / 'mlflow.db'}"
+
+
+def setup() -> str:
+    """Points MLflow at the configured store (SQLite by default) and returns its URI."""
+    uri = tracking_uri()
+    mlflow.set_tracking_uri(uri)
+    return uri
+
+
+def experiment_id(name: str) -> str:
+    """The experiment ``name`` (created with artifacts under the project when local)."""
+    setup()
+    client = MlflowClient()
+    exp = client.get_experiment_by_name(name)
+    if exp is not None:
+        return exp.experiment_id
+    location = None
+    if tracking_uri().startswith("sqlite:"):
+        location = (project_root() / "mlartifacts" / name).as_uri()
+    try:
+        return client.create_experiment(name, artifact_location=location)
+    except mlflow.exceptions.MlflowException:  # created meanwhile by another process
+        exp = client.get_experiment_by_name(name)
+        if exp is None:
+            raise
+        return exp.experiment_id
+
+
+def git_commit() -> str:
+    try:
+        out = subprocess.run(
+            ["git", "rev-parse", "HEAD"],
+            capture_output=True,
+            text=True,
+            cwd=Path(__file__).resolve().parent,
+            timeout=5,
+        )
+        commit = out.stdout.strip()
+        dirty = subprocess.run(
+            ["git", "status", "--porcelain", "--untracked-files=no"],
+            capture_output=True,
+            text=True,
+            timeout=5,
+            cwd=Path(__file__).resolve().parent,
+        ).stdout.strip()
+        return (commit + ("-dirty" if dirty else "")) if commit else "unknown"
+    except (OSError, subprocess.SubprocessError):
+        return "unknown"
+
+
+class TrainingRun:
+    """An active MLflow run of somlab: params, metrics, config and checkpoint artifacts."""
+
+    def __init__(
+        self,
+        config: RunConfig,
+        run_type: str = "train",
+        extra_tags: dict[str, str] | None = None,
+        run_name: str | None = None,
+        nested: bool = False,
+    ) -> None:
+        self.config = config
+        exp = experiment_id(config.game)
+        tags = {
+            "game": config.game,
+            "model": config.model,
+            "opponent": config.opponent_model,
+            "seed": str(config.seed),
+            "git_commit": git_commit(),
+            "somlab.type": run_type,
+        }
+        tags.update(extra_tags or {})
+        self.run = mlflow.start_run(
+            experiment_id=exp, run_name=run_name or config.run_name, tags=tags, nested=nested
+        )
+        self.run_id = self.run.info.run_id
+        mlflow.log_params(config.flat())
+        mlflow.log_text(config.to_json(), CONFIG_PATH)
+
+    def log_metrics(self, metrics: dict[str, float], step: int) -> None:
+        clean = {k: float(v) for k, v in metrics.items() if v == v}  # drop NaN
+        mlflow.log_metrics(clean, step=int(step))
+
+    def log_checkpoint(self, state: dict[str, Any]) -> None:
+        state = dict(state, run_id=self.run_id)
+        with tempfile.TemporaryDirectory() as tmp:
+            path = Path(tmp) / "latest.pt"
+            torch.save(state, path)
+            mlflow.log_artifact(str(path), artifact_path="checkpoints")
+
+    def log_table(self, rows: list[dict[str, Any]], name: str) -> None:
+        import pandas as pd
+
+        mlflow.log_table(pd.DataFrame(rows), artifact_file=name)
+
+    def log_dict(self, data: dict[str, Any], name: str) -> None:
+        mlflow.log_dict(data, name)
+
+    def end(self, status: str = "FINISHED") -> None:
+        mlflow.end_run(status=status)
+
+
+@dataclass
+class LoadedRun:
+    """A trained run read back: its id, config and networks (CPU unless told)."""
+
+    run_id: str
+    config: RunConfig
+    agents: list
+    info: Any
+
+
+def get_run(run_id: str):
+    setup()
+    try:
+        return MlflowClient().get_run(run_id)
+    except mlflow.exceptions.MlflowException:
+        raise RunNotFound(f"no MLflow run with id {run_id!r} in {tracking_uri()}") from None
+
+
+def load_run(run_id: str, device: str = "cpu") -> LoadedRun:
+    """The config and trained networks of ``run_id`` (checkpoint loaded with weights_only)."""
+    from somlab.train import load_agents
+
+    run = get_run(run_id)
+    try:
+        with tempfile.TemporaryDirectory() as tmp:
+            cfg_path = mlflow.artifacts.download_artifacts(
+                run_id=run_id, artifact_path=CONFIG_PATH, dst_path=tmp
+            )
+            config = RunConfig.from_dict(json.loads(Path(cfg_path).read_text()))
+            ckpt_path = mlflow.artifacts.download_artifacts(
+                run_id=run_id, artifact_path=CHECKPOINT_PATH, dst_path=tmp
+            )
+            data = Path(ckpt_path).read_bytes()
+    except (OSError, mlflow.exceptions.MlflowException) as err:
+        raise RunNotFound(f"run {run_id} has no somlab config/checkpoint ({err})") from None
+    state = torch.load(io.BytesIO(data), map_location=device, weights_only=True)
+    config.train.device = device
+    if config.is_scripted:
+        raise RunNotFound(f"run {run_id} is a scripted player; it has no networks")
+    return LoadedRun(run_id, config, load_agents(state, config), run.info)
