@@ -36,13 +36,34 @@ def project_root() -> Path:
 
 
 def tracking_uri() -> str:
-    return os.environ.get("MLFLOW_TRACKING_URI") or f"sqlite:///{project_root() / 'mlflow.db'}"
+    """``MLFLOW_TRACKING_URI``, else the project's SQLite store. The busy timeout lets many
+    processes write one SQLite file without "database is locked"."""
+    default = f"sqlite:///{project_root() / 'mlflow.db'}?timeout=60"
+    return os.environ.get("MLFLOW_TRACKING_URI") or default
+
+
+_READY: set[str] = set()
 
 
 def setup() -> str:
-    """Points MLflow at the configured store (SQLite by default) and returns its URI."""
+    """Points MLflow at the configured store and returns its URI.
+
+    A new SQLite store is created once, under a file lock, so that several processes
+    starting together do not race on MLflow's schema migration.
+    """
+    os.environ.setdefault("MLFLOW_ENABLE_ARTIFACTS_PROGRESS_BAR", "false")
     uri = tracking_uri()
     mlflow.set_tracking_uri(uri)
+    if uri not in _READY and uri.startswith("sqlite:///"):
+        import fcntl
+
+        db = Path(uri.removeprefix("sqlite:///").split("?", 1)[0])
+        db.parent.mkdir(parents=True, exist_ok=True)
+        with open(db.with_name(db.name + ".lock"), "w") as lock:
+            fcntl.flock(lock, fcntl.LOCK_EX)
+            MlflowClient(uri).search_experiments(max_results=1)  # creates/migrates the schema
+            fcntl.flock(lock, fcntl.LOCK_UN)
+    _READY.add(uri)
     return uri
 
 

@@ -395,6 +395,9 @@ class Trainer:
         if self.stopped_early:
             if window:
                 flush()
+            else:  # the last interval was already logged at this episode count
+                self.log({namespace + "perf/stopped_early": 1.0}, step_offset + done)
+                self.last_metrics[namespace + "perf/stopped_early"] = 1.0
             if self.save is not None and learn:
                 self.save(self.state_dict())
 

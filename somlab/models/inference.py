@@ -31,7 +31,7 @@ def gumbel_softmax(
 ) -> torch.Tensor:
     """A differentiable Gumbel-softmax sample (Jang et al. 2016) ``[N, K]`` with explicit RNG."""
     u = torch.rand(logits.shape, generator=generator, device=logits.device)
-    gumbel = -torch.log(-torch.log(u.clamp_min(1e-10)).clamp_min(1e-10))
+    gumbel = -torch.log((-torch.log(u.clamp_min(1e-10))).clamp_min(1e-10))
     return F.softmax((logits + gumbel) / temperature, dim=-1)
 
 
