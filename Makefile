@@ -6,7 +6,7 @@ STAMP   := $(VENV)/.installed
 HOST    ?= 127.0.0.1
 PORT    ?= 5000
 
-.PHONY: install test lint format ui reproduce-paper clean
+.PHONY: install test lint format ui dashboard reproduce-paper reproduce-quick clean
 
 install: $(STAMP)
 
@@ -31,6 +31,15 @@ test: lint
 
 ui: $(STAMP)
 	$(BIN)/mlflow ui --backend-store-uri $${MLFLOW_TRACKING_URI:-sqlite:///mlflow.db} --host $(HOST) --port $(PORT)
+
+dashboard: $(STAMP)
+	$(BIN)/optuna-dashboard $${OPTUNA_STORAGE:-optuna.journal} --host $(HOST) --port 8080
+
+reproduce-paper: $(STAMP)
+	$(BIN)/somlab reproduce --profile paper
+
+reproduce-quick: $(STAMP)
+	$(BIN)/somlab reproduce --profile quick
 
 clean:
 	rm -rf $(VENV) .pytest_cache .ruff_cache

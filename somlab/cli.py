@@ -22,13 +22,23 @@ def _fail(message: str) -> None:
 
 def build_config(args: argparse.Namespace) -> RunConfig:
     try:
-        config = RunConfig(
-            game=args.game,
-            model=args.model,
-            opponent=args.opponent or "",
-            seed=args.seed,
-            episodes=args.episodes,
-        )
+        if getattr(args, "from_trial", None):
+            from somlab.study import config_from_trial
+
+            try:
+                config = config_from_trial(args.from_trial, args.storage)
+            except ValueError as err:
+                _fail(str(err))
+        else:
+            if not args.game or not args.model:
+                _fail("--game and --model are required (or --from-trial STUDY:N)")
+            config = RunConfig(
+                game=args.game,
+                model=args.model,
+                opponent=args.opponent or "",
+                seed=args.seed,
+                episodes=args.episodes,
+            )
         overrides = list(args.set or [])
         if args.device:
             overrides.append(f"train.device={args.device}")
@@ -53,78 +63,114 @@ def _progress(total: int, desc: str):
 
 def cmd_train(args: argparse.Namespace) -> int:
     config = build_config(args)
-    from somlab import tracking
-    from somlab.train import Trainer, run_scripted
+    from somlab.runs import train_run
 
     print(config.to_json())
-    run = tracking.TrainingRun(config)
-    status = "FAILED"
-    try:
-        if config.is_scripted:
-            with _progress(config.episodes, config.run_name) as bar:
-                metrics = run_scripted(config, run.log_metrics, bar)
-        else:
-            trainer = Trainer(config, log=run.log_metrics, checkpoint=run.log_checkpoint)
-            with _progress(trainer.total_episodes(), config.run_name) as bar:
-                trainer.progress = bar
-                metrics = trainer.run()
-        status = "FINISHED"
-    except KeyboardInterrupt:
-        status = "KILLED"
-        raise
-    finally:
-        run.end(status)
+    with _progress(config.episodes, config.run_name) as bar:
+        run_id, metrics = train_run(config, progress=bar)
     summary = ", ".join(f"{k}={v:.3f}" for k, v in metrics.items() if not k.startswith("perf"))
     print(f"final: {summary}")
-    print(f"run id: {run.run_id}")
+    print(f"run id: {run_id}")
     return 0
 
 
 def cmd_eval(args: argparse.Namespace) -> int:
     from somlab import tracking
-    from somlab.evaluate import evaluate
+    from somlab.runs import eval_run
 
     if args.episodes < 1:
         _fail(f"--episodes must be >= 1, got {args.episodes}")
     try:
-        loaded = tracking.load_run(args.run_id)
+        tracking.load_run(args.run_id)  # checked before any run is created
     except tracking.RunNotFound as err:
         _fail(str(err))
-    config = loaded.config
-    seed = args.seed if args.seed is not None else config.seed + 10_000
-    run = tracking.TrainingRun(
-        config,
-        run_type="eval",
-        extra_tags={"somlab.source_run": args.run_id},
-        run_name=f"{config.run_name}-eval",
-    )
-    status = "FAILED"
-    try:
-        import mlflow
-
-        mlflow.log_params(
-            {"eval.episodes": args.episodes, "eval.seed": seed, "eval.source_run": args.run_id}
-        )
-        with _progress(args.episodes, f"eval {config.run_name}") as bar:
-            metrics, trace = evaluate(config, loaded.agents, args.episodes, seed, bar)
-        run.log_metrics(metrics, step=args.episodes)
-        run.log_table(trace, "eval_trace.json")
-        status = "FINISHED"
-    finally:
-        run.end(status)
+    with _progress(args.episodes, f"eval {args.run_id[:8]}") as bar:
+        run_id, metrics = eval_run(args.run_id, args.episodes, args.seed, progress=bar)
     for k, v in metrics.items():
         print(f"{k}: {v:.4f}")
-    print(f"run id: {run.run_id}")
+    print(f"run id: {run_id}")
     return 0
 
 
+def cmd_reproduce(args: argparse.Namespace) -> int:
+    from somlab import reproduce
+
+    if args.profile not in reproduce.PROFILES:
+        _fail(f"unknown profile {args.profile!r}; choose one of {', '.join(reproduce.PROFILES)}")
+    if args.workers < 1:
+        _fail(f"--workers must be >= 1, got {args.workers}")
+    _check_storage(args.storage)
+    out = reproduce.reproduce(
+        args.profile, args.storage, args.workers, args.dry_run, args.figures_dir
+    )
+    if not args.dry_run:
+        print(f"{len(out['runs'])} runs finished; figures and REPORT.md in {args.figures_dir}/")
+    return 0
+
+
+def cmd_study(args: argparse.Namespace) -> int:
+    from studies import NAMES
+
+    if args.name not in NAMES:
+        _fail(f"unknown study {args.name!r}; choose one of {', '.join(NAMES)}")
+    if args.trials < 1 or args.workers < 1:
+        _fail("--trials and --workers must be >= 1")
+    _check_storage(args.storage)
+    from somlab.study import run_study
+
+    try:
+        study = run_study(
+            args.name,
+            args.trials,
+            args.workers,
+            args.storage,
+            args.study_name,
+            args.game or None,
+            args.model or None,
+            args.episodes,
+        )
+    except ConfigError as err:
+        _fail(str(err))
+    finished = [t for t in study.get_trials(deepcopy=False) if t.value is not None]
+    print(f"study {study.study_name}: {len(study.trials)} trials, {len(finished)} with a value")
+    if finished:
+        best = study.best_trial
+        print(f"best trial {best.number}: {best.value:.4f} with {best.params}")
+    return 0
+
+
+def cmd_figures(args: argparse.Namespace) -> int:
+    import analysis
+
+    analysis.draw_all(args.out)
+    return 0
+
+
+def _check_storage(url: str | None) -> None:
+    if (
+        url
+        and "://" in url
+        and not url.split("://", 1)[0].startswith(("postgresql", "mysql", "sqlite"))
+    ):
+        _fail(
+            f"--storage must be a journal file path or a postgresql:// / mysql:// URL, got {url!r}"
+        )
+
+
+class _Parser(argparse.ArgumentParser):
+    """argparse, but a usage error is one line and exit status 2, like every other error."""
+
+    def error(self, message: str) -> None:  # type: ignore[override]
+        _fail(f"{message} (see {self.prog} --help)")
+
+
 def parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(
+    p = _Parser(
         prog="somlab",
         description="Self Other-Modeling: train and evaluate the paper's models on its games; "
         "every run is logged to MLflow (default store: ./mlflow.db).",
     )
-    sub = p.add_subparsers(dest="command", required=True)
+    sub = p.add_subparsers(dest="command", required=True, parser_class=_Parser)
 
     t = sub.add_parser(
         "train",
@@ -160,6 +206,15 @@ def parser() -> argparse.ArgumentParser:
         help="override a config field, e.g. --set train.lr=3e-4 "
         "--set inference.num_steps=5 (repeatable)",
     )
+    t.add_argument(
+        "--from-trial",
+        default="",
+        metavar="STUDY:N",
+        help="re-run the config of trial N of an Optuna study (see somlab study)",
+    )
+    t.add_argument(
+        "--storage", default=None, help="Optuna storage for --from-trial (default ./optuna.journal)"
+    )
     t.set_defaults(func=cmd_train)
 
     e = sub.add_parser(
@@ -175,6 +230,59 @@ def parser() -> argparse.ArgumentParser:
         "--seed", type=int, default=None, help="evaluation seed (default: the run's seed + 10000)"
     )
     e.set_defaults(func=cmd_eval)
+
+    r = sub.add_parser(
+        "reproduce",
+        help="run the paper's whole protocol, then figures+report",
+        description="Run every run of the paper's protocol (all games, models, "
+        "Recipe pairings, the Door pool, seeds, evaluations, the "
+        "inference-steps sweep) from a queue held in Optuna's "
+        "storage, then draw the figures and write REPORT.md. "
+        "Prints the plan and an ETA first; re-running skips "
+        "finished runs.",
+    )
+    r.add_argument("--profile", default="paper", help="paper (default), quick or smoke")
+    r.add_argument("--workers", type=int, default=1, help="worker processes on this machine")
+    r.add_argument(
+        "--storage",
+        default=None,
+        help="Optuna storage holding the queue: a journal file (default "
+        "./optuna.journal) or a postgresql:// URL shared by several machines",
+    )
+    r.add_argument("--dry-run", action="store_true", help="print the plan and ETA, run nothing")
+    r.add_argument("--figures-dir", default="figures", help="where figures and REPORT.md go")
+    r.set_defaults(func=cmd_reproduce)
+
+    st = sub.add_parser(
+        "study",
+        help="run an Optuna study of studies/ (each trial a run)",
+        description="Run (or continue) an Optuna study from studies/: inference (SOM "
+        "inference lr, steps, temperature), ninf (grid over 1, 5, 10, 20 inference steps), a2c "
+        "(lr, batch size, entropy). Each trial is an MLflow run nested under the study's "
+        "parent run.",
+    )
+    st.add_argument("name", help="inference, ninf or a2c")
+    st.add_argument("--trials", type=int, default=8, help="trials to add (default 8)")
+    st.add_argument("--workers", type=int, default=1, help="worker processes")
+    st.add_argument(
+        "--storage",
+        default=None,
+        help="journal file (default ./optuna.journal) or postgresql:// URL",
+    )
+    st.add_argument("--study-name", default=None, help="default: the study module's name")
+    st.add_argument("--game", default="", help="override the study's game")
+    st.add_argument("--model", default="", help="override the study's model")
+    st.add_argument("--episodes", type=int, default=None, help="episodes per trial")
+    st.set_defaults(func=cmd_study)
+
+    f = sub.add_parser(
+        "figures",
+        help="redraw the paper's figures from the logged runs",
+        description="Redraw every figure from whatever runs MLflow has, write "
+        "REPORT.md, and say which figure lacks which runs.",
+    )
+    f.add_argument("--out", default="figures", help="output folder (default figures/)")
+    f.set_defaults(func=cmd_figures)
     return p
 
 

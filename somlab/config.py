@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import math
 from dataclasses import asdict, dataclass, field, fields
 from typing import Any
 
@@ -44,7 +45,9 @@ class GameConfig:
                 f"game_options.frame must be 'absolute' or 'egocentric', got {self.frame!r}"
             )
         if self.door_pool_size < 2:
-            raise ConfigError(f"game.door_pool_size must be >= 2, got {self.door_pool_size}")
+            raise ConfigError(
+                f"game_options.door_pool_size must be >= 2, got {self.door_pool_size}"
+            )
 
 
 @dataclass
@@ -62,10 +65,10 @@ class ModelConfig:
     def validate(self) -> None:
         if self.hidden_size < 0:
             raise ConfigError(
-                f"model.hidden_size must be >= 0 (0 = paper default), got {self.hidden_size}"
+                f"net.hidden_size must be >= 0 (0 = paper default), got {self.hidden_size}"
             )
         if self.action_pred_coef < 0:
-            raise ConfigError("model.action_pred_coef must be >= 0")
+            raise ConfigError("net.action_pred_coef must be >= 0")
 
 
 @dataclass
@@ -82,8 +85,8 @@ class InferenceConfig:
     def validate(self) -> None:
         if not 0 <= self.num_steps <= 1000:
             raise ConfigError(f"inference.num_steps must be in [0, 1000], got {self.num_steps}")
-        if not self.lr > 0:
-            raise ConfigError(f"inference.lr must be > 0, got {self.lr}")
+        if not (self.lr > 0 and math.isfinite(self.lr)):
+            raise ConfigError(f"inference.lr must be a finite number > 0, got {self.lr}")
         if not self.temperature > 0:
             raise ConfigError(f"inference.temperature must be > 0, got {self.temperature}")
 
@@ -142,8 +145,8 @@ class TrainConfig:
             raise ConfigError(f"train.algorithm must be 'ppo' or 'a2c', got {self.algorithm!r}")
         if self.batch_size < 1:
             raise ConfigError(f"train.batch_size must be >= 1, got {self.batch_size}")
-        if not self.lr > 0:
-            raise ConfigError(f"train.lr must be > 0, got {self.lr}")
+        if not (self.lr > 0 and math.isfinite(self.lr)):
+            raise ConfigError(f"train.lr must be a finite number > 0, got {self.lr}")
         for name in ("gamma", "gae_lambda"):
             if not 0 <= getattr(self, name) <= 1:
                 raise ConfigError(f"train.{name} must be in [0, 1], got {getattr(self, name)}")
@@ -264,9 +267,15 @@ class RunConfig:
                 bad = set(value) - names
                 if bad:
                     raise ConfigError(f"unknown config field {key}.{sorted(bad)[0]}")
-                kwargs[key] = section_cls(**value)
+                defaults = section_cls()
+                kwargs[key] = section_cls(
+                    **{
+                        k: _check_type(v, getattr(defaults, k), f"{key}.{k}")
+                        for k, v in value.items()
+                    }
+                )
             else:
-                kwargs[key] = value
+                kwargs[key] = _check_type(value, known[key].default, key)
         return cls(**kwargs)
 
 
@@ -295,8 +304,20 @@ def _parse_value(text: str, current: Any, name: str) -> Any:
         if isinstance(current, float):
             return float(text)
     except ValueError:
-        raise ConfigError(f"{name} expects a {type(current).__name__}, got {text!r}") from None
+        raise ConfigError(
+            f"{name} expects a value of type {type(current).__name__}, got {text!r}"
+        ) from None
     return text
+
+
+def _check_type(value: Any, current: Any, name: str) -> Any:
+    """A typed override (from Optuna or a dict) must have the field's type."""
+    expected = type(current)
+    if expected is float and isinstance(value, int) and not isinstance(value, bool):
+        return float(value)
+    if isinstance(value, bool) != (expected is bool) or not isinstance(value, expected):
+        raise ConfigError(f"{name} expects a {expected.__name__}, got {value!r}")
+    return value
 
 
 def apply_overrides(config: RunConfig, overrides: dict[str, Any] | list[str]) -> RunConfig:
@@ -331,11 +352,13 @@ def apply_overrides(config: RunConfig, overrides: dict[str, Any] | list[str]) ->
                 raise ConfigError(f"unknown config field {key!r}; {section} has: {valid}")
             current = getattr(sub, name)
             per_section.setdefault(section, {})[name] = (
-                _parse_value(value, current, key) if from_text else value
+                _parse_value(value, current, key) if from_text else _check_type(value, current, key)
             )
         elif key in top_fields and key not in _SECTIONS:
             current = getattr(config, key)
-            top[key] = _parse_value(value, current, key) if from_text else value
+            top[key] = (
+                _parse_value(value, current, key) if from_text else _check_type(value, current, key)
+            )
         else:
             raise ConfigError(f"unknown config field {key!r}; use section.field, e.g. train.lr")
     changes: dict[str, Any] = dict(top)

@@ -35,14 +35,20 @@ def project_root() -> Path:
     return Path(os.environ.get("SOMLAB_HOME", os.getcwd())).resolve()
 
 
+_READY: set[str] = set()
+_SET_BY_US: set[str] = set()
+
+
 def tracking_uri() -> str:
     """``MLFLOW_TRACKING_URI``, else the project's SQLite store. The busy timeout lets many
     processes write one SQLite file without "database is locked"."""
     default = f"sqlite:///{project_root() / 'mlflow.db'}?timeout=60"
-    return os.environ.get("MLFLOW_TRACKING_URI") or default
-
-
-_READY: set[str] = set()
+    user = os.environ.get("MLFLOW_TRACKING_URI")
+    # mlflow.set_tracking_uri exports the variable itself: only a value we did not set is
+    # the user's choice (so SOMLAB_HOME keeps working after setup()).
+    if user and user not in _SET_BY_US:
+        return user
+    return default
 
 
 def setup() -> str:
@@ -51,8 +57,14 @@ def setup() -> str:
     A new SQLite store is created once, under a file lock, so that several processes
     starting together do not race on MLflow's schema migration.
     """
+    import logging
+
     os.environ.setdefault("MLFLOW_ENABLE_ARTIFACTS_PROGRESS_BAR", "false")
+    for name in ("mlflow.store.db.utils", "alembic", "alembic.runtime.migration"):
+        logging.getLogger(name).setLevel(logging.WARNING)
     uri = tracking_uri()
+    if os.environ.get("MLFLOW_TRACKING_URI") != uri:
+        _SET_BY_US.add(uri)  # the variable mlflow is about to export is ours, not the user's
     mlflow.set_tracking_uri(uri)
     if uri not in _READY and uri.startswith("sqlite:///"):
         import fcntl
@@ -183,6 +195,11 @@ def load_run(run_id: str, device: str = "cpu") -> LoadedRun:
     from somlab.train import load_agents
 
     run = get_run(run_id)
+    if run.data.params.get("model", "") not in ("som", "tog", "nom", "ipp", "spp"):
+        raise RunNotFound(
+            f"run {run_id} is not a training run of a learned model (model="
+            f"{run.data.params.get('model', '?')!r}); it has no networks"
+        )
     try:
         with tempfile.TemporaryDirectory() as tmp:
             cfg_path = mlflow.artifacts.download_artifacts(
@@ -197,6 +214,59 @@ def load_run(run_id: str, device: str = "cpu") -> LoadedRun:
         raise RunNotFound(f"run {run_id} has no somlab config/checkpoint ({err})") from None
     state = torch.load(io.BytesIO(data), map_location=device, weights_only=True)
     config.train.device = device
-    if config.is_scripted:
-        raise RunNotFound(f"run {run_id} is a scripted player; it has no networks")
     return LoadedRun(run_id, config, load_agents(state, config), run.info)
+
+
+# ----------------------------------------------------------------------------- reading back
+
+
+def runs_frame(
+    experiment: str,
+    run_type: str | None = "train",
+    status: str | None = "FINISHED",
+    extra_filter: str = "",
+):
+    """The runs of an experiment (a game, or e.g. "bench") as a pandas DataFrame.
+
+    Columns: ``run_id``, ``run_name``, ``status``, ``params.*``, ``tags.*``, ``metrics.*``
+    (last values), as :func:`mlflow.search_runs` gives them. Empty frame when none.
+    """
+    import pandas as pd
+
+    setup()
+    exp = MlflowClient().get_experiment_by_name(experiment)
+    if exp is None:
+        return pd.DataFrame()
+    clauses = []
+    if run_type:
+        clauses.append(f"tags.`somlab.type` = '{run_type}'")
+    if status:
+        clauses.append(f"attributes.status = '{status}'")
+    if extra_filter:
+        clauses.append(extra_filter)
+    frame = mlflow.search_runs(
+        experiment_ids=[exp.experiment_id], filter_string=" and ".join(clauses), max_results=50_000
+    )
+    if "tags.mlflow.runName" in frame:
+        frame["run_name"] = frame["tags.mlflow.runName"]
+    return frame
+
+
+def metric_history(run_ids: list[str], keys: list[str]):
+    """Long-format metric histories: DataFrame(run_id, key, step, value)."""
+    import pandas as pd
+
+    setup()
+    client = MlflowClient()
+    rows = []
+    for run_id in run_ids:
+        for key in keys:
+            for m in client.get_metric_history(run_id, key):
+                rows.append((run_id, key, m.step, m.value))
+    return pd.DataFrame(rows, columns=["run_id", "key", "step", "value"])
+
+
+def load_table(run_id: str, name: str = "eval_trace.json"):
+    """A table artifact (as logged by :meth:`TrainingRun.log_table`) as a DataFrame."""
+    run = get_run(run_id)
+    return MlflowClient().load_table(run.info.experiment_id, name, run_ids=[run_id])

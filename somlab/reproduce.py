@@ -1,0 +1,469 @@
+"""The paper's whole protocol as a queue of runs held by Optuna's storage (SPEC §5, §7).
+
+Each job — one training run, one scripted yardstick, or one 1000-episode evaluation of a
+trained SOM run — is an *enqueued trial* of the study ``reproduce-<profile>``: the storage is
+the queue, so ``--workers N`` on one machine (journal file) or workers on several machines
+(one PostgreSQL storage, one MLflow tracking server) drain it together. A job whose trial is
+COMPLETE is never run again; a FAILED job, or one left RUNNING by a dead process on this
+host, is enqueued again when the command is re-run. The figures and the report follow.
+
+Profiles: ``paper`` (the paper's protocol and budgets, docs/DECISIONS.md), ``quick`` (reduced
+budgets, meant to show the main orderings), ``smoke`` (minutes; used by a test).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import os
+import socket
+import time
+from dataclasses import dataclass, field
+from typing import Any
+
+from somlab.config import RunConfig, apply_overrides
+
+MODELS = ("som", "tog", "nom", "ipp", "spp")
+RECIPE_PAIRS = (("som", "nom"), ("som", "ipp"), ("som", "spp"), ("som", "tog"), ("nom", "spp"))
+YARDSTICKS = {
+    "coin": ("random", "greedy-own", "greedy-both", "greedy-all"),
+    "recipe": ("random", "greedy-own"),
+    "door": ("random", "greedy-own", "greedy-both"),
+}
+NINF_STEPS = (1, 5, 10, 20)
+
+
+@dataclass(frozen=True)
+class Profile:
+    seeds: int
+    episodes: dict[str, int]  # per game (Recipe: adversarial training episodes)
+    eval_episodes: int
+    overrides: dict[str, Any] = field(default_factory=dict)  # applied to every job
+    game_overrides: dict[str, dict[str, Any]] = field(default_factory=dict)
+    yardstick_episodes: int = 10_000
+    ninf_seeds: int = 0  # seeds of the inference-steps sweep (0 = same as seeds)
+
+
+PROFILES: dict[str, Profile] = {
+    # Budgets from the paper's hints (SPEC §5): Coin ~3M, Recipe 100k frozen then training,
+    # Door up to ~10-20M. docs/DECISIONS.md explains the choice.
+    "paper": Profile(
+        seeds=5,
+        episodes={"coin": 3_000_000, "recipe": 1_000_000, "door": 10_000_000},
+        eval_episodes=1000,
+        game_overrides={
+            "recipe": {
+                "train.recipe_pretrain_episodes": 500_000,
+                "train.recipe_frozen_episodes": 100_000,
+            }
+        },
+        overrides={"train.log_every": 20_000, "train.checkpoint_every": 200_000},
+    ),
+    "quick": Profile(
+        seeds=2,
+        episodes={"coin": 30_000, "recipe": 10_000, "door": 20_000},
+        eval_episodes=1000,
+        yardstick_episodes=4000,
+        ninf_seeds=2,
+        game_overrides={
+            "recipe": {
+                "train.recipe_pretrain_episodes": 10_000,
+                "train.recipe_frozen_episodes": 2_000,
+            }
+        },
+        overrides={"train.log_every": 2_000, "train.checkpoint_every": 10_000},
+    ),
+    "smoke": Profile(
+        seeds=1,
+        episodes={"coin": 32, "recipe": 16, "door": 16},
+        eval_episodes=16,
+        yardstick_episodes=32,
+        game_overrides={
+            "recipe": {"train.recipe_pretrain_episodes": 16, "train.recipe_frozen_episodes": 8}
+        },
+        overrides={
+            "train.batch_size": 8,
+            "train.log_every": 8,
+            "train.ppo_epochs": 1,
+            "train.ppo_minibatches": 1,
+            "net.hidden_size": 8,
+            "inference.num_steps": 2,
+            "train.checkpoint_every": 10**6,
+        },
+    ),
+}
+
+
+@dataclass(frozen=True)
+class Job:
+    """One unit of the protocol; ``key`` identifies it across re-runs and workers."""
+
+    key: str
+    kind: str  # "train" | "eval"
+    game: str
+    model: str
+    opponent: str = ""
+    seed: int = 0
+    episodes: int = 0
+    overrides: tuple[tuple[str, Any], ...] = ()
+    tags: tuple[tuple[str, str], ...] = ()
+    source: str = ""  # eval: key of the train job it evaluates
+
+    def config(self) -> RunConfig:
+        base = RunConfig(
+            game=self.game,
+            model=self.model,
+            opponent=self.opponent,
+            seed=self.seed,
+            episodes=self.episodes,
+        )
+        return apply_overrides(base, dict(self.overrides))
+
+
+def plan(profile_name: str) -> list[Job]:
+    """Every job of a profile, training before the evaluations that depend on it."""
+    if profile_name not in PROFILES:
+        raise ValueError(f"unknown profile {profile_name!r}; choose one of {', '.join(PROFILES)}")
+    prof = PROFILES[profile_name]
+    jobs: list[Job] = []
+
+    def add_train(game, model, opponent, seed, extra=(), tags=(), learned=True):
+        over = dict(prof.overrides)
+        if learned:
+            over.update(prof.game_overrides.get(game, {}))
+        over.update(dict(extra))
+        if not learned:
+            over = {
+                k: v
+                for k, v in over.items()
+                if k.startswith("train.log") or k == "train.batch_size"
+            }
+        name = f"{model}-vs-{opponent}" if opponent else model
+        suffix = "".join(f"-{k.split('.')[-1]}{v}" for k, v in extra)
+        key = f"{game}/{name}{suffix}/s{seed}"
+        episodes = prof.episodes[game] if learned else prof.yardstick_episodes
+        jobs.append(
+            Job(
+                key,
+                "train",
+                game,
+                model,
+                opponent if opponent != model else "",
+                seed,
+                episodes,
+                tuple(sorted(over.items())),
+                tuple(tags),
+            )
+        )
+        return key
+
+    for game in ("coin", "recipe", "door"):
+        for name in YARDSTICKS[game]:
+            add_train(game, name, "", 0, learned=False, tags=(("somlab.protocol", "yardstick"),))
+    ninf_tag = (("somlab.sweep", "ninf"),)
+    for seed in range(prof.seeds):
+        for model in MODELS:
+            tags = ninf_tag if model == "som" else ()
+            add_train("coin", model, "", seed, tags=tags)
+            add_train("door", model, "", seed, tags=tags)
+        for model, opponent in RECIPE_PAIRS:
+            add_train("recipe", model, opponent, seed, tags=ninf_tag if opponent == "nom" else ())
+        for model in MODELS:
+            add_train("recipe", model, model, seed)
+    for seed in range(prof.ninf_seeds or prof.seeds):
+        for steps in NINF_STEPS:
+            if steps == 10:
+                continue  # the main SOM runs are the 10-step points
+            extra = (("inference.num_steps", steps),)
+            add_train("coin", "som", "", seed, extra, ninf_tag)
+            add_train("door", "som", "", seed, extra, ninf_tag)
+            add_train("recipe", "som", "nom", seed, extra, ninf_tag)
+    for job in list(jobs):
+        if job.model == "som" and "num_steps" not in job.key:  # not a sweep-only point
+            jobs.append(
+                Job(
+                    f"eval/{job.key}",
+                    "eval",
+                    job.game,
+                    job.model,
+                    job.opponent,
+                    job.seed,
+                    prof.eval_episodes,
+                    source=job.key,
+                )
+            )
+    return jobs
+
+
+# ----------------------------------------------------------------------------- the queue
+
+
+def default_storage() -> str:
+    from somlab.tracking import project_root
+
+    return str(project_root() / "optuna.journal")
+
+
+def open_storage(url: str):
+    """An Optuna storage: a journal file path (default, safe for several local processes)
+    or a database URL (PostgreSQL for several machines)."""
+    import optuna
+    from optuna.storages import JournalStorage
+    from optuna.storages.journal import JournalFileBackend
+
+    if "://" in url:
+        return optuna.storages.RDBStorage(url, heartbeat_interval=60, grace_period=180)
+    return JournalStorage(JournalFileBackend(url))
+
+
+def _job_study(storage, profile: str):
+    import optuna
+
+    optuna.logging.set_verbosity(optuna.logging.WARNING)
+    return optuna.create_study(
+        study_name=f"reproduce-{profile}",
+        storage=storage,
+        load_if_exists=True,
+        direction="minimize",
+    )
+
+
+def _alive(trial) -> bool:
+    host, pid = trial.user_attrs.get("host"), trial.user_attrs.get("pid")
+    if host != socket.gethostname() or pid is None:
+        return True  # another machine's worker: trust it (RDB heartbeats cover it)
+    try:
+        os.kill(int(pid), 0)
+        return True
+    except OSError:
+        return False
+
+
+def sync_queue(study, jobs: list[Job]) -> dict[str, str]:
+    """Enqueues every job that is neither complete, waiting nor running; marks trials of
+    dead local workers FAILED. Returns ``{job key: state}`` after syncing."""
+    from optuna.trial import TrialState
+
+    state: dict[str, str] = {}
+    for t in study.get_trials(deepcopy=False):
+        key = t.user_attrs.get("job") or t.system_attrs.get("fixed_params", {}).get("job")
+        if key is None:
+            continue
+        if t.state == TrialState.RUNNING and not _alive(t):
+            study._storage.set_trial_state_values(t._trial_id, TrialState.FAIL)
+            continue
+        if t.state in (TrialState.COMPLETE, TrialState.RUNNING, TrialState.WAITING):
+            if state.get(key) != "COMPLETE":
+                state[key] = t.state.name
+    for job in jobs:
+        if job.key not in state:
+            study.enqueue_trial({"job": job.key}, user_attrs={"job": job.key})
+            state[job.key] = "WAITING"
+    return state
+
+
+def run_job(job: Job, run_ids: dict[str, str], progress: Any = None) -> str:
+    from somlab.runs import eval_run, train_run
+
+    tags = dict(job.tags, **{"somlab.job": job.key})
+    if job.kind == "eval":
+        source = run_ids.get(job.source)
+        if source is None:
+            raise RuntimeError(f"{job.key}: its training run {job.source} has no finished run")
+        run_id, _ = eval_run(source, job.episodes, progress=progress, extra_tags=tags)
+    else:
+        run_id, _ = train_run(job.config(), progress=progress, extra_tags=tags)
+    return run_id
+
+
+def finished_run_ids(study) -> dict[str, str]:
+    from optuna.trial import TrialState
+
+    return {
+        t.user_attrs["job"]: t.user_attrs["run_id"]
+        for t in study.get_trials(deepcopy=False, states=(TrialState.COMPLETE,))
+        if "run_id" in t.user_attrs and "job" in t.user_attrs
+    }
+
+
+def work(profile: str, storage_url: str, threads: int = 0, show_progress: bool = True) -> int:
+    """One worker: takes waiting jobs until none is left; returns how many it ran."""
+    import optuna
+    import torch
+    from optuna.distributions import CategoricalDistribution
+    from optuna.trial import TrialState
+
+    if threads:
+        torch.set_num_threads(threads)
+    jobs = {j.key: j for j in plan(profile)}
+    study = _job_study(open_storage(storage_url), profile)
+    ran = 0
+    bar = None
+    if show_progress:
+        from tqdm.auto import tqdm
+
+        bar = tqdm(total=0, unit="ep", unit_scale=True, dynamic_ncols=True, leave=False)
+    try:
+        while True:
+            waiting = study.get_trials(deepcopy=False, states=(TrialState.WAITING,))
+            if not waiting:
+                break
+            trial = study.ask({"job": CategoricalDistribution(sorted(jobs))})
+            key = trial.params["job"]
+            if "fixed_params" not in trial.system_attrs:  # raced for the last one: not a job
+                study.tell(trial, state=TrialState.FAIL)
+                break
+            trial.set_user_attr("job", key)
+            trial.set_user_attr("host", socket.gethostname())
+            trial.set_user_attr("pid", os.getpid())
+            job = jobs[key]
+            if job.kind == "eval":  # wait for its training run if another worker has it
+                while job.source not in finished_run_ids(study):
+                    time.sleep(5)
+            if bar is not None:
+                bar.set_description(job.key)
+            try:
+                run_id = run_job(job, finished_run_ids(study), bar)
+            except Exception:
+                study.tell(trial, state=TrialState.FAIL)
+                raise
+            trial.set_user_attr("run_id", run_id)
+            study.tell(trial, 0.0)
+            ran += 1
+    finally:
+        if bar is not None:
+            bar.close()
+    del optuna
+    return ran
+
+
+def describe(
+    jobs: list[Job], state: dict[str, str], eps_per_s: dict[tuple[str, str], float]
+) -> tuple[str, float]:
+    """A plan table (per game and kind: runs, episodes, left) and the ETA in seconds."""
+    rows: dict[tuple[str, str], list[int]] = {}
+    eta = 0.0
+    for job in jobs:
+        row = rows.setdefault((job.game, job.kind), [0, 0, 0])
+        cfg_eps = job.episodes
+        if job.kind == "train":
+            over = dict(job.overrides)
+            cfg_eps += over.get("train.recipe_pretrain_episodes", 0) if job.game == "recipe" else 0
+            cfg_eps += over.get("train.recipe_frozen_episodes", 0) if job.game == "recipe" else 0
+        row[0] += 1
+        row[1] += cfg_eps
+        if state.get(job.key) != "COMPLETE":
+            row[2] += 1
+            rate = eps_per_s.get((job.game, job.model), 0.0) or 100.0
+            eta += cfg_eps / rate
+    lines = [f"{'game':<8}{'kind':<7}{'runs':>6}{'episodes':>14}{'left':>6}"]
+    for (game, kind), (n, eps, left) in sorted(rows.items()):
+        lines.append(f"{game:<8}{kind:<7}{n:>6}{eps:>14,}{left:>6}")
+    return "\n".join(lines), eta
+
+
+def measure_throughput(jobs: list[Job], profile: str) -> dict[tuple[str, str], float]:
+    """Episodes per second per (game, model): from finished runs' ``perf/episodes_per_s``
+    where MLflow has them, else from one short timed batch."""
+    from somlab import tracking
+    from somlab.train import Trainer
+
+    rates: dict[tuple[str, str], float] = {}
+    for game in ("coin", "recipe", "door"):
+        frame = tracking.runs_frame(game)
+        if len(frame) and "metrics.perf/episodes_per_s" in frame:
+            for model, value in frame.groupby("params.model")["metrics.perf/episodes_per_s"]:
+                if value.notna().any():
+                    rates[(game, model)] = float(value.median())
+    for job in jobs:
+        pair = (job.game, job.model)
+        if pair in rates or job.kind != "train" or job.config().is_scripted:
+            continue
+        config = job.config()
+        batch = config.train.batch_size
+        over = {
+            "episodes": batch,
+            "train.recipe_pretrain_episodes": 0,
+            "train.recipe_frozen_episodes": 0,
+            "train.log_every": batch,
+        }
+        trainer = Trainer(apply_overrides(config, over))
+        t0 = time.perf_counter()
+        trainer.run()
+        rates[pair] = batch / (time.perf_counter() - t0)
+    del profile
+    return rates
+
+
+def reproduce(
+    profile: str,
+    storage_url: str | None = None,
+    workers: int = 1,
+    dry_run: bool = False,
+    figures_dir: str = "figures",
+) -> dict[str, Any]:
+    """Prints the plan and ETA, drains the queue with ``workers`` processes, then draws the
+    figures and writes the report. Re-running continues where it stopped."""
+    from somlab import tracking
+
+    tracking.setup()
+    storage_url = storage_url or default_storage()
+    jobs = plan(profile)
+    study = _job_study(open_storage(storage_url), profile)
+    state = sync_queue(study, jobs)
+    rates = measure_throughput(jobs, profile) if not dry_run or profile != "paper" else {}
+    table, eta = describe(jobs, state, rates)
+    left = sum(1 for j in jobs if state.get(j.key) != "COMPLETE")
+    print(f"profile {profile}: {len(jobs)} runs, {left} left; storage {storage_url}")
+    print(table)
+    print(
+        f"ETA: {eta / 3600:.1f} h with 1 worker"
+        + ("" if rates else " (assuming 100 episodes/s; no throughput measured)")
+    )
+    if dry_run:
+        return {"jobs": len(jobs), "left": left, "eta_s": eta}
+    if workers <= 1:
+        work(profile, storage_url)
+    else:
+        import multiprocessing as mp
+
+        ctx = mp.get_context("spawn")
+        threads = max(1, (os.cpu_count() or 1) // workers)
+        procs = [
+            ctx.Process(target=work, args=(profile, storage_url, threads, False))
+            for _ in range(workers)
+        ]
+        for p in procs:
+            p.start()
+        _watch(study, jobs, procs)
+        failed = [p.exitcode for p in procs if p.exitcode]
+        if failed:
+            raise RuntimeError(f"{len(failed)} worker(s) failed; re-run to retry their jobs")
+    done = finished_run_ids(study)
+    missing = [j.key for j in jobs if j.key not in done]
+    if missing:
+        raise RuntimeError(
+            f"{len(missing)} jobs did not finish (first: {missing[0]}); "
+            "re-run the same command to continue"
+        )
+    import analysis
+
+    results = analysis.draw_all(figures_dir)
+    return {"jobs": len(jobs), "runs": done, "figures": results}
+
+
+def _watch(study, jobs: list[Job], procs) -> None:
+    from tqdm.auto import tqdm
+
+    total = len(jobs)
+    with tqdm(total=total, unit="run", desc="protocol", dynamic_ncols=True) as bar:
+        while any(p.is_alive() for p in procs):
+            bar.n = len(finished_run_ids(study))
+            bar.refresh()
+            time.sleep(5)
+        bar.n = len(finished_run_ids(study))
+        bar.refresh()
+
+
+def job_summary(jobs: list[Job]) -> str:
+    return json.dumps([dataclasses.asdict(j) for j in jobs], indent=1)

@@ -1,0 +1,90 @@
+"""One training or evaluation run as an MLflow run: the piece the CLI, the studies and the
+reproduction protocol all call, so each kind of run is logged the same way."""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from typing import Any
+
+from somlab import tracking
+from somlab.config import RunConfig
+
+
+def train_run(
+    config: RunConfig,
+    progress: Any = None,
+    extra_tags: dict[str, str] | None = None,
+    on_log: Callable[[dict[str, float], int], None] | None = None,
+) -> tuple[str, dict[str, float]]:
+    """Trains ``config`` (or plays its scripted player) in a new MLflow run.
+
+    ``on_log(metrics, episodes)`` sees every logged point (Optuna reports and prunes
+    through it: an exception it raises ends the run as KILLED and propagates).
+    Returns ``(run_id, last metrics)``.
+    """
+    from somlab.train import Trainer, run_scripted
+
+    run = tracking.TrainingRun(config, extra_tags=extra_tags)
+
+    def log(metrics: dict[str, float], step: int) -> None:
+        run.log_metrics(metrics, step)
+        if on_log is not None:
+            on_log(metrics, step)
+
+    status = "FAILED"
+    try:
+        if config.is_scripted:
+            if progress is not None:
+                progress.reset(total=config.episodes)
+            metrics = run_scripted(config, log, progress)
+        else:
+            trainer = Trainer(config, log=log, checkpoint=run.log_checkpoint, progress=progress)
+            if progress is not None:
+                progress.reset(total=trainer.total_episodes())
+            metrics = trainer.run()
+        status = "FINISHED"
+    except KeyboardInterrupt:
+        status = "KILLED"
+        raise
+    except Exception as err:  # a pruned Optuna trial is stopped, not failed
+        status = "KILLED" if type(err).__name__ == "TrialPruned" else "FAILED"
+        raise
+    finally:
+        run.end(status)
+    return run.run_id, metrics
+
+
+def eval_run(
+    source_run_id: str,
+    episodes: int,
+    seed: int | None = None,
+    progress: Any = None,
+    extra_tags: dict[str, str] | None = None,
+) -> tuple[str, dict[str, float]]:
+    """Plays ``episodes`` with a trained run's networks and logs an eval run (metrics and the
+    per-episode trace ``eval_trace.json``). Returns ``(eval_run_id, metrics)``."""
+    import mlflow
+
+    from somlab.evaluate import evaluate
+
+    loaded = tracking.load_run(source_run_id)
+    config = loaded.config
+    seed = config.seed + 10_000 if seed is None else seed
+    tags = {"somlab.source_run": source_run_id, **(extra_tags or {})}
+    run = tracking.TrainingRun(
+        config, run_type="eval", extra_tags=tags, run_name=f"{config.run_name}-eval"
+    )
+    status = "FAILED"
+    try:
+        mlflow.log_params(
+            {"eval.episodes": episodes, "eval.seed": seed, "eval.source_run": source_run_id}
+        )
+        if progress is not None:
+            progress.reset(total=episodes)
+        metrics, trace = evaluate(config, loaded.agents, episodes, seed, progress)
+        run.log_metrics(metrics, step=episodes)
+        run.log_table(trace, "eval_trace.json")
+        status = "FINISHED"
+    finally:
+        run.end(status)
+    return run.run_id, metrics

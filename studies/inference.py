@@ -1,0 +1,16 @@
+"""SOM's goal inference on Coin: learning rate, number of steps, Gumbel temperature."""
+
+GAME = "coin"
+MODEL = "som"
+EPISODES = 20_000
+METRIC = "train/reward"
+DIRECTION = "maximize"
+base_overrides = {"train.log_every": 2_000}
+
+
+def space(trial) -> dict:
+    return {
+        "inference.lr": trial.suggest_float("inference.lr", 1e-3, 1.0, log=True),
+        "inference.num_steps": trial.suggest_int("inference.num_steps", 1, 20),
+        "inference.temperature": trial.suggest_float("inference.temperature", 0.1, 5.0, log=True),
+    }

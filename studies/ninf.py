@@ -1,0 +1,23 @@
+"""The paper's Figure 7 as a grid: 1, 5, 10, 20 inference steps (SOM; game by --game)."""
+
+import optuna
+
+GAME = "coin"
+MODEL = "som"
+EPISODES = 20_000
+METRIC = "train/reward"
+DIRECTION = "maximize"
+base_overrides = {"train.log_every": 2_000}
+GRID = {"inference.num_steps": [1, 5, 10, 20]}
+
+
+def sampler():
+    return optuna.samplers.GridSampler(GRID)
+
+
+def space(trial) -> dict:
+    return {
+        "inference.num_steps": trial.suggest_categorical(
+            "inference.num_steps", GRID["inference.num_steps"]
+        )
+    }

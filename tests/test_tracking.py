@@ -1,0 +1,186 @@
+"""The MLflow store location, checkpoints read back with ``weights_only=True``, and a scan of
+the sources for unsafe ``torch.load`` calls."""
+
+from __future__ import annotations
+
+import ast
+import io
+import json
+import re
+from pathlib import Path
+
+import pytest
+import torch
+
+import somlab
+from somlab import tracking
+from somlab.config import RunConfig, apply_overrides
+from somlab.train import Trainer, load_agents
+
+SOURCES = Path(somlab.__file__).resolve().parent
+
+
+# --------------------------------------------------------------------------- store location
+def _sqlite_file(uri: str) -> Path:
+    """The database file of a ``sqlite:///`` URI (query options such as a timeout allowed)."""
+    assert uri.startswith("sqlite:///"), uri
+    return Path(uri.removeprefix("sqlite:///").split("?", 1)[0])
+
+
+def test_tracking_uri_defaults_to_sqlite_in_somlab_home(somlab_home):
+    assert tracking.project_root() == somlab_home.resolve()
+    assert _sqlite_file(tracking.tracking_uri()) == somlab_home.resolve() / "mlflow.db"
+
+
+def test_tracking_uri_honours_mlflow_tracking_uri(somlab_home, monkeypatch):
+    other = f"sqlite:///{somlab_home / 'elsewhere' / 'store.db'}"
+    monkeypatch.setenv("MLFLOW_TRACKING_URI", other)
+    assert tracking.tracking_uri() == other
+    monkeypatch.setenv("MLFLOW_TRACKING_URI", "http://127.0.0.1:5000")
+    assert tracking.tracking_uri() == "http://127.0.0.1:5000"
+    # an empty variable counts as unset
+    monkeypatch.setenv("MLFLOW_TRACKING_URI", "")
+    assert _sqlite_file(tracking.tracking_uri()) == somlab_home.resolve() / "mlflow.db"
+
+
+def test_tracking_uri_follows_somlab_home_not_cwd(somlab_home, monkeypatch, tmp_path_factory):
+    home = tmp_path_factory.mktemp("home")
+    monkeypatch.setenv("SOMLAB_HOME", str(home))
+    assert _sqlite_file(tracking.tracking_uri()) == home.resolve() / "mlflow.db"
+    # relative SOMLAB_HOME: resolved against the current directory
+    monkeypatch.setenv("SOMLAB_HOME", "proj")
+    assert tracking.project_root() == (somlab_home / "proj").resolve()
+    assert _sqlite_file(tracking.tracking_uri()) == (somlab_home / "proj").resolve() / "mlflow.db"
+
+
+def test_tracking_uri_without_somlab_home_is_the_cwd(somlab_home, monkeypatch):
+    monkeypatch.delenv("SOMLAB_HOME")
+    assert _sqlite_file(tracking.tracking_uri()) == somlab_home.resolve() / "mlflow.db"
+
+
+def test_setup_points_mlflow_at_the_configured_store(somlab_home, monkeypatch):
+    import mlflow
+
+    server = "http://127.0.0.1:9"  # never contacted: setup() only points MLflow at it
+    monkeypatch.setenv("MLFLOW_TRACKING_URI", server)
+    uri = tracking.setup()
+    assert uri == tracking.tracking_uri() == server
+    assert mlflow.get_tracking_uri() == uri
+    assert not (somlab_home / "mlflow.db").exists()  # the default store is left alone
+
+
+def test_tracking_uri_still_follows_somlab_home_after_setup(
+    somlab_home, monkeypatch, tmp_path_factory
+):
+    tracking.setup()
+    home = tmp_path_factory.mktemp("next")
+    monkeypatch.setenv("SOMLAB_HOME", str(home))
+    assert _sqlite_file(tracking.tracking_uri()) == home.resolve() / "mlflow.db"
+
+
+# --------------------------------------------------------------------------- checkpoints
+def _tiny(model: str) -> RunConfig:
+    return apply_overrides(
+        RunConfig(game="coin", model=model, episodes=4),
+        [
+            "train.batch_size=4",
+            "train.ppo_minibatches=1",
+            "train.ppo_epochs=1",
+            "train.log_every=4",
+            "inference.num_steps=1",
+            "net.hidden_size=8",
+        ],
+    )
+
+
+def _assert_same(a, b, where="state"):
+    """Deep equality of nested dicts/lists/tensors."""
+    if isinstance(a, torch.Tensor):
+        assert isinstance(b, torch.Tensor), where
+        assert a.dtype == b.dtype and a.shape == b.shape, where
+        assert torch.equal(a, b), where
+    elif isinstance(a, dict):
+        assert isinstance(b, dict) and set(a) == set(b), where
+        for k in a:
+            _assert_same(a[k], b[k], f"{where}[{k!r}]")
+    elif isinstance(a, list | tuple):
+        assert isinstance(b, list | tuple) and len(a) == len(b), where
+        for i, (x, y) in enumerate(zip(a, b, strict=True)):
+            _assert_same(x, y, f"{where}[{i}]")
+    else:
+        assert a == b, where
+
+
+@pytest.mark.parametrize("model", ["som", "spp"])
+def test_checkpoint_round_trip_with_weights_only(model):
+    config = _tiny(model)
+    trainer = Trainer(config)
+    trainer.run()
+    state = dict(trainer.state_dict(), run_id="0" * 32)  # as TrainingRun.log_checkpoint adds
+    buffer = io.BytesIO()
+    torch.save(state, buffer)
+    loaded = torch.load(io.BytesIO(buffer.getvalue()), map_location="cpu", weights_only=True)
+
+    _assert_same(state, loaded)
+    assert loaded["agent_kinds"] == [model, model]
+    assert loaded["episodes_done"] == {"train": 4}
+    assert RunConfig.from_dict(json.loads(loaded["config"])) == config
+
+    agents = load_agents(loaded, config)
+    assert [a.kind for a in agents] == [model, model]
+    for rebuilt, trained in zip(agents, trainer.agents, strict=True):
+        _assert_same(trained.state_dict(), rebuilt.state_dict(), "agent")
+    # the optimiser state survives too (Adam moments after one update)
+    assert loaded["optimizers"][0]["state"], "optimizer state is empty after training"
+
+
+# --------------------------------------------------------------------------- source scan
+def _py_sources() -> list[Path]:
+    files = sorted(SOURCES.rglob("*.py"))
+    assert files, f"no sources under {SOURCES}"
+    return files
+
+
+def test_sources_never_pass_weights_only_false():
+    pattern = re.compile(r"weights_only\s*=\s*False")
+    offenders = [
+        f"{path.relative_to(SOURCES.parent)}:{n}"
+        for path in _py_sources()
+        for n, line in enumerate(path.read_text().splitlines(), 1)
+        if pattern.search(line)
+    ]
+    assert not offenders, f"weights_only=False in {offenders}"
+
+
+def test_every_torch_load_passes_weights_only_true():
+    calls = 0
+    offenders = []
+    for path in _py_sources():
+        tree = ast.parse(path.read_text(), filename=str(path))
+        for node in ast.walk(tree):
+            if not isinstance(node, ast.Call):
+                continue
+            func = node.func
+            is_torch_load = (
+                isinstance(func, ast.Attribute)
+                and func.attr == "load"
+                and isinstance(func.value, ast.Name)
+                and func.value.id == "torch"
+            )
+            if not is_torch_load:
+                continue
+            calls += 1
+            ok = any(
+                kw.arg == "weights_only"
+                and isinstance(kw.value, ast.Constant)
+                and kw.value.value is True
+                for kw in node.keywords
+            )
+            if not ok:
+                offenders.append(f"{path.relative_to(SOURCES.parent)}:{node.lineno}")
+        # an aliased import would escape the scan above
+        text = path.read_text()
+        assert "from torch import load" not in text, path
+        assert "torch.load as" not in text, path
+    assert calls >= 1, "expected at least the checkpoint load in somlab/tracking.py"
+    assert not offenders, f"torch.load without weights_only=True at {offenders}"
