@@ -62,12 +62,24 @@ def _progress(total: int, desc: str):
 
 
 def cmd_train(args: argparse.Namespace) -> int:
-    config = build_config(args)
     from somlab.runs import train_run
 
+    resume = None
+    if args.resume:
+        from somlab import tracking
+
+        try:
+            config, state = tracking.load_checkpoint(args.resume)
+        except tracking.RunNotFound as err:
+            _fail(str(err))
+        if tracking.get_run(args.resume).info.status == "FINISHED":
+            _fail(f"run {args.resume} has already finished; nothing to resume")
+        resume = (args.resume, state)
+    else:
+        config = build_config(args)
     print(config.to_json())
     with _progress(config.episodes, config.run_name) as bar:
-        run_id, metrics = train_run(config, progress=bar)
+        run_id, metrics = train_run(config, progress=bar, resume=resume)
     summary = ", ".join(f"{k}={v:.3f}" for k, v in metrics.items() if not k.startswith("perf"))
     print(f"final: {summary}")
     print(f"run id: {run_id}")
@@ -215,6 +227,13 @@ def parser() -> argparse.ArgumentParser:
     t.add_argument(
         "--storage", default=None, help="Optuna storage for --from-trial (default ./optuna.journal)"
     )
+    t.add_argument(
+        "--resume",
+        default="",
+        metavar="RUN_ID",
+        help="continue an unfinished (killed or crashed) run from its checkpoint, in the same "
+        "MLflow run",
+    )
     t.set_defaults(func=cmd_train)
 
     e = sub.add_parser(
@@ -286,9 +305,20 @@ def parser() -> argparse.ArgumentParser:
     return p
 
 
+def _sigterm(signum: int, frame: Any) -> None:
+    raise KeyboardInterrupt(f"signal {signum}")
+
+
 def main(argv: list[str] | None = None) -> int:
+    import signal
+
     args: Any = parser().parse_args(argv)
-    return args.func(args)
+    signal.signal(signal.SIGTERM, _sigterm)  # a stopped run is checkpointed and marked KILLED
+    try:
+        return args.func(args)
+    except KeyboardInterrupt:
+        print("somlab: interrupted; the run was checkpointed and marked KILLED", file=sys.stderr)
+        return 130
 
 
 if __name__ == "__main__":

@@ -15,16 +15,24 @@ def train_run(
     progress: Any = None,
     extra_tags: dict[str, str] | None = None,
     on_log: Callable[[dict[str, float], int], None] | None = None,
+    run_name: str | None = None,
+    resume: tuple[str, dict[str, Any]] | None = None,
 ) -> tuple[str, dict[str, float]]:
     """Trains ``config`` (or plays its scripted player) in a new MLflow run.
 
     ``on_log(metrics, episodes)`` sees every logged point (Optuna reports and prunes
     through it: an exception it raises ends the run as KILLED and propagates).
+    ``resume=(run_id, checkpoint)`` continues that MLflow run from its checkpoint.
     Returns ``(run_id, last metrics)``.
     """
     from somlab.train import Trainer, run_scripted
 
-    run = tracking.TrainingRun(config, extra_tags=extra_tags)
+    run = tracking.TrainingRun(
+        config,
+        extra_tags=extra_tags,
+        run_name=run_name,
+        resume_run_id=resume[0] if resume else None,
+    )
 
     def log(metrics: dict[str, float], step: int) -> None:
         run.log_metrics(metrics, step)
@@ -32,6 +40,7 @@ def train_run(
             on_log(metrics, step)
 
     status = "FAILED"
+    trainer = None
     try:
         if config.is_scripted:
             if progress is not None:
@@ -39,12 +48,22 @@ def train_run(
             metrics = run_scripted(config, log, progress)
         else:
             trainer = Trainer(config, log=log, checkpoint=run.log_checkpoint, progress=progress)
+            if resume is not None:
+                trainer.load_state_dict(resume[1])
             if progress is not None:
                 progress.reset(total=trainer.total_episodes())
             metrics = trainer.run()
         status = "FINISHED"
-    except KeyboardInterrupt:
+    except KeyboardInterrupt:  # SIGINT, or SIGTERM through the CLI's handler
         status = "KILLED"
+        if trainer is not None:
+            run.log_checkpoint(trainer.state_dict())
+        raise
+    except FloatingPointError as err:  # NaN/inf loss: the last good checkpoint stays
+        status = "FAILED"
+        import mlflow
+
+        mlflow.set_tag("somlab.failure", str(err))
         raise
     except Exception as err:  # a pruned Optuna trial is stopped, not failed
         status = "KILLED" if type(err).__name__ == "TrialPruned" else "FAILED"

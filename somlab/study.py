@@ -121,7 +121,12 @@ def _worker(
             "somlab.study": study_name,
             "somlab.trial": str(trial.number),
         }
-        run_id, metrics = train_run(config, extra_tags=tags, on_log=report)
+        run_id, metrics = train_run(
+            config,
+            extra_tags=tags,
+            on_log=report,
+            run_name=f"{config.run_name}-{study_name}-t{trial.number}",
+        )
         trial.set_user_attr("run_id", run_id)
         return metrics[module.METRIC]
 
@@ -178,6 +183,9 @@ def run_study(
     done = len(study.get_trials(deepcopy=False, states=(TrialState.COMPLETE, TrialState.PRUNED)))
     target = done + trials
     parent = _parent_run(study_name, game or module.GAME)
+    from mlflow.tracking import MlflowClient
+
+    MlflowClient().update_run(parent, status="RUNNING")
     args = (name, study_name, storage_url, target, game, model, episodes, parent)
     if workers <= 1:
         _worker(*args, 0)
@@ -192,7 +200,9 @@ def run_study(
         for p in procs:
             p.join()
         if any(p.exitcode for p in procs):
+            MlflowClient().set_terminated(parent, "FAILED")
             raise RuntimeError("a study worker failed; re-run the same command to continue")
+    MlflowClient().set_terminated(parent, "FINISHED")
     return study
 
 

@@ -130,8 +130,13 @@ class TrainingRun:
         extra_tags: dict[str, str] | None = None,
         run_name: str | None = None,
         nested: bool = False,
+        resume_run_id: str | None = None,
     ) -> None:
         self.config = config
+        if resume_run_id is not None:  # continue the same run: params and config are there
+            self.run = mlflow.start_run(run_id=resume_run_id)
+            self.run_id = resume_run_id
+            return
         exp = experiment_id(config.game)
         tags = {
             "game": config.game,
@@ -190,10 +195,8 @@ def get_run(run_id: str):
         raise RunNotFound(f"no MLflow run with id {run_id!r} in {tracking_uri()}") from None
 
 
-def load_run(run_id: str, device: str = "cpu") -> LoadedRun:
-    """The config and trained networks of ``run_id`` (checkpoint loaded with weights_only)."""
-    from somlab.train import load_agents
-
+def load_checkpoint(run_id: str, device: str = "cpu") -> tuple[RunConfig, dict[str, Any]]:
+    """A learned run's config and its latest checkpoint (loaded with ``weights_only=True``)."""
     run = get_run(run_id)
     if run.data.params.get("model", "") not in ("som", "tog", "nom", "ipp", "spp"):
         raise RunNotFound(
@@ -210,11 +213,21 @@ def load_run(run_id: str, device: str = "cpu") -> LoadedRun:
                 run_id=run_id, artifact_path=CHECKPOINT_PATH, dst_path=tmp
             )
             data = Path(ckpt_path).read_bytes()
-    except (OSError, mlflow.exceptions.MlflowException) as err:
-        raise RunNotFound(f"run {run_id} has no somlab config/checkpoint ({err})") from None
-    state = torch.load(io.BytesIO(data), map_location=device, weights_only=True)
+        state = torch.load(io.BytesIO(data), map_location=device, weights_only=True)
+    except (OSError, RuntimeError, mlflow.exceptions.MlflowException) as err:
+        raise RunNotFound(
+            f"run {run_id} has no readable somlab config/checkpoint ({err})"
+        ) from None
     config.train.device = device
-    return LoadedRun(run_id, config, load_agents(state, config), run.info)
+    return config, state
+
+
+def load_run(run_id: str, device: str = "cpu") -> LoadedRun:
+    """The config and trained networks of ``run_id``."""
+    from somlab.train import load_agents
+
+    config, state = load_checkpoint(run_id, device)
+    return LoadedRun(run_id, config, load_agents(state, config), get_run(run_id).info)
 
 
 # ----------------------------------------------------------------------------- reading back

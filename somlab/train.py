@@ -149,6 +149,8 @@ def update_agent(
                 al, acc = action_prediction_loss(aux_logits, mb.pred_target)
                 loss = loss + config.net.action_pred_coef * al
                 stats["losses/action_pred"].append(al.item())
+            if not math.isfinite(loss.item()):  # stop before a bad step reaches θ
+                raise FloatingPointError(f"non-finite loss {loss.item()} for {agent.kind}")
             optimizer.zero_grad(set_to_none=True)
             loss.backward()
             if tc.max_grad_norm > 0:
@@ -157,8 +159,6 @@ def update_agent(
             stats["losses/policy"].append(pl.item())
             stats["losses/value"].append(vl.item())
             stats["losses/entropy"].append(ent.item())
-            if not math.isfinite(loss.item()):
-                raise FloatingPointError(f"non-finite loss {loss.item()} for {agent.kind}")
     return {k: sum(v) / len(v) for k, v in stats.items()}
 
 
@@ -292,6 +292,7 @@ class Trainer:
         self.agents = build_agents(config, game, start)
         self.optimizers = [make_optimizer(a, config) for a in self.agents]
         self.episodes_done: dict[str, int] = defaultdict(int)
+        self.window: dict[str, list[float]] = defaultdict(list)
         self.started = time.perf_counter()
         self.stopped_early = False
         self.last_metrics: dict[str, float] = {}
@@ -324,10 +325,13 @@ class Trainer:
 
     def run(self) -> dict[str, float]:
         """Runs every phase; returns the last logged metrics."""
-        frozen_offset = 0
-        for name, episodes, overlap, learn in self.phases():
+        phases = self.phases()
+        frozen_offset = sum(p[1] for p in phases if p[0] == "frozen")
+        for name, episodes, overlap, learn in phases:
             if self.stopped_early:
                 break
+            if self.episodes_done.get(name, 0) >= episodes:
+                continue  # finished before a resume
             if name != "pretrain" and any(
                 a.kind != k for a, k in zip(self.agents, self.kinds, strict=True)
             ):
@@ -336,8 +340,6 @@ class Trainer:
             namespace = "pretrain/" if name == "pretrain" else ""
             offset = frozen_offset if name == "train" else 0
             self._run_phase(name, game, episodes, learn, namespace, offset)
-            if name == "frozen":
-                frozen_offset = episodes
         return self.last_metrics
 
     def _run_phase(
@@ -350,15 +352,18 @@ class Trainer:
         step_offset: int,
     ) -> None:
         tc = self.config.train
-        done = 0
-        window: dict[str, list[float]] = defaultdict(list)
-        next_log, next_ckpt = tc.log_every, tc.checkpoint_every
+        done = start = self.episodes_done.get(phase, 0)
+        if done == 0:
+            self.window.clear()
+        window = self.window  # metrics since the last log point (kept in checkpoints)
+        next_log = (done // tc.log_every + 1) * tc.log_every
+        next_ckpt = (done // tc.checkpoint_every + 1) * tc.checkpoint_every
         t0 = time.perf_counter()
 
         def flush() -> None:
             elapsed = time.perf_counter() - t0
             logged = {namespace + k: sum(v) / len(v) for k, v in window.items()}
-            logged[namespace + "perf/episodes_per_s"] = done / max(elapsed, 1e-9)
+            logged[namespace + "perf/episodes_per_s"] = (done - start) / max(elapsed, 1e-9)
             logged[namespace + "perf/wall_s"] = elapsed
             if self.stopped_early:
                 logged[namespace + "perf/stopped_early"] = 1.0
@@ -424,7 +429,20 @@ class Trainer:
             "episodes_done": dict(self.episodes_done),
             "generator_state": self.generator.get_state(),
             "torch_rng_state": torch.get_rng_state(),
+            "window": {k: list(v) for k, v in self.window.items()},
         }
+
+    def load_state_dict(self, state: dict[str, Any]) -> None:
+        """Continues from a checkpoint: agents (of the kinds saved, e.g. a Recipe SOM still
+        pre-training as NOM), optimisers, every RNG, episode counts, the open interval."""
+        self.agents = load_agents(state, self.config)
+        self.optimizers = [make_optimizer(a, self.config) for a in self.agents]
+        for opt, sd in zip(self.optimizers, state["optimizers"], strict=True):
+            opt.load_state_dict(sd)
+        self.generator.set_state(state["generator_state"])
+        torch.set_rng_state(state["torch_rng_state"])
+        self.episodes_done = defaultdict(int, state["episodes_done"])
+        self.window = defaultdict(list, {k: list(v) for k, v in state.get("window", {}).items()})
 
 
 def load_agents(state: dict[str, Any], config: RunConfig) -> list[Agent]:

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import copy
 import hashlib
 
 import pytest
@@ -111,3 +112,33 @@ def test_runs_on_device(device):
     metrics = trainer.run()
     assert next(trainer.agents[0].parameters()).device.type == device
     assert metrics["train/reward"] == metrics["train/reward"]  # finite, not NaN
+
+
+@pytest.mark.parametrize("game,model", [("coin", "som"), ("recipe", "som"), ("door", "spp")])
+def test_resume_from_a_checkpoint_is_exact(game, model):
+    """A run continued from its mid-run checkpoint ends bitwise like the uninterrupted run."""
+    over = {"episodes": 32, "train.checkpoint_every": 8, "train.log_every": 16}
+    if game == "recipe":  # the checkpoint at 8 falls inside pre-training (SOM still a NOM)
+        over["opponent"] = "nom"
+    config = apply_overrides(tiny(game, model), over)
+    logged, saved = [], []
+    # deepcopy: a state_dict shares storage with the live parameters (tracking serialises it
+    # at once; here it is kept in memory)
+    full = Trainer(
+        config,
+        log=lambda m, s: logged.append((s, m)),
+        checkpoint=lambda state: saved.append(copy.deepcopy(state)),
+    )
+    full.run()
+    middle = saved[1]  # after 16 episodes of the first phase
+    resumed_logs = []
+    resumed = Trainer(config, log=lambda m, s: resumed_logs.append((s, m)))
+    resumed.load_state_dict(middle)
+    resumed.run()
+    assert param_hash(resumed) == param_hash(full)
+
+    def strip(points):
+        return [(s, {k: v for k, v in m.items() if "perf/" not in k}) for s, m in points]
+
+    assert strip(resumed_logs) == strip(logged)[len(logged) - len(resumed_logs) :]
+    assert resumed_logs  # something was logged after the resume point

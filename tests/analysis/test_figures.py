@@ -1,0 +1,535 @@
+"""The figures and the report from a real MLflow store of synthetic runs.
+
+Runs are logged the way training and evaluation log them (``TrainingRun`` with a
+``RunConfig``, ``log_metrics`` per episode count, ``log_table`` for the eval trace); the
+values are chosen so that every SPEC §6 claim holds, and the tests recompute the report's
+numbers from what they logged. A fresh SQLite store costs seconds (MLflow's migrations), so
+one migrated database is made per session and copied into each test's project folder.
+"""
+
+from __future__ import annotations
+
+import ast
+import json
+import math
+import shutil
+import sys
+import tempfile
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+import pytest
+from mlflow.entities import Metric
+from mlflow.tracking import MlflowClient
+
+from analysis import FIGURES, common, draw_all
+from analysis.common import Missing, band, final_value
+from analysis.report import measure_claims
+from somlab import tracking
+from somlab.config import InferenceConfig, RunConfig
+
+STEP = 1_000
+POINTS = 3
+"""Logged points per run (final = the last point); the Coin SOM runs log LONG points."""
+LONG = 11
+"""11 points: the final value is the mean of the last two (ceil(10% of 11))."""
+
+
+# --------------------------------------------------------------------------- the store
+
+
+@pytest.fixture(scope="session")
+def template_db(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """An empty, migrated MLflow database to copy (migrating takes seconds; on tmpfs less)."""
+    shm = Path("/dev/shm")
+    root = Path(tempfile.mkdtemp(dir=shm)) if shm.is_dir() else tmp_path_factory.mktemp("tpl")
+    with pytest.MonkeyPatch.context() as mp:
+        _point_at(mp, root)
+        tracking.setup()
+    _release_mlflow()
+    db = tmp_path_factory.mktemp("template") / "mlflow.db"
+    shutil.copy(root / "mlflow.db", db)
+    shutil.rmtree(root, ignore_errors=True)
+    return db
+
+
+def _point_at(mp: pytest.MonkeyPatch, home: Path, template: Path | None = None) -> None:
+    """Points somlab's tracking at ``home`` (as tests/conftest.py's ``somlab_home`` does:
+    an empty MLFLOW_TRACKING_URI counts as unset and lets monkeypatch restore it)."""
+    if template is not None:
+        shutil.copy(template, home / "mlflow.db")
+    mp.setenv("MLFLOW_TRACKING_URI", "")
+    mp.setenv("SOMLAB_HOME", str(home))
+    mp.chdir(home)
+
+
+def _release_mlflow() -> None:
+    mlflow = sys.modules.get("mlflow")
+    if mlflow is not None:
+        mlflow.set_tracking_uri(None)
+
+
+@pytest.fixture
+def store(tmp_path: Path, monkeypatch: pytest.MonkeyPatch, template_db: Path) -> Path:
+    """A fresh, empty store in this test's tmp_path."""
+    _point_at(monkeypatch, tmp_path, template_db)
+    yield tmp_path
+    _release_mlflow()
+
+
+def ramp(final: float, seed: int, points: int = POINTS, spread: float = 0.0) -> list[float]:
+    """A rising learning curve ending at ``final`` (± spread/2 by seed)."""
+    offset = spread * (seed - 0.5)
+    return [final * (0.6 + 0.4 * k / points) + offset for k in range(1, points + 1)]
+
+
+@dataclass
+class Logged:
+    """What a test logged: the values of each run by a label, for recomputing."""
+
+    runs: dict[str, dict[str, list[float]]] = field(default_factory=dict)
+    traces: dict[str, list[dict]] = field(default_factory=dict)
+    batched: bool = False
+    """Log each run's history with one ``MlflowClient.log_batch`` instead of one
+    ``TrainingRun.log_metrics`` per episode count (the same rows in the store, fewer
+    commits: the full store's fixture would otherwise take most of the time budget)."""
+
+
+def log_run(
+    logged: Logged,
+    label: str,
+    game: str,
+    model: str,
+    seed: int,
+    curves: dict[str, list[float]],
+    opponent: str = "",
+    num_steps: int = 10,
+    tags: dict[str, str] | None = None,
+) -> str:
+    points = max(len(v) for v in curves.values())
+    config = RunConfig(
+        game=game,
+        model=model,
+        opponent=opponent,
+        seed=seed,
+        episodes=points * STEP,
+        inference=InferenceConfig(num_steps=num_steps),
+    )
+    run = tracking.TrainingRun(config, extra_tags=tags)
+    if logged.batched:  # the whole history in one MLflow call (one SQLite commit, not many)
+        now = int(time.time() * 1000)
+        metrics = [
+            Metric(key, float(v[k]), now, (k + 1) * STEP)
+            for k in range(points)
+            for key, v in curves.items()
+        ]
+        MlflowClient(tracking.setup()).log_batch(run.run_id, metrics=metrics)
+    else:  # as the trainer logs: one call per logged episode count
+        for k in range(points):
+            run.log_metrics({key: v[k] for key, v in curves.items()}, (k + 1) * STEP)
+    run.end()
+    logged.runs[label] = curves
+    return run.run_id
+
+
+def log_eval(logged: Logged, label: str, source: str, game: str, t_infs: list[int]) -> None:
+    """An eval run of ``source`` whose SOM slot infers with these t_inf (-1 = not inferred);
+    on Recipe slot 1 is a NOM player (no inference columns)."""
+    config = RunConfig(game=game, model="som", opponent="nom" if game == "recipe" else "")
+    rows = []
+    for episode, t_inf in enumerate(t_infs):
+        rows.append(
+            {
+                "episode": episode,
+                "slot": 0,
+                "model": "som",
+                "goal": 0,
+                "other_goal": 1,
+                "estimates": [1, 1],
+                "estimate_steps": [2, 4],
+                "inferred": t_inf > 0,
+                "t_inf": t_inf,
+                "outcome": "success",
+            }
+        )
+        rows.append({"episode": episode, "slot": 1, "model": "nom", "outcome": "success"})
+    run = tracking.TrainingRun(config, run_type="eval", extra_tags={"somlab.source_run": source})
+    run.log_table(rows, "eval_trace.json")
+    run.end()
+    logged.traces[label] = rows
+
+
+# Target final values: every SPEC §6 claim holds on these.
+COIN = {
+    "tog": {"train/reward": 20.0, "coin/self": 2.0, "coin/other": 2.0, "coin/neither": 0.2},
+    "som": {"train/reward": 12.0, "coin/self": 2.0, "coin/other": 1.4, "coin/neither": 0.6},
+    "nom": {"train/reward": 8.0, "coin/self": 2.0, "coin/other": 0.7, "coin/neither": 0.7},
+    "ipp": {"train/reward": 8.5, "coin/self": 2.0, "coin/other": 0.7, "coin/neither": 0.68},
+    "spp": {"train/reward": 9.0, "coin/self": 2.0, "coin/other": 0.72, "coin/neither": 0.7},
+}
+COIN_SCRIPTED = {"random": 0.8, "greedy-own": 5.0, "greedy-both": 15.0}
+RECIPE_PAIRS = {  # (slot 0, slot 1): (win of slot 0, win of slot 1)
+    ("som", "ipp"): (0.77, 0.20),
+    ("som", "spp"): (0.76, 0.20),
+    ("som", "tog"): (0.30, 0.65),
+    ("nom", "spp"): (0.30, 0.32),
+}
+DOOR = {"tog": 0.9, "som": 0.8, "nom": 0.5, "ipp": 0.7, "spp": 0.72}
+SWEEP = {  # num_steps: (coin reward, recipe SOM win, door success, inference accuracy)
+    1: (10.0, 0.60, 0.60, 0.60),
+    5: (11.0, 0.70, 0.70, 0.70),
+    10: (11.5, 0.75, 0.80, 0.75),
+    20: (11.52, 0.76, 0.80, 0.75),
+}
+T_INF = {  # cycles of t_inf per eval episode; -1 = not inferred
+    "coin": [1, 2, 3, 4, 5, 7, 2, 3, 1, 9, -1, -1],  # 8 of 10 inferred within 5
+    "recipe": [1, 2, 3, 5, 4, 2, 3, 12, 1, 2, -1],  # 9 of 10
+    "door": [3, 6, 8, 10, 12, 5, 7, 14, 9, 2, -1],  # 3 of 10
+}
+
+
+def log_everything(logged: Logged) -> dict[str, str]:
+    ids: dict[str, str] = {}
+    ninf = {"somlab.sweep": "ninf"}
+    # Coin: five models x two seeds, scripted yardsticks, an eval, the sweep
+    for model, targets in COIN.items():
+        for seed in (0, 1):
+            points = LONG if model == "som" else POINTS
+            curves = {k: ramp(v, seed, points, spread=0.04 * v) for k, v in targets.items()}
+            if model == "som":
+                curves["som/inference_acc"] = ramp(0.76, seed, points, spread=0.02)
+            ids[f"coin/{model}/{seed}"] = log_run(
+                logged, f"coin/{model}/{seed}", "coin", model, seed, curves
+            )
+    for name, value in COIN_SCRIPTED.items():
+        log_run(logged, f"coin/{name}", "coin", name, 0, {"train/reward": [value] * 3})
+    for n, (reward, _, _, acc) in SWEEP.items():
+        for seed in (0, 1) if n in (1, 5) else (0,):
+            curves = {
+                "train/reward": ramp(reward, seed, spread=0.2),
+                "som/inference_acc": ramp(acc, seed, spread=0.02),
+            }
+            log_run(logged, f"coin/ninf/{n}/{seed}", "coin", "som", seed, curves, "", n, ninf)
+    # Recipe: SOM–NOM in both slot orders (seed 0: SOM in slot 0; seed 1: SOM in slot 1)
+    acc = {"som/inference_acc": ramp(0.7, 0)}
+    win = {"recipe/win": ramp(0.78, 0), "recipe/win_opponent": ramp(0.18, 0)}
+    ids["recipe/som-nom/0"] = log_run(
+        logged, "recipe/som-nom/0", "recipe", "som", 0, {**win, **acc}, opponent="nom"
+    )
+    win = {"recipe/win": ramp(0.16, 1), "recipe/win_opponent": ramp(0.80, 1)}
+    log_run(logged, "recipe/nom-som/1", "recipe", "nom", 1, {**win, **acc}, opponent="som")
+    for (a, b), (wa, wb) in RECIPE_PAIRS.items():
+        curves = {"recipe/win": ramp(wa, 0), "recipe/win_opponent": ramp(wb, 0)}
+        if "som" in (a, b):
+            curves.update(acc)
+        log_run(logged, f"recipe/{a}-{b}/0", "recipe", a, 0, curves, opponent=b)
+    for model in COIN:
+        curves = {"recipe/win": ramp(0.45, 0), "recipe/win_opponent": ramp(0.44, 0)}
+        if model == "som":
+            curves.update(acc)
+        log_run(logged, f"recipe/{model}-{model}/0", "recipe", model, 0, curves)
+    for name, value in {"random": 0.05, "greedy-own": 0.4}.items():
+        log_run(logged, f"recipe/{name}", "recipe", name, 0, {"recipe/win": [value] * 3})
+    for n, (_, win_som, _, acc_n) in SWEEP.items():
+        curves = {
+            "recipe/win": ramp(win_som, 0),
+            "recipe/win_opponent": ramp(0.2, 0),
+            "som/inference_acc": ramp(acc_n, 0),
+        }
+        log_run(logged, f"recipe/ninf/{n}", "recipe", "som", 0, curves, "nom", n, ninf)
+    # Door
+    for model, success in DOOR.items():
+        curves = {"door/success": ramp(success, 0)}
+        if model == "som":
+            curves["som/inference_acc"] = ramp(0.65, 0)
+        ids[f"door/{model}/0"] = log_run(logged, f"door/{model}/0", "door", model, 0, curves)
+    for name, value in {"random": 0.1, "greedy-own": 0.3, "greedy-both": 0.6}.items():
+        log_run(logged, f"door/{name}", "door", name, 0, {"door/success": [value] * 3})
+    for n, (_, _, success, acc_n) in SWEEP.items():
+        curves = {"door/success": ramp(success, 0), "som/inference_acc": ramp(acc_n, 0)}
+        log_run(logged, f"door/ninf/{n}", "door", "som", 0, curves, "", n, ninf)
+    # Evaluation traces of trained SOM runs
+    log_eval(logged, "coin", ids["coin/som/0"], "coin", T_INF["coin"] * 4)
+    log_eval(logged, "recipe", ids["recipe/som-nom/0"], "recipe", T_INF["recipe"] * 4)
+    log_eval(logged, "door", ids["door/som/0"], "door", T_INF["door"] * 4)
+    return ids
+
+
+@pytest.fixture(scope="module")
+def full(tmp_path_factory: pytest.TempPathFactory, template_db: Path):
+    """A store holding every run the figures and claims need, and draw_all's result."""
+    home = tmp_path_factory.mktemp("full")
+    logged = Logged(batched=True)
+    with pytest.MonkeyPatch.context() as mp:
+        _point_at(mp, home, template_db)
+        log_everything(logged)
+        result = draw_all(home / "figures", log_to_mlflow=True)
+        yield home, logged, result
+    _release_mlflow()
+
+
+def final_of(values: list[float]) -> float:
+    k = max(1, math.ceil(0.1 * len(values)))
+    return float(np.mean(values[-k:]))
+
+
+def over_seeds(values: list[float]) -> tuple[float, float]:
+    return float(np.mean(values)), float(np.std(values, ddof=1)) if len(values) > 1 else 0.0
+
+
+def claims_by_id(report_json: Path) -> dict[str, dict]:
+    return {c["id"]: c for c in json.loads(report_json.read_text())["claims"]}
+
+
+# --------------------------------------------------------------------------- all data
+
+
+def test_every_figure_is_drawn_as_png_and_pdf_when_all_runs_exist(full):
+    home, _, result = full
+    out = home / "figures"
+    assert set(result["figures"]) == set(FIGURES)
+    for name, drawn in result["figures"].items():
+        assert not isinstance(drawn, Missing), str(drawn)
+        assert sorted(p.name for p in drawn) == [f"{name}.pdf", f"{name}.png"]
+        for path in drawn:
+            assert path.parent == out and path.stat().st_size > 1000
+    report = result["report"].read_text()
+    assert result["report"] == out / "REPORT.md"
+    for name in FIGURES:
+        assert f"![{name}]({name}.png)" in report
+    assert "final = per run, the mean of its last 10% of logged points" in report
+
+
+def test_all_claims_hold_on_data_made_to_satisfy_them(full):
+    claims = claims_by_id(full[2]["report_json"])
+    assert len(claims) == 16
+    assert {k: c["verdict"] for k, c in claims.items()} == {k: "holds" for k in claims}
+
+
+def test_report_numbers_equal_those_recomputed_from_the_logged_values(full):
+    _, logged, result = full
+    claims = claims_by_id(result["report_json"])
+    runs = logged.runs
+
+    # Coin: SOM's final reward over seeds (11 points per run: mean of the last two)
+    som = [final_of(runs[f"coin/som/{s}"]["train/reward"]) for s in (0, 1)]
+    reported = claims["coin-som-beats-baselines"]["values"]["reward/som"]
+    assert reported["per_run"] == pytest.approx(som)
+    assert (reported["mean"], reported["std"]) == pytest.approx(over_seeds(som))
+    assert reported["seeds"] == [0, 1] and reported["episodes"] == [LONG * STEP] * 2
+    nom = [final_of(runs[f"coin/nom/{s}"]["train/reward"]) for s in (0, 1)]
+    assert claims["coin-som-beats-baselines"]["values"]["reward/nom"]["mean"] == pytest.approx(
+        np.mean(nom)
+    )
+    other = np.mean([final_of(runs[f"coin/som/{s}"]["coin/other"]) for s in (0, 1)])
+    neither = np.mean([final_of(runs[f"coin/som/{s}"]["coin/neither"]) for s in (0, 1)])
+    values = claims["coin-som-other-neither"]["values"]
+    assert values["som/other"]["mean"] == pytest.approx(other)
+    assert values["som/rel_diff_other_neither"] == pytest.approx((other - neither) / other)
+
+    # Recipe: SOM's win against NOM pools slot 0 (seed 0) and slot 1 (seed 1) runs
+    som_wins = [
+        final_of(runs["recipe/som-nom/0"]["recipe/win"]),
+        final_of(runs["recipe/nom-som/1"]["recipe/win_opponent"]),
+    ]
+    reported = claims["recipe-som-wins"]["values"]["som-vs-nom/som"]
+    assert reported["per_run"] == pytest.approx(som_wins)
+    assert reported["std"] == pytest.approx(np.std(som_wins, ddof=1))
+    same = final_of([(a + b) / 2 for a, b in zip(*runs["recipe/spp-spp/0"].values(), strict=True)])
+    assert claims["recipe-same-type"]["values"]["spp-vs-spp"]["mean"] == pytest.approx(same)
+    tog_minus_som = final_of(runs["recipe/som-tog/0"]["recipe/win_opponent"]) - final_of(
+        runs["recipe/som-tog/0"]["recipe/win"]
+    )
+    assert claims["recipe-tog-beats-som"]["values"]["difference"] == pytest.approx(tog_minus_som)
+
+    # Door margins
+    margin = final_of(runs["door/som/0"]["door/success"]) - final_of(
+        runs["door/ipp/0"]["door/success"]
+    )
+    assert claims["door-smaller-margin"]["values"]["margin/ipp"] == pytest.approx(margin)
+
+    # Inference: accuracy and the share of inferred episodes within five steps
+    acc = np.mean([final_of(runs[f"coin/som/{s}"]["som/inference_acc"]) for s in (0, 1)])
+    values = claims["inference-accuracy-range"]["values"]
+    assert values["coin/SOM"]["mean"] == pytest.approx(acc)
+    assert set(values) == {"coin/SOM", "recipe/SOM vs NOM", "recipe/SOM vs SOM"} | {
+        "recipe/SOM vs IPP",
+        "recipe/SOM vs SPP",
+        "recipe/SOM vs TOG",
+        "door/SOM",
+    }
+    for game in ("coin", "recipe", "door"):
+        t = [r["t_inf"] for r in logged.traces[game] if r.get("inferred")]
+        summary = claims["inference-door-slower"]["values"][game]
+        assert summary["within_5"] == pytest.approx(np.mean([x <= 5 for x in t]))
+        assert summary["inferred"] == len(t)
+        assert summary["rows"] == len(logged.traces[game]) // 2  # the SOM slot only
+    assert claims["inference-within-5"]["values"]["coin"]["within_5"] == pytest.approx(0.8)
+
+    # Inference steps: relative gains of the sweep's final rewards on Coin
+    means = {
+        n: np.mean(
+            [
+                final_of(v["train/reward"])
+                for k, v in runs.items()
+                if k.startswith(f"coin/ninf/{n}/")
+            ]
+        )
+        for n in SWEEP
+    }
+    values = claims["ninf-threshold"]["values"]
+    assert values["coin/gain/1-5"] == pytest.approx((means[5] - means[1]) / means[1])
+    assert values["coin/gain/10-20"] == pytest.approx((means[20] - means[10]) / means[10])
+    assert values["coin/score/5"]["mean"] == pytest.approx(means[5])
+    assert values["coin/score/5"]["n_seeds"] == 2 and values["coin/score/20"]["n_seeds"] == 1
+
+
+def test_figures_and_report_are_logged_as_an_mlflow_report_run(full):
+    home, _, result = full
+    with pytest.MonkeyPatch.context() as mp:
+        _point_at(mp, home)
+        frame = tracking.runs_frame("report", run_type="report")
+        assert list(frame["run_id"]) == [result["run_id"]]
+        from mlflow.tracking import MlflowClient
+
+        client = MlflowClient(tracking.setup())
+        names = {Path(a.path).name for a in client.list_artifacts(result["run_id"], "figures")}
+        top = {a.path for a in client.list_artifacts(result["run_id"])}
+    assert names == {f"{n}.{ext}" for n in FIGURES for ext in ("png", "pdf")}
+    assert {"REPORT.md", "report.json", "figures"} <= top
+
+
+# --------------------------------------------------------------------------- missing runs
+
+
+def coin_runs(logged: Logged, rewards: dict[str, float], seed: int = 0) -> None:
+    for model, reward in rewards.items():
+        curves = {"train/reward": ramp(reward, seed)}
+        curves.update({f"coin/{k}": ramp(1.0, seed) for k in ("self", "other", "neither")})
+        log_run(logged, f"{model}/{seed}", "coin", model, seed, curves)
+
+
+def test_a_figure_with_missing_runs_says_exactly_what_it_lacks(store):
+    logged = Logged()
+    coin_runs(logged, {"som": 10.0, "tog": 12.0, "nom": 9.0, "ipp": 8.0})  # no SPP
+    for name in ("random", "greedy-own"):  # no greedy-both
+        log_run(logged, name, "coin", name, 0, {"train/reward": [1.0] * 3})
+    # an unfinished SPP run does not count
+    run = tracking.TrainingRun(RunConfig(game="coin", model="spp"))
+    run.log_metrics({"train/reward": 30.0}, STEP)
+    run.end(status="KILLED")
+
+    out = store / "figures"
+    drawn = FIGURES["coin_reward"].draw(out)
+    assert isinstance(drawn, Missing)
+    assert drawn.items == [
+        "coin: no finished runs of model spp",
+        "coin: no finished runs of scripted player greedy-both (yardstick)",
+    ]
+    assert sorted(p.name for p in drawn.paths) == ["coin_reward.pdf", "coin_reward.png"]
+    assert all(p.exists() for p in drawn.paths)
+    strategy = FIGURES["coin_strategy"].draw(out)
+    assert isinstance(strategy, Missing) and strategy.items == [
+        "coin: no finished runs of model spp"
+    ]
+    assert strategy.paths
+    # nothing of Recipe exists: nothing drawn, every pairing and yardstick named
+    recipe = FIGURES["recipe_win"].draw(out)
+    assert isinstance(recipe, Missing) and recipe.paths == []
+    assert "recipe: no finished runs of pair som-vs-nom (either slot order)" in recipe.items
+    assert "recipe: no finished runs of pair tog-vs-tog" in recipe.items
+    assert "recipe: no finished runs of scripted player greedy-own (yardstick)" in recipe.items
+    assert not (out / "recipe_win.png").exists()
+    cdf = FIGURES["inference_cdf"].draw(out)
+    assert isinstance(cdf, Missing) and cdf.paths == []
+    assert cdf.items == [
+        "coin: no eval traces (eval_trace.json) of finished SOM training runs",
+        "recipe: no finished runs of model som",
+        "door: no finished runs of model som",
+    ]
+    steps = FIGURES["inference_steps"].draw(out)
+    assert isinstance(steps, Missing)
+    assert "coin: no finished SOM runs of the ninf sweep (tag somlab.sweep=ninf)" in steps.items
+
+
+def test_verdicts_follow_the_data(store):
+    logged = Logged()
+    coin_runs(logged, {"som": 7.0, "tog": 12.0, "nom": 9.0, "ipp": 8.0})
+    verdicts = {c.id: c.verdict for c in measure_claims()}
+    # SOM < NOM fails a check even though SPP is missing
+    assert verdicts["coin-som-beats-baselines"] == "does not hold"
+    assert verdicts["coin-tog-upper-bound"] == (
+        "no data (missing: coin: no finished runs of model spp)"
+    )
+    assert verdicts["recipe-spp-ties-nom"] == (
+        "no data (missing: recipe: no finished runs of pair nom-vs-spp (either slot order))"
+    )
+
+    # a rerun of SOM seed 0 (started later) replaces the first; SPP arrives
+    coin_runs(logged, {"som": 11.0, "spp": 8.5})
+    verdicts = {c.id: c.verdict for c in measure_claims()}
+    assert verdicts["coin-som-beats-baselines"] == "holds"
+    assert verdicts["coin-tog-upper-bound"] == "holds"
+
+    # a second seed where SOM is far worse pulls its mean below NOM's
+    coin_runs(logged, {"som": 2.0, "nom": 9.0}, seed=1)
+    claims = {c.id: c for c in measure_claims()}
+    assert claims["coin-som-beats-baselines"].verdict == "does not hold"
+    assert claims["coin-som-beats-baselines"].checks == {
+        "SOM > NOM": False,
+        "SOM > IPP": False,
+        "SOM > SPP": False,
+    }
+    assert claims["coin-som-beats-baselines"].values["reward/som"].seeds == [0, 1]
+
+
+def test_draw_all_without_runs_reports_every_figure_missing(store, capsys):
+    result = draw_all(store / "out", log_to_mlflow=False)
+    assert result["run_id"] is None
+    assert all(isinstance(r, Missing) and not r.paths for r in result["figures"].values())
+    printed = capsys.readouterr().out
+    assert "coin_reward: not drawn, lacks:" in printed
+    assert "  - coin: no finished runs of model som" in printed
+    data = json.loads(result["report_json"].read_text())
+    assert all(c["verdict"].startswith("no data") for c in data["claims"])
+    assert data["figures"]["coin_reward"]["paths"] == []
+
+
+# --------------------------------------------------------------------------- pure parts
+
+
+def test_final_value_is_the_mean_of_the_last_tenth_of_points():
+    assert final_value([1.0, 2.0, 3.0]) == 3.0
+    assert final_value(list(range(20))) == pytest.approx(18.5)
+    assert final_value(list(range(11))) == pytest.approx(9.5)  # ceil(1.1) = 2 points
+    assert math.isnan(final_value([]))
+
+
+def test_band_aligns_seeds_on_the_episodes_all_of_them_cover():
+    a = common.RunCurve("a", 0, np.array([0.0, 10, 20, 30]), np.array([0.0, 1, 2, 3]))
+    b = common.RunCurve("b", 1, np.array([5.0, 15, 25]), np.array([2.0, 4, 6]))
+    got = band([a, b])
+    assert got.grid.tolist() == [5, 10, 15, 20, 25]
+    a_on_grid = np.array([0.5, 1, 1.5, 2, 2.5])
+    b_on_grid = np.array([2, 3, 4, 5, 6])
+    assert got.mean == pytest.approx((a_on_grid + b_on_grid) / 2)
+    assert got.std == pytest.approx(np.std([a_on_grid, b_on_grid], axis=0, ddof=1))
+    single = band([a])
+    assert single.std.tolist() == [0, 0, 0, 0] and single.seeds == [0]
+
+
+def test_analysis_never_imports_the_trainer_or_the_games():
+    banned = ("somlab.train", "somlab.rollout", "somlab.evaluate", "somlab.models")
+    banned += ("somlab.games", "somlab.metrics")
+    root = Path(common.__file__).parent
+    for path in root.glob("*.py"):
+        for node in ast.walk(ast.parse(path.read_text())):
+            names = []
+            if isinstance(node, ast.Import):
+                names = [a.name for a in node.names]
+            elif isinstance(node, ast.ImportFrom) and node.module:
+                names = [node.module] + [f"{node.module}.{a.name}" for a in node.names]
+            for name in names:
+                assert not name.startswith(banned), f"{path.name} imports {name}"
