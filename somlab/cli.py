@@ -191,10 +191,12 @@ def parser() -> argparse.ArgumentParser:
         "(or play a scripted reference player), logging the run to "
         "MLflow. Prints the run id at the end.",
     )
-    t.add_argument("--game", required=True, help="coin, recipe or door")
+    t.add_argument(
+        "--game", default="", help="coin, recipe or door (required unless --resume or --from-trial)"
+    )
     t.add_argument(
         "--model",
-        required=True,
+        default="",
         help="som, tog, nom, ipp, spp, or a scripted player: random, greedy-own, "
         "greedy-both (coin, door), greedy-all (coin)",
     )

@@ -272,8 +272,31 @@ def run_job(job: Job, run_ids: dict[str, str], progress: Any = None) -> str:
             raise RuntimeError(f"{job.key}: its training run {job.source} has no finished run")
         run_id, _ = eval_run(source, job.episodes, progress=progress, extra_tags=tags)
     else:
-        run_id, _ = train_run(job.config(), progress=progress, extra_tags=tags)
+        run_id, _ = train_run(
+            job.config(), progress=progress, extra_tags=tags, resume=_unfinished_run(job)
+        )
     return run_id
+
+
+def _unfinished_run(job: Job) -> tuple[str, dict[str, Any]] | None:
+    """The latest run of ``job`` left KILLED or RUNNING (its worker died) with a checkpoint,
+    to continue rather than start again."""
+    from somlab import tracking
+
+    if job.config().is_scripted:
+        return None
+    frame = tracking.runs_frame(
+        job.game, run_type="train", status=None, extra_filter=f"tags.`somlab.job` = '{job.key}'"
+    )
+    if not len(frame):
+        return None
+    frame = frame[frame.status.isin(["KILLED", "RUNNING"])].sort_values("start_time")
+    for run_id in reversed(list(frame.run_id)):
+        try:
+            return run_id, tracking.load_checkpoint(run_id)[1]
+        except tracking.RunNotFound:
+            continue
+    return None
 
 
 def finished_run_ids(study) -> dict[str, str]:

@@ -34,7 +34,12 @@ def train_run(
         resume_run_id=resume[0] if resume else None,
     )
 
+    # After a crash the run may hold points logged after its last checkpoint; the resumed
+    # run recomputes them exactly, so they are not logged twice (steps strictly increase).
+    logged_until = tracking.last_steps(resume[0]) if resume else {}
+
     def log(metrics: dict[str, float], step: int) -> None:
+        metrics = {k: v for k, v in metrics.items() if logged_until.get(k, -1) < step}
         run.log_metrics(metrics, step)
         if on_log is not None:
             on_log(metrics, step)

@@ -265,6 +265,15 @@ def runs_frame(
     return frame
 
 
+def last_steps(run_id: str) -> dict[str, int]:
+    """The last logged step of every metric of a run."""
+    client = MlflowClient()
+    run = client.get_run(run_id)
+    return {
+        key: max(m.step for m in client.get_metric_history(run_id, key)) for key in run.data.metrics
+    }
+
+
 def metric_history(run_ids: list[str], keys: list[str]):
     """Long-format metric histories: DataFrame(run_id, key, step, value)."""
     import pandas as pd

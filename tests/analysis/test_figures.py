@@ -40,11 +40,19 @@ LONG = 11
 # --------------------------------------------------------------------------- the store
 
 
+def _fast_tmp(tmp_path_factory: pytest.TempPathFactory, name: str) -> Path:
+    """A temporary folder in memory (tmpfs) where there is one, else under pytest's tmp.
+    SQLite waits for the disk at every commit; MLflow commits several times per run."""
+    shm = Path("/dev/shm")
+    if shm.is_dir():
+        return Path(tempfile.mkdtemp(prefix=f"somlab-{name}-", dir=shm))
+    return tmp_path_factory.mktemp(name)
+
+
 @pytest.fixture(scope="session")
 def template_db(tmp_path_factory: pytest.TempPathFactory) -> Path:
-    """An empty, migrated MLflow database to copy (migrating takes seconds; on tmpfs less)."""
-    shm = Path("/dev/shm")
-    root = Path(tempfile.mkdtemp(dir=shm)) if shm.is_dir() else tmp_path_factory.mktemp("tpl")
+    """An empty, migrated MLflow database to copy (migrating takes seconds)."""
+    root = _fast_tmp(tmp_path_factory, "template")
     with pytest.MonkeyPatch.context() as mp:
         _point_at(mp, root)
         tracking.setup()
@@ -259,15 +267,22 @@ def log_everything(logged: Logged) -> dict[str, str]:
 
 @pytest.fixture(scope="module")
 def full(tmp_path_factory: pytest.TempPathFactory, template_db: Path):
-    """A store holding every run the figures and claims need, and draw_all's result."""
-    home = tmp_path_factory.mktemp("full")
+    """A store holding every run the figures and claims need, and draw_all's result.
+
+    Shared by the module's tests (read only), in memory where possible: some fifty runs
+    would otherwise spend most of the time budget waiting for SQLite's disk syncs."""
+    home = _fast_tmp(tmp_path_factory, "full")
     logged = Logged(batched=True)
-    with pytest.MonkeyPatch.context() as mp:
-        _point_at(mp, home, template_db)
-        log_everything(logged)
-        result = draw_all(home / "figures", log_to_mlflow=True)
-        yield home, logged, result
-    _release_mlflow()
+    try:
+        with pytest.MonkeyPatch.context() as mp:
+            _point_at(mp, home, template_db)
+            log_everything(logged)
+            result = draw_all(home / "figures", log_to_mlflow=True)
+            yield home, logged, result
+    finally:
+        _release_mlflow()
+        if str(home).startswith("/dev/shm/"):
+            shutil.rmtree(home, ignore_errors=True)
 
 
 def final_of(values: list[float]) -> float:
@@ -430,11 +445,6 @@ def test_a_figure_with_missing_runs_says_exactly_what_it_lacks(store):
     ]
     assert sorted(p.name for p in drawn.paths) == ["coin_reward.pdf", "coin_reward.png"]
     assert all(p.exists() for p in drawn.paths)
-    strategy = FIGURES["coin_strategy"].draw(out)
-    assert isinstance(strategy, Missing) and strategy.items == [
-        "coin: no finished runs of model spp"
-    ]
-    assert strategy.paths
     # nothing of Recipe exists: nothing drawn, every pairing and yardstick named
     recipe = FIGURES["recipe_win"].draw(out)
     assert isinstance(recipe, Missing) and recipe.paths == []

@@ -1,0 +1,119 @@
+"""A real training process killed with SIGKILL and resumed with ``somlab train --resume``
+ends with the parameters and metrics of an uninterrupted run of the same seed."""
+
+from __future__ import annotations
+
+import hashlib
+import os
+import signal
+import subprocess
+import sys
+import time
+
+import pytest
+
+ARGS = [
+    "train",
+    "--game",
+    "coin",
+    "--model",
+    "nom",
+    "--seed",
+    "3",
+    "--episodes",
+    "480",
+    "--set",
+    "train.batch_size=8",
+    "--set",
+    "train.log_every=16",
+    "--set",
+    "train.checkpoint_every=32",
+    "--set",
+    "net.hidden_size=8",
+    "--set",
+    "train.ppo_epochs=1",
+    "--set",
+    "train.threads=1",
+]
+
+
+def somlab(home, *args, wait=True):
+    env = dict(os.environ, SOMLAB_HOME=str(home), OMP_NUM_THREADS="1")
+    env.pop("MLFLOW_TRACKING_URI", None)
+    cmd = [sys.executable, "-m", "somlab.cli", *args]
+    if not wait:
+        return subprocess.Popen(
+            cmd, env=env, cwd=home, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True
+        )
+    return subprocess.run(cmd, env=env, cwd=home, capture_output=True, text=True, timeout=600)
+
+
+def store(home):
+    from mlflow.tracking import MlflowClient
+
+    return MlflowClient(f"sqlite:///{home / 'mlflow.db'}")
+
+
+def param_hash(home, run_id):
+    import torch
+
+    path = home / "mlartifacts" / "coin" / run_id / "artifacts" / "checkpoints" / "latest.pt"
+    state = torch.load(path, weights_only=True)
+    h = hashlib.sha256()
+    for agent in state["agents"]:
+        for name, tensor in sorted(agent.items()):
+            h.update(name.encode() + tensor.numpy().tobytes())
+    return h.hexdigest()
+
+
+def history(client, run_id, key="train/reward"):
+    return [
+        (m.step, m.value)
+        for m in sorted(client.get_metric_history(run_id, key), key=lambda m: (m.step, m.timestamp))
+    ]
+
+
+@pytest.mark.slow
+def test_sigkill_then_resume_matches_uninterrupted(tmp_path):
+    ref_home, home = tmp_path / "ref", tmp_path / "killed"
+    ref_home.mkdir()
+    home.mkdir()
+    ref = somlab(ref_home, *ARGS)
+    assert ref.returncode == 0, ref.stderr[-2000:]
+    ref_id = ref.stdout.strip().splitlines()[-1].split()[-1]
+
+    proc = somlab(home, *ARGS, wait=False)
+    client = None
+    run_id = None
+    deadline = time.time() + 300
+    while time.time() < deadline:  # kill after the second checkpoint, mid-run
+        time.sleep(0.2)
+        if not (home / "mlflow.db").exists():
+            continue
+        client = client or store(home)
+        runs = client.search_runs([e.experiment_id for e in client.search_experiments()])
+        if runs:
+            run_id = runs[0].info.run_id
+            steps = [s for s, _ in history(client, run_id)]
+            if steps and max(steps) >= 80:
+                break
+    assert run_id is not None and proc.poll() is None, "the run finished before it was killed"
+    proc.send_signal(signal.SIGKILL)
+    proc.wait()
+    assert client.get_run(run_id).info.status == "RUNNING"  # left behind by the dead process
+
+    resumed = somlab(home, "train", "--resume", run_id)
+    assert resumed.returncode == 0, resumed.stderr[-2000:]
+    assert client.get_run(run_id).info.status == "FINISHED"
+    assert param_hash(home, run_id) == param_hash(ref_home, ref_id)
+    got, want = history(client, run_id), history(store(ref_home), ref_id)
+    steps = [s for s, _ in got]
+    assert steps == sorted(set(steps)), "metric steps repeated or out of order"
+    assert got == want
+
+
+def test_resume_of_a_finished_or_unknown_run_is_a_one_line_error(tmp_path):
+    out = somlab(tmp_path, "train", "--resume", "0" * 32)
+    assert out.returncode == 2
+    assert out.stderr.strip().startswith("somlab: error:")
+    assert len(out.stderr.strip().splitlines()) == 1
