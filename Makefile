@@ -6,7 +6,7 @@ STAMP   := $(VENV)/.installed
 HOST    ?= 127.0.0.1
 PORT    ?= 5000
 
-.PHONY: install test lint format ui dashboard reproduce-paper reproduce-quick clean
+.PHONY: install test lint format ui dashboard reproduce-paper reproduce-quick bench clean
 
 install: $(STAMP)
 
@@ -40,6 +40,9 @@ reproduce-paper: $(STAMP)
 
 reproduce-quick: $(STAMP)
 	$(BIN)/somlab reproduce --profile quick
+
+bench: $(STAMP)
+	$(BIN)/python benchmarks/run.py
 
 clean:
 	rm -rf $(VENV) .pytest_cache .ruff_cache

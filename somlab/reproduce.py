@@ -31,6 +31,7 @@ YARDSTICKS = {
     "door": ("random", "greedy-own", "greedy-both"),
 }
 NINF_STEPS = (1, 5, 10, 20)
+RUN_OVERHEAD_S = 3.0  # MLflow run creation, artifacts, process start (measured: 2-4 s)
 
 
 @dataclass(frozen=True)
@@ -87,7 +88,6 @@ PROFILES: dict[str, Profile] = {
             "train.ppo_epochs": 1,
             "train.ppo_minibatches": 1,
             "net.hidden_size": 8,
-            "inference.num_steps": 2,
             "train.checkpoint_every": 10**6,
         },
     ),
@@ -246,7 +246,7 @@ def sync_queue(study, jobs: list[Job]) -> dict[str, str]:
 
     state: dict[str, str] = {}
     for t in study.get_trials(deepcopy=False):
-        key = t.user_attrs.get("job") or t.system_attrs.get("fixed_params", {}).get("job")
+        key = t.user_attrs.get("job")
         if key is None:
             continue
         if t.state == TrialState.RUNNING and not _alive(t):
@@ -333,10 +333,9 @@ def work(profile: str, storage_url: str, threads: int = 0, show_progress: bool =
                 break
             trial = study.ask({"job": CategoricalDistribution(sorted(jobs))})
             key = trial.params["job"]
-            if "fixed_params" not in trial.system_attrs:  # raced for the last one: not a job
+            if trial.user_attrs.get("job") != key:  # raced for the last one: not an enqueued job
                 study.tell(trial, state=TrialState.FAIL)
                 break
-            trial.set_user_attr("job", key)
             trial.set_user_attr("host", socket.gethostname())
             trial.set_user_attr("pid", os.getpid())
             job = jobs[key]
@@ -378,14 +377,14 @@ def describe(
         if state.get(job.key) != "COMPLETE":
             row[2] += 1
             rate = eps_per_s.get((job.game, job.model), 0.0) or 100.0
-            eta += cfg_eps / rate
+            eta += cfg_eps / rate + RUN_OVERHEAD_S
     lines = [f"{'game':<8}{'kind':<7}{'runs':>6}{'episodes':>14}{'left':>6}"]
     for (game, kind), (n, eps, left) in sorted(rows.items()):
         lines.append(f"{game:<8}{kind:<7}{n:>6}{eps:>14,}{left:>6}")
     return "\n".join(lines), eta
 
 
-def measure_throughput(jobs: list[Job], profile: str) -> dict[tuple[str, str], float]:
+def measure_throughput(jobs: list[Job]) -> dict[tuple[str, str], float]:
     """Episodes per second per (game, model): from finished runs' ``perf/episodes_per_s``
     where MLflow has them, else from one short timed batch."""
     from somlab import tracking
@@ -414,7 +413,6 @@ def measure_throughput(jobs: list[Job], profile: str) -> dict[tuple[str, str], f
         t0 = time.perf_counter()
         trainer.run()
         rates[pair] = batch / (time.perf_counter() - t0)
-    del profile
     return rates
 
 
@@ -434,13 +432,13 @@ def reproduce(
     jobs = plan(profile)
     study = _job_study(open_storage(storage_url), profile)
     state = sync_queue(study, jobs)
-    rates = measure_throughput(jobs, profile) if not dry_run or profile != "paper" else {}
+    rates = measure_throughput(jobs) if profile != "smoke" else {}
     table, eta = describe(jobs, state, rates)
     left = sum(1 for j in jobs if state.get(j.key) != "COMPLETE")
     print(f"profile {profile}: {len(jobs)} runs, {left} left; storage {storage_url}")
     print(table)
     print(
-        f"ETA: {eta / 3600:.1f} h with 1 worker"
+        f"ETA: {eta / 3600:.2f} h with 1 worker"
         + ("" if rates else " (assuming 100 episodes/s; no throughput measured)")
     )
     if dry_run:

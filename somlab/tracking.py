@@ -21,9 +21,10 @@ import mlflow
 import torch
 from mlflow.tracking import MlflowClient
 
-from somlab.config import RunConfig
+from somlab.config import SCRIPTED_MODELS, RunConfig
 
 CHECKPOINT_PATH = "checkpoints/latest.pt"
+SCRIPTED_NAMES = {name for names in SCRIPTED_MODELS.values() for name in names}
 CONFIG_PATH = "config.json"
 
 
@@ -199,10 +200,9 @@ def load_checkpoint(run_id: str, device: str = "cpu") -> tuple[RunConfig, dict[s
     """A learned run's config and its latest checkpoint (loaded with ``weights_only=True``)."""
     run = get_run(run_id)
     if run.data.params.get("model", "") not in ("som", "tog", "nom", "ipp", "spp"):
-        raise RunNotFound(
-            f"run {run_id} is not a training run of a learned model (model="
-            f"{run.data.params.get('model', '?')!r}); it has no networks"
-        )
+        model = run.data.params.get("model", "?")
+        what = "a scripted player's run" if model in SCRIPTED_NAMES else "not a training run"
+        raise RunNotFound(f"run {run_id} is {what} (model={model!r}); it has no networks")
     try:
         with tempfile.TemporaryDirectory() as tmp:
             cfg_path = mlflow.artifacts.download_artifacts(

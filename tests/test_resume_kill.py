@@ -78,6 +78,8 @@ def test_sigkill_then_resume_matches_uninterrupted(tmp_path):
     ref_home, home = tmp_path / "ref", tmp_path / "killed"
     ref_home.mkdir()
     home.mkdir()
+    for h in (ref_home, home):  # create both stores before any other process touches them
+        store(h).search_experiments()
     ref = somlab(ref_home, *ARGS)
     assert ref.returncode == 0, ref.stderr[-2000:]
     ref_id = ref.stdout.strip().splitlines()[-1].split()[-1]
@@ -88,8 +90,6 @@ def test_sigkill_then_resume_matches_uninterrupted(tmp_path):
     deadline = time.time() + 300
     while time.time() < deadline:  # kill after the second checkpoint, mid-run
         time.sleep(0.2)
-        if not (home / "mlflow.db").exists():
-            continue
         client = client or store(home)
         runs = client.search_runs([e.experiment_id for e in client.search_experiments()])
         if runs:

@@ -1,10 +1,15 @@
 """The figures and the report from a real MLflow store of synthetic runs.
 
 Runs are logged the way training and evaluation log them (``TrainingRun`` with a
-``RunConfig``, ``log_metrics`` per episode count, ``log_table`` for the eval trace); the
-values are chosen so that every SPEC §6 claim holds, and the tests recompute the report's
-numbers from what they logged. A fresh SQLite store costs seconds (MLflow's migrations), so
-one migrated database is made per session and copied into each test's project folder.
+``RunConfig``; metrics against the episode count; ``log_table`` for the eval trace). The
+values of the full store make every SPEC §6 claim hold, and the tests recompute the report's
+numbers from what they logged; small stores in ``tmp_path`` lack runs or flip the data.
+
+Speed (the suite must stay well under 40 s on a busy 2-core machine): MLflow's migrations
+make a fresh SQLite store cost seconds, so one migrated database is made per session and
+copied into each store; the full store (about fifty runs, shared read-only by the module's
+tests) lives in tmpfs where there is one and logs each run's history in one ``log_batch``,
+since SQLite waits for the disk at every commit.
 """
 
 from __future__ import annotations
@@ -99,6 +104,7 @@ class Logged:
 
     runs: dict[str, dict[str, list[float]]] = field(default_factory=dict)
     traces: dict[str, list[dict]] = field(default_factory=dict)
+    ids: dict[str, str] = field(default_factory=dict)
     batched: bool = False
     """Log each run's history with one ``MlflowClient.log_batch`` instead of one
     ``TrainingRun.log_metrics`` per episode count (the same rows in the store, fewer
@@ -188,9 +194,9 @@ DOOR = {"tog": 0.9, "som": 0.8, "nom": 0.5, "ipp": 0.7, "spp": 0.72}
 SWEEP = {  # num_steps: (coin reward, recipe SOM win, door success, inference accuracy)
     1: (10.0, 0.60, 0.60, 0.60),
     5: (11.0, 0.70, 0.70, 0.70),
-    10: (11.5, 0.75, 0.80, 0.75),
     20: (11.52, 0.76, 0.80, 0.75),
 }
+"""The sweep's other points; its 10-step points are the main SOM runs (tagged like it)."""
 T_INF = {  # cycles of t_inf per eval episode; -1 = not inferred
     "coin": [1, 2, 3, 4, 5, 7, 2, 3, 1, 9, -1, -1],  # 8 of 10 inferred within 5
     "recipe": [1, 2, 3, 5, 4, 2, 3, 12, 1, 2, -1],  # 9 of 10
@@ -206,15 +212,17 @@ def log_everything(logged: Logged) -> dict[str, str]:
         for seed in (0, 1):
             points = LONG if model == "som" else POINTS
             curves = {k: ramp(v, seed, points, spread=0.04 * v) for k, v in targets.items()}
-            if model == "som":
+            tags = None
+            if model == "som":  # the main SOM runs are the sweep's 10-step points (reproduce)
                 curves["som/inference_acc"] = ramp(0.76, seed, points, spread=0.02)
+                tags = ninf
             ids[f"coin/{model}/{seed}"] = log_run(
-                logged, f"coin/{model}/{seed}", "coin", model, seed, curves
+                logged, f"coin/{model}/{seed}", "coin", model, seed, curves, tags=tags
             )
     for name, value in COIN_SCRIPTED.items():
         log_run(logged, f"coin/{name}", "coin", name, 0, {"train/reward": [value] * 3})
     for n, (reward, _, _, acc) in SWEEP.items():
-        for seed in (0, 1) if n in (1, 5) else (0,):
+        for seed in (0, 1) if n == 5 else (0,):
             curves = {
                 "train/reward": ramp(reward, seed, spread=0.2),
                 "som/inference_acc": ramp(acc, seed, spread=0.02),
@@ -224,7 +232,7 @@ def log_everything(logged: Logged) -> dict[str, str]:
     acc = {"som/inference_acc": ramp(0.7, 0)}
     win = {"recipe/win": ramp(0.78, 0), "recipe/win_opponent": ramp(0.18, 0)}
     ids["recipe/som-nom/0"] = log_run(
-        logged, "recipe/som-nom/0", "recipe", "som", 0, {**win, **acc}, opponent="nom"
+        logged, "recipe/som-nom/0", "recipe", "som", 0, {**win, **acc}, "nom", tags=ninf
     )
     win = {"recipe/win": ramp(0.16, 1), "recipe/win_opponent": ramp(0.80, 1)}
     log_run(logged, "recipe/nom-som/1", "recipe", "nom", 1, {**win, **acc}, opponent="som")
@@ -250,9 +258,13 @@ def log_everything(logged: Logged) -> dict[str, str]:
     # Door
     for model, success in DOOR.items():
         curves = {"door/success": ramp(success, 0)}
+        tags = None
         if model == "som":
             curves["som/inference_acc"] = ramp(0.65, 0)
-        ids[f"door/{model}/0"] = log_run(logged, f"door/{model}/0", "door", model, 0, curves)
+            tags = ninf
+        ids[f"door/{model}/0"] = log_run(
+            logged, f"door/{model}/0", "door", model, 0, curves, tags=tags
+        )
     for name, value in {"random": 0.1, "greedy-own": 0.3, "greedy-both": 0.6}.items():
         log_run(logged, f"door/{name}", "door", name, 0, {"door/success": [value] * 3})
     for n, (_, _, success, acc_n) in SWEEP.items():
@@ -262,6 +274,7 @@ def log_everything(logged: Logged) -> dict[str, str]:
     log_eval(logged, "coin", ids["coin/som/0"], "coin", T_INF["coin"] * 4)
     log_eval(logged, "recipe", ids["recipe/som-nom/0"], "recipe", T_INF["recipe"] * 4)
     log_eval(logged, "door", ids["door/som/0"], "door", T_INF["door"] * 4)
+    logged.ids.update(ids)
     return ids
 
 
@@ -310,11 +323,13 @@ def test_every_figure_is_drawn_as_png_and_pdf_when_all_runs_exist(full):
         assert sorted(p.name for p in drawn) == [f"{name}.pdf", f"{name}.png"]
         for path in drawn:
             assert path.parent == out and path.stat().st_size > 1000
+            magic = b"\x89PNG" if path.suffix == ".png" else b"%PDF"
+            assert path.read_bytes()[:4] == magic
     report = result["report"].read_text()
     assert result["report"] == out / "REPORT.md"
     for name in FIGURES:
         assert f"![{name}]({name}.png)" in report
-    assert "final = per run, the mean of its last 10% of logged points" in report
+    assert "final = the mean of each run's last 10% of logged points" in report
 
 
 def test_all_claims_hold_on_data_made_to_satisfy_them(full):
@@ -384,21 +399,20 @@ def test_report_numbers_equal_those_recomputed_from_the_logged_values(full):
     assert claims["inference-within-5"]["values"]["coin"]["within_5"] == pytest.approx(0.8)
 
     # Inference steps: relative gains of the sweep's final rewards on Coin
+    prefix = {1: "coin/ninf/1/", 5: "coin/ninf/5/", 10: "coin/som/", 20: "coin/ninf/20/"}
     means = {
-        n: np.mean(
-            [
-                final_of(v["train/reward"])
-                for k, v in runs.items()
-                if k.startswith(f"coin/ninf/{n}/")
-            ]
-        )
-        for n in SWEEP
+        n: np.mean([final_of(v["train/reward"]) for k, v in runs.items() if k.startswith(p)])
+        for n, p in prefix.items()
     }
     values = claims["ninf-threshold"]["values"]
     assert values["coin/gain/1-5"] == pytest.approx((means[5] - means[1]) / means[1])
     assert values["coin/gain/10-20"] == pytest.approx((means[20] - means[10]) / means[10])
     assert values["coin/score/5"]["mean"] == pytest.approx(means[5])
     assert values["coin/score/5"]["n_seeds"] == 2 and values["coin/score/20"]["n_seeds"] == 1
+    assert values["coin/score/10"]["run_ids"] == [
+        logged.ids["coin/som/0"],
+        logged.ids["coin/som/1"],
+    ]
 
 
 def test_figures_and_report_are_logged_as_an_mlflow_report_run(full):
@@ -419,11 +433,13 @@ def test_figures_and_report_are_logged_as_an_mlflow_report_run(full):
 # --------------------------------------------------------------------------- missing runs
 
 
-def coin_runs(logged: Logged, rewards: dict[str, float], seed: int = 0) -> None:
+def coin_runs(logged: Logged, rewards: dict[str, float], seed: int = 0) -> dict[str, str]:
+    ids = {}
     for model, reward in rewards.items():
         curves = {"train/reward": ramp(reward, seed)}
         curves.update({f"coin/{k}": ramp(1.0, seed) for k in ("self", "other", "neither")})
-        log_run(logged, f"{model}/{seed}", "coin", model, seed, curves)
+        ids[model] = log_run(logged, f"{model}/{seed}", "coin", model, seed, curves)
+    return ids
 
 
 def test_a_figure_with_missing_runs_says_exactly_what_it_lacks(store):
@@ -431,10 +447,13 @@ def test_a_figure_with_missing_runs_says_exactly_what_it_lacks(store):
     coin_runs(logged, {"som": 10.0, "tog": 12.0, "nom": 9.0, "ipp": 8.0})  # no SPP
     for name in ("random", "greedy-own"):  # no greedy-both
         log_run(logged, name, "coin", name, 0, {"train/reward": [1.0] * 3})
-    # an unfinished SPP run does not count
+    # neither an unfinished SPP run, nor an Optuna trial's, nor a sweep-only point counts
     run = tracking.TrainingRun(RunConfig(game="coin", model="spp"))
     run.log_metrics({"train/reward": 30.0}, STEP)
     run.end(status="KILLED")
+    spp = {"train/reward": [30.0]}
+    log_run(logged, "trial", "coin", "spp", 0, spp, tags={"somlab.study": "s", "somlab.trial": "0"})
+    log_run(logged, "ninf5", "coin", "spp", 0, spp, num_steps=5, tags={"somlab.sweep": "ninf"})
 
     out = store / "figures"
     drawn = FIGURES["coin_reward"].draw(out)
@@ -484,7 +503,7 @@ def test_verdicts_follow_the_data(store):
     assert verdicts["coin-tog-upper-bound"] == "holds"
 
     # a second seed where SOM is far worse pulls its mean below NOM's
-    coin_runs(logged, {"som": 2.0, "nom": 9.0}, seed=1)
+    som_run = coin_runs(logged, {"som": 2.0, "nom": 9.0}, seed=1)["som"]
     claims = {c.id: c for c in measure_claims()}
     assert claims["coin-som-beats-baselines"].verdict == "does not hold"
     assert claims["coin-som-beats-baselines"].checks == {
@@ -493,6 +512,17 @@ def test_verdicts_follow_the_data(store):
         "SOM > SPP": False,
     }
     assert claims["coin-som-beats-baselines"].values["reward/som"].seeds == [0, 1]
+
+    # traces: SOM on Coin infers late, then (a later evaluation of the same run) early
+    log_eval(logged, "slow", som_run, "coin", [6, 8, 3, 9, -1])
+    claim = {c.id: c for c in measure_claims()}["inference-within-5"]
+    assert claim.verdict == "does not hold"
+    assert claim.values["coin"]["within_5"] == pytest.approx(0.25)
+    log_eval(logged, "fast", som_run, "coin", [1, 2, 2, 3, 1, 2, 4, 1, 2, 3, 1, 2])
+    claim = {c.id: c for c in measure_claims()}["inference-within-5"]
+    assert claim.values["coin"]["within_5"] == pytest.approx(13 / 16)  # both evals pooled
+    assert claim.checks == {"coin within 5 steps": True}
+    assert claim.verdict.startswith("no data (missing: recipe: no finished runs of model som")
 
 
 def test_draw_all_without_runs_reports_every_figure_missing(store, capsys):

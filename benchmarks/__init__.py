@@ -1,0 +1,1 @@
+"""Throughput benchmarks of somlab's training (``make bench``; see :mod:`benchmarks.run`)."""

@@ -1,0 +1,219 @@
+"""Batched training throughput: the per-batch work of :class:`somlab.train.Trainer`.
+
+:class:`TrainerBench` builds what ``Trainer`` builds for the default :class:`RunConfig` of a
+game and model (game, learners, Adam optimisers, inference settings, generator) and
+:meth:`TrainerBench.batch` does what one iteration of ``Trainer._run_phase`` does with
+``learn=True``: draw the agents of each episode, play one batch (acting and SOM's online
+inference), compute the batch metrics, then one :func:`update_agent` per learner on the
+episodes it played. Logging and checkpoints are left out (``Trainer`` writes them every
+10 000 episodes, not every batch).
+
+Recipe is measured in its adversarial phase (overlapping recipes) with a same-type pair,
+from fresh networks: the per-batch work does not depend on the weights having been
+pre-trained. An env step is one agent move in one episode: the steps counted are those
+actually played (``Rollout.step_valid``), so Door's early ends are not counted.
+"""
+
+from __future__ import annotations
+
+import os
+import statistics
+import time
+from dataclasses import dataclass, field
+
+import psutil
+import torch
+
+from somlab.config import RunConfig
+from somlab.metrics import batch_metrics
+from somlab.rollout import InferenceSettings, play_batch
+from somlab.train import (
+    build_agents,
+    build_game,
+    draw_agent_ids,
+    learner_kinds,
+    learner_sequences,
+    make_generator,
+    make_optimizer,
+    update_agent,
+)
+
+BUSY_LIMIT = 0.10
+"""A repeat during which other processes (or the hypervisor's steal) took more than this
+share of the CPUs is contended: it is retried, and flagged if it stays so."""
+
+
+class CpuMonitor:
+    """Share of the machine's CPU time taken by everything but this process (incl. steal)
+    between :meth:`start` and :meth:`other_share`."""
+
+    def __init__(self) -> None:
+        self.proc = psutil.Process()
+        self.ncpu = len(os.sched_getaffinity(0))
+        self.start()
+
+    @staticmethod
+    def _busy() -> float:
+        t = psutil.cpu_times()
+        return t.user + t.nice + t.system + t.irq + t.softirq + t.steal
+
+    def _own(self) -> float:
+        t = self.proc.cpu_times()
+        return t.user + t.system
+
+    def start(self) -> None:
+        self.t0, self.busy0, self.own0 = time.perf_counter(), self._busy(), self._own()
+
+    def other_share(self) -> float:
+        wall = max(time.perf_counter() - self.t0, 1e-9)
+        other = (self._busy() - self.busy0) - (self._own() - self.own0)
+        return max(0.0, other / (wall * self.ncpu))
+
+
+def wait_until_quiet(max_wait_s: float, window_s: float = 1.0) -> float:
+    """Sleeps in ``window_s`` windows until other processes use < BUSY_LIMIT of the CPUs, at
+    most ``max_wait_s``; returns the seconds waited."""
+    waited = 0.0
+    mon = CpuMonitor()
+    while waited < max_wait_s:
+        mon.start()
+        time.sleep(window_s)
+        if mon.other_share() < BUSY_LIMIT:
+            break
+        waited += window_s
+    return waited
+
+
+@dataclass
+class BatchTiming:
+    """Wall-clock seconds of one batch, split into acting (play_batch + metrics) and update."""
+
+    act_s: float
+    update_s: float
+    steps: int
+    episodes: int
+
+    @property
+    def seconds(self) -> float:
+        return self.act_s + self.update_s
+
+
+@dataclass
+class Measurement:
+    """Repeats of ``batches`` batches each (after warm-up), and their medians."""
+
+    label: str
+    repeats: list[list[BatchTiming]] = field(default_factory=list)
+    busy: list[float] = field(default_factory=list)  # other processes' CPU share per repeat
+    retries: int = 0
+
+    @property
+    def contended(self) -> bool:
+        return max(self.busy, default=0.0) > BUSY_LIMIT
+
+    def steps_per_s(self) -> list[float]:
+        return [sum(b.steps for b in r) / sum(b.seconds for b in r) for r in self.repeats]
+
+    def act_share(self) -> list[float]:
+        return [sum(b.act_s for b in r) / sum(b.seconds for b in r) for r in self.repeats]
+
+    def batch_s(self) -> list[float]:
+        return [sum(b.seconds for b in r) / len(r) for r in self.repeats]
+
+    def steps_per_batch(self) -> float:
+        return statistics.mean(b.steps for r in self.repeats for b in r)
+
+    def median_steps_per_s(self) -> float:
+        return statistics.median(self.steps_per_s())
+
+    def to_dict(self) -> dict:
+        return {
+            "label": self.label,
+            "repeats": [
+                [
+                    {"act_s": b.act_s, "update_s": b.update_s, "steps": b.steps, "eps": b.episodes}
+                    for b in r
+                ]
+                for r in self.repeats
+            ],
+            "steps_per_s": self.steps_per_s(),
+            "other_cpu_share": self.busy,
+            "retries": self.retries,
+        }
+
+
+class TrainerBench:
+    """One game/model with its default config, as ``Trainer`` would train it."""
+
+    def __init__(self, game: str, model: str) -> None:
+        self.config = config = RunConfig(game=game, model=model)
+        torch.manual_seed(config.seed)
+        self.generator = make_generator(config)
+        self.device = torch.device(config.train.device)
+        self.kinds = learner_kinds(config)
+        self.inference = InferenceSettings(
+            config.inference.num_steps, config.inference.lr, config.inference.temperature
+        )
+        self.game = build_game(config, self.generator, overlap=True)
+        self.agents = build_agents(config, self.game, self.kinds)
+        self.optimizers = [make_optimizer(a, config) for a in self.agents]
+
+    @property
+    def batch_size(self) -> int:
+        return self.game.batch_size
+
+    def batch(self) -> BatchTiming:
+        """One training batch (``Trainer._run_phase`` body, ``learn=True``), timed."""
+        cfg, game = self.config, self.game
+        t0 = time.perf_counter()
+        with torch.profiler.record_function("bench/act"):
+            ids = draw_agent_ids(cfg, game.batch_size, self.generator, self.device)
+            for a in self.agents:
+                a.eval()
+            ro = play_batch(game, self.agents, ids, self.generator, self.inference)
+            batch_metrics(cfg.game, ro, [a.kind for a in self.agents])
+        t1 = time.perf_counter()
+        with torch.profiler.record_function("bench/update"):
+            for a in self.agents:
+                a.train()
+            for i, (agent, opt) in enumerate(zip(self.agents, self.optimizers, strict=True)):
+                seq = learner_sequences(ro, i, game.num_goals)
+                if seq is not None:
+                    update_agent(agent, opt, seq, cfg, self.generator)
+        t2 = time.perf_counter()
+        return BatchTiming(t1 - t0, t2 - t1, int(ro.step_valid.sum()), game.batch_size)
+
+
+def timed_repeat(run, retries: int) -> tuple[list, float, int]:
+    """``run()`` -> list of timings, retried up to ``retries`` times while contended; the
+    least contended attempt, its other-process CPU share and the number of retries."""
+    mon = CpuMonitor()
+    best: tuple[list, float] | None = None
+    for attempt in range(retries + 1):
+        mon.start()
+        timings = run()
+        share = mon.other_share()
+        if best is None or share < best[1]:
+            best = (timings, share)
+        if share <= BUSY_LIMIT:
+            return timings, share, attempt
+    assert best is not None
+    return best[0], best[1], retries
+
+
+def measure(
+    bench: TrainerBench, warmup: int, repeats: int, batches: int, retries: int = 1
+) -> Measurement:
+    """``warmup`` untimed batches, then ``repeats`` × ``batches`` timed ones (a repeat is
+    retried while other processes use the CPUs, see :data:`BUSY_LIMIT`)."""
+    for _ in range(warmup):
+        bench.batch()
+    m = Measurement(f"{bench.config.game}/{bench.config.model}")
+    for _ in range(repeats):
+        timings, share, tries = timed_repeat(
+            lambda: [bench.batch() for _ in range(batches)], retries
+        )
+        m.repeats.append(timings)
+        m.busy.append(share)
+        m.retries += tries
+    return m
