@@ -19,8 +19,8 @@ $(STAMP): pyproject.toml
 	touch $(STAMP)
 
 lint: $(STAMP)
-	$(BIN)/ruff check somlab tests studies analysis
-	$(BIN)/ruff format --check somlab tests studies analysis
+	$(BIN)/ruff check somlab tests studies analysis benchmarks experiments
+	$(BIN)/ruff format --check somlab tests studies analysis benchmarks experiments
 
 format: $(STAMP)
 	$(BIN)/ruff format somlab tests studies analysis

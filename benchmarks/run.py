@@ -139,7 +139,7 @@ def run_bench(args: argparse.Namespace) -> None:
         "steps/s: env steps per second of whole training batches (acting + inference + "
         "updates), median [min-max] of the repeats; act%: share of acting (play_batch); "
         f"busy%: CPU share other processes took during the worst repeat (* = over "
-        f"{100 * BUSY_LIMIT:.0f}% even after {args.retries} retry: figure disturbed)"
+        f"{100 * BUSY_LIMIT:.0f}% after {args.retries} retries: figure disturbed)"
     )
     say()
 
@@ -149,7 +149,7 @@ def run_bench(args: argparse.Namespace) -> None:
     threads = torch.get_num_threads()
     if args.ref_threads:
         torch.set_num_threads(args.ref_threads)
-    ref = measure_reference(1, args.repeats, args.ref_episodes)
+    ref = measure_reference(1, args.repeats, args.ref_episodes, args.retries)
     torch.set_num_threads(threads)
     ref_sps = ref.steps_per_s()
     ref_med = statistics.median(ref_sps)
