@@ -23,8 +23,8 @@ lint: $(STAMP)
 	$(BIN)/ruff format --check somlab tests studies analysis benchmarks experiments
 
 format: $(STAMP)
-	$(BIN)/ruff format somlab tests studies analysis
-	$(BIN)/ruff check --fix somlab tests studies analysis
+	$(BIN)/ruff format somlab tests studies analysis benchmarks experiments
+	$(BIN)/ruff check --fix somlab tests studies analysis benchmarks experiments
 
 test: lint
 	$(BIN)/python -m pytest

@@ -41,6 +41,7 @@ from benchmarks.throughput import (  # noqa: E402
     Measurement,
     TrainerBench,
     measure,
+    set_deadline,
     wait_until_quiet,
 )
 
@@ -82,6 +83,7 @@ def machine_params(args: argparse.Namespace) -> dict[str, str]:
         "batches_per_repeat": json.dumps({g: args.batches or BATCHES[g] for g in args.games}),
         "reference_episodes_per_repeat": str(args.ref_episodes),
         "retries": str(args.retries),
+        "budget_s": str(args.budget_s),
         "busy_limit": str(BUSY_LIMIT),
     }
 
@@ -98,6 +100,7 @@ def run_bench(args: argparse.Namespace) -> None:
         out_lines.append(line)
 
     started = time.perf_counter()
+    set_deadline(args.budget_s)
     params = machine_params(args)
     say(
         f"machine: {params['cpu_count']} CPUs ({params['cpu_model']}), torch "
@@ -202,9 +205,10 @@ def run_bench(args: argparse.Namespace) -> None:
             f"(ideal scaling, one per core): {speedup / workers:.1f}x"
         )
     disturbed = [k for k, m in results.items() if m.contended]
-    if disturbed or max(ref.busy) > BUSY_LIMIT:
+    metrics["disturbed_figures"] = len(disturbed) + (max(ref.busy) > BUSY_LIMIT)
+    if metrics["disturbed_figures"]:
         say(
-            f"WARNING: {len(disturbed) + (max(ref.busy) > BUSY_LIMIT)} figure(s) were measured "
+            f"WARNING: {metrics['disturbed_figures']:.0f} figure(s) were measured "
             "while other processes used the CPUs (marked *); rerun on an idle machine"
         )
     wall = time.perf_counter() - started
@@ -225,7 +229,11 @@ def log_mlflow(params, metrics, results, ref, lines, batch_sizes) -> None:
 
     tracking.setup()
     exp = tracking.experiment_id("bench")
-    tags = {"somlab.type": "bench", "git_commit": tracking.git_commit()}
+    tags = {
+        "somlab.type": "bench",
+        "git_commit": tracking.git_commit(),
+        "bench.disturbed": str(metrics["disturbed_figures"] > 0).lower(),
+    }
     name = "throughput-quick" if params["quick"] == "True" else "throughput"
     with mlflow.start_run(experiment_id=exp, run_name=name, tags=tags) as run:
         mlflow.log_params(params | {f"batch_size.{g}": str(b) for g, b in batch_sizes.items()})
@@ -314,6 +322,12 @@ def parse(argv: list[str] | None = None) -> argparse.Namespace:
     p.add_argument("--threads", type=int, default=0, help="torch threads (0 = torch default)")
     p.add_argument(
         "--retries", type=int, default=1, help="retries of a repeat disturbed by other processes"
+    )
+    p.add_argument(
+        "--budget-s",
+        type=float,
+        default=480.0,
+        help="after this many seconds, no more waiting or retries (figures stay flagged)",
     )
     p.add_argument(
         "--max-wait",

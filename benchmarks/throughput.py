@@ -43,6 +43,19 @@ BUSY_LIMIT = 0.10
 share of the CPUs is contended: it is retried, and flagged if it stays so."""
 
 
+_deadline = float("inf")
+
+
+def set_deadline(seconds_from_now: float) -> None:
+    """After this, no more waiting for an idle CPU and no retries (keeps the run bounded)."""
+    global _deadline
+    _deadline = time.perf_counter() + seconds_from_now
+
+
+def _time_left() -> float:
+    return _deadline - time.perf_counter()
+
+
 class CpuMonitor:
     """Share of the machine's CPU time taken by everything but this process (incl. steal)
     between :meth:`start` and :meth:`other_share`."""
@@ -75,7 +88,7 @@ def wait_until_quiet(max_wait_s: float, window_s: float = 1.0) -> float:
     most ``max_wait_s``; returns the seconds waited."""
     waited = 0.0
     mon = CpuMonitor()
-    while waited < max_wait_s:
+    while waited < min(max_wait_s, _time_left()):
         mon.start()
         time.sleep(window_s)
         if mon.other_share() < BUSY_LIMIT:
@@ -195,8 +208,8 @@ def timed_repeat(run, retries: int) -> tuple[list, float, int]:
         share = mon.other_share()
         if best is None or share < best[1]:
             best = (timings, share)
-        if share <= BUSY_LIMIT:
-            return timings, share, attempt
+        if share <= BUSY_LIMIT or _time_left() <= 0:
+            return best[0], best[1], attempt
     assert best is not None
     return best[0], best[1], retries
 
