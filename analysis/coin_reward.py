@@ -5,24 +5,7 @@ from __future__ import annotations
 
 from pathlib import Path
 
-from analysis.common import (
-    COLOR,
-    DEFAULT_OUT,
-    LABEL,
-    MODELS,
-    DrawResult,
-    Missing,
-    band,
-    draw_band,
-    draw_yardsticks,
-    episode_axis,
-    finish,
-    model_curves,
-    new_figure,
-    save,
-    train_runs,
-    yardsticks,
-)
+from analysis.common import DEFAULT_OUT, DrawResult, draw_model_curves
 
 NAME = "coin_reward"
 TITLE = "Figure 1 — Coin: reward vs training episodes"
@@ -31,19 +14,6 @@ YARDSTICKS = ("random", "greedy-own", "greedy-both")
 
 
 def draw(out_dir: Path | str = DEFAULT_OUT) -> DrawResult:
-    curves, missing = model_curves(train_runs("coin"), "coin", KEY, MODELS)
-    ys, ys_missing = yardsticks("coin", KEY, YARDSTICKS)
-    missing += ys_missing
-    if not curves and not ys:
-        return Missing(NAME, missing)
-    fig = new_figure(1, width=6.0, height=4.0)
-    ax = fig.axes[0]
-    for model, model_curves_ in curves.items():
-        draw_band(ax, band(model_curves_), LABEL[model], COLOR[model])
-    draw_yardsticks(ax, ys)
-    episode_axis(ax)
-    ax.set_ylabel("mean reward per episode")
-    ax.set_title("Coin")
-    if curves:
-        ax.legend(fontsize=8, loc="upper left")
-    return finish(NAME, save(fig, NAME, out_dir), missing)
+    return draw_model_curves(
+        NAME, "coin", KEY, YARDSTICKS, "mean reward per episode", "Coin", out_dir
+    )

@@ -626,3 +626,35 @@ def _eval_traces(game: str) -> tuple[pd.DataFrame, list[str]]:
             f"{game}: no eval traces (eval_trace.json) of finished SOM training runs"
         ]
     return pd.concat(parts, ignore_index=True)[columns], []
+
+
+def draw_model_curves(
+    name: str,
+    game: str,
+    key: str,
+    yardstick_names: Sequence[str],
+    ylabel: str,
+    title: str,
+    out_dir: Path | str,
+    ylim: tuple[float, float] | None = None,
+) -> DrawResult:
+    """One panel: ``key`` vs episodes for the five models (mean ± std over seeds) with the
+    scripted yardsticks as dashed lines (Figures 1 and 4)."""
+    curves, missing = model_curves(train_runs(game), game, key, MODELS)
+    ys, ys_missing = yardsticks(game, key, yardstick_names)
+    missing += ys_missing
+    if not curves and not ys:
+        return Missing(name, missing)
+    fig = new_figure(1, width=6.0, height=4.0)
+    ax = fig.axes[0]
+    for model, runs in curves.items():
+        draw_band(ax, band(runs), LABEL[model], COLOR[model])
+    draw_yardsticks(ax, ys)
+    episode_axis(ax)
+    ax.set_ylabel(ylabel)
+    if ylim is not None:
+        ax.set_ylim(*ylim)
+    ax.set_title(title)
+    if curves:
+        ax.legend(fontsize=8, loc="upper left")
+    return finish(name, save(fig, name, out_dir), missing)

@@ -13,8 +13,6 @@ budgets, meant to show the main orderings), ``smoke`` (minutes; used by a test).
 
 from __future__ import annotations
 
-import dataclasses
-import json
 import os
 import socket
 import time
@@ -311,7 +309,6 @@ def finished_run_ids(study) -> dict[str, str]:
 
 def work(profile: str, storage_url: str, threads: int = 0, show_progress: bool = True) -> int:
     """One worker: takes waiting jobs until none is left; returns how many it ran."""
-    import optuna
     import torch
     from optuna.distributions import CategoricalDistribution
     from optuna.trial import TrialState
@@ -355,7 +352,6 @@ def work(profile: str, storage_url: str, threads: int = 0, show_progress: bool =
     finally:
         if bar is not None:
             bar.close()
-    del optuna
     return ran
 
 
@@ -484,7 +480,3 @@ def _watch(study, jobs: list[Job], procs) -> None:
             time.sleep(5)
         bar.n = len(finished_run_ids(study))
         bar.refresh()
-
-
-def job_summary(jobs: list[Job]) -> str:
-    return json.dumps([dataclasses.asdict(j) for j in jobs], indent=1)

@@ -50,7 +50,6 @@ def default_storage() -> str:
 
 def _parent_run(study_name: str, game: str) -> str:
     """The MLflow parent run of a study (created once, found again on re-runs)."""
-    import mlflow
     from mlflow.tracking import MlflowClient
 
     from somlab import tracking
@@ -72,7 +71,6 @@ def _parent_run(study_name: str, game: str) -> str:
             "git_commit": tracking.git_commit(),
         },
     )
-    del mlflow
     return run.info.run_id
 
 
