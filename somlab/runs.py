@@ -17,12 +17,15 @@ def train_run(
     on_log: Callable[[dict[str, float], int], None] | None = None,
     run_name: str | None = None,
     resume: tuple[str, dict[str, Any]] | None = None,
+    on_start: Callable[[str], None] | None = None,
 ) -> tuple[str, dict[str, float]]:
     """Trains ``config`` (or plays its scripted player) in a new MLflow run.
 
     ``on_log(metrics, episodes)`` sees every logged point (Optuna reports and prunes
     through it: an exception it raises ends the run as KILLED and propagates).
     ``resume=(run_id, checkpoint)`` continues that MLflow run from its checkpoint.
+    ``on_start(run_id)`` is called once the MLflow run exists, before training (a study
+    records the run id on its trial there, so a retried trial can resume the run).
     Returns ``(run_id, last metrics)``.
     """
     from somlab.train import Trainer, run_scripted
@@ -47,6 +50,8 @@ def train_run(
     status = "FAILED"
     trainer = None
     try:
+        if on_start is not None:
+            on_start(run.run_id)
         if config.is_scripted:
             if progress is not None:
                 progress.reset(total=config.episodes)
