@@ -38,11 +38,20 @@ class GameConfig:
     """Recipe: may the adversarial partner get the very same recipe (paper is silent)."""
     door_pool_size: int = 5
     """Door: number of agents in the pool; each episode draws two distinct ones."""
+    coin_reward_timing: str = "incremental"
+    """Coin: "incremental" (each collection pays both agents the change it makes to R, so
+    an episode's rewards sum to exactly the paper's R; the default because it learns ~1.5x
+    faster per episode, docs/DECISIONS.md) or "end" (the paper: R paid once, at the end)."""
 
     def validate(self) -> None:
         if self.frame not in ("absolute", "egocentric"):
             raise ConfigError(
                 f"game_options.frame must be 'absolute' or 'egocentric', got {self.frame!r}"
+            )
+        if self.coin_reward_timing not in ("end", "incremental"):
+            raise ConfigError(
+                "game_options.coin_reward_timing must be 'end' or 'incremental', "
+                f"got {self.coin_reward_timing!r}"
             )
         if self.door_pool_size < 2:
             raise ConfigError(
@@ -102,8 +111,9 @@ class TrainConfig:
 
     algorithm: str = "ppo"
     """"ppo" (clipped objective, several epochs per batch) or "a2c" (one gradient step)."""
-    batch_size: int = 128
-    """Episodes played in parallel and used for one update."""
+    batch_size: int = 512
+    """Episodes played in parallel and used for one update (measured against 128 and 1024
+    on Coin, docs/DECISIONS.md)."""
     lr: float = 1e-3
     """Adam learning rate (paper: 1e-4 with one A3C update per episode)."""
     adam_beta1: float = 0.9

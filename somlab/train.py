@@ -193,6 +193,8 @@ def build_game(
             "overlap": overlap,
             "allow_same_recipe": config.game_options.recipe_allow_same_recipe,
         }
+    if config.game == "coin":
+        options["reward_timing"] = config.game_options.coin_reward_timing
     return make(
         config.game,
         batch_size=batch_size or config.train.batch_size,

@@ -46,6 +46,15 @@ class CoinGame(TurnBasedGame):
     action_names = ("up", "down", "left", "right", "pass")
     num_coins_per_colour = 4
 
+    def __init__(self, *args, reward_timing: str = "end", **kwargs) -> None:
+        """``reward_timing``: "end" (the paper: R once, at the end of the episode) or
+        "incremental" (each collection pays both agents the change it makes to R, so an
+        episode's rewards sum to exactly the paper's R; see docs/DECISIONS.md)."""
+        if reward_timing not in ("end", "incremental"):
+            raise ValueError(f"reward_timing must be 'end' or 'incremental', got {reward_timing!r}")
+        super().__init__(*args, **kwargs)
+        self.reward_timing = reward_timing
+
     def _reset(self) -> None:
         B, cells = self.batch_size, self.height * self.width
         n_coins = 3 * self.num_coins_per_colour
@@ -69,10 +78,15 @@ class CoinGame(TurnBasedGame):
         cell = new[:, 0] * self.width + new[:, 1]
         colour = self.coins[self._arange, cell]
         got = (colour >= 0) & live
+        before = coin_reward(self.collected, self.goals) if self.reward_timing != "end" else None
         self.collected[self._arange[got], actor[got], colour[got]] += 1
         self.coins[self._arange[got], cell[got]] = -1
+        if before is not None:
+            rewards += (coin_reward(self.collected, self.goals) - before)[:, None]
 
     def _finish(self, rewards, live) -> None:
+        if self.reward_timing != "end":
+            return
         r = coin_reward(self.collected, self.goals)
         rewards += torch.where(live, r, torch.zeros_like(r))[:, None]
 

@@ -238,3 +238,45 @@ def test_determinism_of_reset():
     for name in ("coins", "pos", "goals", "first_mover"):
         assert torch.equal(getattr(a, name), getattr(b, name))
     assert not torch.equal(a.coins, c.coins)
+
+
+def test_incremental_reward_pays_each_collection_and_sums_to_the_paper_reward():
+    game = CoinGame(1, seed=0, reward_timing="incremental")
+    game.reset()
+    game.coins.fill_(-1)
+    game.collected.zero_()
+    game.goals[:] = torch.tensor([0, 1])
+    game.first_mover.fill_(0)
+    game.pos[0] = torch.tensor([[0, 0], [7, 7]])
+    put_coin(game, 0, 1, 0)  # agent 0's colour, taken at t=0: R 0 -> 1
+    put_coin(game, 7, 6, 0)  # agent 0's colour, taken by agent 1 at t=1: R 1 -> 4
+    put_coin(game, 0, 2, 0)  # t=2: R 4 -> 9
+    put_coin(game, 0, 3, 2)  # neither, t=4: R 9 -> 8
+    plan0 = [RIGHT, RIGHT, RIGHT] + [PASS] * 7
+    plan1 = [LEFT] + [PASS] * 9
+    expected = {0: 1.0, 1: 3.0, 2: 5.0, 4: -1.0}
+    total = torch.zeros(1, 2)
+    for t in range(20):
+        action = plan0[t // 2] if t % 2 == 0 else plan1[t // 2]
+        res = act(game, action)
+        assert res.rewards.tolist() == [[expected.get(t, 0.0)] * 2], t
+        total += res.rewards
+    assert total.tolist() == [[8.0, 8.0]]
+    assert game.episode_stats()["reward"].tolist() == [8.0]
+
+
+def test_incremental_and_end_rewards_give_equal_returns_on_random_play():
+    from somlab.games.scripted import play_scripted
+
+    returns = {}
+    for timing in ("end", "incremental"):
+        game = CoinGame(500, seed=3, reward_timing=timing)
+        out = play_scripted(game, ("random", "greedy-all"), torch.Generator().manual_seed(4))
+        returns[timing] = out["return"]
+        assert torch.equal(out["return"][:, 0], out["reward"])
+    assert torch.equal(returns["end"], returns["incremental"])
+
+
+def test_unknown_reward_timing_is_refused():
+    with pytest.raises(ValueError, match="reward_timing"):
+        CoinGame(1, reward_timing="sometimes")
