@@ -283,17 +283,17 @@ def run_profile(args: argparse.Namespace) -> None:
     print("where the time goes (cumulative time of somlab functions, % of the batch):")
     for key in (
         "somlab/rollout.py:play_batch",
-        "models/inference.py:infer_other_goal",
-        "models/inference.py:_sgd_iterations",
-        "models/inference.py:advance_other_state",
-        "models/network.py:step",
+        "models/pool.py:infer_and_advance",
+        "models/inference.py:sgd_on_estimate",
+        "models/pool.py:step",
         "games/base.py:observe",
         "games/base.py:step",
         "somlab/metrics.py:batch_metrics",
-        "somlab/train.py:update_agent",
-        "somlab/train.py:agent_outputs",
-        "models/network.py:unroll",
-        "somlab/train.py:learner_sequences",
+        "somlab/train.py:update_learners",
+        "somlab/train.py:update_pool",
+        "somlab/train.py:pool_outputs",
+        "models/pool.py:unroll",
+        "somlab/train.py:pool_sequences",
     ):
         if key in cum:
             print(f"  {key:<42}{cum[key]:>7.3f} s {100 * cum[key] / timing.seconds:>5.1f}%")

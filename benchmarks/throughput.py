@@ -4,9 +4,9 @@
 game and model (game, learners, Adam optimisers, inference settings, generator) and
 :meth:`TrainerBench.batch` does what one iteration of ``Trainer._run_phase`` does with
 ``learn=True``: draw the agents of each episode, play one batch (acting and SOM's online
-inference), compute the batch metrics, then one :func:`update_agent` per learner on the
-episodes it played. Logging and checkpoints are left out (``Trainer`` writes them every
-10 000 episodes, not every batch).
+inference), compute the batch metrics, then :func:`update_learners` (one vectorised update
+of each group of same-kind learners, as ``Trainer._learn``). Logging and checkpoints are
+left out (``Trainer`` writes them every 10 000 episodes, not every batch).
 
 Recipe is measured in its adversarial phase (overlapping recipes) with a same-type pair,
 from fresh networks: the per-batch work does not depend on the weights having been
@@ -30,12 +30,11 @@ from somlab.rollout import InferenceSettings, play_batch
 from somlab.train import (
     build_agents,
     build_game,
+    build_learners,
     draw_agent_ids,
     learner_kinds,
-    learner_sequences,
     make_generator,
-    make_optimizer,
-    update_agent,
+    update_learners,
 )
 
 BUSY_LIMIT = 0.10
@@ -169,7 +168,7 @@ class TrainerBench:
         )
         self.game = build_game(config, self.generator, overlap=True)
         self.agents = build_agents(config, self.game, self.kinds)
-        self.optimizers = [make_optimizer(a, config) for a in self.agents]
+        self.learners = build_learners(self.agents, config)
 
     @property
     def batch_size(self) -> int:
@@ -189,10 +188,7 @@ class TrainerBench:
         with torch.profiler.record_function("bench/update"):
             for a in self.agents:
                 a.train()
-            for i, (agent, opt) in enumerate(zip(self.agents, self.optimizers, strict=True)):
-                seq = learner_sequences(ro, i, game.num_goals)
-                if seq is not None:
-                    update_agent(agent, opt, seq, cfg, self.generator)
+            update_learners(self.agents, self.learners, ro, game.num_goals, cfg, self.generator)
         t2 = time.perf_counter()
         return BatchTiming(t1 - t0, t2 - t1, int(ro.step_valid.sum()), game.batch_size)
 

@@ -8,6 +8,10 @@ own turns, so each slot's own-turn sequence is what its learner trains on.
 Shapes: per-step buffers are ``[T, B, ...]`` (T = game.max_steps, the acting row of each
 episode); :func:`slot_sequences` regroups them per slot into ``[K, B, ...]`` own-turn
 sequences (K = ceil(T / 2)), turn ``k`` of slot ``s`` being step ``2k + (first_mover != s)``.
+
+The agents of one kind act and infer together (:mod:`somlab.models.pool`): their weights are
+stacked once per batch, each step's rows are grouped per agent and every layer is one
+batched matrix product, so Door's pool of 5 costs one pass per step, not five.
 """
 
 from __future__ import annotations
@@ -19,9 +23,10 @@ import torch
 import torch.nn.functional as F
 
 from somlab.games.base import TurnBasedGame
+from somlab.models import pool
 from somlab.models.agents import Agent
-from somlab.models.inference import advance_other_state, infer_other_goal
 from somlab.models.network import LSTMState
+from somlab.models.pool import RowGroups, StackedAgent, group_by_kind, group_rows, stack_agents
 
 
 @dataclass
@@ -70,6 +75,37 @@ def _sample(logits: torch.Tensor, generator: torch.Generator) -> torch.Tensor:
     return torch.multinomial(probs, 1, generator=generator).squeeze(1)
 
 
+class _Groups:
+    """The agents of one batch grouped by kind (:func:`group_by_kind`), each group's weights
+    stacked once for the batch: Door's pool and Coin's pair are one group, Recipe may pair
+    two kinds. ``group_of`` / ``member_of`` ``[num agents]`` map an agent to its group and to
+    its position in it."""
+
+    def __init__(self, agents: list[Agent], device: torch.device) -> None:
+        self.members = group_by_kind(agents)
+        self.stacks = [stack_agents([agents[i] for i in m]) for m in self.members]
+        group_of, member_of = [0] * len(agents), [0] * len(agents)
+        for g, members in enumerate(self.members):
+            for j, i in enumerate(members):
+                group_of[i], member_of[i] = g, j
+        self.group_of = torch.tensor(group_of, device=device)
+        self.member_of = torch.tensor(member_of, device=device)
+
+    def rows(self, ids: torch.Tensor) -> list[tuple[StackedAgent, torch.Tensor, RowGroups]]:
+        """For episode rows played by agents ``ids`` ``[B]``: per group with rows, its stack,
+        its rows ``[N]`` and their grouping per agent."""
+        out = []
+        for g, stack in enumerate(self.stacks):
+            if len(self.stacks) == 1:
+                rows = torch.arange(ids.shape[0], device=ids.device)
+            else:
+                rows = (self.group_of[ids] == g).nonzero().squeeze(1)
+                if rows.numel() == 0:
+                    continue
+            out.append((stack, rows, group_rows(self.member_of[ids[rows]], stack.net.size)))
+        return out
+
+
 @torch.no_grad()
 def play_batch(
     game: TurnBasedGame,
@@ -80,7 +116,13 @@ def play_batch(
     greedy: bool = False,
 ) -> Rollout:
     """Plays B episodes of ``game`` (reset here) with ``agents``; ``agent_ids`` ``[B, 2]``
-    maps each episode's slots to agents (Coin/Recipe: slot s -> agent s; Door: the pool)."""
+    maps each episode's slots to agents (Coin/Recipe: slot s -> agent s; Door: the pool).
+
+    The agents of one kind act (and infer) together on stacked weights
+    (:mod:`somlab.models.pool`). Random numbers per step: one ``multinomial`` over the B
+    episodes for the actions (unless ``greedy``), then per inference iteration one
+    ``[N, K]`` Gumbel draw over the N episodes whose observer is a SOM agent.
+    """
     game.reset()
     B, T, dev = game.batch_size, game.max_steps, game.device
     K_goals = game.num_goals
@@ -92,6 +134,8 @@ def play_batch(
     opp_h, opp_c = zeros.clone(), zeros.clone()
     z_est = torch.full((B, 2, K_goals), 1.0 / K_goals, device=dev)  # paper: 1/K
     goal_onehot = F.one_hot(game.goals, K_goals).float()  # [B, 2, G]
+    logits = torch.zeros(B, game.num_actions, device=dev)  # the acting rows' policy logits
+    values = torch.zeros(B, device=dev)
 
     ro = Rollout(
         first_mover=game.first_mover.clone(),
@@ -105,72 +149,66 @@ def play_batch(
         goals=game.goals.clone(),
         agent_ids=agent_ids.clone(),
     )
+    groups = _Groups(agents, dev)
     kinds = {agents[int(i)].kind for i in agent_ids.unique()}
     has_som = "som" in kinds
     if has_som:
         ro.estimate = torch.full((T, B), -1, dtype=torch.long, device=dev)
     pred_next = torch.full((T, B), -1, dtype=torch.long, device=dev)
-    for slot in (0, 1):
-        dim = agents[int(agent_ids[0, slot])].net.other_dim
-        if agents[int(agent_ids[0, slot])].kind in ("som", "tog"):
-            ro.z_other_in[slot] = torch.zeros(T, B, dim, device=dev)
+    z_other_slots = [
+        s for s in (0, 1) if agents[int(agent_ids[0, s])].kind in ("som", "tog")
+    ]  # the kind of a slot is the same in every episode of a batch
+    z_other_in = torch.zeros(2, T, B, K_goals, device=dev) if z_other_slots else None
 
     for t in range(T):
         acting = game.acting_agent()
         observer = 1 - acting
         live = ~game.done
         obs = game.observe(acting)
-        actions = torch.zeros(B, dtype=torch.long, device=dev)
-        acting_ids = agent_ids[ar, acting]
-        for index, agent in enumerate(agents):
-            rows = (acting_ids == index).nonzero().squeeze(1)
-            if rows.numel() == 0:
-                continue
+        for stack, rows, rg in groups.rows(agent_ids[ar, acting]):
             slot = acting[rows]
-            z_self = goal_onehot[rows, slot]
-            z_b = None
-            if agent.kind == "som":
+            obs_g = rg.gather(obs[rows])
+            z_self = rg.gather(goal_onehot[rows, slot])
+            z_b = None  # [N, ·] in row order
+            z_b_g = None  # [P, M, ·] per agent
+            if stack.kind == "som":
                 z_b = F.one_hot(z_est[rows, slot].argmax(-1), K_goals).float()
-            elif agent.kind == "tog":
+            elif stack.kind == "tog":
                 z_b = goal_onehot[rows, 1 - slot]
-            elif agent.kind == "spp":
-                opp_state = LSTMState(opp_h[rows, slot], opp_c[rows, slot])
-                opp_out, opp_new = agent.opponent_net.step(obs[rows], z_self, None, opp_state)
-                opp_h[rows, slot], opp_c[rows, slot] = opp_new.h, opp_new.c
-                z_b = opp_new.h
-                pred_next[t, rows] = opp_out.logits.argmax(-1)
-            out, new = agent.net.step(
-                obs[rows], z_self, z_b, LSTMState(self_h[rows, slot], self_c[rows, slot])
-            )
-            self_h[rows, slot], self_c[rows, slot] = new.h, new.c
-            a = out.logits.argmax(-1) if greedy else _sample(out.logits, generator)
-            actions[rows] = a
-            ro.logp[t, rows] = F.log_softmax(out.logits, -1).gather(1, a[:, None]).squeeze(1)
-            ro.values[t, rows] = out.value
+            elif stack.kind == "spp":
+                opp = LSTMState(rg.gather(opp_h[rows, slot]), rg.gather(opp_c[rows, slot]))
+                opp_out, opp = pool.step(stack.opponent, obs_g, z_self, None, opp)
+                opp_h[rows, slot], opp_c[rows, slot] = rg.scatter(opp.h), rg.scatter(opp.c)
+                z_b_g = opp.h
+                pred_next[t, rows] = rg.scatter(opp_out.logits).argmax(-1)
+            if z_b is not None:
+                z_b_g = rg.gather(z_b)
+            state = LSTMState(rg.gather(self_h[rows, slot]), rg.gather(self_c[rows, slot]))
+            out, new = pool.step(stack.net, obs_g, z_self, z_b_g, state)
+            self_h[rows, slot], self_c[rows, slot] = rg.scatter(new.h), rg.scatter(new.c)
+            logits[rows] = rg.scatter(out.logits)
+            values[rows] = rg.scatter(out.value)
             if out.pred_logits is not None:
-                pred_next[t, rows] = out.pred_logits.argmax(-1)
-            if z_b is not None and agent.kind in ("som", "tog"):
-                for s in (0, 1):
-                    mine = slot == s
-                    if mine.any():
-                        ro.z_other_in[s][t, rows[mine]] = z_b[mine]
+                pred_next[t, rows] = rg.scatter(out.pred_logits).argmax(-1)
+            if z_other_in is not None and stack.kind in ("som", "tog"):
+                z_other_in[slot, t, rows] = z_b
+        actions = logits.argmax(-1) if greedy else _sample(logits, generator)
+        ro.logp[t] = F.log_softmax(logits, -1).gather(1, actions[:, None]).squeeze(1)
+        ro.values[t] = values
         # SOM observers infer the acting agent's goal from its action (Algorithm 1, l.13-18).
         if has_som:
-            observer_ids = agent_ids[ar, observer]
-            for index, agent in enumerate(agents):
-                if agent.kind != "som":
-                    continue
-                rows = (observer_ids == index).nonzero().squeeze(1)
-                if rows.numel() == 0:
+            for stack, rows, rg in groups.rows(agent_ids[ar, observer]):
+                if stack.kind != "som":
                     continue
                 slot = observer[rows]
                 saved = LSTMState(other_h[rows, slot], other_c[rows, slot])
-                z_self = goal_onehot[rows, slot]
-                z_new = infer_other_goal(
-                    agent.net,
+                z_old = z_est[rows, slot]
+                z_new, advanced = pool.infer_and_advance(
+                    stack.net,
+                    rg,
                     obs[rows],
-                    z_self,
-                    z_est[rows, slot],
+                    goal_onehot[rows, slot],
+                    z_old,
                     saved,
                     actions[rows],
                     inference.num_steps,
@@ -180,17 +218,18 @@ def play_batch(
                     live=live[rows].float(),
                 )
                 keep = live[rows, None]
-                z_new = torch.where(keep, z_new, z_est[rows, slot])
+                z_new = torch.where(keep, z_new, z_old)
                 z_est[rows, slot] = z_new
-                adv = advance_other_state(agent.net, obs[rows], z_self, z_new, saved)
-                other_h[rows, slot] = torch.where(keep, adv.h, saved.h)
-                other_c[rows, slot] = torch.where(keep, adv.c, saved.c)
+                other_h[rows, slot] = torch.where(keep, advanced.h, saved.h)
+                other_c[rows, slot] = torch.where(keep, advanced.c, saved.c)
                 ro.estimate[t, rows] = z_new.argmax(-1)
         ro.acting[t] = acting
         ro.obs[t] = obs
         ro.actions[t] = actions
         ro.step_valid[t] = live
         ro.rewards[t] = game.step(actions).rewards
+    if z_other_in is not None:
+        ro.z_other_in = {s: z_other_in[s] for s in z_other_slots}
 
     # Prediction accuracy of the other's next action (IPP, SPP): made at step t, the
     # other's action is at step t+1.

@@ -1,11 +1,13 @@
 """Batched synchronous actor-critic training of the five models (SPEC §1).
 
-``act`` (:func:`somlab.rollout.play_batch`) fills the buffers, :func:`update_agent` takes
-the optimisation steps of one batch and returns a stats dict, :class:`Trainer` orchestrates
-phases, logging and checkpoints. The loss terms are the paper's (policy gradient, value
-0.5, entropy 0.01, plus IPP/SPP's action-prediction cross-entropy); ``train.algorithm``
-chooses one gradient step per batch ("a2c") or the clipped PPO objective over several
-epochs ("ppo"); both are applied to every model alike.
+``act`` (:func:`somlab.rollout.play_batch`) fills the buffers, :func:`update_pool` takes
+the optimisation steps of one batch for all learners of one kind at once (Door's pool of 5,
+Coin's pair) and returns their stats, :class:`Trainer` orchestrates phases, logging and
+checkpoints. :func:`update_agent` is the same update written for one learner with its own
+``torch.optim.Adam``; tests/models/test_pool.py checks that the two agree. The loss terms
+are the paper's (policy gradient, value 0.5, entropy 0.01, plus IPP/SPP's action-prediction
+cross-entropy); ``train.algorithm`` chooses one gradient step per batch ("a2c") or the
+clipped PPO objective over several epochs ("ppo"); both are applied to every model alike.
 """
 
 from __future__ import annotations
@@ -14,16 +16,30 @@ import math
 import time
 from collections import defaultdict
 from collections.abc import Callable
-from typing import Any
+from dataclasses import dataclass
+from typing import Any, NamedTuple
 
 import torch
 import torch.nn.functional as F
+from torch.nn.utils.rnn import pad_sequence
+from torch.optim.adam import adam
 
 from somlab.config import RunConfig
 from somlab.games import make
 from somlab.games.base import TurnBasedGame
 from somlab.metrics import batch_metrics
 from somlab.models.agents import Agent
+from somlab.models.network import NetOutput
+from somlab.models.pool import (
+    StackedAgent,
+    group_by_kind,
+    group_rows,
+    stack_parameters,
+    stacked_agent,
+    unroll,
+    unstack,
+    write_back,
+)
 from somlab.rollout import InferenceSettings, Rollout, Sequences, play_batch, slot_sequences
 
 # ----------------------------------------------------------------------------- losses
@@ -50,9 +66,18 @@ def gae(
     return adv, adv + values
 
 
-def masked_mean(x: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
-    m = mask.float()
-    return (x * m).sum() / m.sum().clamp_min(1.0)
+def masked_mean(
+    x: torch.Tensor,
+    mask: torch.Tensor,
+    dim: tuple[int, ...] | None = None,
+    keepdim: bool = False,
+) -> torch.Tensor:
+    """Mean of ``x`` where ``mask``; over everything, or over ``dim`` (a pool's sequences
+    ``[K, P, N]`` with ``dim=(0, 2)`` give one mean per agent, ``[P]``)."""
+    m = mask.to(x.dtype)
+    if dim is None:
+        return (x * m).sum() / m.sum().clamp_min(1.0)
+    return (x * m).sum(dim, keepdim) / m.sum(dim, keepdim).clamp_min(1.0)
 
 
 def policy_loss(
@@ -61,32 +86,88 @@ def policy_loss(
     adv: torch.Tensor,
     valid: torch.Tensor,
     clip: float | None,
+    dim: tuple[int, ...] | None = None,
 ) -> torch.Tensor:
     """``-A log π`` (A2C) or the clipped surrogate (PPO, Schulman et al. 2017)."""
     if clip is None:
-        return -masked_mean(adv * logp, valid)
+        return -masked_mean(adv * logp, valid, dim)
     ratio = torch.exp(logp - logp_old)
     surrogate = torch.min(ratio * adv, ratio.clamp(1 - clip, 1 + clip) * adv)
-    return -masked_mean(surrogate, valid)
+    return -masked_mean(surrogate, valid, dim)
 
 
-def value_loss(values: torch.Tensor, returns: torch.Tensor, valid: torch.Tensor) -> torch.Tensor:
-    return masked_mean((values - returns) ** 2, valid)
+def value_loss(
+    values: torch.Tensor,
+    returns: torch.Tensor,
+    valid: torch.Tensor,
+    dim: tuple[int, ...] | None = None,
+) -> torch.Tensor:
+    return masked_mean((values - returns) ** 2, valid, dim)
 
 
-def entropy(logits: torch.Tensor, valid: torch.Tensor) -> torch.Tensor:
+def entropy(
+    logits: torch.Tensor, valid: torch.Tensor, dim: tuple[int, ...] | None = None
+) -> torch.Tensor:
     logp = F.log_softmax(logits, -1)
-    return masked_mean(-(logp.exp() * logp).sum(-1), valid)
+    return masked_mean(-(logp.exp() * logp).sum(-1), valid, dim)
 
 
 def action_prediction_loss(
-    logits: torch.Tensor, target: torch.Tensor
+    logits: torch.Tensor, target: torch.Tensor, dim: tuple[int, ...] | None = None
 ) -> tuple[torch.Tensor, torch.Tensor]:
     """Cross-entropy of the predicted other's next action; targets ``-1`` are ignored."""
     mask = target >= 0
-    ce = F.cross_entropy(logits.flatten(0, 1), target.clamp_min(0).flatten(), reduction="none")
-    acc = (logits.argmax(-1) == target).float()
-    return masked_mean(ce.view_as(target.float()), mask), masked_mean(acc, mask)
+    ce = F.cross_entropy(
+        logits.reshape(-1, logits.shape[-1]), target.clamp_min(0).reshape(-1), reduction="none"
+    )
+    acc = (logits.argmax(-1) == target).to(logits.dtype)
+    return masked_mean(ce.view(target.shape), mask, dim), masked_mean(acc, mask, dim)
+
+
+def advantages(
+    seq: Sequences, config: RunConfig, dim: tuple[int, ...] | None = None
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """GAE advantages (normalised over each learner's valid turns if configured) and returns."""
+    tc = config.train
+    adv, returns = gae(
+        seq.rewards * tc.reward_scale, seq.values, seq.valid, tc.gamma, tc.gae_lambda
+    )
+    if tc.normalize_advantages:
+        m = seq.valid
+        mean = masked_mean(adv, m, dim, keepdim=True)
+        std = masked_mean((adv - mean) ** 2, m, dim, keepdim=True).sqrt()
+        adv = torch.where(m, (adv - mean) / (std + 1e-8), torch.zeros_like(adv))
+    return adv, returns
+
+
+def actor_critic_loss(
+    out: NetOutput,
+    aux_logits: torch.Tensor | None,
+    mb: Sequences,
+    adv: torch.Tensor,
+    returns: torch.Tensor,
+    config: RunConfig,
+    dim: tuple[int, ...] | None = None,
+) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
+    """The paper's loss on a minibatch: policy (A2C or clipped PPO) + value_coef · value −
+    entropy_coef · entropy (+ action_pred_coef · cross-entropy for IPP/SPP).
+
+    Returns the loss and its terms: scalars for one learner (``[K, N]`` sequences), or one
+    per agent ``[P]`` for a pool (``[K, P, N]`` sequences, ``dim=(0, 2)``).
+    """
+    tc = config.train
+    clip = tc.ppo_clip if tc.algorithm == "ppo" else None
+    logp = F.log_softmax(out.logits, -1).gather(-1, mb.actions[..., None]).squeeze(-1)
+    pl = policy_loss(logp, mb.logp, adv, mb.valid, clip, dim)
+    vl = value_loss(out.value, returns, mb.valid, dim)
+    ent = entropy(out.logits, mb.valid, dim)
+    loss = pl + tc.value_coef * vl - tc.entropy_coef * ent
+    terms = {"losses/policy": pl, "losses/value": vl, "losses/entropy": ent}
+    if aux_logits is not None:
+        al, _ = action_prediction_loss(aux_logits, mb.pred_target, dim)
+        loss = loss + config.net.action_pred_coef * al
+        terms["losses/action_pred"] = al
+    return loss, terms
 
 
 # ----------------------------------------------------------------------------- update
@@ -113,6 +194,22 @@ def _index(seq: Sequences, cols: torch.Tensor) -> Sequences:
     return Sequences(*[x[:, cols] if x is not None else None for x in seq])
 
 
+def draw_minibatches(
+    num_sequences: int, config: RunConfig, generator: torch.Generator, device: torch.device
+) -> list[list[torch.Tensor]]:
+    """Per epoch, the minibatches (column indices) of one learner's ``num_sequences``
+    sequences: a fresh ``randperm`` per epoch cut into ``min(ppo_minibatches, N)`` chunks
+    (PPO), or the whole permuted batch once (A2C)."""
+    tc = config.train
+    ppo = tc.algorithm == "ppo"
+    epochs = tc.ppo_epochs if ppo else 1
+    n_mb = min(tc.ppo_minibatches, num_sequences) if ppo else 1
+    return [
+        list(torch.randperm(num_sequences, generator=generator, device=device).chunk(n_mb))
+        for _ in range(epochs)
+    ]
+
+
 def update_agent(
     agent: Agent,
     optimizer: torch.optim.Optimizer,
@@ -120,35 +217,22 @@ def update_agent(
     config: RunConfig,
     generator: torch.Generator,
 ) -> dict[str, float]:
-    """The optimisation steps for one batch of ``agent``'s sequences; returns loss stats."""
+    """The optimisation steps for one batch of one ``agent``'s sequences; returns loss stats.
+
+    The per-agent formulation of :func:`update_pool` (which the trainer uses): the tests
+    check that the two agree.
+    """
     tc = config.train
-    rewards = seq.rewards * tc.reward_scale
-    adv, returns = gae(rewards, seq.values, seq.valid, tc.gamma, tc.gae_lambda)
-    if tc.normalize_advantages:
-        m = seq.valid
-        mean = masked_mean(adv, m)
-        std = masked_mean((adv - mean) ** 2, m).sqrt()
-        adv = torch.where(m, (adv - mean) / (std + 1e-8), torch.zeros_like(adv))
-    N = seq.actions.shape[1]
-    ppo = tc.algorithm == "ppo"
-    epochs = tc.ppo_epochs if ppo else 1
-    n_mb = min(tc.ppo_minibatches, N) if ppo else 1
+    adv, returns = advantages(seq, config)
     stats: dict[str, list[float]] = defaultdict(list)
     params = [p for p in agent.parameters() if p.requires_grad]
-    for _ in range(epochs):
-        perm = torch.randperm(N, generator=generator, device=seq.actions.device)
-        for cols in perm.chunk(n_mb):
+    for epoch in draw_minibatches(seq.actions.shape[1], config, generator, seq.actions.device):
+        for cols in epoch:
             mb = _index(seq, cols)
             out, aux_logits = agent_outputs(agent, mb, config.net.spp_detach_opponent)
-            logp = F.log_softmax(out.logits, -1).gather(-1, mb.actions[..., None]).squeeze(-1)
-            pl = policy_loss(logp, mb.logp, adv[:, cols], mb.valid, tc.ppo_clip if ppo else None)
-            vl = value_loss(out.value, returns[:, cols], mb.valid)
-            ent = entropy(out.logits, mb.valid)
-            loss = pl + tc.value_coef * vl - tc.entropy_coef * ent
-            if aux_logits is not None:
-                al, acc = action_prediction_loss(aux_logits, mb.pred_target)
-                loss = loss + config.net.action_pred_coef * al
-                stats["losses/action_pred"].append(al.item())
+            loss, terms = actor_critic_loss(
+                out, aux_logits, mb, adv[:, cols], returns[:, cols], config
+            )
             if not math.isfinite(loss.item()):  # stop before a bad step reaches θ
                 raise FloatingPointError(f"non-finite loss {loss.item()} for {agent.kind}")
             optimizer.zero_grad(set_to_none=True)
@@ -156,10 +240,336 @@ def update_agent(
             if tc.max_grad_norm > 0:
                 torch.nn.utils.clip_grad_norm_(params, tc.max_grad_norm)
             optimizer.step()
-            stats["losses/policy"].append(pl.item())
-            stats["losses/value"].append(vl.item())
-            stats["losses/entropy"].append(ent.item())
+            for k, v in terms.items():
+                stats[k].append(v.item())
     return {k: sum(v) / len(v) for k, v in stats.items()}
+
+
+# ----------------------------------------------------------------------------- pooled update
+
+
+class Minibatch(NamedTuple):
+    """One optimisation step of a pool: ``cols`` ``[P, M]`` each agent's sequence columns
+    (padding: column 0), ``mask`` ``[P, M]`` the real ones, ``active`` the agents that step."""
+
+    cols: torch.Tensor
+    mask: torch.Tensor
+    active: tuple[bool, ...]
+
+
+def pool_minibatches(plans: list[list[list[torch.Tensor]]]) -> list[Minibatch]:
+    """The pool's steps from each agent's :func:`draw_minibatches` plan (``[]`` for an agent
+    without sequences): step j of epoch e holds every agent's j-th minibatch of epoch e, so
+    each agent takes exactly its own steps, in its own order; an agent with fewer chunks
+    (few sequences) sits out the rest of the epoch."""
+    steps = []
+    for e in range(max(len(p) for p in plans)):
+        chunks = [p[e] if e < len(p) else [] for p in plans]
+        for j in range(max(len(c) for c in chunks)):
+            parts = [c[j] if j < len(c) else None for c in chunks]
+            some = next(x for x in parts if x is not None)
+            parts = [x if x is not None else some[:0] for x in parts]
+            cols = pad_sequence(parts, batch_first=True)
+            mask = pad_sequence([torch.ones_like(x, dtype=torch.bool) for x in parts], True)
+            steps.append(Minibatch(cols, mask, tuple(x.numel() > 0 for x in parts)))
+    return steps
+
+
+def pool_sequences(
+    ro: Rollout, members: list[int], num_goals: int
+) -> tuple[Sequences, torch.Tensor]:
+    """The own-turn sequences of the agents ``members`` (their indices in ``ro.agent_ids``),
+    padded: every field ``[K, P, N, ...]`` (N = most sequences of any member; padding columns
+    invalid), and the number of sequences of each member ``[P]``. Member p's columns are
+    those of :func:`learner_sequences` for it, in the same order."""
+    per_slot = [slot_sequences(ro, slot, num_goals) for slot in (0, 1)]
+    fields = []
+    for a, b in zip(*per_slot, strict=True):
+        if a is None and b is None:
+            fields.append(None)
+            continue
+        a = a if a is not None else torch.zeros_like(b)  # a slot whose kind has no z_other
+        b = b if b is not None else torch.zeros_like(a)
+        fields.append(torch.cat([a, b], dim=1))  # [K, 2B, ...]: slot 0's episodes, slot 1's
+    both = Sequences(*fields)
+    learner = torch.cat([ro.agent_ids[:, 0], ro.agent_ids[:, 1]])  # [2B]
+    dev = learner.device
+    position = torch.full((max(int(learner.max()), *members) + 1,), -1, device=dev)
+    position[torch.tensor(members, device=dev)] = torch.arange(len(members), device=dev)
+    member = position[learner]  # each column's member position, -1 for other agents
+    cols = (member >= 0).nonzero().squeeze(1)
+    rg = group_rows(member[cols], len(members))
+    index = cols[rg.index]  # [P, N]
+    seq = Sequences(*[x[:, index] if x is not None else None for x in both])
+    return _mask_columns(seq, rg.mask), rg.mask.sum(1)
+
+
+def pool_outputs(pool: StackedAgent, seq: Sequences, detach_opponent: bool = True):
+    """:func:`agent_outputs` for P stacked agents over pooled ``[K, P, N, ...]`` sequences."""
+    aux_logits = None
+    if pool.kind == "spp":
+        opp_out, h_opp = unroll(pool.opponent, seq.obs, seq.z_self, None)
+        aux_logits = opp_out.logits
+        z_b = h_opp.detach() if detach_opponent else h_opp
+    elif pool.kind in ("som", "tog"):
+        z_b = seq.z_other
+    else:
+        z_b = None
+    out, _ = unroll(pool.net, seq.obs, seq.z_self, z_b)
+    if pool.kind == "ipp":
+        aux_logits = out.pred_logits
+    return out, aux_logits
+
+
+def clip_grad_norm_per_agent_(grads: list[torch.Tensor], max_norm: float) -> torch.Tensor:
+    """``clip_grad_norm_`` for each agent of a pool on its own: ``grads`` are ``[P, ...]``;
+    returns the per-agent norms ``[P]`` before clipping."""
+    norms = torch.stack([torch.linalg.vector_norm(g.flatten(1), dim=1) for g in grads], 1)
+    total = torch.linalg.vector_norm(norms, dim=1)
+    coef = (max_norm / (total + 1e-6)).clamp(max=1.0)
+    for g in grads:
+        g.mul_(coef.view(-1, *[1] * (g.dim() - 1)))
+    return total
+
+
+class StackedAdam:
+    """Adam (L2 weight decay, as ``torch.optim.Adam``) over a pool's stacked parameters
+    ``{name: [P, ...]}``, with a step count per agent.
+
+    Adam is elementwise, so one Adam over the stack is P Adams; :meth:`step` takes ``active``
+    so that an agent without a minibatch keeps its parameters, moments and step count, as if
+    its own optimiser had not been called. The arithmetic is torch's fused Adam kernel
+    (``torch.optim.adam.adam(fused=True)``: one pass over the parameters instead of seven,
+    the same update up to float rounding). :meth:`agent_state_dict` /
+    :meth:`load_agent_state_dict` convert to and from one agent's ``torch.optim.Adam`` state
+    (the checkpoint format).
+    """
+
+    def __init__(self, size: int, config: RunConfig) -> None:
+        tc = config.train
+        self.size = size
+        self.lr, self.betas, self.eps = tc.lr, (tc.adam_beta1, tc.adam_beta2), tc.adam_eps
+        self.weight_decay = tc.weight_decay
+        self.config = config
+        self.steps = [0] * size
+        self.exp_avg: dict[str, torch.Tensor] = {}
+        self.exp_avg_sq: dict[str, torch.Tensor] = {}
+
+    @torch.no_grad()
+    def step(self, params: dict[str, torch.Tensor], active: tuple[bool, ...]) -> None:
+        """One Adam step of the ``active`` agents, from the gradients in ``params``."""
+        by_count: dict[int, list[int]] = defaultdict(list)  # agents by their step count
+        for i, a in enumerate(active):
+            if a:
+                self.steps[i] += 1
+                by_count[self.steps[i]].append(i)
+        lists: tuple[list[torch.Tensor], ...] = ([], [], [], [], [])
+        for name, p in params.items():
+            if p.grad is None:  # not on the loss's path (SPP's unused opponent value head)
+                continue
+            if name not in self.exp_avg:
+                self.exp_avg[name] = torch.zeros_like(p)
+                self.exp_avg_sq[name] = torch.zeros_like(p)
+            m, v = self.exp_avg[name], self.exp_avg_sq[name]
+            for count, members in by_count.items():
+                # the whole stack when every agent is at this count (the usual case), else
+                # each agent's own slice; the kernel adds 1 to the step it is given
+                rows = [slice(None)] if len(members) == self.size else members
+                for r in rows:
+                    step = torch.tensor(float(count - 1), dtype=torch.float32, device=p.device)
+                    for out, x in zip(lists, (p[r], p.grad[r], m[r], v[r], step), strict=True):
+                        out.append(x)
+        if not lists[0]:
+            return
+        adam(
+            *lists[:4],
+            [],
+            lists[4],
+            fused=True,
+            amsgrad=False,
+            beta1=self.betas[0],
+            beta2=self.betas[1],
+            lr=self.lr,
+            weight_decay=self.weight_decay,
+            eps=self.eps,
+            maximize=False,
+        )
+
+    def agent_state_dict(self, index: int, agent: Agent) -> dict[str, Any]:
+        """Agent ``index``'s part as the state dict of a ``torch.optim.Adam`` over
+        ``agent.parameters()`` (what :func:`make_optimizer` builds)."""
+        opt = make_optimizer(agent, self.config)
+        if self.steps[index]:
+            for name, p in agent.named_parameters():
+                if name in self.exp_avg:
+                    opt.state[p] = {
+                        "step": torch.tensor(float(self.steps[index])),
+                        "exp_avg": unstack(self.exp_avg[name], index),
+                        "exp_avg_sq": unstack(self.exp_avg_sq[name], index),
+                    }
+        return opt.state_dict()
+
+    def load_agent_state_dict(self, index: int, agent: Agent, state: dict[str, Any]) -> None:
+        """Loads a ``torch.optim.Adam`` state dict of ``agent`` into position ``index``
+        (as ``Optimizer.load_state_dict``, its hyperparameters included)."""
+        opt = make_optimizer(agent, self.config)
+        opt.load_state_dict(state)
+        group = opt.param_groups[0]
+        self.lr, self.betas, self.eps = group["lr"], tuple(group["betas"]), group["eps"]
+        self.weight_decay = group["weight_decay"]
+        steps = set()
+        for name, p in agent.named_parameters():
+            st = opt.state.get(p)
+            if not st:
+                continue
+            steps.add(int(st["step"]))
+            if name not in self.exp_avg:
+                shape = (self.size, *(p.shape[::-1] if p.dim() == 2 else p.shape))
+                self.exp_avg[name] = p.new_zeros(shape)
+                self.exp_avg_sq[name] = p.new_zeros(shape)
+            for stacked, x in ((self.exp_avg, st["exp_avg"]), (self.exp_avg_sq, st["exp_avg_sq"])):
+                stacked[name][index] = x.t() if x.dim() == 2 else x
+        if len(steps) > 1:
+            raise ValueError(f"an agent's Adam state has several step counts: {sorted(steps)}")
+        self.steps[index] = steps.pop() if steps else 0
+
+
+def _take(x: torch.Tensor, cols: torch.Tensor) -> torch.Tensor:
+    """Columns ``cols`` ``[P, M]`` of each agent: ``[K, P, N, ...]`` -> ``[K, P, M, ...]``."""
+    return x[:, torch.arange(cols.shape[0], device=cols.device)[:, None], cols]
+
+
+def _columns(seq: Sequences, cols: torch.Tensor, mask: torch.Tensor) -> Sequences:
+    """Columns ``cols`` of pooled sequences; padding (``~mask``) invalid, without targets."""
+    part = Sequences(*[_take(x, cols) if x is not None else None for x in seq])
+    return _mask_columns(part, mask)
+
+
+def _mask_columns(seq: Sequences, mask: torch.Tensor) -> Sequences:
+    """``seq`` with the columns where ``mask`` ``[P, N]`` is False made invalid: no valid
+    turn, no reward, no prediction target (so that no loss term sees them)."""
+    mask = mask[None]
+    return seq._replace(
+        valid=seq.valid & mask,
+        rewards=torch.where(mask, seq.rewards, torch.zeros_like(seq.rewards)),
+        pred_target=torch.where(mask, seq.pred_target, torch.full_like(seq.pred_target, -1)),
+    )
+
+
+def update_pool(
+    agents: list[Agent],
+    optimizer: StackedAdam,
+    seq: Sequences,
+    minibatches: list[Minibatch],
+    config: RunConfig,
+) -> dict[str, torch.Tensor]:
+    """:func:`update_agent` for P agents of one kind at once, on their pooled ``[K, P, N]``
+    sequences (:func:`pool_sequences`): one loss whose term p is agent p's loss
+    (masked means per agent), one backward, gradient-norm clipping per agent, one
+    :class:`StackedAdam` step. The agents' parameters are stacked, updated and written back.
+    Returns each loss term's mean over each agent's steps, ``[P]`` (NaN: no step).
+    """
+    tc = config.train
+    first = agents[0]
+    params = stack_parameters(agents, requires_grad=True)
+    adv, returns = advantages(seq, config, dim=(0, 2))
+    P = len(agents)
+    sums: dict[str, torch.Tensor] = {}
+    taken = seq.actions.new_zeros(P, dtype=torch.float64)
+    for mb in minibatches:
+        part = _columns(seq, mb.cols, mb.mask)
+        pool = stacked_agent(first.kind, params, first.net.obs_dim, first.net.goal_dim)
+        out, aux_logits = pool_outputs(pool, part, config.net.spp_detach_opponent)
+        loss, terms = actor_critic_loss(
+            out, aux_logits, part, _take(adv, mb.cols), _take(returns, mb.cols), config, dim=(0, 2)
+        )
+        active = torch.tensor(mb.active, device=loss.device)
+        bad = ~torch.isfinite(loss) & active
+        if bad.any():  # stop before a bad step reaches θ
+            raise FloatingPointError(f"non-finite loss {loss[bad][0].item()} for {first.kind}")
+        for p in params.values():
+            p.grad = None
+        loss.sum().backward()
+        grads = [p.grad for p in params.values() if p.grad is not None]
+        if tc.max_grad_norm > 0:
+            clip_grad_norm_per_agent_(grads, tc.max_grad_norm)
+        optimizer.step(params, mb.active)
+        act = active.to(torch.float64)
+        taken += act
+        for k, v in terms.items():
+            sums[k] = sums.get(k, 0) + v.detach().to(torch.float64) * act
+    write_back(params, agents)
+    return {k: v / taken for k, v in sums.items()}
+
+
+@dataclass
+class PoolLearner:
+    """Learners of one kind updated together (:func:`update_pool`): Door's pool, Coin's
+    pair, one or two Recipe agents."""
+
+    members: list[int]  # indices into the list of agents
+    optimizer: StackedAdam
+
+
+def build_learners(
+    agents: list[Agent],
+    config: RunConfig,
+    optimizer_states: list[dict[str, Any] | None] | None = None,
+) -> list[PoolLearner]:
+    """One :class:`PoolLearner` per group of same-kind agents (:func:`group_by_kind`), its
+    Adam state from ``optimizer_states`` (per agent, ``torch.optim.Adam`` format; ``None``:
+    fresh)."""
+    learners = []
+    for members in group_by_kind(agents):
+        optimizer = StackedAdam(len(members), config)
+        for j, i in enumerate(members):
+            if optimizer_states is not None and optimizer_states[i] is not None:
+                optimizer.load_agent_state_dict(j, agents[i], optimizer_states[i])
+        learners.append(PoolLearner(members, optimizer))
+    return learners
+
+
+def optimizer_state_dicts(agents: list[Agent], learners: list[PoolLearner]) -> list[dict[str, Any]]:
+    """Each agent's Adam state as a ``torch.optim.Adam`` state dict (checkpoint format)."""
+    states: list[dict[str, Any]] = [{} for _ in agents]
+    for learner in learners:
+        for j, i in enumerate(learner.members):
+            states[i] = learner.optimizer.agent_state_dict(j, agents[i])
+    return states
+
+
+def update_learners(
+    agents: list[Agent],
+    learners: list[PoolLearner],
+    ro: Rollout,
+    num_goals: int,
+    config: RunConfig,
+    generator: torch.Generator,
+) -> dict[str, float]:
+    """One update of every learner on the episodes it played; loss stats averaged over the
+    learners (as one :func:`update_agent` per learner would give them).
+
+    Each group of same-kind learners (Door: the whole pool) is updated at once by
+    :func:`update_pool`. Minibatches are drawn learner by learner, in learner order, exactly
+    as :func:`update_agent` draws them; learners without episodes draw nothing and do not
+    step.
+    """
+    stats: dict[str, float] = defaultdict(float)
+    device = ro.actions.device
+    counts = torch.bincount(ro.agent_ids.flatten(), minlength=len(agents)).tolist()
+    plans = [draw_minibatches(n, config, generator, device) if n else [] for n in counts]
+    for learner in learners:
+        members = learner.members
+        minibatches = pool_minibatches([plans[i] for i in members])
+        if not minibatches:
+            continue
+        seq, _ = pool_sequences(ro, members, num_goals)
+        group = [agents[i] for i in members]
+        terms = update_pool(group, learner.optimizer, seq, minibatches, config)
+        played = torch.tensor([counts[i] > 0 for i in members], device=device)
+        for k, v in terms.items():
+            stats[k] += v[played].sum().item() / len(agents)
+    return dict(stats)
 
 
 def learner_sequences(ro: Rollout, learner: int, num_goals: int) -> Sequences | None:
@@ -292,7 +702,7 @@ class Trainer:
             else self.kinds
         )
         self.agents = build_agents(config, game, start)
-        self.optimizers = [make_optimizer(a, config) for a in self.agents]
+        self.learners = self._build_learners()
         self.episodes_done: dict[str, int] = defaultdict(int)
         self.window: dict[str, list[float]] = defaultdict(list)
         self.started = time.perf_counter()
@@ -318,12 +728,14 @@ class Trainer:
     def _enter_adversarial(self) -> None:
         """After pre-training: SOM agents start from their pre-trained NOM networks."""
         game = build_game(self.config, self.generator, batch_size=1)
+        optimizer_states: list[dict[str, Any] | None] = list(self.optimizer_state_dicts())
         for i, kind in enumerate(self.kinds):
             if kind != self.agents[i].kind:
                 som = build_agents(self.config, game, [kind])[0]
                 som.load_from_nom(self.agents[i])
                 self.agents[i] = som
-                self.optimizers[i] = make_optimizer(som, self.config)
+                optimizer_states[i] = None  # a fresh Adam; the other learners keep theirs
+        self.learners = self._build_learners(optimizer_states)
 
     def run(self) -> dict[str, float]:
         """Runs every phase; returns the last logged metrics."""
@@ -408,18 +820,22 @@ class Trainer:
             if self.save is not None and learn:
                 self.save(self.state_dict())
 
+    def _build_learners(
+        self, optimizer_states: list[dict[str, Any] | None] | None = None
+    ) -> list[PoolLearner]:
+        return build_learners(self.agents, self.config, optimizer_states)
+
+    def optimizer_state_dicts(self) -> list[dict[str, Any]]:
+        """Each agent's Adam state as a ``torch.optim.Adam`` state dict (checkpoint format)."""
+        return optimizer_state_dicts(self.agents, self.learners)
+
     def _learn(self, ro: Rollout, num_goals: int) -> dict[str, float]:
         """One update of every learner on the episodes it played; mean loss stats."""
-        stats: dict[str, float] = defaultdict(float)
         for a in self.agents:
             a.train()
-        for i, (agent, opt) in enumerate(zip(self.agents, self.optimizers, strict=True)):
-            seq = learner_sequences(ro, i, num_goals)
-            if seq is None:
-                continue
-            for k, v in update_agent(agent, opt, seq, self.config, self.generator).items():
-                stats[k] += v / len(self.agents)
-        return dict(stats)
+        return update_learners(
+            self.agents, self.learners, ro, num_goals, self.config, self.generator
+        )
 
     def state_dict(self) -> dict[str, Any]:
         """Everything needed to rebuild the agents and continue: weights, optimisers, RNGs."""
@@ -427,7 +843,7 @@ class Trainer:
             "config": self.config.to_json(),
             "agent_kinds": [a.kind for a in self.agents],
             "agents": [a.state_dict() for a in self.agents],
-            "optimizers": [o.state_dict() for o in self.optimizers],
+            "optimizers": self.optimizer_state_dicts(),
             "episodes_done": dict(self.episodes_done),
             "generator_state": self.generator.get_state(),
             "torch_rng_state": torch.get_rng_state(),
@@ -438,9 +854,7 @@ class Trainer:
         """Continues from a checkpoint: agents (of the kinds saved, e.g. a Recipe SOM still
         pre-training as NOM), optimisers, every RNG, episode counts, the open interval."""
         self.agents = load_agents(state, self.config)
-        self.optimizers = [make_optimizer(a, self.config) for a in self.agents]
-        for opt, sd in zip(self.optimizers, state["optimizers"], strict=True):
-            opt.load_state_dict(sd)
+        self.learners = self._build_learners(list(state["optimizers"]))
         self.generator.set_state(state["generator_state"])
         torch.set_rng_state(state["torch_rng_state"])
         self.episodes_done = defaultdict(int, state["episodes_done"])

@@ -343,7 +343,7 @@ class DoorAtTheDoor(DoorGame):
 
 
 def test_play_batch_door_valid_steps_follow_the_episode_end():
-    B = 24
+    B = 48  # enough episodes for the step-0 end case (asserted below) to occur
     game = DoorAtTheDoor(B, seed=8)
     agents = agents_for(game, ["nom"] * 3)
     config = RunConfig(game="door", game_options=GameConfig(door_pool_size=3))

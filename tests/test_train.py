@@ -37,7 +37,9 @@ def param_hash(trainer: Trainer) -> str:
     return h.hexdigest()
 
 
-@pytest.mark.parametrize("game,model", [("coin", "som"), ("recipe", "spp"), ("door", "ipp")])
+@pytest.mark.parametrize(
+    "game,model", [("coin", "som"), ("recipe", "spp"), ("door", "ipp"), ("door", "som")]
+)
 def test_same_seed_same_parameters(game, model):
     a, b = Trainer(tiny(game, model)), Trainer(tiny(game, model))
     a.run()

@@ -15,15 +15,18 @@ Two formulations give the same result: :func:`infer_other_goal` precomputes, onc
 the contributions of the observation, the own goal and the saved recurrent state to the
 LSTM gates (identical for every iteration) and recomputes only the goal slot's;
 :func:`infer_other_goal_plain` runs the whole network each iteration. A test checks that
-they agree.
+they agree. :func:`somlab.models.pool.infer_and_advance` is the fast path for the rows of
+several agents at once (stacked weights), built on the same :func:`sgd_on_estimate`.
 """
 
 from __future__ import annotations
 
+from collections.abc import Callable
+
 import torch
 import torch.nn.functional as F
 
-from somlab.models.network import LSTMState, PolicyNetwork
+from somlab.models.network import LSTMState, PolicyNetwork, lstm_update
 
 
 def gumbel_softmax(
@@ -35,9 +38,19 @@ def gumbel_softmax(
     return F.softmax((logits + gumbel) / temperature, dim=-1)
 
 
-def _sgd_iterations(
-    z_logits, actions, num_steps, lr, temperature, generator, policy_logits_fn, live
-):
+def sgd_on_estimate(
+    z_logits: torch.Tensor,
+    actions: torch.Tensor,
+    num_steps: int,
+    lr: float,
+    temperature: float,
+    generator: torch.Generator | None,
+    policy_logits_fn: Callable[[torch.Tensor], torch.Tensor],
+    live: torch.Tensor | None,
+) -> torch.Tensor:
+    """The iterations of Algorithm 1 (lines 13-18) given ``policy_logits_fn: g [N, K] -> π̃
+    logits [N, A]``; every formulation (plain, fast, pooled in :mod:`somlab.models.pool`)
+    runs this same loop and differs only in how it computes the logits."""
     z = z_logits.detach().clone()
     for _ in range(num_steps):
         z.requires_grad_(True)
@@ -81,9 +94,7 @@ def infer_other_goal(
     w_goal_a_d = w_goal_a.detach()
 
     def policy_logits(g: torch.Tensor) -> torch.Tensor:
-        i, f, gg, o = (fixed + g @ w_goal_a_d.T).chunk(4, dim=-1)
-        c = torch.sigmoid(f) * saved_state.c + torch.sigmoid(i) * torch.tanh(gg)
-        h = torch.sigmoid(o) * torch.tanh(c)
+        h = lstm_update(fixed + g @ w_goal_a_d.T, saved_state.c).h
         x = F.elu(
             F.linear(
                 F.elu(F.linear(h, net.fc1.weight.detach(), net.fc1.bias.detach())),
@@ -93,7 +104,7 @@ def infer_other_goal(
         )
         return F.linear(x, net.policy.weight.detach(), net.policy.bias.detach())
 
-    return _sgd_iterations(
+    return sgd_on_estimate(
         z_logits, actions, num_steps, lr, temperature, generator, policy_logits, live
     )
 
@@ -117,7 +128,7 @@ def infer_other_goal_plain(
         out, _ = net.step(obs_other_view, g, z_self, saved_state)
         return out.logits
 
-    return _sgd_iterations(
+    return sgd_on_estimate(
         z_logits, actions, num_steps, lr, temperature, generator, policy_logits, live
     )
 

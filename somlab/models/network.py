@@ -8,6 +8,7 @@ trunk is still shared. Weights are (semi-)orthogonal, biases zero.
 The LSTM's input projection is kept as one matrix over ``[s, z_a, z_b]`` but exposed in
 column blocks, so that goal inference can reuse the parts that do not change between
 inference iterations (:mod:`somlab.models.inference`). Gate order is PyTorch's (i, f, g, o).
+:mod:`somlab.models.pool` runs the same network for several agents at once (stacked weights).
 """
 
 from __future__ import annotations
@@ -28,6 +29,14 @@ class NetOutput(NamedTuple):
     logits: torch.Tensor  # [..., A] policy logits
     value: torch.Tensor  # [...] state value
     pred_logits: torch.Tensor | None  # [..., A] other's next action (IPP) or None
+
+
+def lstm_update(gates: torch.Tensor, c: torch.Tensor) -> LSTMState:
+    """The LSTM state update from the summed gate pre-activations ``[..., 4H]`` (i, f, g, o)
+    and the previous cell state ``[..., H]``; shared by every formulation of the cell."""
+    i, f, g, o = gates.chunk(4, dim=-1)
+    c_new = torch.sigmoid(f) * c + torch.sigmoid(i) * torch.tanh(g)
+    return LSTMState(torch.sigmoid(o) * torch.tanh(c_new), c_new)
 
 
 def _init(module: nn.Linear) -> nn.Linear:
@@ -79,11 +88,7 @@ class PolicyNetwork(nn.Module):
 
     def cell(self, input_gates: torch.Tensor, state: LSTMState) -> LSTMState:
         """One LSTM step from precomputed input gates ``[N, 4H]``."""
-        gates = input_gates + self.w_hh(state.h)
-        i, f, g, o = gates.chunk(4, dim=-1)
-        c = torch.sigmoid(f) * state.c + torch.sigmoid(i) * torch.tanh(g)
-        h = torch.sigmoid(o) * torch.tanh(c)
-        return LSTMState(h, c)
+        return lstm_update(input_gates + self.w_hh(state.h), state.c)
 
     def trunk(self, h: torch.Tensor) -> torch.Tensor:
         return F.elu(self.fc2(F.elu(self.fc1(h))))
@@ -94,7 +99,7 @@ class PolicyNetwork(nn.Module):
         return NetOutput(self.policy(x), self.value(x).squeeze(-1), pred)
 
     def initial_state(self, n: int, device: torch.device | str = "cpu") -> LSTMState:
-        zeros = torch.zeros(n, self.hidden, device=device)
+        zeros = torch.zeros(n, self.hidden, device=device, dtype=self.w_hh.weight.dtype)
         return LSTMState(zeros, zeros.clone())
 
     # -- whole steps -------------------------------------------------------------

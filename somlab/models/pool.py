@@ -1,0 +1,340 @@
+"""Several agents of one kind as one batched program: stacked parameters, step, unroll, inference.
+
+Door trains a pool of 5 agents (Coin two, Recipe one or two of a kind); each keeps its own
+parameters. Here they are stacked along a leading pool dimension ``P`` and every layer of
+:class:`~somlab.models.network.PolicyNetwork` becomes one batched matrix product over the P
+agents (``torch.baddbmm``), so that acting, SOM's goal inference and the learner's unroll
+cost one pass for the whole pool instead of one per agent. The rows (episodes) each agent
+plays are grouped with a padded index (:class:`RowGroups`, ``[P, M]``, M the most rows any
+agent has) and put back in row order afterwards; padding rows are computed and discarded.
+
+The method is unchanged: each function is the stacked twin of a per-agent one —
+:func:`step` / :func:`unroll` of ``PolicyNetwork.step`` / ``unroll``, and
+:func:`infer_and_advance` of :func:`~somlab.models.inference.infer_other_goal` followed by
+:func:`~somlab.models.inference.advance_other_state` (the same SGD loop
+:func:`~somlab.models.inference.sgd_on_estimate` on ``z̃_other`` only, the same saved
+recurrent state for every iteration, the same once-per-step precomputation of the
+observation, own-goal and recurrent parts of the gates); tests/models/test_pool.py checks
+each against its twin. The ``Agent`` modules stay the owners of the weights (checkpoints,
+``load_run``, evaluation): a pool is a stacked copy (:func:`stack_parameters`, and
+:func:`write_back` after an update).
+
+Shapes: stacked weights are stored transposed, ``[P, in, out]``, biases ``[P, 1, out]``;
+:func:`step` takes ``[P, M, ...]`` inputs, :func:`unroll` ``[T, P, M, ...]`` (time first,
+as ``PolicyNetwork.unroll`` and the learner's sequences).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping
+from typing import NamedTuple
+
+import torch
+import torch.nn.functional as F
+
+from somlab.models.agents import Agent
+from somlab.models.inference import sgd_on_estimate
+from somlab.models.network import LSTMState, NetOutput, lstm_update
+
+# ----------------------------------------------------------------------------- rows
+
+
+class RowGroups(NamedTuple):
+    """``N`` rows grouped per pool member, each group in row order.
+
+    index ``[P, M]``: the row held by each (member, position); padding positions hold row 0.
+    mask ``[P, M]``: which positions hold a real row. flat ``[N]``: each row's position in the
+    flattened ``[P * M]``.
+    """
+
+    index: torch.Tensor
+    mask: torch.Tensor
+    flat: torch.Tensor
+
+    def gather(self, x: torch.Tensor) -> torch.Tensor:
+        """``[N, ...]`` -> ``[P, M, ...]``."""
+        return x[self.index]
+
+    def scatter(self, y: torch.Tensor) -> torch.Tensor:
+        """``[P, M, ...]`` -> ``[N, ...]`` (padding dropped)."""
+        return y.flatten(0, 1)[self.flat]
+
+
+def group_rows(member: torch.Tensor, size: int) -> RowGroups:
+    """Groups rows by ``member`` ``[N]`` (pool positions in ``[0, size)``); one host sync (M)."""
+    n, dev = member.shape[0], member.device
+    counts = torch.bincount(member, minlength=size)
+    width = int(counts.max()) if n else 0
+    order = torch.argsort(member, stable=True)
+    starts = counts.cumsum(0) - counts
+    rank = torch.empty_like(member)
+    rank[order] = torch.arange(n, device=dev) - starts[member[order]]
+    flat = member * width + rank
+    index = torch.zeros(size * width, dtype=torch.long, device=dev)
+    index[flat] = torch.arange(n, device=dev)
+    mask = torch.zeros(size * width, dtype=torch.bool, device=dev)
+    mask[flat] = True
+    return RowGroups(index.view(size, width), mask.view(size, width), flat)
+
+
+# ----------------------------------------------------------------------------- parameters
+
+
+class StackedPolicy(NamedTuple):
+    """The parameters of P :class:`PolicyNetwork` s: weights ``[P, in, out]``, biases
+    ``[P, 1, out]`` (``predict`` only for IPP)."""
+
+    obs_dim: int
+    goal_dim: int
+    w_in: torch.Tensor
+    b_in: torch.Tensor
+    w_hh: torch.Tensor
+    b_hh: torch.Tensor
+    w_fc1: torch.Tensor
+    b_fc1: torch.Tensor
+    w_fc2: torch.Tensor
+    b_fc2: torch.Tensor
+    w_policy: torch.Tensor
+    b_policy: torch.Tensor
+    w_value: torch.Tensor
+    b_value: torch.Tensor
+    w_predict: torch.Tensor | None
+    b_predict: torch.Tensor | None
+
+    @property
+    def size(self) -> int:
+        return self.w_in.shape[0]
+
+    @property
+    def hidden(self) -> int:
+        return self.w_hh.shape[1]
+
+    def input_blocks(self) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """Row blocks of the (transposed) LSTM input weight for ``s``, ``z_a`` and ``z_b``."""
+        a = self.obs_dim
+        b = a + self.goal_dim
+        return self.w_in[:, :a], self.w_in[:, a:b], self.w_in[:, b:]
+
+
+class StackedAgent(NamedTuple):
+    """P agents of one kind: the policy networks and (SPP) the opponent networks."""
+
+    kind: str
+    net: StackedPolicy
+    opponent: StackedPolicy | None
+
+
+def group_by_kind(agents: list[Agent]) -> list[list[int]]:
+    """Indices of the agents that stack together (same kind, same parameter shapes), in order
+    of first appearance: one group for Door's pool or Coin's pair, up to two for Recipe."""
+    groups: dict[tuple, list[int]] = {}
+    for i, agent in enumerate(agents):
+        key = (agent.kind, tuple((n, p.shape) for n, p in agent.named_parameters()))
+        groups.setdefault(key, []).append(i)
+    return list(groups.values())
+
+
+def stack_parameters(agents: list[Agent], requires_grad: bool = False) -> dict[str, torch.Tensor]:
+    """The agents' parameters stacked (a copy), ``{name: [P, ...]}`` over the names of
+    ``Agent.named_parameters()``: weight matrices transposed, ``[P, in, out]``, so that
+    each layer is ``torch.baddbmm(bias, x, weight)``; biases ``[P, out]``. With
+    ``requires_grad`` the stacked tensors are leaves for an optimiser."""
+    if len({(a.kind, tuple(p.shape for p in a.parameters())) for a in agents}) != 1:
+        raise ValueError("only agents of one kind and one size can be stacked")
+    per_agent = [dict(a.named_parameters()) for a in agents]
+    with torch.no_grad():
+        return {
+            name: torch.stack([p[name].t() if p[name].dim() == 2 else p[name] for p in per_agent])
+            .contiguous()
+            .requires_grad_(requires_grad)
+            for name in per_agent[0]
+        }
+
+
+def unstack(x: torch.Tensor, index: int) -> torch.Tensor:
+    """Agent ``index``'s tensor in its own parameter's layout (undoes the transpose)."""
+    return x[index].t().contiguous() if x.dim() == 3 else x[index].clone()
+
+
+@torch.no_grad()
+def write_back(params: Mapping[str, torch.Tensor], agents: list[Agent]) -> None:
+    """Copies stacked parameters (:func:`stack_parameters` layout) into the agents."""
+    for i, agent in enumerate(agents):
+        for name, p in agent.named_parameters():
+            x = params[name][i]
+            p.copy_(x.t() if x.dim() == 2 else x)
+
+
+def stacked_policy(
+    params: Mapping[str, torch.Tensor], prefix: str, obs_dim: int, goal_dim: int
+) -> StackedPolicy:
+    """A :class:`StackedPolicy` view of ``params`` (:func:`stack_parameters`, names under
+    ``prefix``); differentiable."""
+
+    def weight(name: str) -> torch.Tensor:
+        return params[f"{prefix}{name}.weight"]
+
+    def bias(name: str) -> torch.Tensor:
+        return params[f"{prefix}{name}.bias"].unsqueeze(1)
+
+    has_predict = f"{prefix}predict.weight" in params
+    return StackedPolicy(
+        obs_dim,
+        goal_dim,
+        weight("w_in"),
+        bias("w_in"),
+        weight("w_hh"),
+        bias("w_hh"),
+        weight("fc1"),
+        bias("fc1"),
+        weight("fc2"),
+        bias("fc2"),
+        weight("policy"),
+        bias("policy"),
+        weight("value"),
+        bias("value"),
+        weight("predict") if has_predict else None,
+        bias("predict") if has_predict else None,
+    )
+
+
+def stacked_agent(
+    kind: str, params: Mapping[str, torch.Tensor], obs_dim: int, goal_dim: int
+) -> StackedAgent:
+    """The :class:`StackedAgent` view of :func:`stack_parameters` output."""
+    net = stacked_policy(params, "net.", obs_dim, goal_dim)
+    opponent = stacked_policy(params, "opponent_net.", obs_dim, goal_dim) if kind == "spp" else None
+    return StackedAgent(kind, net, opponent)
+
+
+def stack_agents(agents: list[Agent]) -> StackedAgent:
+    """The agents' current weights stacked for acting (no gradient)."""
+    first = agents[0]
+    return stacked_agent(
+        first.kind, stack_parameters(agents), first.net.obs_dim, first.net.goal_dim
+    )
+
+
+# ----------------------------------------------------------------------------- network
+
+
+def _linear(x: torch.Tensor, w: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
+    """``x @ w + b`` per agent: x ``[P, ..., in]``, w ``[P, in, out]``, b ``[P, 1, out]``."""
+    shape = x.shape
+    out = torch.baddbmm(b, x.reshape(shape[0], -1, shape[-1]), w)
+    return out.view(*shape[:-1], w.shape[-1])
+
+
+def input_gates(
+    net: StackedPolicy, obs: torch.Tensor, z_a: torch.Tensor, z_b: torch.Tensor | None
+) -> torch.Tensor:
+    """``PolicyNetwork.input_gates`` for ``[P, ..., ·]`` inputs."""
+    no_b = z_b is None or net.w_in.shape[1] == net.obs_dim + net.goal_dim
+    parts = [obs, z_a] if no_b else [obs, z_a, z_b]
+    return _linear(torch.cat(parts, dim=-1), net.w_in, net.b_in)
+
+
+def cell(net: StackedPolicy, gates_in: torch.Tensor, state: LSTMState) -> LSTMState:
+    """``PolicyNetwork.cell``: one LSTM step from input gates ``[P, M, 4H]``."""
+    return lstm_update(gates_in + _linear(state.h, net.w_hh, net.b_hh), state.c)
+
+
+def _trunk(net: StackedPolicy, h: torch.Tensor) -> torch.Tensor:
+    return F.elu(_linear(F.elu(_linear(h, net.w_fc1, net.b_fc1)), net.w_fc2, net.b_fc2))
+
+
+def heads(net: StackedPolicy, h: torch.Tensor) -> NetOutput:
+    """``PolicyNetwork.heads`` for ``[P, ..., H]`` hidden states."""
+    x = _trunk(net, h)
+    pred = _linear(x, net.w_predict, net.b_predict) if net.w_predict is not None else None
+    value = _linear(x, net.w_value, net.b_value).squeeze(-1)
+    return NetOutput(_linear(x, net.w_policy, net.b_policy), value, pred)
+
+
+def initial_state(net: StackedPolicy, m: int) -> LSTMState:
+    zeros = net.w_hh.new_zeros(net.size, m, net.hidden)
+    return LSTMState(zeros, zeros.clone())
+
+
+def step(
+    net: StackedPolicy,
+    obs: torch.Tensor,
+    z_a: torch.Tensor,
+    z_b: torch.Tensor | None,
+    state: LSTMState,
+) -> tuple[NetOutput, LSTMState]:
+    """``PolicyNetwork.step`` for P agents: inputs and state ``[P, M, ...]``."""
+    new = cell(net, input_gates(net, obs, z_a, z_b), state)
+    return heads(net, new.h), new
+
+
+def unroll(
+    net: StackedPolicy, obs: torch.Tensor, z_a: torch.Tensor, z_b: torch.Tensor | None
+) -> tuple[NetOutput, torch.Tensor]:
+    """``PolicyNetwork.unroll`` for P agents: from a zero state over ``[T, P, M, ...]`` inputs;
+    returns outputs ``[T, P, M, ...]`` and hidden states ``[T, P, M, H]``."""
+    T, P, M = obs.shape[:3]
+
+    def per_agent(x: torch.Tensor | None) -> torch.Tensor | None:  # [T, P, M, d] -> [P, T, M, d]
+        return None if x is None else x.transpose(0, 1)
+
+    gates_in = input_gates(net, per_agent(obs), per_agent(z_a), per_agent(z_b))  # [P, T, M, 4H]
+    state = initial_state(net, M)
+    hs = []
+    for t in range(T):
+        state = cell(net, gates_in[:, t], state)
+        hs.append(state.h)
+    h = torch.stack(hs, dim=1)  # [P, T, M, H]
+    out = heads(net, h)
+    pred = out.pred_logits.transpose(0, 1) if out.pred_logits is not None else None
+    return NetOutput(out.logits.transpose(0, 1), out.value.transpose(0, 1), pred), h.transpose(0, 1)
+
+
+# ----------------------------------------------------------------------------- inference
+
+
+def infer_and_advance(
+    net: StackedPolicy,
+    groups: RowGroups,
+    obs_other_view: torch.Tensor,
+    z_self: torch.Tensor,
+    z_logits: torch.Tensor,
+    saved_state: LSTMState,
+    actions: torch.Tensor,
+    num_steps: int = 10,
+    lr: float = 0.1,
+    temperature: float = 1.0,
+    generator: torch.Generator | None = None,
+    live: torch.Tensor | None = None,
+) -> tuple[torch.Tensor, LSTMState]:
+    """SOM's inference for ``N`` rows of P agents (``groups``): the updated estimate ``[N, K]``
+    and ``f_other``'s next state (one step on with ``onehot(argmax)`` of it).
+
+    The inputs are those of :func:`~somlab.models.inference.infer_other_goal`, ``[N, ...]``
+    in row order; row n uses the weights of agent ``groups`` puts it with. The loss is a sum
+    over rows and the padding rows feed no loss, so each row's estimate receives exactly its
+    own gradient; the Gumbel noise is one ``[N, K]`` draw per iteration, as for one agent.
+    """
+    w_obs, w_goal_a, w_goal_b = (w.detach() for w in net.input_blocks())
+    with torch.no_grad():
+        c = groups.gather(saved_state.c)
+        # Constant over the iterations: observation, own goal, recurrence and biases.
+        fixed = (
+            torch.baddbmm(net.b_in + net.b_hh, groups.gather(obs_other_view), w_obs)
+            + torch.bmm(groups.gather(z_self), w_goal_b)
+            + torch.bmm(groups.gather(saved_state.h), net.w_hh)
+        )
+    detached = StackedPolicy(*(x.detach() if isinstance(x, torch.Tensor) else x for x in net))
+
+    def policy_logits(g: torch.Tensor) -> torch.Tensor:
+        h = lstm_update(torch.baddbmm(fixed, groups.gather(g), w_goal_a), c).h
+        x = _trunk(detached, h)
+        return groups.scatter(_linear(x, detached.w_policy, detached.b_policy))
+
+    z = sgd_on_estimate(
+        z_logits, actions, num_steps, lr, temperature, generator, policy_logits, live
+    )
+    with torch.no_grad():
+        onehot = F.one_hot(z.argmax(-1), z.shape[-1]).to(z.dtype)
+        new = lstm_update(torch.baddbmm(fixed, groups.gather(onehot), w_goal_a), c)
+    return z, LSTMState(groups.scatter(new.h), groups.scatter(new.c))
