@@ -1,45 +1,59 @@
 """``somlab`` command line: train, eval (studies and figures build on these).
 
 Bad input — an unknown game, model or field, a value out of range, a run id that does not
-exist — prints one line and exits with status 2 before any MLflow run is created.
+exist or cannot be resumed or evaluated, a corrupt checkpoint, a tracking store or Optuna
+storage that cannot be opened — prints one line and exits with status 2 before any MLflow
+run or Optuna trial is created. A run that fails on a NaN/inf loss prints one line and
+exits with status 1 (its last good checkpoint is kept, ``--resume`` continues it).
 """
 
 from __future__ import annotations
 
 import argparse
 import sys
-from typing import Any
+from pathlib import Path
+from typing import Any, NoReturn
 
 from somlab.config import ConfigError, RunConfig, apply_overrides
 
 EXIT_USAGE = 2
+DEFAULT_EPISODES = 100_000
+RESUME_CONFLICTS = ("game", "model", "opponent", "device", "set", "from_trial", "storage")
+"""``train`` options that make no sense with ``--resume`` (the run keeps its config)."""
 
 
-def _fail(message: str) -> None:
+def _fail(message: str) -> NoReturn:
     print(f"somlab: error: {message}", file=sys.stderr)
     raise SystemExit(EXIT_USAGE)
 
 
 def build_config(args: argparse.Namespace) -> RunConfig:
+    """The run's config from ``train``'s options: ``--game``/``--model`` or a study trial's
+    config (``--from-trial``, where ``--seed`` and ``--episodes`` override the trial's),
+    then ``--set`` and ``--device`` overrides."""
+    overrides = list(args.set or [])
     try:
-        if getattr(args, "from_trial", None):
-            from somlab.study import config_from_trial
-
-            try:
-                config = config_from_trial(args.from_trial, args.storage)
-            except ValueError as err:
-                _fail(str(err))
+        if args.from_trial:
+            if args.game or args.model or args.opponent:
+                _fail(
+                    "--from-trial takes the trial's game and models; drop --game/--model/"
+                    "--opponent (change fields with --set)"
+                )
+            config = _trial_config(args.from_trial, args.storage)
+            top = {"seed": args.seed, "episodes": args.episodes}
+            overrides[:0] = [f"{k}={v}" for k, v in top.items() if v is not None]
         else:
+            if args.storage is not None:
+                _fail("--storage is only used with --from-trial")
             if not args.game or not args.model:
                 _fail("--game and --model are required (or --from-trial STUDY:N)")
             config = RunConfig(
                 game=args.game,
                 model=args.model,
                 opponent=args.opponent or "",
-                seed=args.seed,
-                episodes=args.episodes,
+                seed=0 if args.seed is None else args.seed,
+                episodes=DEFAULT_EPISODES if args.episodes is None else args.episodes,
             )
-        overrides = list(args.set or [])
         if args.device:
             overrides.append(f"train.device={args.device}")
         config = apply_overrides(config, overrides)
@@ -53,37 +67,106 @@ def build_config(args: argparse.Namespace) -> RunConfig:
     return config
 
 
-def _progress(total: int, desc: str):
-    from tqdm.auto import tqdm
+def _trial_config(spec: str, storage: str | None) -> RunConfig:
+    """The config trial ``STUDY:N`` ran with (one-line errors for a bad spec or storage)."""
+    from somlab.study import config_from_trial
 
-    return tqdm(
-        total=total, desc=desc, unit="ep", unit_scale=True, dynamic_ncols=True, disable=None
-    )
+    _check_storage(storage)
+    try:
+        return config_from_trial(spec, storage)
+    except ValueError as err:  # includes ConfigError: a trial config this version refuses
+        _fail(str(err))
+    except Exception as err:  # a storage Optuna cannot read (locked, not a journal, down)
+        from somlab.tracking import first_line
+
+        _fail(f"cannot read the Optuna storage {storage or 'optuna.journal'!r}: {first_line(err)}")
+
+
+class _Progress:
+    """A tqdm bar drawn on first use, when the run has started: an error found before
+    then is the only line on stderr, with no empty bar above it."""
+
+    def __init__(self, desc: str) -> None:
+        self.desc = desc
+        self.bar: Any = None
+
+    def __getattr__(self, name: str) -> Any:
+        if self.bar is None:
+            from tqdm.auto import tqdm
+
+            self.bar = tqdm(
+                desc=self.desc, unit="ep", unit_scale=True, dynamic_ncols=True, disable=None
+            )
+        return getattr(self.bar, name)
+
+    def __enter__(self) -> _Progress:
+        return self
+
+    def __exit__(self, *exc: Any) -> None:
+        if self.bar is not None:
+            self.bar.close()
 
 
 def cmd_train(args: argparse.Namespace) -> int:
+    from somlab import tracking
     from somlab.runs import train_run
 
     resume = None
     if args.resume:
-        from somlab import tracking
-
-        try:
-            config, state = tracking.load_checkpoint(args.resume)
-        except tracking.RunNotFound as err:
-            _fail(str(err))
-        if tracking.get_run(args.resume).info.status == "FINISHED":
-            _fail(f"run {args.resume} has already finished; nothing to resume")
-        resume = (args.resume, state)
+        config, resume = _resumable(args)
     else:
         config = build_config(args)
+        try:
+            tracking.setup()
+        except tracking.StoreError as err:
+            _fail(str(err))
     print(config.to_json())
-    with _progress(config.episodes, config.run_name) as bar:
-        run_id, metrics = train_run(config, progress=bar, resume=resume)
+    started: list[str] = []
+    try:
+        with _Progress(config.run_name) as bar:
+            run_id, metrics = train_run(
+                config, progress=bar, resume=resume, on_start=started.append
+            )
+    except ConfigError as err:  # found before the run was created or resumed
+        _fail(str(err))
+    except FloatingPointError as err:
+        print(
+            f"somlab: run {started[0]} failed: {err}; its last good checkpoint is kept "
+            f"(somlab train --resume {started[0]})",
+            file=sys.stderr,
+        )
+        return 1
     summary = ", ".join(f"{k}={v:.3f}" for k, v in metrics.items() if not k.startswith("perf"))
     print(f"final: {summary}")
     print(f"run id: {run_id}")
     return 0
+
+
+def _resumable(args: argparse.Namespace) -> tuple[RunConfig, tuple[str, dict[str, Any]]]:
+    """The config and checkpoint of ``--resume RUN_ID``, if that run may be continued: not
+    finished, and not still running in a live process (two writers would corrupt it)."""
+    from somlab import tracking
+
+    given = [f"--{k.replace('_', '-')}" for k in RESUME_CONFLICTS if getattr(args, k)]
+    given += [f"--{k}" for k in ("seed", "episodes") if getattr(args, k) is not None]
+    if given:
+        _fail(f"--resume continues a run with its own config; drop {' '.join(given)}")
+    run_id = args.resume
+    try:
+        config, state = tracking.load_checkpoint(run_id)
+        run = tracking.get_run(run_id)
+    except (tracking.RunNotFound, tracking.StoreError) as err:
+        _fail(str(err))
+    liveness = tracking.run_liveness(run)
+    if liveness == "finished":
+        _fail(f"run {run_id} has already finished; nothing to resume")
+    if liveness == "alive":
+        _fail(
+            f"run {run_id} is still running ({tracking.owner_description(run)}); stop that "
+            "process first (SIGTERM checkpoints it), then resume (a run on another host "
+            f"counts as stale {tracking.STALE_AFTER_S / 60:.0f} min after its last heartbeat)"
+        )
+    return config, (run_id, state)
 
 
 def cmd_eval(args: argparse.Namespace) -> int:
@@ -93,11 +176,10 @@ def cmd_eval(args: argparse.Namespace) -> int:
     if args.episodes < 1:
         _fail(f"--episodes must be >= 1, got {args.episodes}")
     try:
-        tracking.load_run(args.run_id)  # checked before any run is created
-    except tracking.RunNotFound as err:
-        _fail(str(err))
-    with _progress(args.episodes, f"eval {args.run_id[:8]}") as bar:
-        run_id, metrics = eval_run(args.run_id, args.episodes, args.seed, progress=bar)
+        with _Progress(f"eval {args.run_id[:8]}") as bar:
+            run_id, metrics = eval_run(args.run_id, args.episodes, args.seed, progress=bar)
+    except (tracking.RunNotFound, tracking.StoreError, ConfigError) as err:
+        _fail(str(err))  # raised before the eval run is created
     for k, v in metrics.items():
         print(f"{k}: {v:.4f}")
     print(f"run id: {run_id}")
@@ -127,6 +209,10 @@ def cmd_study(args: argparse.Namespace) -> int:
         _fail(f"unknown study {args.name!r}; choose one of {', '.join(NAMES)}")
     if args.trials < 1 or args.workers < 1:
         _fail("--trials and --workers must be >= 1")
+    if args.episodes is not None and args.episodes < 1:
+        _fail(f"--episodes must be >= 1, got {args.episodes}")
+    if args.heartbeat < 1 or args.grace <= args.heartbeat:
+        _fail(f"need 1 <= --heartbeat < --grace, got {args.heartbeat} and {args.grace}")
     _check_storage(args.storage)
     from somlab.study import run_study
 
@@ -140,6 +226,9 @@ def cmd_study(args: argparse.Namespace) -> int:
             args.game or None,
             args.model or None,
             args.episodes,
+            overrides=args.set,
+            heartbeat_interval=args.heartbeat,
+            grace_period=args.grace,
         )
     except ConfigError as err:
         _fail(str(err))
@@ -159,14 +248,29 @@ def cmd_figures(args: argparse.Namespace) -> int:
 
 
 def _check_storage(url: str | None) -> None:
-    if (
-        url
-        and "://" in url
-        and not url.split("://", 1)[0].startswith(("postgresql", "mysql", "sqlite"))
-    ):
+    """A storage option that cannot work fails here, before anything is written: a journal
+    path whose folder is missing or that is a folder, a URL of another kind, or one
+    SQLAlchemy cannot build an engine for (malformed, no driver). Connecting is left to
+    the command (a server that is down is not bad input)."""
+    if not url:
+        return
+    if "://" not in url:
+        path = Path(url)
+        if path.is_dir() or not path.absolute().parent.is_dir():
+            _fail(f"--storage {url!r}: a journal file path must be a file in an existing folder")
+        return
+    if not url.split("://", 1)[0].startswith(("postgresql", "mysql", "sqlite")):
         _fail(
             f"--storage must be a journal file path or a postgresql:// / mysql:// URL, got {url!r}"
         )
+    import sqlalchemy
+
+    try:
+        sqlalchemy.create_engine(url).dispose()
+    except Exception as err:  # ArgumentError, NoSuchModuleError, ImportError, ValueError
+        from somlab.tracking import first_line
+
+        _fail(f"--storage {url!r} is not a usable database URL ({first_line(err)})")
 
 
 class _Parser(argparse.ArgumentParser):
@@ -205,12 +309,12 @@ def parser() -> argparse.ArgumentParser:
         default="",
         help="Recipe only: the model in the other slot (default: the same model)",
     )
-    t.add_argument("--seed", type=int, default=0, help="random seed (default 0)")
+    t.add_argument("--seed", type=int, default=None, help="random seed (default 0)")
     t.add_argument(
         "--episodes",
         type=int,
-        default=100_000,
-        help="training episodes (Recipe: after pre-training; default 100000)",
+        default=None,
+        help=f"training episodes (Recipe: after pre-training; default {DEFAULT_EPISODES})",
     )
     t.add_argument("--device", default="", help="cpu (default) or cuda")
     t.add_argument(
@@ -294,6 +398,28 @@ def parser() -> argparse.ArgumentParser:
     st.add_argument("--game", default="", help="override the study's game")
     st.add_argument("--model", default="", help="override the study's model")
     st.add_argument("--episodes", type=int, default=None, help="episodes per trial")
+    st.add_argument(
+        "--set",
+        action="append",
+        default=[],
+        metavar="FIELD=VALUE",
+        help="override a config field of every trial (repeatable)",
+    )
+    st.add_argument(
+        "--heartbeat",
+        type=int,
+        default=60,
+        metavar="S",
+        help="database storage: seconds between a running trial's heartbeats (default 60)",
+    )
+    st.add_argument(
+        "--grace",
+        type=int,
+        default=180,
+        metavar="S",
+        help="database storage: a trial silent this long is failed and retried, "
+        "continuing its MLflow run (default 180)",
+    )
     st.set_defaults(func=cmd_study)
 
     f = sub.add_parser(
@@ -315,12 +441,15 @@ def main(argv: list[str] | None = None) -> int:
     import signal
 
     args: Any = parser().parse_args(argv)
-    signal.signal(signal.SIGTERM, _sigterm)  # a stopped run is checkpointed and marked KILLED
+    # a stopped run is checkpointed and marked KILLED; the caller's handler comes back after
+    previous = signal.signal(signal.SIGTERM, _sigterm)
     try:
         return args.func(args)
     except KeyboardInterrupt:
         print("somlab: interrupted; the run was checkpointed and marked KILLED", file=sys.stderr)
         return 130
+    finally:
+        signal.signal(signal.SIGTERM, previous)
 
 
 if __name__ == "__main__":

@@ -76,8 +76,10 @@ class ModelConfig:
             raise ConfigError(
                 f"net.hidden_size must be >= 0 (0 = paper default), got {self.hidden_size}"
             )
-        if self.action_pred_coef < 0:
-            raise ConfigError("net.action_pred_coef must be >= 0")
+        if not (self.action_pred_coef >= 0 and math.isfinite(self.action_pred_coef)):
+            raise ConfigError(
+                f"net.action_pred_coef must be a finite number >= 0, got {self.action_pred_coef}"
+            )
 
 
 @dataclass
@@ -182,9 +184,15 @@ class TrainConfig:
             "reward_scale",
             "ppo_clip",
             "max_grad_norm",
+            "adam_eps",
+            "weight_decay",
         ):
-            if getattr(self, name) < 0:
-                raise ConfigError(f"train.{name} must be >= 0")
+            value = getattr(self, name)
+            if not (value >= 0 and math.isfinite(value)):  # NaN fails the comparison
+                raise ConfigError(f"train.{name} must be a finite number >= 0, got {value}")
+        for name in ("adam_beta1", "adam_beta2"):
+            if not 0 <= getattr(self, name) < 1:
+                raise ConfigError(f"train.{name} must be in [0, 1), got {getattr(self, name)}")
 
 
 @dataclass
@@ -240,8 +248,8 @@ class RunConfig:
             )
         if (self.model in LEARNED_MODELS) != (self.opponent_model in LEARNED_MODELS):
             raise ConfigError("a learned model cannot be paired with a scripted player")
-        if self.seed < 0:
-            raise ConfigError(f"seed must be >= 0, got {self.seed}")
+        if not 0 <= self.seed < 2**63:
+            raise ConfigError(f"seed must be in [0, 2**63), got {self.seed}")
         if self.episodes < 1:
             raise ConfigError(f"episodes must be >= 1, got {self.episodes}")
         for section in (self.game_options, self.net, self.inference, self.train):

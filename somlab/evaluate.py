@@ -8,7 +8,7 @@ from typing import Any
 
 import torch
 
-from somlab.config import RunConfig
+from somlab.config import ConfigError, RunConfig
 from somlab.metrics import batch_metrics, inference_outcome, som_slots
 from somlab.models.agents import Agent
 from somlab.rollout import InferenceSettings, Rollout, play_batch
@@ -55,14 +55,21 @@ def episode_trace(
     return rows
 
 
+def eval_config(config: RunConfig, seed: int) -> RunConfig:
+    """``config`` with the evaluation seed; ConfigError for a seed no generator takes."""
+    if not 0 <= seed < 2**64:
+        raise ConfigError(f"the evaluation seed must be in [0, 2**64), got {seed}")
+    return RunConfig.from_dict({**config.to_dict(), "seed": seed})
+
+
 def evaluate(
     config: RunConfig, agents: list[Agent], episodes: int, seed: int, progress: Any = None
 ) -> tuple[dict[str, float], list[dict[str, Any]]]:
     """Plays ``episodes`` (sampling actions, no learning); returns means and the trace."""
-    eval_config = RunConfig.from_dict({**config.to_dict(), "seed": seed})
-    generator = make_generator(eval_config)
+    played_config = eval_config(config, seed)
+    generator = make_generator(played_config)
     game = build_game(
-        eval_config, generator, overlap=True, batch_size=min(config.train.batch_size, episodes)
+        played_config, generator, overlap=True, batch_size=min(config.train.batch_size, episodes)
     )
     inference = InferenceSettings(
         config.inference.num_steps, config.inference.lr, config.inference.temperature
@@ -75,7 +82,7 @@ def evaluate(
         a.eval()
     with torch.no_grad():
         while played < episodes:
-            ids = draw_agent_ids(eval_config, game.batch_size, generator, game.device)
+            ids = draw_agent_ids(played_config, game.batch_size, generator, game.device)
             ro = play_batch(game, agents, ids, generator, inference)
             n = min(game.batch_size, episodes - played)
             for k, v in batch_metrics(config.game, ro, kinds).items():

@@ -1,13 +1,21 @@
 """One training or evaluation run as an MLflow run: the piece the CLI, the studies and the
-reproduction protocol all call, so each kind of run is logged the same way."""
+reproduction protocol all call, so each kind of run is logged the same way.
+
+Whatever can be checked is checked before the MLflow run is created or resumed: a config
+the trainer cannot be built from, or a checkpoint that does not fit it, raises
+:class:`~somlab.config.ConfigError` and writes nothing.
+"""
 
 from __future__ import annotations
 
 from collections.abc import Callable
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 from somlab import tracking
-from somlab.config import RunConfig
+from somlab.config import ConfigError, RunConfig
+
+if TYPE_CHECKING:
+    from somlab.train import Trainer
 
 
 def train_run(
@@ -26,20 +34,13 @@ def train_run(
     ``resume=(run_id, checkpoint)`` continues that MLflow run from its checkpoint.
     ``on_start(run_id)`` is called once the MLflow run exists, before training (a study
     records the run id on its trial there, so a retried trial can resume the run).
-    Returns ``(run_id, last metrics)``.
+    A NaN/inf loss ends the run FAILED, tagged ``somlab.failure``, with its last good
+    checkpoint kept, and raises FloatingPointError. Returns ``(run_id, last metrics)``.
     """
-    from somlab.train import Trainer, run_scripted
+    from somlab.train import run_scripted
 
-    run = tracking.TrainingRun(
-        config,
-        extra_tags=extra_tags,
-        run_name=run_name,
-        resume_run_id=resume[0] if resume else None,
-    )
-
-    # After a crash the run may hold points logged after its last checkpoint; the resumed
-    # run recomputes them exactly, so they are not logged twice (steps strictly increase).
-    logged_until = tracking.last_steps(resume[0]) if resume else {}
+    run: tracking.TrainingRun | None = None  # created once the trainer is built
+    logged_until: dict[str, int] = {}
 
     def log(metrics: dict[str, float], step: int) -> None:
         metrics = {k: v for k, v in metrics.items() if logged_until.get(k, -1) < step}
@@ -47,22 +48,29 @@ def train_run(
         if on_log is not None:
             on_log(metrics, step)
 
-    status = "FAILED"
+    def checkpoint(state: dict[str, Any]) -> None:
+        run.log_checkpoint(state)
+
     trainer = None
+    if not config.is_scripted:
+        trainer = build_trainer(config, resume, log, checkpoint, progress)
+    run = tracking.TrainingRun(
+        config,
+        extra_tags=extra_tags,
+        run_name=run_name,
+        resume_run_id=resume[0] if resume else None,
+    )
+    # After a crash the run may hold points logged after its last checkpoint; the resumed
+    # run recomputes them exactly, so they are not logged twice (steps strictly increase).
+    logged_until.update(tracking.last_steps(resume[0]) if resume else {})
+
+    status = "FAILED"
     try:
         if on_start is not None:
             on_start(run.run_id)
-        if config.is_scripted:
-            if progress is not None:
-                progress.reset(total=config.episodes)
-            metrics = run_scripted(config, log, progress)
-        else:
-            trainer = Trainer(config, log=log, checkpoint=run.log_checkpoint, progress=progress)
-            if resume is not None:
-                trainer.load_state_dict(resume[1])
-            if progress is not None:
-                progress.reset(total=trainer.total_episodes())
-            metrics = trainer.run()
+        if progress is not None:
+            progress.reset(total=config.episodes if trainer is None else trainer.total_episodes())
+        metrics = run_scripted(config, log, progress) if trainer is None else trainer.run()
         status = "FINISHED"
     except KeyboardInterrupt:  # SIGINT, or SIGTERM through the CLI's handler
         status = "KILLED"
@@ -83,6 +91,31 @@ def train_run(
     return run.run_id, metrics
 
 
+def build_trainer(
+    config: RunConfig,
+    resume: tuple[str, dict[str, Any]] | None,
+    log: Callable[[dict[str, float], int], None],
+    checkpoint: Callable[[dict[str, Any]], None],
+    progress: Any = None,
+) -> Trainer:
+    """The :class:`~somlab.train.Trainer` of ``config``, continued from ``resume``'s
+    checkpoint if given. Raises ConfigError (one line) when torch refuses the config (an
+    Adam beta outside [0, 1), a seed too large for a generator) or the checkpoint does not
+    fit it; no MLflow run exists yet then."""
+    from somlab.train import Trainer
+
+    try:
+        trainer = Trainer(config, log=log, checkpoint=checkpoint, progress=progress)
+        if resume is not None:
+            trainer.load_state_dict(resume[1])
+    except (ValueError, RuntimeError, KeyError, TypeError, IndexError) as err:
+        source = f"the checkpoint of run {resume[0]}" if resume else "this config"
+        raise ConfigError(
+            f"cannot train {config.run_name} from {source}: {tracking.first_line(err)}"
+        ) from err
+    return trainer
+
+
 def eval_run(
     source_run_id: str,
     episodes: int,
@@ -91,14 +124,18 @@ def eval_run(
     extra_tags: dict[str, str] | None = None,
 ) -> tuple[str, dict[str, float]]:
     """Plays ``episodes`` with a trained run's networks and logs an eval run (metrics and the
-    per-episode trace ``eval_trace.json``). Returns ``(eval_run_id, metrics)``."""
+    per-episode trace ``eval_trace.json``). Returns ``(eval_run_id, metrics)``.
+
+    A source without readable networks raises :class:`~somlab.tracking.RunNotFound` and a
+    bad seed ConfigError, both before the eval run is created."""
     import mlflow
 
-    from somlab.evaluate import evaluate
+    from somlab.evaluate import eval_config, evaluate
 
     loaded = tracking.load_run(source_run_id)
     config = loaded.config
     seed = config.seed + 10_000 if seed is None else seed
+    eval_config(config, seed)  # checked before the run exists
     tags = {"somlab.source_run": source_run_id, **(extra_tags or {})}
     run = tracking.TrainingRun(
         config, run_type="eval", extra_tags=tags, run_name=f"{config.run_name}-eval"

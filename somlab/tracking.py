@@ -3,7 +3,11 @@
 Embedded default: a SQLite store ``mlflow.db`` and artifacts under ``mlartifacts/`` in the
 project folder (``$SOMLAB_HOME``, else the current directory); no server. Any MLflow tracking
 URI works through ``MLFLOW_TRACKING_URI``. One experiment per game; run name
-``<model>-s<seed>``; tags game, model, seed, git commit, run type.
+``<model>-s<seed>``; tags game, model, seed, git commit, run type, and the run's owner
+(host, process, heartbeat) so that a run left RUNNING by a dead process is known as stale.
+
+torch is imported only where a checkpoint is written or read: processes that only log or
+read runs (analysis, many workers starting at once) skip its import time.
 """
 
 from __future__ import annotations
@@ -11,14 +15,18 @@ from __future__ import annotations
 import io
 import json
 import os
+import socket
 import subprocess
 import tempfile
+import time
+import uuid
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
+from urllib.parse import unquote, urlparse
 
 import mlflow
-import torch
+from mlflow.entities import Metric, RunTag
 from mlflow.tracking import MlflowClient
 
 from somlab.config import SCRIPTED_MODELS, RunConfig
@@ -26,10 +34,35 @@ from somlab.config import SCRIPTED_MODELS, RunConfig
 CHECKPOINT_PATH = "checkpoints/latest.pt"
 SCRIPTED_NAMES = {name for names in SCRIPTED_MODELS.values() for name in names}
 CONFIG_PATH = "config.json"
+CHECKPOINT_KEYS = {
+    "config",
+    "agent_kinds",
+    "agents",
+    "optimizers",
+    "episodes_done",
+    "generator_state",
+    "torch_rng_state",
+    "run_id",
+}
+HEARTBEAT_TAG = "somlab.heartbeat"
+STALE_AFTER_S = 3600.0
+"""A RUNNING run owned by another host (whose process cannot be asked) counts as stale once
+its heartbeat, renewed at every logged point, is older than this."""
 
 
 class RunNotFound(LookupError):
     """The requested MLflow run does not exist or has no somlab checkpoint."""
+
+
+class StoreError(RuntimeError):
+    """The MLflow tracking store cannot be opened (bad URI, unreachable server, no access)."""
+
+
+def first_line(err: BaseException, limit: int = 200) -> str:
+    """An exception as one short line, for one-line error messages."""
+    lines = str(err).strip().splitlines()
+    text = lines[0] if lines else type(err).__name__
+    return text if len(text) <= limit else text[: limit - 3] + "..."
 
 
 def project_root() -> Path:
@@ -38,6 +71,7 @@ def project_root() -> Path:
 
 _READY: set[str] = set()
 _SET_BY_US: set[str] = set()
+_STORE_READY = "ready\n"
 
 
 def tracking_uri() -> str:
@@ -67,17 +101,51 @@ def setup() -> str:
     if os.environ.get("MLFLOW_TRACKING_URI") != uri:
         _SET_BY_US.add(uri)  # the variable mlflow is about to export is ours, not the user's
     mlflow.set_tracking_uri(uri)
-    if uri not in _READY and uri.startswith("sqlite:///"):
-        import fcntl
-
-        db = Path(uri.removeprefix("sqlite:///").split("?", 1)[0])
-        db.parent.mkdir(parents=True, exist_ok=True)
-        with open(db.with_name(db.name + ".lock"), "w") as lock:
-            fcntl.flock(lock, fcntl.LOCK_EX)
-            MlflowClient(uri).search_experiments(max_results=1)  # creates/migrates the schema
-            fcntl.flock(lock, fcntl.LOCK_UN)
+    if uri not in _READY:
+        try:
+            _open_store(uri)
+        except Exception as err:  # whatever MLflow, SQLAlchemy or the OS raise: one line
+            raise StoreError(
+                f"cannot open the MLflow tracking store {uri!r} ({first_line(err)}); set "
+                "MLFLOW_TRACKING_URI to a sqlite:///PATH or http(s):// URL, or unset it"
+            ) from None
     _READY.add(uri)
     return uri
+
+
+def _open_store(uri: str) -> None:
+    """Checks the store once, before anything is written. A tracking server's URL must be
+    well formed (whether it answers is found on first use: a server that is down is not bad
+    input); any other store is opened. A new SQLite store is created under a file lock
+    (processes starting together must not race on MLflow's schema migration); the lock file
+    then reads "ready", and the others open the store at once."""
+    if uri.startswith(("http://", "https://")):
+        url = urlparse(uri)
+        if not url.hostname or url.port == 0:  # .port raises ValueError if out of range
+            raise ValueError("a tracking server URL needs a host (and a port in 1-65535)")
+        return
+    if uri.startswith("sqlite:///"):
+        db = Path(uri.removeprefix("sqlite:///").split("?", 1)[0])
+        lock_path = db.with_name(db.name + ".lock")
+        if not (db.exists() and lock_path.exists() and lock_path.read_text() == _STORE_READY):
+            _create_sqlite_store(uri, db, lock_path)
+    MlflowClient(uri).search_experiments(max_results=1)
+
+
+def _create_sqlite_store(uri: str, db: Path, lock_path: Path) -> None:
+    import fcntl
+
+    db.parent.mkdir(parents=True, exist_ok=True)
+    with open(lock_path, "a+") as lock:
+        fcntl.flock(lock, fcntl.LOCK_EX)
+        lock.seek(0)
+        if not (db.exists() and lock.read() == _STORE_READY):  # nobody did while we waited
+            MlflowClient(uri).search_experiments(max_results=1)  # creates/migrates the schema
+            lock.seek(0)
+            lock.truncate()
+            lock.write(_STORE_READY)
+            lock.flush()
+        fcntl.flock(lock, fcntl.LOCK_UN)
 
 
 def experiment_id(name: str) -> str:
@@ -121,8 +189,107 @@ def git_commit() -> str:
         return "unknown"
 
 
+def owner_tags() -> dict[str, str]:
+    """Who runs a run: this host and process (with its start time, so that a recycled pid
+    is not taken for the owner) and a first heartbeat."""
+    import psutil
+
+    return {
+        "somlab.host": socket.gethostname(),
+        "somlab.pid": str(os.getpid()),
+        "somlab.pid_started": f"{psutil.Process().create_time():.2f}",
+        HEARTBEAT_TAG: f"{time.time():.3f}",
+    }
+
+
+def run_liveness(run: Any, stale_after_s: float = STALE_AFTER_S) -> str:
+    """``"finished"``, ``"killed"``, ``"failed"`` (ended runs), ``"alive"`` or ``"stale"``.
+
+    A RUNNING run whose owner is on this host is alive while that process (same pid, same
+    start time) exists; MLflow itself never ends the run of a process killed with SIGKILL.
+    On another host the heartbeat decides: stale after ``stale_after_s`` without one.
+    """
+    status = run.info.status
+    if status in ("FINISHED", "KILLED", "FAILED"):
+        return status.lower()
+    tags = run.data.tags
+    if tags.get("somlab.host") == socket.gethostname() and "somlab.pid" in tags:
+        alive = _process_alive(int(tags["somlab.pid"]), tags.get("somlab.pid_started"))
+        return "alive" if alive else "stale"
+    last = float(tags.get(HEARTBEAT_TAG, (run.info.start_time or 0) / 1000))
+    return "alive" if time.time() - last < stale_after_s else "stale"
+
+
+def _process_alive(pid: int, started: str | None) -> bool:
+    import psutil
+
+    try:
+        proc = psutil.Process(pid)
+        if proc.status() == psutil.STATUS_ZOMBIE:  # dead, not yet reaped by its parent
+            return False
+        return started is None or abs(proc.create_time() - float(started)) < 1.0
+    except psutil.NoSuchProcess:
+        return False
+    except psutil.AccessDenied:  # exists, under another user
+        return True
+
+
+def owner_description(run: Any) -> str:
+    """``pid 123 on host-a, last heartbeat 40 s ago`` (for messages about a live run)."""
+    tags = run.data.tags
+    if "somlab.pid" not in tags:
+        started = (run.info.start_time or 0) / 1000
+        return f"no owner recorded; started {time.time() - started:.0f} s ago"
+    beat = tags.get(HEARTBEAT_TAG)
+    ago = f", last heartbeat {time.time() - float(beat):.0f} s ago" if beat else ""
+    return f"pid {tags['somlab.pid']} on {tags.get('somlab.host', '?')}{ago}"
+
+
+def local_artifact_dir(artifact_uri: str) -> Path | None:
+    """The folder of a ``file:`` (or plain path) artifact URI; None for remote stores."""
+    parsed = urlparse(artifact_uri)
+    if parsed.scheme == "file" and parsed.netloc in ("", "localhost"):
+        return Path(unquote(parsed.path))
+    if parsed.scheme == "" and artifact_uri.startswith("/"):
+        return Path(artifact_uri)
+    return None
+
+
+def save_atomically(state: dict[str, Any], path: Path) -> None:
+    """Writes ``torch.save(state)`` to ``path`` so that ``path`` always holds a complete
+    checkpoint: the bytes go to a temporary file in the same folder, are flushed to disk,
+    then renamed over ``path`` (atomic on POSIX), and the folder entry is flushed too.
+    A failed write (full disk, signal) removes its temporary file and leaves ``path`` as it
+    was; a write killed outright leaves one behind, removed by the next write."""
+    import torch
+
+    path.parent.mkdir(parents=True, exist_ok=True)
+    for leftover in path.parent.glob(f".{path.name}.*.tmp"):  # from a process killed mid-write
+        leftover.unlink(missing_ok=True)
+    tmp = path.with_name(f".{path.name}.{uuid.uuid4().hex}.tmp")
+    try:
+        with open(tmp, "xb") as f:
+            torch.save(state, f)
+            f.flush()
+            os.fsync(f.fileno())
+        os.replace(tmp, path)
+    except BaseException:
+        tmp.unlink(missing_ok=True)
+        raise
+    folder = os.open(path.parent, os.O_RDONLY)
+    try:
+        os.fsync(folder)
+    finally:
+        os.close(folder)
+
+
 class TrainingRun:
-    """An active MLflow run of somlab: params, metrics, config and checkpoint artifacts."""
+    """An active MLflow run of somlab: params, metrics, config and checkpoint artifacts.
+
+    The run is tagged with its owner (:func:`owner_tags`) when it starts or resumes, and
+    every logged point renews the heartbeat, so :func:`run_liveness` can tell a live run
+    from one left RUNNING by a dead process.
+    """
 
     def __init__(
         self,
@@ -134,9 +301,11 @@ class TrainingRun:
         resume_run_id: str | None = None,
     ) -> None:
         self.config = config
+        self.client = MlflowClient(setup())
         if resume_run_id is not None:  # continue the same run: params and config are there
             self.run = mlflow.start_run(run_id=resume_run_id)
             self.run_id = resume_run_id
+            mlflow.set_tags(owner_tags())
             return
         exp = experiment_id(config.game)
         tags = {
@@ -146,6 +315,7 @@ class TrainingRun:
             "seed": str(config.seed),
             "git_commit": git_commit(),
             "somlab.type": run_type,
+            **owner_tags(),
         }
         tags.update(extra_tags or {})
         self.run = mlflow.start_run(
@@ -156,15 +326,34 @@ class TrainingRun:
         mlflow.log_text(config.to_json(), CONFIG_PATH)
 
     def log_metrics(self, metrics: dict[str, float], step: int) -> None:
-        clean = {k: float(v) for k, v in metrics.items() if v == v}  # drop NaN
-        mlflow.log_metrics(clean, step=int(step))
+        """The point ``metrics`` at ``step`` (NaN dropped) and a new heartbeat, in one write."""
+        now = time.time()
+        points = [
+            Metric(k, float(v), int(now * 1000), int(step)) for k, v in metrics.items() if v == v
+        ]
+        heartbeat = RunTag(HEARTBEAT_TAG, f"{now:.3f}")
+        self.client.log_batch(self.run_id, metrics=points, tags=[heartbeat])
 
     def log_checkpoint(self, state: dict[str, Any]) -> None:
+        """Saves ``state`` (with this run's id) as ``checkpoints/latest.pt``.
+
+        On a local artifact store (the embedded default) the file is replaced atomically
+        (:func:`save_atomically`): a crash or a full disk leaves the previous checkpoint.
+        A remote store (S3, an MLflow server) gets it through ``mlflow.log_artifact``, which
+        uploads a finished local file; how a failed upload leaves the old object is up to
+        that store.
+        """
         state = dict(state, run_id=self.run_id)
+        folder = local_artifact_dir(self.run.info.artifact_uri)
+        if folder is not None:
+            save_atomically(state, folder / CHECKPOINT_PATH)
+            return
+        import torch
+
         with tempfile.TemporaryDirectory() as tmp:
-            path = Path(tmp) / "latest.pt"
+            path = Path(tmp) / Path(CHECKPOINT_PATH).name
             torch.save(state, path)
-            mlflow.log_artifact(str(path), artifact_path="checkpoints")
+            mlflow.log_artifact(str(path), artifact_path=str(Path(CHECKPOINT_PATH).parent))
 
     def log_table(self, rows: list[dict[str, Any]], name: str) -> None:
         import pandas as pd
@@ -189,6 +378,7 @@ class LoadedRun:
 
 
 def get_run(run_id: str):
+    """The MLflow run ``run_id``; :class:`RunNotFound` if the store has none."""
     setup()
     try:
         return MlflowClient().get_run(run_id)
@@ -197,8 +387,15 @@ def get_run(run_id: str):
 
 
 def load_checkpoint(run_id: str, device: str = "cpu") -> tuple[RunConfig, dict[str, Any]]:
-    """A learned run's config and its latest checkpoint (loaded with ``weights_only=True``)."""
+    """A learned run's config and its latest checkpoint (loaded with ``weights_only=True``).
+
+    Raises :class:`RunNotFound` (one line) for a missing run, a scripted player's or
+    another kind of run, and a missing, unreadable or foreign checkpoint.
+    """
     run = get_run(run_id)
+    run_type = run.data.tags.get("somlab.type", "train")
+    if run_type != "train":
+        raise RunNotFound(f"run {run_id} is not a training run (somlab.type={run_type!r})")
     if run.data.params.get("model", "") not in ("som", "tog", "nom", "ipp", "spp"):
         model = run.data.params.get("model", "?")
         what = "a scripted player's run" if model in SCRIPTED_NAMES else "not a training run"
@@ -213,13 +410,36 @@ def load_checkpoint(run_id: str, device: str = "cpu") -> tuple[RunConfig, dict[s
                 run_id=run_id, artifact_path=CHECKPOINT_PATH, dst_path=tmp
             )
             data = Path(ckpt_path).read_bytes()
-        state = torch.load(io.BytesIO(data), map_location=device, weights_only=True)
-    except (OSError, RuntimeError, mlflow.exceptions.MlflowException) as err:
+    except (OSError, ValueError, mlflow.exceptions.MlflowException) as err:
         raise RunNotFound(
-            f"run {run_id} has no readable somlab config/checkpoint ({err})"
+            f"run {run_id} has no readable somlab config/checkpoint ({first_line(err)})"
         ) from None
+    state = _unpickle_checkpoint(data, run_id, device)
     config.train.device = device
     return config, state
+
+
+def _unpickle_checkpoint(data: bytes, run_id: str, device: str) -> dict[str, Any]:
+    """The checkpoint in ``data``, checked to be a whole somlab checkpoint of ``run_id``."""
+    import torch
+
+    try:
+        state = torch.load(io.BytesIO(data), map_location=device, weights_only=True)
+    except Exception as err:  # torch raises many types on bad bytes (pickle, zip, EOF)
+        raise RunNotFound(
+            f"run {run_id}: {CHECKPOINT_PATH} is corrupt or not a somlab checkpoint "
+            f"({type(err).__name__}); resume from an earlier copy or train again"
+        ) from None
+    missing = CHECKPOINT_KEYS - set(state) if isinstance(state, dict) else CHECKPOINT_KEYS
+    if missing:
+        raise RunNotFound(
+            f"run {run_id}: {CHECKPOINT_PATH} is not a somlab checkpoint (no {sorted(missing)[0]})"
+        )
+    if state["run_id"] != run_id:
+        raise RunNotFound(
+            f"run {run_id}: {CHECKPOINT_PATH} belongs to run {state['run_id']}, not to this one"
+        )
+    return state
 
 
 def load_run(run_id: str, device: str = "cpu") -> LoadedRun:

@@ -1,5 +1,6 @@
 """A real training process killed with SIGKILL and resumed with ``somlab train --resume``
-ends with the parameters and metrics of an uninterrupted run of the same seed."""
+ends with the parameters and metrics of an uninterrupted run of the same seed. Its run, left
+RUNNING by the dead process, is known as stale (not alive, not finished) until then."""
 
 from __future__ import annotations
 
@@ -10,7 +11,10 @@ import subprocess
 import sys
 import time
 
+import mlflow
 import pytest
+
+from somlab import tracking
 
 ARGS = [
     "train",
@@ -74,7 +78,7 @@ def history(client, run_id, key="train/reward"):
 
 
 @pytest.mark.slow
-def test_sigkill_then_resume_matches_uninterrupted(tmp_path):
+def test_sigkill_then_resume_matches_uninterrupted(tmp_path, monkeypatch):
     ref_home, home = tmp_path / "ref", tmp_path / "killed"
     ref_home.mkdir()
     home.mkdir()
@@ -98,9 +102,19 @@ def test_sigkill_then_resume_matches_uninterrupted(tmp_path):
             if steps and max(steps) >= 80:
                 break
     assert run_id is not None and proc.poll() is None, "the run finished before it was killed"
+    assert tracking.run_liveness(client.get_run(run_id)) == "alive"
     proc.send_signal(signal.SIGKILL)
     proc.wait()
-    assert client.get_run(run_id).info.status == "RUNNING"  # left behind by the dead process
+    run = client.get_run(run_id)
+    assert run.info.status == "RUNNING"  # left behind by the dead process
+    assert tracking.run_liveness(run) == "stale"
+    assert run.data.tags["somlab.pid"] == str(proc.pid)
+    with monkeypatch.context() as m:  # the analysis's view: not a finished run
+        m.setenv("MLFLOW_TRACKING_URI", "")
+        m.setenv("SOMLAB_HOME", str(home))
+        assert tracking.runs_frame("coin").empty
+        assert list(tracking.runs_frame("coin", status=None).status) == ["RUNNING"]
+        mlflow.set_tracking_uri(None)
 
     resumed = somlab(home, "train", "--resume", run_id)
     assert resumed.returncode == 0, resumed.stderr[-2000:]

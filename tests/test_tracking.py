@@ -1,23 +1,18 @@
-"""The MLflow store location, checkpoints read back with ``weights_only=True``, and a scan of
-the sources for unsafe ``torch.load`` calls."""
+"""The MLflow store location and checkpoints read back with ``weights_only=True`` (the scan
+of the sources for unsafe ``torch.load`` calls is in tests/test_security.py)."""
 
 from __future__ import annotations
 
-import ast
 import io
 import json
-import re
 from pathlib import Path
 
 import pytest
 import torch
 
-import somlab
 from somlab import tracking
 from somlab.config import RunConfig, apply_overrides
 from somlab.train import Trainer, load_agents
-
-SOURCES = Path(somlab.__file__).resolve().parent
 
 
 # --------------------------------------------------------------------------- store location
@@ -132,55 +127,3 @@ def test_checkpoint_round_trip_with_weights_only(model):
         _assert_same(trained.state_dict(), rebuilt.state_dict(), "agent")
     # the optimiser state survives too (Adam moments after one update)
     assert loaded["optimizers"][0]["state"], "optimizer state is empty after training"
-
-
-# --------------------------------------------------------------------------- source scan
-def _py_sources() -> list[Path]:
-    files = sorted(SOURCES.rglob("*.py"))
-    assert files, f"no sources under {SOURCES}"
-    return files
-
-
-def test_sources_never_pass_weights_only_false():
-    pattern = re.compile(r"weights_only\s*=\s*False")
-    offenders = [
-        f"{path.relative_to(SOURCES.parent)}:{n}"
-        for path in _py_sources()
-        for n, line in enumerate(path.read_text().splitlines(), 1)
-        if pattern.search(line)
-    ]
-    assert not offenders, f"weights_only=False in {offenders}"
-
-
-def test_every_torch_load_passes_weights_only_true():
-    calls = 0
-    offenders = []
-    for path in _py_sources():
-        tree = ast.parse(path.read_text(), filename=str(path))
-        for node in ast.walk(tree):
-            if not isinstance(node, ast.Call):
-                continue
-            func = node.func
-            is_torch_load = (
-                isinstance(func, ast.Attribute)
-                and func.attr == "load"
-                and isinstance(func.value, ast.Name)
-                and func.value.id == "torch"
-            )
-            if not is_torch_load:
-                continue
-            calls += 1
-            ok = any(
-                kw.arg == "weights_only"
-                and isinstance(kw.value, ast.Constant)
-                and kw.value.value is True
-                for kw in node.keywords
-            )
-            if not ok:
-                offenders.append(f"{path.relative_to(SOURCES.parent)}:{node.lineno}")
-        # an aliased import would escape the scan above
-        text = path.read_text()
-        assert "from torch import load" not in text, path
-        assert "torch.load as" not in text, path
-    assert calls >= 1, "expected at least the checkpoint load in somlab/tracking.py"
-    assert not offenders, f"torch.load without weights_only=True at {offenders}"
