@@ -3,8 +3,11 @@ PY      ?= python3.11
 VENV    := .venv
 BIN     := $(VENV)/bin
 STAMP   := $(VENV)/.installed
-HOST    ?= 127.0.0.1
-PORT    ?= 5000
+HOST    := 127.0.0.1
+PORT    := 5000
+DASHBOARD_PORT := 8080
+# the stores somlab writes by default: $SOMLAB_HOME, else this folder (somlab/tracking.py)
+HOME_DIR = $${SOMLAB_HOME:-$(CURDIR)}
 
 .PHONY: install test lint format ui dashboard reproduce-paper reproduce-quick bench clean
 
@@ -30,10 +33,14 @@ test: lint
 	$(BIN)/python -m pytest
 
 ui: $(STAMP)
-	$(BIN)/mlflow ui --backend-store-uri $${MLFLOW_TRACKING_URI:-sqlite:///mlflow.db} --host $(HOST) --port $(PORT)
+	$(BIN)/mlflow ui --backend-store-uri "$${MLFLOW_TRACKING_URI:-sqlite:///$(HOME_DIR)/mlflow.db}" \
+		--host $(HOST) --port $(PORT)
 
+# a journal file that does not exist yet is created empty (optuna-dashboard wants a file)
 dashboard: $(STAMP)
-	$(BIN)/optuna-dashboard $${OPTUNA_STORAGE:-optuna.journal} --host $(HOST) --port 8080
+	storage="$${OPTUNA_STORAGE:-$(HOME_DIR)/optuna.journal}"; \
+	case "$$storage" in *://*) ;; *) touch "$$storage" ;; esac; \
+	$(BIN)/optuna-dashboard "$$storage" --host $(HOST) --port $(DASHBOARD_PORT)
 
 reproduce-paper: $(STAMP)
 	$(BIN)/somlab reproduce --profile paper

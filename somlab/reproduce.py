@@ -16,8 +16,11 @@ from __future__ import annotations
 import os
 import socket
 import time
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Any
+
+from optuna.storages import JournalStorage, RDBStorage
 
 from somlab.config import RunConfig, apply_overrides
 
@@ -60,17 +63,18 @@ PROFILES: dict[str, Profile] = {
     ),
     "quick": Profile(
         seeds=2,
-        episodes={"coin": 30_000, "recipe": 10_000, "door": 20_000},
+        # sized to ~40 min on 2 cores with 2 workers (81 runs, ~0.5M episodes)
+        episodes={"coin": 12_288, "recipe": 6_144, "door": 6_144},
         eval_episodes=1000,
         yardstick_episodes=4000,
         ninf_seeds=2,
         game_overrides={
             "recipe": {
-                "train.recipe_pretrain_episodes": 10_000,
-                "train.recipe_frozen_episodes": 2_000,
+                "train.recipe_pretrain_episodes": 6_144,
+                "train.recipe_frozen_episodes": 1_024,
             }
         },
-        overrides={"train.log_every": 2_000, "train.checkpoint_every": 10_000},
+        overrides={"train.log_every": 1_024, "train.checkpoint_every": 4_096},
     ),
     "smoke": Profile(
         seeds=1,
@@ -202,16 +206,63 @@ def default_storage() -> str:
     return str(project_root() / "optuna.journal")
 
 
-def open_storage(url: str):
+class NoQueuedTrial(LookupError):
+    """``study.ask()`` on a queue-only storage found no waiting (enqueued) trial."""
+
+
+def _refuse_fresh_trial(template_trial) -> None:
+    # ``study.ask()`` creates a trial without a template when no enqueued one is waiting;
+    # ``enqueue_trial``, ``add_trial`` and Optuna's retries always pass one.
+    if template_trial is None:
+        raise NoQueuedTrial("no queued trial is waiting (another worker took the last one)")
+
+
+class _QueueOnlyRDBStorage(RDBStorage):
+    """An RDB storage on which ``study.ask()`` only pops enqueued trials. Optuna's cache in
+    front of an RDB storage creates trials through ``_create_new_trial``."""
+
+    def _create_new_trial(self, study_id: int, template_trial=None):
+        _refuse_fresh_trial(template_trial)
+        return super()._create_new_trial(study_id, template_trial)
+
+
+class _QueueOnlyJournalStorage(JournalStorage):
+    """A journal storage on which ``study.ask()`` only pops enqueued trials."""
+
+    def create_new_trial(self, study_id: int, template_trial=None) -> int:
+        _refuse_fresh_trial(template_trial)
+        return super().create_new_trial(study_id, template_trial)
+
+
+def open_storage(
+    url: str,
+    heartbeat_interval: int = 60,
+    grace_period: int = 180,
+    on_stale: Callable[[Any, Any], None] | None = None,
+    queue_only: bool = False,
+):
     """An Optuna storage: a journal file path (default, safe for several local processes)
-    or a database URL (PostgreSQL for several machines)."""
-    import optuna
-    from optuna.storages import JournalStorage
+    or a database URL (PostgreSQL for several machines).
+
+    On a database, trials run by ``study.optimize`` send a heartbeat every
+    ``heartbeat_interval`` seconds; a RUNNING trial silent for ``grace_period`` seconds is
+    failed by the next worker that looks, and handed to ``on_stale(study, trial)``.
+    ``queue_only``: ``study.ask()`` takes enqueued trials only and raises
+    :class:`NoQueuedTrial` instead of creating one, so workers racing for the last queued
+    trial never add a trial of their own.
+    """
     from optuna.storages.journal import JournalFileBackend
 
     if "://" in url:
-        return optuna.storages.RDBStorage(url, heartbeat_interval=60, grace_period=180)
-    return JournalStorage(JournalFileBackend(url))
+        rdb = _QueueOnlyRDBStorage if queue_only else RDBStorage
+        return rdb(
+            url,
+            heartbeat_interval=heartbeat_interval,
+            grace_period=grace_period,
+            heartbeat_stale_trial_callback=on_stale,
+        )
+    journal = _QueueOnlyJournalStorage if queue_only else JournalStorage
+    return journal(JournalFileBackend(url))
 
 
 def _job_study(storage, profile: str):
@@ -226,15 +277,18 @@ def _job_study(storage, profile: str):
     )
 
 
-def _alive(trial) -> bool:
+def worker_alive(trial) -> bool:
+    """False only for a trial whose recorded worker is a dead process of this host."""
     host, pid = trial.user_attrs.get("host"), trial.user_attrs.get("pid")
     if host != socket.gethostname() or pid is None:
-        return True  # another machine's worker: trust it (RDB heartbeats cover it)
+        return True  # another machine's worker (or not started yet): trust it
     try:
         os.kill(int(pid), 0)
-        return True
-    except OSError:
+    except ProcessLookupError:
         return False
+    except PermissionError:  # alive, another user's process
+        return True
+    return True
 
 
 def sync_queue(study, jobs: list[Job]) -> dict[str, str]:
@@ -247,7 +301,7 @@ def sync_queue(study, jobs: list[Job]) -> dict[str, str]:
         key = t.user_attrs.get("job")
         if key is None:
             continue
-        if t.state == TrialState.RUNNING and not _alive(t):
+        if t.state == TrialState.RUNNING and not worker_alive(t):
             study._storage.set_trial_state_values(t._trial_id, TrialState.FAIL)
             continue
         if t.state in (TrialState.COMPLETE, TrialState.RUNNING, TrialState.WAITING):
@@ -277,8 +331,8 @@ def run_job(job: Job, run_ids: dict[str, str], progress: Any = None) -> str:
 
 
 def _unfinished_run(job: Job) -> tuple[str, dict[str, Any]] | None:
-    """The latest run of ``job`` left KILLED or RUNNING (its worker died) with a checkpoint,
-    to continue rather than start again."""
+    """The latest run of ``job`` left KILLED or stale RUNNING (its worker died) with
+    a checkpoint, to continue rather than start again; runs still alive are left alone."""
     from somlab import tracking
 
     if job.config().is_scripted:
@@ -290,6 +344,8 @@ def _unfinished_run(job: Job) -> tuple[str, dict[str, Any]] | None:
         return None
     frame = frame[frame.status.isin(["KILLED", "RUNNING"])].sort_values("start_time")
     for run_id in reversed(list(frame.run_id)):
+        if tracking.run_liveness(tracking.get_run(run_id)) == "alive":
+            continue  # another worker is still training it
         try:
             return run_id, tracking.load_checkpoint(run_id)[1]
         except tracking.RunNotFound:

@@ -1,6 +1,20 @@
 """Running the Optuna studies of ``studies/``: each trial is an MLflow run nested under the
 study's parent run and tagged with the study and trial number.
 
+A study is a queue. :func:`run_study` enqueues one *ticket* per trial wanted (a WAITING
+trial whose user attribute ``somlab.ticket`` holds the trial's settings) and workers take
+tickets until none is waiting or running. A worker's storage is queue-only: ``ask()`` never
+creates a trial of its own, so however many workers race for the last ticket the study ends
+with exactly the requested number of finished (COMPLETE or PRUNED) trials, and no ticket is
+run to a finish twice. Parameters are sampled when a ticket starts (TPE, informed by the
+trials finished so far); a study with a ``GRID`` puts the grid points on its tickets instead.
+
+A worker that dies mid-trial leaves its trial RUNNING. On a database storage Optuna's
+heartbeat fails it once it has been silent for the grace period; on a journal file a worker
+finds the dead process of this host by its pid. Either way a retry ticket with the same
+parameters is queued (Optuna's ``RetryHeartbeatStaleTrialCallback``, which records the
+lineage) and continues the dead attempt's MLflow run from its last checkpoint.
+
 Default storage: a local journal file (safe for several processes on one machine); a
 PostgreSQL URL lets workers on many machines share a study. Pruning on intermediate reports
 (median pruner). Running the same command again continues the study.
@@ -8,12 +22,42 @@ PostgreSQL URL lets workers on many machines share a study. Pruning on intermedi
 
 from __future__ import annotations
 
+import copy
 import importlib
+import itertools
 import os
+import socket
+import time
+import uuid
+import warnings
+from dataclasses import asdict, dataclass, field
 from typing import Any
 
 from somlab.config import RunConfig, apply_overrides
-from somlab.reproduce import open_storage
+from somlab.reproduce import NoQueuedTrial, default_storage, open_storage, worker_alive
+
+TICKET = "somlab.ticket"
+"""User attribute of every queued trial: the ticket's id and the trial's settings."""
+POLL_S = 1.0
+"""Longest wait between two looks at the queue while only other workers' trials run."""
+
+
+@dataclass(frozen=True)
+class TrialSettings:
+    """What one ticket asks for; empty fields take the study module's defaults."""
+
+    game: str | None = None
+    model: str | None = None
+    episodes: int | None = None
+    """Episodes per trial."""
+    seed: int = 0
+    overrides: dict[str, Any] | list[str] = field(default_factory=dict)
+    """Config overrides for every trial, under those the trial samples: typed values, or
+    ``["section.field=value", ...]`` as ``--set`` gives them."""
+
+    @classmethod
+    def from_ticket(cls, ticket: dict[str, Any]) -> TrialSettings:
+        return cls(**{k: v for k, v in ticket.items() if k != "id"})
 
 
 def load_module(name: str):
@@ -24,28 +68,18 @@ def load_module(name: str):
     return importlib.import_module(f"studies.{name}")
 
 
-def trial_config(
-    module,
-    overrides: dict[str, Any],
-    game: str | None,
-    model: str | None,
-    episodes: int | None,
-    seed: int = 0,
-) -> RunConfig:
+def trial_config(module, settings: TrialSettings, sampled: dict[str, Any]) -> RunConfig:
+    """The run config of a trial: the module's base, the ticket's settings, then the
+    trial's sampled overrides."""
     base = RunConfig(
-        game=game or module.GAME,
-        model=model or module.MODEL,
+        game=settings.game or module.GAME,
+        model=settings.model or module.MODEL,
         opponent=getattr(module, "OPPONENT", ""),
-        seed=seed,
-        episodes=episodes or module.EPISODES,
+        seed=settings.seed,
+        episodes=settings.episodes or module.EPISODES,
     )
-    return apply_overrides(base, {**module.base_overrides, **overrides})
-
-
-def default_storage() -> str:
-    from somlab.tracking import project_root
-
-    return str(project_root() / "optuna.journal")
+    config = apply_overrides(base, module.base_overrides)
+    return apply_overrides(apply_overrides(config, settings.overrides), sampled)
 
 
 def _parent_run(study_name: str, game: str) -> str:
@@ -74,78 +108,237 @@ def _parent_run(study_name: str, game: str) -> str:
     return run.info.run_id
 
 
-def _worker(
-    name: str,
-    study_name: str,
-    storage_url: str,
-    target: int,
-    game: str | None,
-    model: str | None,
-    episodes: int | None,
-    parent: str,
-    threads: int,
-) -> None:
-    import optuna
-    import torch
+# ----------------------------------------------------------------------------- the queue
+
+
+def _tickets(study, states) -> list:
+    """The study's queued trials (those with a ticket) in ``states``."""
+    return [t for t in study.get_trials(deepcopy=False, states=states) if TICKET in t.user_attrs]
+
+
+def _grid_points(study, grid: dict[str, list], n: int) -> list[tuple[dict[str, Any], int]]:
+    """The next ``n`` points of ``grid``, least-covered first, each with the seed of its next
+    repetition (a point is run once per seed, never twice with one)."""
     from optuna.trial import TrialState
+
+    names = sorted(grid)
+    grid_values = itertools.product(*(grid[k] for k in names))
+    points = [dict(zip(names, values, strict=True)) for values in grid_values]
+    covered = [0] * len(points)
+    live = (TrialState.COMPLETE, TrialState.PRUNED, TrialState.WAITING, TrialState.RUNNING)
+    for t in _tickets(study, live):
+        params = t.params or t.system_attrs.get("fixed_params", {})
+        if params in points:
+            covered[points.index(params)] += 1
+    chosen = []
+    for _ in range(n):
+        i = covered.index(min(covered))
+        chosen.append((points[i], covered[i]))
+        covered[i] += 1
+    return chosen
+
+
+def queue_trials(study, module, settings: TrialSettings, trials: int) -> None:
+    """Enqueues tickets so that ``trials`` more trials finish than have finished now
+    (tickets already waiting or running count towards them)."""
+    from optuna.trial import TrialState
+
+    pending = len(_tickets(study, (TrialState.WAITING, TrialState.RUNNING)))
+    new = max(0, trials - pending)
+    if hasattr(module, "GRID"):
+        jobs = _grid_points(study, module.GRID, new)
+    else:
+        jobs = [({}, settings.seed)] * new
+    for params, seed in jobs:
+        ticket = {"id": uuid.uuid4().hex, **asdict(settings), "seed": seed}
+        study.enqueue_trial(params, user_attrs={TICKET: ticket})
+
+
+def retry_stale(study, trial) -> None:
+    """Queues a retry of a queued trial whose worker died (Optuna's heartbeat-stale
+    callback, also called for dead local workers and interrupted trials): same parameters,
+    ticket and run id, the lineage in its system attributes, the intermediate values kept
+    for the pruner."""
+    from optuna.storages import RetryHeartbeatStaleTrialCallback
+
+    if TICKET not in trial.user_attrs:
+        return
+    trial = copy.deepcopy(trial)
+    for key in ("host", "pid"):  # the retry's worker records its own
+        trial.user_attrs.pop(key, None)
+    RetryHeartbeatStaleTrialCallback(inherit_intermediate_values=True)(study, trial)
+
+
+def _fail_stale(study, heartbeat: bool) -> None:
+    """Fails the running trials whose worker is gone and queues their retries: by heartbeat
+    on a database, by process id (this host's workers) on a journal file."""
+    import optuna
+    from optuna.trial import TrialState
+
+    if heartbeat:
+        optuna.storages.fail_stale_trials(study)
+        return
+    for t in _tickets(study, (TrialState.RUNNING,)):
+        if worker_alive(t):
+            continue
+        try:
+            if study._storage.set_trial_state_values(t._trial_id, TrialState.FAIL):
+                retry_stale(study, study._storage.get_trial(t._trial_id))
+        except optuna.exceptions.UpdateFinishedTrialError:
+            pass  # another worker failed it first and queued the retry
+
+
+# ----------------------------------------------------------------------------- the worker
+
+
+def _frozen(study, trial):
+    """The stored state of a running trial (system attributes included)."""
+    return study._storage.get_trial(trial._trial_id)
+
+
+def _resume_point(study, frozen) -> tuple[RunConfig, tuple[str, dict[str, Any]]] | None:
+    """For a retry: the config and ``(run_id, checkpoint)`` of the attempt before it, whose
+    MLflow run it continues. None for a first attempt, or when the attempt died before its
+    first checkpoint (its run is then marked FAILED and the retry starts afresh)."""
+    from mlflow.tracking import MlflowClient
+    from optuna.storages import RetryHeartbeatStaleTrialCallback
+
+    from somlab import tracking
+
+    history = RetryHeartbeatStaleTrialCallback.retry_history(frozen)
+    if not history:
+        return None
+    previous = {t.number: t for t in study.get_trials(deepcopy=False)}[history[-1]]
+    run_id = previous.user_attrs.get("run_id")
+    if run_id is None:
+        return None
+    try:
+        config, state = tracking.load_checkpoint(run_id)
+    except tracking.RunNotFound:
+        MlflowClient().set_terminated(run_id, "FAILED")
+        return None
+    return config, (run_id, state)
+
+
+def _objective(study, module, parent: str):
+    import mlflow
+    import optuna
 
     from somlab.runs import train_run
 
-    if threads:
-        torch.set_num_threads(threads)
-    optuna.logging.set_verbosity(optuna.logging.WARNING)
-    module = load_module(name)
-    study = optuna.load_study(
-        study_name=study_name,
-        storage=open_storage(storage_url),
-        sampler=_sampler(module),
-        pruner=_pruner(),
-    )
-
     def objective(trial: optuna.Trial) -> float:
-        overrides = module.space(trial)
-        config = trial_config(module, overrides, game, model, episodes)
-        trial.set_user_attr("overrides", overrides)
+        frozen = _frozen(study, trial)
+        trial.set_user_attr("host", socket.gethostname())
+        trial.set_user_attr("pid", os.getpid())
+        settings = TrialSettings.from_ticket(frozen.user_attrs[TICKET])
+        sampled = module.space(trial)
+        resume = _resume_point(study, frozen)
+        config = resume[0] if resume else trial_config(module, settings, sampled)
+        trial.set_user_attr("overrides", sampled)
         trial.set_user_attr("config", config.to_dict())
-
-        def report(metrics: dict[str, float], step: int) -> None:
-            if module.METRIC in metrics:
-                trial.report(metrics[module.METRIC], step)
-                if trial.should_prune():
-                    raise optuna.TrialPruned()
-
         tags = {
             "mlflow.parentRunId": parent,
-            "somlab.study": study_name,
+            "somlab.study": study.study_name,
             "somlab.trial": str(trial.number),
         }
-        run_id, metrics = train_run(
-            config,
-            extra_tags=tags,
-            on_log=report,
-            run_name=f"{config.run_name}-{study_name}-t{trial.number}",
-        )
-        trial.set_user_attr("run_id", run_id)
-        return metrics[module.METRIC]
 
-    states = (TrialState.COMPLETE, TrialState.PRUNED, TrialState.RUNNING)
-    study.optimize(
-        objective,
-        n_trials=target,
-        callbacks=[optuna.study.MaxTrialsCallback(target, states=states)],
-    )
+        def on_start(run_id: str) -> None:
+            trial.set_user_attr("run_id", run_id)
+            if resume:  # the continued run now belongs to this trial
+                mlflow.set_tag("somlab.trial", str(trial.number))
+
+        try:
+            run_id, metrics = train_run(
+                config,
+                extra_tags=tags,
+                on_log=_reporter(trial, module.METRIC),
+                run_name=f"{config.run_name}-{study.study_name}-t{trial.number}",
+                resume=resume[1] if resume else None,
+                on_start=on_start,
+            )
+        except KeyboardInterrupt:  # checkpointed by train_run: a re-run continues it
+            retry_stale(study, _frozen(study, trial))
+            raise
+        return _value(module, run_id, metrics)
+
+    return objective
 
 
-def _sampler(module):
+def _reporter(trial, metric: str):
+    """``on_log`` for a trial: reports ``metric`` at every log point and prunes."""
     import optuna
 
-    return module.sampler() if hasattr(module, "sampler") else optuna.samplers.TPESampler()
+    def report(metrics: dict[str, float], step: int) -> None:
+        if metric in metrics:
+            trial.report(metrics[metric], step)
+            if trial.should_prune():
+                raise optuna.TrialPruned()
+
+    return report
+
+
+def _value(module, run_id: str, metrics: dict[str, float]) -> float:
+    """A trial's value: the module's metric at the run's last log point (read back from
+    MLflow when a retry found its run already trained to the end)."""
+    from somlab import tracking
+
+    if module.METRIC in metrics:
+        return metrics[module.METRIC]
+    return tracking.get_run(run_id).data.metrics[module.METRIC]
+
+
+def _sampler():
+    import optuna
+
+    return optuna.samplers.TPESampler()
 
 
 def _pruner():
     import optuna
 
     return optuna.pruners.MedianPruner(n_startup_trials=4, n_warmup_steps=1)
+
+
+def work(
+    study_name: str,
+    storage_url: str,
+    threads: int = 0,
+    heartbeat_interval: int = 60,
+    grace_period: int = 180,
+) -> int:
+    """One worker: runs the study's queued trials until none is waiting or running (it
+    waits for other workers' trials, which may die and be retried). Returns how many trials
+    it finished. Any number of workers, on any machines sharing the storage, may run."""
+    import optuna
+    import torch
+
+    if threads:
+        torch.set_num_threads(threads)
+    optuna.logging.set_verbosity(optuna.logging.WARNING)
+    warnings.filterwarnings("ignore", category=optuna.exceptions.ExperimentalWarning)
+    storage = open_storage(
+        storage_url, heartbeat_interval, grace_period, on_stale=retry_stale, queue_only=True
+    )
+    attrs = optuna.load_study(study_name=study_name, storage=storage).user_attrs
+    module = load_module(attrs["module"])
+    study = optuna.load_study(
+        study_name=study_name, storage=storage, sampler=_sampler(), pruner=_pruner()
+    )
+    objective = _objective(study, module, attrs["mlflow_parent_run"])
+    heartbeat = "://" in storage_url
+    finished = 0
+    while True:
+        _fail_stale(study, heartbeat)
+        if _tickets(study, (optuna.trial.TrialState.WAITING,)):
+            try:
+                study.optimize(objective, n_trials=1)
+                finished += 1
+            except NoQueuedTrial:
+                pass  # another worker took it
+        elif _tickets(study, (optuna.trial.TrialState.RUNNING,)):
+            time.sleep(min(POLL_S, heartbeat_interval))
+        else:
+            return finished
 
 
 def run_study(
@@ -157,42 +350,55 @@ def run_study(
     game: str | None = None,
     model: str | None = None,
     episodes: int | None = None,
+    overrides: dict[str, Any] | list[str] | None = None,
+    heartbeat_interval: int = 60,
+    grace_period: int = 180,
 ) -> Any:
-    """Adds ``trials`` finished trials to the study (creating it if new)."""
+    """Runs study ``name`` until ``trials`` more trials have finished than had before
+    (creating the study if new), with ``workers`` processes; returns the study.
+
+    ``episodes`` and ``overrides`` set every trial's budget and config; on a database
+    storage a trial whose worker is silent for ``grace_period`` seconds (heartbeat every
+    ``heartbeat_interval`` s) is failed and retried.
+    """
     import optuna
-    from optuna.trial import TrialState
+    from mlflow.tracking import MlflowClient
 
     from somlab import tracking
 
     module = load_module(name)
+    settings = TrialSettings(game, model, episodes, overrides=overrides or {})
+    trial_config(module, settings, {})  # validates before anything is written
+    if not 0 < heartbeat_interval < grace_period:
+        raise ValueError(
+            f"the heartbeat interval ({heartbeat_interval} s) must be > 0 and shorter than "
+            f"the grace period ({grace_period} s)"
+        )
     tracking.setup()
     storage_url = storage or default_storage()
     study_name = study_name or name
-    trial_config(module, {}, game, model, episodes)  # validates before anything is written
+    optuna.logging.set_verbosity(optuna.logging.WARNING)
     study = optuna.create_study(
         study_name=study_name,
         storage=open_storage(storage_url),
         load_if_exists=True,
         direction=module.DIRECTION,
-        sampler=_sampler(module),
-        pruner=_pruner(),
     )
-    study.set_user_attr("module", name)
-    done = len(study.get_trials(deepcopy=False, states=(TrialState.COMPLETE, TrialState.PRUNED)))
-    target = done + trials
     parent = _parent_run(study_name, game or module.GAME)
-    from mlflow.tracking import MlflowClient
-
+    study.set_user_attr("module", name)
+    study.set_user_attr("mlflow_parent_run", parent)
+    queue_trials(study, module, settings, trials)
     MlflowClient().update_run(parent, status="RUNNING")
-    args = (name, study_name, storage_url, target, game, model, episodes, parent)
+    args = (study_name, storage_url)
+    beat = (heartbeat_interval, grace_period)
     if workers <= 1:
-        _worker(*args, 0)
+        work(*args, 0, *beat)
     else:
         import multiprocessing as mp
 
         ctx = mp.get_context("spawn")
         threads = max(1, (os.cpu_count() or 1) // workers)
-        procs = [ctx.Process(target=_worker, args=(*args, threads)) for _ in range(workers)]
+        procs = [ctx.Process(target=work, args=(*args, threads, *beat)) for _ in range(workers)]
         for p in procs:
             p.start()
         for p in procs:

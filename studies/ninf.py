@@ -1,6 +1,7 @@
-"""The paper's Figure 7 as a grid: 1, 5, 10, 20 inference steps (SOM; game by --game)."""
+"""The paper's Figure 7 as a grid: 1, 5, 10, 20 inference steps (SOM; game by --game).
 
-import optuna
+Each trial runs one grid point, least-run first; a point's repetitions use seeds 0, 1, ...
+(``--trials 8``: every point with two seeds)."""
 
 GAME = "coin"
 MODEL = "som"
@@ -9,10 +10,6 @@ METRIC = "train/reward"
 DIRECTION = "maximize"
 base_overrides = {"train.log_every": 2_000}
 GRID = {"inference.num_steps": [1, 5, 10, 20]}
-
-
-def sampler():
-    return optuna.samplers.GridSampler(GRID)
 
 
 def space(trial) -> dict:

@@ -1,0 +1,83 @@
+#!/usr/bin/env bash
+# Runs a command beside a throwaway PostgreSQL server:  bash .ci/postgres.sh CMD [ARGS...]
+#
+# The server lives in a new temporary folder (data, log and its unix socket; no TCP port),
+# trusts local connections, has one database `somlab`, and is exported to CMD as
+# SOMLAB_TEST_POSTGRES_URL. It is stopped and its folder removed when this script exits,
+# whatever CMD did; the script exits with CMD's status. PostgreSQL refuses to run as root:
+# as root, the server runs as the `postgres` user (else `nobody`). Without PostgreSQL's server
+# binaries, root installs Debian's `postgresql` package first.
+set -euo pipefail
+
+PG_DIR=""
+PG_BIN=""
+PG_USER=""
+
+pg_bindir() {
+    local found
+    if found="$(command -v initdb)"; then
+        dirname "$(readlink -f "$found")"  # the real folder, with createdb beside initdb
+        return
+    fi
+    found="$(ls -d /usr/lib/postgresql/*/bin 2>/dev/null | sort -V | tail -n 1)"
+    [ -n "$found" ] && echo "$found"
+}
+
+pg_install() {
+    if [ "$(id -u)" != 0 ] || ! command -v apt-get >/dev/null; then
+        echo "postgres.sh: no PostgreSQL server binaries (initdb) and cannot install them" >&2
+        exit 1
+    fi
+    echo "postgres.sh: installing Debian's postgresql package" >&2
+    apt-get update -qq
+    DEBIAN_FRONTEND=noninteractive apt-get install -y -qq postgresql >/dev/null
+}
+
+as_pg() {
+    if [ -n "$PG_USER" ]; then
+        runuser -u "$PG_USER" -- "$@"
+    else
+        "$@"
+    fi
+}
+
+pg_start() {
+    PG_BIN="$(pg_bindir || true)"
+    if [ -z "$PG_BIN" ]; then
+        pg_install
+        PG_BIN="$(pg_bindir)"
+    fi
+    if [ "$(id -u)" = 0 ]; then
+        PG_USER=nobody
+        id postgres >/dev/null 2>&1 && PG_USER=postgres
+    fi
+    local base="${TMPDIR:-/tmp}"
+    [ -n "$PG_USER" ] && base=/tmp # every user can reach /tmp; root's TMPDIR may be private
+    PG_DIR="$(mktemp -d "$base/somlab-pg.XXXXXX")"
+    [ -n "$PG_USER" ] && chown "$PG_USER" "$PG_DIR"
+    as_pg "$PG_BIN/initdb" -D "$PG_DIR/data" -U somlab --auth=trust -E UTF8 --no-locale \
+        --no-sync >"$PG_DIR/initdb.log"
+    # no TCP listener: the socket in PG_DIR is the only way in; durability is not needed
+    as_pg "$PG_BIN/pg_ctl" -D "$PG_DIR/data" -l "$PG_DIR/server.log" -w -s \
+        -o "-c listen_addresses='' -k $PG_DIR -c fsync=off -c max_connections=200" start
+    "$PG_BIN/createdb" -h "$PG_DIR" -U somlab somlab
+    export SOMLAB_TEST_POSTGRES_URL="postgresql+psycopg://somlab@/somlab?host=$PG_DIR"
+    echo "postgres.sh: PostgreSQL ($("$PG_BIN/postgres" --version)) at $SOMLAB_TEST_POSTGRES_URL" >&2
+}
+
+pg_stop() {
+    if [ -n "$PG_DIR" ] && [ -d "$PG_DIR/data" ]; then
+        as_pg "$PG_BIN/pg_ctl" -D "$PG_DIR/data" -m immediate -w -s stop || true
+    fi
+    [ -n "$PG_DIR" ] && rm -rf "$PG_DIR"
+    PG_DIR=""
+}
+
+if [ "$#" -eq 0 ]; then
+    echo "usage: bash .ci/postgres.sh CMD [ARGS...]" >&2
+    exit 2
+fi
+trap pg_stop EXIT
+trap 'exit 130' INT TERM
+pg_start
+"$@"
