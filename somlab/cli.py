@@ -433,23 +433,32 @@ def parser() -> argparse.ArgumentParser:
     return p
 
 
-def _sigterm(signum: int, frame: Any) -> None:
-    raise KeyboardInterrupt(f"signal {signum}")
+def _stop(signum: int, frame: Any) -> None:
+    """SIGINT/SIGTERM: a training run stops after its current batch (so its resume is
+    exact); anything else, or a second signal, stops at once."""
+    train = sys.modules.get("somlab.train")  # not (fully) imported: no training is running
+    request = getattr(train, "request_stop", None)
+    if request is None or getattr(train, "_stop_requested", True) or not request():
+        raise KeyboardInterrupt(f"signal {signum}")
+    print("somlab: stopping after this batch (again to stop now)", file=sys.stderr)
 
 
 def main(argv: list[str] | None = None) -> int:
     import signal
 
     args: Any = parser().parse_args(argv)
-    # a stopped run is checkpointed and marked KILLED; the caller's handler comes back after
-    previous = signal.signal(signal.SIGTERM, _sigterm)
+    # a stopped run is checkpointed and marked KILLED; the caller's handlers come back after
+    previous = {s: signal.signal(s, _stop) for s in (signal.SIGTERM, signal.SIGINT)}
     try:
         return args.func(args)
     except KeyboardInterrupt:
         print("somlab: interrupted; the run was checkpointed and marked KILLED", file=sys.stderr)
         return 130
     finally:
-        signal.signal(signal.SIGTERM, previous)
+        for sig, handler in previous.items():
+            signal.signal(sig, handler)
+        if "somlab.train" in sys.modules:
+            sys.modules["somlab.train"].clear_stop()
 
 
 if __name__ == "__main__":

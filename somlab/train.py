@@ -666,6 +666,27 @@ def make_generator(config: RunConfig) -> torch.Generator:
 Logger = Callable[[dict[str, float], int], None]
 
 
+_stop_requested = False
+_running = 0  # Trainer.run calls in progress in this process
+
+
+def request_stop() -> bool:
+    """Asks the running trainer to stop after its current batch (the CLI's SIGINT/SIGTERM
+    handler calls this). Stopping on a batch boundary makes the checkpoint written then
+    exactly one a periodic checkpoint could have been, so the resumed run is bitwise the
+    uninterrupted one. Returns False when no trainer is running (stop at once instead)."""
+    global _stop_requested
+    if not _running:
+        return False
+    _stop_requested = True
+    return True
+
+
+def clear_stop() -> None:
+    global _stop_requested
+    _stop_requested = False
+
+
 class Trainer:
     """Runs the phases of one training run and reports metrics through ``log``.
 
@@ -738,7 +759,16 @@ class Trainer:
         self.learners = self._build_learners(optimizer_states)
 
     def run(self) -> dict[str, float]:
-        """Runs every phase; returns the last logged metrics."""
+        """Runs every phase; returns the last logged metrics. After :func:`request_stop` it
+        raises KeyboardInterrupt at the end of the current batch."""
+        global _running
+        _running += 1
+        try:
+            return self._run()
+        finally:
+            _running -= 1
+
+    def _run(self) -> dict[str, float]:
         phases = self.phases()
         frozen_offset = sum(p[1] for p in phases if p[0] == "frozen")
         for name, episodes, overlap, learn in phases:
@@ -811,6 +841,8 @@ class Trainer:
             if self.save is not None and learn and (done >= next_ckpt or done >= episodes):
                 self.save(self.state_dict())
                 next_ckpt += tc.checkpoint_every
+            if _stop_requested:  # a batch boundary: the caller checkpoints this state
+                raise KeyboardInterrupt("stop requested")
         if self.stopped_early:
             if window:
                 flush()

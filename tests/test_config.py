@@ -123,7 +123,7 @@ INVALID = [
         ["train.lr"],
         id="lr-inf",
     ),
-    pytest.param(["seed=-1"], ["seed", ">= 0"], id="seed"),
+    pytest.param(["seed=-1"], ["seed", "[0, 2**63)"], id="seed"),
     pytest.param(["episodes=0"], ["episodes", ">= 1"], id="episodes"),
     # choices
     pytest.param({"game": "chess"}, ["'chess'", "coin, recipe, door"], id="game"),

@@ -277,11 +277,11 @@ def somlab(home: Path, *args: str) -> subprocess.Popen:
 def test_sigterm_checkpoints_marks_killed_and_resume_finishes(project, capsys):
     """A real ``somlab train`` gets SIGTERM once it has a checkpoint: it exits 130, the run
     is KILLED with a loadable checkpoint, and ``somlab train --resume`` (here in-process:
-    this process becomes the owner) finishes it. A time limit ends the resumed run, so the
-    budget of episodes can be large enough that the first process is always stopped
-    mid-run."""
-    argv = ["train", "--game", "coin", "--model", "nom", "--seed", "9", "--episodes", "10000000"]
-    argv += [a for s in [*SMALL, "train.time_limit_s=3"] for a in ("--set", s)]
+    this process becomes the owner) finishes it. The budget (100 batches) is long beside
+    the first checkpoint (2 batches), so the signal lands mid-run; the trainer stops after
+    its current batch."""
+    argv = ["train", "--game", "coin", "--model", "nom", "--seed", "9", "--episodes", "400"]
+    argv += [a for s in SMALL for a in ("--set", s)]
     known = set(project.glob("mlartifacts/coin/*/artifacts/checkpoints/latest.pt"))
     proc = somlab(project, *argv)
     try:

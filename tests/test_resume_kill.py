@@ -1,6 +1,7 @@
-"""A real training process killed with SIGKILL and resumed with ``somlab train --resume``
-ends with the parameters and metrics of an uninterrupted run of the same seed. Its run, left
-RUNNING by the dead process, is known as stale (not alive, not finished) until then."""
+"""A real training process killed with SIGKILL, or stopped with SIGTERM, and resumed with
+``somlab train --resume`` ends with the parameters and metrics of an uninterrupted run of
+the same seed. A SIGKILLed run, left RUNNING by the dead process, is known as stale (not
+alive, not finished) until then; a SIGTERMed one stops on a batch boundary, KILLED."""
 
 from __future__ import annotations
 
@@ -58,11 +59,15 @@ def store(home):
     return MlflowClient(f"sqlite:///{home / 'mlflow.db'}")
 
 
-def param_hash(home, run_id):
+def checkpoint(home, run_id):
     import torch
 
     path = home / "mlartifacts" / "coin" / run_id / "artifacts" / "checkpoints" / "latest.pt"
-    state = torch.load(path, weights_only=True)
+    return torch.load(path, weights_only=True)
+
+
+def param_hash(home, run_id):
+    state = checkpoint(home, run_id)
     h = hashlib.sha256()
     for agent in state["agents"]:
         for name, tensor in sorted(agent.items()):
@@ -77,22 +82,31 @@ def history(client, run_id, key="train/reward"):
     ]
 
 
-@pytest.mark.slow
-def test_sigkill_then_resume_matches_uninterrupted(tmp_path, monkeypatch):
-    ref_home, home = tmp_path / "ref", tmp_path / "killed"
-    ref_home.mkdir()
-    home.mkdir()
-    for h in (ref_home, home):  # create both stores before any other process touches them
-        store(h).search_experiments()
-    ref = somlab(ref_home, *ARGS)
+@pytest.fixture(scope="module")
+def reference(tmp_path_factory):
+    """An uninterrupted run of ``ARGS``: (home, run id)."""
+    home = tmp_path_factory.mktemp("ref")
+    store(home).search_experiments()
+    ref = somlab(home, *ARGS)
     assert ref.returncode == 0, ref.stderr[-2000:]
-    ref_id = ref.stdout.strip().splitlines()[-1].split()[-1]
+    return home, ref.stdout.strip().splitlines()[-1].split()[-1]
 
+
+@pytest.mark.slow
+@pytest.mark.parametrize("sig", [signal.SIGKILL, signal.SIGTERM], ids=["sigkill", "sigterm"])
+def test_stop_then_resume_matches_uninterrupted(sig, reference, tmp_path, monkeypatch):
+    """SIGKILL: the run is left RUNNING (stale) and resumes from its last periodic
+    checkpoint. SIGTERM: the trainer stops after its current batch, checkpoints there and
+    marks the run KILLED. Either way the resumed run equals the uninterrupted one."""
+    ref_home, ref_id = reference
+    home = tmp_path / "stopped"
+    home.mkdir()
+    store(home).search_experiments()  # create the store before the process touches it
     proc = somlab(home, *ARGS, wait=False)
     client = None
     run_id = None
     deadline = time.time() + 300
-    while time.time() < deadline:  # kill after the second checkpoint, mid-run
+    while time.time() < deadline:  # stop after the second checkpoint, mid-run
         time.sleep(0.2)
         client = client or store(home)
         runs = client.search_runs([e.experiment_id for e in client.search_experiments()])
@@ -101,20 +115,26 @@ def test_sigkill_then_resume_matches_uninterrupted(tmp_path, monkeypatch):
             steps = [s for s, _ in history(client, run_id)]
             if steps and max(steps) >= 80:
                 break
-    assert run_id is not None and proc.poll() is None, "the run finished before it was killed"
+    assert run_id is not None and proc.poll() is None, "the run finished before it was stopped"
     assert tracking.run_liveness(client.get_run(run_id)) == "alive"
-    proc.send_signal(signal.SIGKILL)
-    proc.wait()
+    proc.send_signal(sig)
+    _, err = proc.communicate(timeout=120)
     run = client.get_run(run_id)
-    assert run.info.status == "RUNNING"  # left behind by the dead process
-    assert tracking.run_liveness(run) == "stale"
-    assert run.data.tags["somlab.pid"] == str(proc.pid)
-    with monkeypatch.context() as m:  # the analysis's view: not a finished run
-        m.setenv("MLFLOW_TRACKING_URI", "")
-        m.setenv("SOMLAB_HOME", str(home))
-        assert tracking.runs_frame("coin").empty
-        assert list(tracking.runs_frame("coin", status=None).status) == ["RUNNING"]
-        mlflow.set_tracking_uri(None)
+    if sig == signal.SIGKILL:
+        assert run.info.status == "RUNNING"  # left behind by the dead process
+        assert tracking.run_liveness(run) == "stale"
+        assert run.data.tags["somlab.pid"] == str(proc.pid)
+        with monkeypatch.context() as m:  # the analysis's view: not a finished run
+            m.setenv("MLFLOW_TRACKING_URI", "")
+            m.setenv("SOMLAB_HOME", str(home))
+            assert tracking.runs_frame("coin").empty
+            assert list(tracking.runs_frame("coin", status=None).status) == ["RUNNING"]
+            mlflow.set_tracking_uri(None)
+    else:
+        assert proc.returncode == 130, err[-2000:]
+        assert run.info.status == "KILLED"
+        stopped_at = checkpoint(home, run_id)["episodes_done"]["train"]
+        assert 80 <= stopped_at < 480 and stopped_at % 8 == 0  # a batch boundary, mid-run
 
     resumed = somlab(home, "train", "--resume", run_id)
     assert resumed.returncode == 0, resumed.stderr[-2000:]

@@ -165,13 +165,9 @@ def test_make_ui_and_dashboard_bind_localhost():
 
 
 @NEEDS_MAKE
-@pytest.mark.xfail(
-    strict=True,
-    reason="Makefile: `HOST ?= 127.0.0.1` takes HOST from the environment (tcsh exports the "
-    "machine's name as HOST), which exposes the UIs; a `:=` default, overridden only by "
-    "`make ui HOST=...`, would not",
-)
 def test_a_stray_host_variable_does_not_expose_the_uis():
+    """tcsh exports the machine's name as HOST: the Makefile's `:=` default ignores it (only
+    `make ui HOST=...` overrides it)."""
     env = dict(os.environ, HOST=os.uname().nodename)
     for line in make_dry_run(env):
         assert host_of(line) == "127.0.0.1", line
