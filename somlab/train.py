@@ -17,6 +17,7 @@ import time
 from collections import defaultdict
 from collections.abc import Callable
 from dataclasses import dataclass
+from functools import partial
 from typing import Any, NamedTuple
 
 import torch
@@ -173,21 +174,34 @@ def actor_critic_loss(
 # ----------------------------------------------------------------------------- update
 
 
-def agent_outputs(agent: Agent, seq: Sequences, detach_opponent: bool = True):
-    """Re-runs the agent's networks over its own-turn sequences (with gradients)."""
+def model_outputs(
+    kind: str,
+    unroll_net: Callable,
+    unroll_opponent: Callable | None,
+    seq: Sequences,
+    detach_opponent: bool = True,
+):
+    """The policy outputs and (IPP, SPP) the other's-action logits of one model kind over
+    own-turn sequences, given how to unroll its policy and opponent networks."""
     aux_logits = None
-    if agent.kind == "spp":
-        opp_out, h_opp = agent.opponent_net.unroll(seq.obs, seq.z_self, None)
+    if kind == "spp":
+        opp_out, h_opp = unroll_opponent(seq.obs, seq.z_self, None)
         aux_logits = opp_out.logits
         z_b = h_opp.detach() if detach_opponent else h_opp
-    elif agent.kind in ("som", "tog"):
+    elif kind in ("som", "tog"):
         z_b = seq.z_other
     else:
         z_b = None
-    out, _ = agent.net.unroll(seq.obs, seq.z_self, z_b)
-    if agent.kind == "ipp":
+    out, _ = unroll_net(seq.obs, seq.z_self, z_b)
+    if kind == "ipp":
         aux_logits = out.pred_logits
     return out, aux_logits
+
+
+def agent_outputs(agent: Agent, seq: Sequences, detach_opponent: bool = True):
+    """Re-runs the agent's networks over its own-turn sequences (with gradients)."""
+    opponent = agent.opponent_net.unroll if agent.opponent_net is not None else None
+    return model_outputs(agent.kind, agent.net.unroll, opponent, seq, detach_opponent)
 
 
 def _index(seq: Sequences, cols: torch.Tensor) -> Sequences:
@@ -306,19 +320,8 @@ def pool_sequences(
 
 def pool_outputs(pool: StackedAgent, seq: Sequences, detach_opponent: bool = True):
     """:func:`agent_outputs` for P stacked agents over pooled ``[K, P, N, ...]`` sequences."""
-    aux_logits = None
-    if pool.kind == "spp":
-        opp_out, h_opp = unroll(pool.opponent, seq.obs, seq.z_self, None)
-        aux_logits = opp_out.logits
-        z_b = h_opp.detach() if detach_opponent else h_opp
-    elif pool.kind in ("som", "tog"):
-        z_b = seq.z_other
-    else:
-        z_b = None
-    out, _ = unroll(pool.net, seq.obs, seq.z_self, z_b)
-    if pool.kind == "ipp":
-        aux_logits = out.pred_logits
-    return out, aux_logits
+    opponent = partial(unroll, pool.opponent) if pool.opponent is not None else None
+    return model_outputs(pool.kind, partial(unroll, pool.net), opponent, seq, detach_opponent)
 
 
 def clip_grad_norm_per_agent_(grads: list[torch.Tensor], max_norm: float) -> torch.Tensor:
