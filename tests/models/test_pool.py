@@ -18,7 +18,7 @@ import torch
 import torch.nn.functional as F
 
 from somlab.config import GameConfig, RunConfig, apply_overrides
-from somlab.games import DoorGame, make
+from somlab.games import make
 from somlab.models import pool
 from somlab.models.agents import MODEL_KINDS, Agent
 from somlab.models.inference import advance_other_state, infer_other_goal
@@ -44,6 +44,7 @@ from somlab.train import (
 )
 from tests.models import single_thread  # noqa: F401 (autouse fixture)
 from tests.models.test_inference import reference_inference
+from tests.test_rollout import DoorAtTheDoor
 
 H = 16  # small hidden size (Door's is 128; the arithmetic does not depend on it)
 ATOL = RTOL = 1e-5
@@ -318,17 +319,6 @@ def test_pool_of_one_equals_the_library_fast_path():
 
 
 # --------------------------------------------------------------------------- play_batch
-
-
-class DoorAtTheDoor(DoorGame):
-    """Door with slot 0 in its own open door cell (episodes often end early)."""
-
-    def _reset(self) -> None:
-        super()._reset()
-        self.pos[:, 0, 0] = self.goals[:, 0]
-        self.pos[:, 0, 1] = 1
-        self.pos[:, 1, 0] = self.goals[:, 0]
-        self.pos[:, 1, 1] = self.width - 1
 
 
 @torch.no_grad()
