@@ -182,7 +182,14 @@ class TrainerBench:
             ids = draw_agent_ids(cfg, game.batch_size, self.generator, self.device)
             for a in self.agents:
                 a.eval()
-            ro = play_batch(game, self.agents, ids, self.generator, self.inference)
+            ro = play_batch(
+                game,
+                self.agents,
+                ids,
+                self.generator,
+                self.inference,
+                sparse_obs=cfg.train.sparse_observations,
+            )
             batch_metrics(cfg.game, ro, [a.kind for a in self.agents])
         t1 = time.perf_counter()
         with torch.profiler.record_function("bench/update"):

@@ -136,6 +136,10 @@ class TrainConfig:
     ppo_clip: float = 0.2
     max_grad_norm: float = 0.5
     """Gradient-norm clip; 0 disables."""
+    sparse_observations: bool = True
+    """Compute the LSTM input projection from the observations' non-zero features only
+    (:mod:`somlab.models.sparse`; the same sum, exact up to its order, ~10x fewer terms on
+    the default frame). False: the dense matrix product (may be faster on a GPU)."""
     device: str = "cpu"
     """"cpu" or "cuda" (never required)."""
     threads: int = 0

@@ -83,7 +83,9 @@ def evaluate(
     with torch.no_grad():
         while played < episodes:
             ids = draw_agent_ids(played_config, game.batch_size, generator, game.device)
-            ro = play_batch(game, agents, ids, generator, inference)
+            ro = play_batch(
+                game, agents, ids, generator, inference, sparse_obs=config.train.sparse_observations
+            )
             n = min(game.batch_size, episodes - played)
             for k, v in batch_metrics(config.game, ro, kinds).items():
                 if not math.isnan(v):

@@ -27,6 +27,7 @@ from somlab.models import pool
 from somlab.models.agents import Agent
 from somlab.models.network import LSTMState
 from somlab.models.pool import RowGroups, StackedAgent, group_by_kind, group_rows, stack_agents
+from somlab.models.sparse import sparse_rows
 
 
 @dataclass
@@ -114,6 +115,7 @@ def play_batch(
     generator: torch.Generator,
     inference: InferenceSettings,
     greedy: bool = False,
+    sparse_obs: bool = True,
 ) -> Rollout:
     """Plays B episodes of ``game`` (reset here) with ``agents``; ``agent_ids`` ``[B, 2]``
     maps each episode's slots to agents (Coin/Recipe: slot s -> agent s; Door: the pool).
@@ -121,7 +123,9 @@ def play_batch(
     The agents of one kind act (and infer) together on stacked weights
     (:mod:`somlab.models.pool`). Random numbers per step: one ``multinomial`` over the B
     episodes for the actions (unless ``greedy``), then per inference iteration one
-    ``[N, K]`` Gumbel draw over the N episodes whose observer is a SOM agent.
+    ``[N, K]`` Gumbel draw over the N episodes whose observer is a SOM agent. With
+    ``sparse_obs`` the networks read each step's observation as its non-zero features
+    (:mod:`somlab.models.sparse`; the same sums).
     """
     game.reset()
     B, T, dev = game.batch_size, game.max_steps, game.device
@@ -165,9 +169,10 @@ def play_batch(
         observer = 1 - acting
         live = ~game.done
         obs = game.observe(acting)
+        obs_in = sparse_rows(obs) if sparse_obs else obs  # what the networks read
         for stack, rows, rg in groups.rows(agent_ids[ar, acting]):
             slot = acting[rows]
-            obs_g = rg.gather(obs[rows])
+            obs_g = rg.gather(obs_in[rows])
             z_self = rg.gather(goal_onehot[rows, slot])
             z_b = None  # [N, ·] in row order
             z_b_g = None  # [P, M, ·] per agent
@@ -206,7 +211,7 @@ def play_batch(
                 z_new, advanced = pool.infer_and_advance(
                     stack.net,
                     rg,
-                    obs[rows],
+                    obs_in[rows],
                     goal_onehot[rows, slot],
                     z_old,
                     saved,

@@ -41,6 +41,7 @@ from somlab.models.pool import (
     unstack,
     write_back,
 )
+from somlab.models.sparse import sparse_rows
 from somlab.rollout import InferenceSettings, Rollout, Sequences, play_batch, slot_sequences
 
 # ----------------------------------------------------------------------------- losses
@@ -476,6 +477,8 @@ def update_pool(
     first = agents[0]
     params = stack_parameters(agents, requires_grad=True)
     adv, returns = advantages(seq, config, dim=(0, 2))
+    if tc.sparse_observations:
+        seq = seq._replace(obs=sparse_rows(seq.obs))
     P = len(agents)
     sums: dict[str, torch.Tensor] = {}
     taken = seq.actions.new_zeros(P, dtype=torch.float64)
@@ -825,7 +828,14 @@ class Trainer:
             ids = draw_agent_ids(self.config, game.batch_size, self.generator, self.device)
             for a in self.agents:
                 a.eval()
-            ro = play_batch(game, self.agents, ids, self.generator, self.inference)
+            ro = play_batch(
+                game,
+                self.agents,
+                ids,
+                self.generator,
+                self.inference,
+                sparse_obs=self.config.train.sparse_observations,
+            )
             metrics = batch_metrics(self.config.game, ro, [a.kind for a in self.agents])
             if learn:
                 metrics.update(self._learn(ro, game.num_goals))

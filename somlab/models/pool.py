@@ -35,6 +35,7 @@ import torch.nn.functional as F
 from somlab.models.agents import Agent
 from somlab.models.inference import sgd_on_estimate
 from somlab.models.network import LSTMState, NetOutput, lstm_update
+from somlab.models.sparse import SparseRows, sparse_matmul
 
 # ----------------------------------------------------------------------------- rows
 
@@ -226,12 +227,20 @@ def _linear(x: torch.Tensor, w: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
 
 
 def input_gates(
-    net: StackedPolicy, obs: torch.Tensor, z_a: torch.Tensor, z_b: torch.Tensor | None
+    net: StackedPolicy,
+    obs: torch.Tensor | SparseRows,
+    z_a: torch.Tensor,
+    z_b: torch.Tensor | None,
 ) -> torch.Tensor:
-    """``PolicyNetwork.input_gates`` for ``[P, ..., ·]`` inputs."""
+    """``PolicyNetwork.input_gates`` for ``[P, ..., ·]`` inputs; ``obs`` dense or, the fast
+    path, :class:`~somlab.models.sparse.SparseRows` (the same sum over its non-zeros)."""
     no_b = z_b is None or net.w_in.shape[1] == net.obs_dim + net.goal_dim
-    parts = [obs, z_a] if no_b else [obs, z_a, z_b]
-    return _linear(torch.cat(parts, dim=-1), net.w_in, net.b_in)
+    if not isinstance(obs, SparseRows):
+        parts = [obs, z_a] if no_b else [obs, z_a, z_b]
+        return _linear(torch.cat(parts, dim=-1), net.w_in, net.b_in)
+    goals = (z_a if no_b else torch.cat([z_a, z_b], dim=-1)).to(net.w_in.dtype)
+    w_goals = net.input_blocks()[1] if no_b else net.w_in[:, net.obs_dim :]
+    return sparse_matmul(obs, net.w_in) + _linear(goals, w_goals, net.b_in)
 
 
 def cell(net: StackedPolicy, gates_in: torch.Tensor, state: LSTMState) -> LSTMState:
@@ -275,7 +284,7 @@ def unroll(
     returns outputs ``[T, P, M, ...]`` and hidden states ``[T, P, M, H]``."""
     T, P, M = obs.shape[:3]
 
-    def per_agent(x: torch.Tensor | None) -> torch.Tensor | None:  # [T, P, M, d] -> [P, T, M, d]
+    def per_agent(x):  # [T, P, M, d] -> [P, T, M, d] (tensor, SparseRows or None)
         return None if x is None else x.transpose(0, 1)
 
     gates_in = input_gates(net, per_agent(obs), per_agent(z_a), per_agent(z_b))  # [P, T, M, 4H]
@@ -319,8 +328,14 @@ def infer_and_advance(
     with torch.no_grad():
         c = groups.gather(saved_state.c)
         # Constant over the iterations: observation, own goal, recurrence and biases.
+        obs_g = groups.gather(obs_other_view)
         fixed = (
-            torch.baddbmm(net.b_in + net.b_hh, groups.gather(obs_other_view), w_obs)
+            sparse_matmul(obs_g, net.w_in.detach()) + net.b_in + net.b_hh
+            if isinstance(obs_g, SparseRows)
+            else torch.baddbmm(net.b_in + net.b_hh, obs_g, w_obs)
+        )
+        fixed = (
+            fixed
             + torch.bmm(groups.gather(z_self), w_goal_b)
             + torch.bmm(groups.gather(saved_state.h), net.w_hh)
         )

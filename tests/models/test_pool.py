@@ -24,6 +24,7 @@ from somlab.models.agents import MODEL_KINDS, Agent
 from somlab.models.inference import advance_other_state, infer_other_goal
 from somlab.models.network import LSTMState
 from somlab.models.pool import group_by_kind, group_rows, stack_agents, stack_parameters
+from somlab.models.sparse import sparse_rows
 from somlab.rollout import InferenceSettings, Rollout, play_batch
 from somlab.train import (
     StackedAdam,
@@ -132,9 +133,15 @@ def test_stack_parameters_layout_and_write_back():
 # --------------------------------------------------------------------------- network
 
 
+def as_input(obs: torch.Tensor, sparse: bool):
+    """What the pool reads: the dense rows, or their non-zeros (the fast path)."""
+    return sparse_rows(obs) if sparse else obs
+
+
+@pytest.mark.parametrize("sparse", [False, True])
 @pytest.mark.parametrize("game,P", [("door", 5), ("coin", 2)])
 @pytest.mark.parametrize("kind", MODEL_KINDS)
-def test_step_equals_per_agent_step(kind: str, game: str, P: int):
+def test_step_equals_per_agent_step(kind: str, game: str, P: int, sparse: bool):
     D, G, A = dims = game_dims(game)
     agents = make_agents([kind] * P, dims)
     stack = stack_agents(agents)
@@ -146,10 +153,11 @@ def test_step_equals_per_agent_step(kind: str, game: str, P: int):
     z_a = F.one_hot(torch.randint(G, (N,), generator=g), G).float()
     z_b = F.one_hot(torch.randint(G, (N,), generator=g), G).float()
     state = LSTMState(torch.randn(N, H, generator=g), torch.randn(N, H, generator=g))
+    obs_in = as_input(obs, sparse)
     if kind == "spp":  # the opponent network's step, whose hidden state is the policy's z_b
         out, new = pool.step(
             stack.opponent,
-            rg.gather(obs),
+            rg.gather(obs_in),
             rg.gather(z_a),
             None,
             LSTMState(rg.gather(state.h), rg.gather(state.c)),
@@ -167,7 +175,7 @@ def test_step_equals_per_agent_step(kind: str, game: str, P: int):
         z_b = None
     out, new = pool.step(
         stack.net,
-        rg.gather(obs),
+        rg.gather(obs_in),
         rg.gather(z_a),
         None if z_b is None else rg.gather(z_b),
         LSTMState(rg.gather(state.h), rg.gather(state.c)),
@@ -187,8 +195,9 @@ def test_step_equals_per_agent_step(kind: str, game: str, P: int):
             assert out.pred_logits is None
 
 
+@pytest.mark.parametrize("sparse", [False, True])
 @pytest.mark.parametrize("kind", MODEL_KINDS)
-def test_unroll_equals_per_agent_unroll(kind: str):
+def test_unroll_equals_per_agent_unroll(kind: str, sparse: bool):
     D, G, A = dims = game_dims("door")
     P, T, M = 5, 6, 4
     agents = make_agents([kind] * P, dims, seed=5)
@@ -197,12 +206,13 @@ def test_unroll_equals_per_agent_unroll(kind: str):
     obs = (torch.rand(T, P, M, D, generator=g) < 0.05).float()
     z_a = F.one_hot(torch.randint(G, (T, P, M), generator=g), G).float()
     z_b = F.one_hot(torch.randint(G, (T, P, M), generator=g), G).float()
+    obs_in = as_input(obs, sparse)
     if kind == "spp":
-        opp, h_opp = pool.unroll(stack.opponent, obs, z_a, None)
+        opp, h_opp = pool.unroll(stack.opponent, obs_in, z_a, None)
         z_b = h_opp
     elif kind in ("nom", "ipp"):
         z_b = None
-    out, h = pool.unroll(stack.net, obs, z_a, z_b)
+    out, h = pool.unroll(stack.net, obs_in, z_a, z_b)
     assert out.logits.shape == (T, P, M, A) and h.shape == (T, P, M, H)
     for i, agent in enumerate(agents):
         if kind == "spp":
@@ -237,8 +247,9 @@ def inference_problem(P: int, N: int, dims: tuple[int, int, int], seed: int):
     return agents, member, obs, z_self, z, saved, actions
 
 
+@pytest.mark.parametrize("sparse", [False, True])
 @pytest.mark.parametrize("game,P", [("door", 5), ("coin", 2)])
-def test_pool_inference_equals_algorithm_1_per_agent(game: str, P: int):
+def test_pool_inference_equals_algorithm_1_per_agent(game: str, P: int, sparse: bool):
     """Estimates after several iterations and f_other's next state, per agent, with the
     noise of each row (one [N, K] draw per iteration, as the pool draws it)."""
     dims = game_dims(game)
@@ -246,7 +257,17 @@ def test_pool_inference_equals_algorithm_1_per_agent(game: str, P: int):
     agents, member, obs, z_self, z, saved, actions = inference_problem(P, N, dims, seed)
     rg = group_rows(member, P)
     z_new, advanced = pool.infer_and_advance(
-        stack_agents(agents).net, rg, obs, z_self, z, saved, actions, steps, lr, 1.0, gen(8)
+        stack_agents(agents).net,
+        rg,
+        as_input(obs, sparse),
+        z_self,
+        z,
+        saved,
+        actions,
+        steps,
+        lr,
+        1.0,
+        gen(8),
     )
     g = gen(8)
     noise = [torch.rand((N, dims[1]), generator=g) for _ in range(steps)]
@@ -263,8 +284,9 @@ def test_pool_inference_equals_algorithm_1_per_agent(game: str, P: int):
         close(advanced.c[rows], adv.c)
 
 
+@pytest.mark.parametrize("sparse", [False, True])
 @pytest.mark.parametrize("game,P", [("door", 5), ("coin", 2)])
-def test_pool_inference_gradient_per_row(game: str, P: int):
+def test_pool_inference_gradient_per_row(game: str, P: int, sparse: bool):
     """One iteration from the paper's uniform start: each row moves by -lr times the gradient
     of its own agent's cross-entropy (autograd through the full per-agent network)."""
     D, G, A = dims = game_dims(game)
@@ -275,7 +297,7 @@ def test_pool_inference_gradient_per_row(game: str, P: int):
     z1, _ = pool.infer_and_advance(
         stack_agents(agents).net,
         group_rows(member, P),
-        obs,
+        as_input(obs, sparse),
         z_self,
         z0,
         saved,

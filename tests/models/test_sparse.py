@@ -1,0 +1,82 @@
+"""The sparse input projection (somlab/models/sparse.py) against the dense matrix product."""
+
+from __future__ import annotations
+
+import pytest
+import torch
+
+from somlab.games import make
+from somlab.models.sparse import SparseRows, sparse_matmul, sparse_rows
+from tests.models import single_thread  # noqa: F401 (autouse fixture)
+
+
+def few_hot(shape: tuple[int, ...], density: float, seed: int) -> torch.Tensor:
+    g = torch.Generator().manual_seed(seed)
+    x = (torch.rand(shape, generator=g) < density).float()
+    return x * torch.randint(1, 4, shape, generator=g).float()  # values other than 1 too
+
+
+def test_sparse_rows_round_trip_and_layout():
+    x = few_hot((3, 4, 50), 0.1, seed=0)
+    x[1, 2] = 0.0  # an all-zero row
+    sp = sparse_rows(x)
+    assert sp.shape == x.shape
+    assert sp.idx.shape[:-1] == x.shape[:-1] and sp.idx.dtype == torch.long
+    assert sp.idx.shape[-1] == int((x != 0).sum(-1).max())  # F = most non-zeros of a row
+    assert torch.equal(sp.to_dense(), x)
+    assert torch.equal(sp.val[1, 2], torch.zeros_like(sp.val[1, 2]))  # padding adds 0
+    # indexing and transposing act on the leading dimensions only
+    assert torch.equal(sp[1].to_dense(), x[1])
+    assert torch.equal(sp[:, torch.tensor([3, 0])].to_dense(), x[:, [3, 0]])
+    assert torch.equal(sp.transpose(0, 1).to_dense(), x.transpose(0, 1))
+
+
+def test_sparse_rows_of_an_all_zero_batch():
+    sp = sparse_rows(torch.zeros(4, 7))
+    assert sp.idx.shape == (4, 1) and torch.equal(sp.to_dense(), torch.zeros(4, 7))
+
+
+@pytest.mark.parametrize("extra_rows", [0, 6])
+def test_sparse_matmul_forward_and_weight_gradient_equal_the_dense(extra_rows: int):
+    """Same products and same weight gradient as ``x @ w[:, :D]``; ``w`` may have more rows
+    (the LSTM's whole input weight, goal rows after the observation's)."""
+    P, N, D, O = 3, 11, 40, 8
+    x = few_hot((P, 2, N, D), 0.15, seed=1)
+    g = torch.Generator().manual_seed(2)
+    w = torch.randn(P, D + extra_rows, O, generator=g, dtype=torch.float64)
+    w_dense = w.clone().requires_grad_(True)
+    w_sparse = w.clone().requires_grad_(True)
+    x64 = x.double()
+    dense = torch.einsum("pand,pdo->pano", x64, w_dense[:, :D])
+    sparse = sparse_matmul(sparse_rows(x64), w_sparse)
+    assert sparse.shape == (P, 2, N, O)
+    torch.testing.assert_close(sparse, dense)
+    upstream = torch.randn(P, 2, N, O, generator=g, dtype=torch.float64)
+    (dense * upstream).sum().backward()
+    (sparse * upstream).sum().backward()
+    assert w_sparse.grad.abs().sum() > 0
+    torch.testing.assert_close(w_sparse.grad, w_dense.grad)
+    if extra_rows:  # rows the observations do not reach get no gradient from this product
+        assert torch.equal(w_sparse.grad[:, D:], torch.zeros_like(w_sparse.grad[:, D:]))
+
+
+def test_sparse_matmul_gradcheck():
+    x = sparse_rows(few_hot((2, 5, 9), 0.3, seed=3).double())
+    w = torch.randn(2, 9, 4, dtype=torch.float64, requires_grad=True)
+    assert torch.autograd.gradcheck(lambda w: sparse_matmul(x, w), (w,))
+
+
+def test_sparse_matmul_refuses_rows_wider_than_the_weight():
+    with pytest.raises(ValueError, match="width 9"):
+        sparse_matmul(sparse_rows(torch.ones(1, 2, 9)), torch.zeros(1, 8, 3))
+
+
+@pytest.mark.parametrize("game", ["coin", "recipe", "door"])
+def test_game_observations_are_few_hot(game: str):
+    """The saving is real: each game's observation has few non-zeros (default frame)."""
+    env = make(game, batch_size=16, seed=0, frame="egocentric")
+    env.reset()
+    obs = env.observe(env.acting_agent())
+    sp = sparse_rows(obs)
+    assert isinstance(sp, SparseRows) and torch.equal(sp.to_dense(), obs)
+    assert sp.idx.shape[-1] <= obs.shape[-1] // 4
