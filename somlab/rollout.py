@@ -27,7 +27,7 @@ from somlab.models import pool
 from somlab.models.agents import Agent
 from somlab.models.network import LSTMState
 from somlab.models.pool import RowGroups, StackedAgent, group_by_kind, group_rows, stack_agents
-from somlab.models.sparse import sparse_rows
+from somlab.models.sparse import SparseRows, sparse_rows, stack_rows
 
 
 @dataclass
@@ -66,6 +66,7 @@ class Rollout:
     goals: torch.Tensor  # [B, 2]
     agent_ids: torch.Tensor  # [B, 2] learner index of each slot
     z_other_in: dict[int, torch.Tensor] = field(default_factory=dict)  # slot -> [T, B, G]
+    obs_rows: SparseRows | None = None  # [T, B, D] ``obs`` as its non-zeros (sparse_obs)
     estimate: torch.Tensor | None = None  # [T, B] argmax estimate of the observer after step t
     pred_correct: torch.Tensor | None = None  # [T, B] float: predicted other's next action
     stats: dict[str, torch.Tensor] = field(default_factory=dict)
@@ -163,6 +164,7 @@ def play_batch(
         s for s in (0, 1) if agents[int(agent_ids[0, s])].kind in ("som", "tog")
     ]  # the kind of a slot is the same in every episode of a batch
     z_other_in = torch.zeros(2, T, B, K_goals, device=dev) if z_other_slots else None
+    obs_rows: list[SparseRows] = []
 
     for t in range(T):
         acting = game.acting_agent()
@@ -170,6 +172,8 @@ def play_batch(
         live = ~game.done
         obs = game.observe(acting)
         obs_in = sparse_rows(obs) if sparse_obs else obs  # what the networks read
+        if sparse_obs:
+            obs_rows.append(obs_in)
         for stack, rows, rg in groups.rows(agent_ids[ar, acting]):
             slot = acting[rows]
             obs_g = rg.gather(obs_in[rows])
@@ -249,13 +253,16 @@ def play_batch(
     ro.pred_correct = torch.where(
         pred_next >= 0, ro.pred_correct, torch.full_like(ro.logp, float("nan"))
     )
+    if sparse_obs:
+        ro.obs_rows = stack_rows(obs_rows)
     ro.stats = game.episode_stats()
     ro.stats["ended_at"] = game.ended_at.clone()
     return ro
 
 
-def slot_sequences(ro: Rollout, slot: int, num_goals: int) -> Sequences:
-    """Slot ``slot``'s own turns as ``[K, B, ...]`` sequences (see module docstring)."""
+def slot_sequences(ro: Rollout, slot: int, num_goals: int, sparse: bool = False) -> Sequences:
+    """Slot ``slot``'s own turns as ``[K, B, ...]`` sequences (see module docstring); with
+    ``sparse`` (and ``ro.obs_rows`` recorded) ``obs`` is :class:`SparseRows`."""
     T, B = ro.actions.shape
     K = (T + 1) // 2
     offset = (ro.first_mover != slot).long()  # [B] 0 if this slot moves first
@@ -284,7 +291,7 @@ def slot_sequences(ro: Rollout, slot: int, num_goals: int) -> Sequences:
     z_self = F.one_hot(ro.goals[:, slot], num_goals).float()[None].expand(K, -1, -1)
     z_other = ro.z_other_in.get(slot)
     return Sequences(
-        obs=pick(ro.obs),
+        obs=pick(ro.obs_rows if sparse and ro.obs_rows is not None else ro.obs),
         z_self=z_self,
         z_other=pick(z_other) if z_other is not None else None,
         actions=pick(ro.actions),

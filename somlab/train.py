@@ -41,7 +41,7 @@ from somlab.models.pool import (
     unstack,
     write_back,
 )
-from somlab.models.sparse import sparse_rows
+from somlab.models.sparse import SparseRows, cat_rows, sparse_rows
 from somlab.rollout import InferenceSettings, Rollout, Sequences, play_batch, slot_sequences
 
 # ----------------------------------------------------------------------------- losses
@@ -297,11 +297,14 @@ def pool_sequences(
     padded: every field ``[K, P, N, ...]`` (N = most sequences of any member; padding columns
     invalid), and the number of sequences of each member ``[P]``. Member p's columns are
     those of :func:`learner_sequences` for it, in the same order."""
-    per_slot = [slot_sequences(ro, slot, num_goals) for slot in (0, 1)]
+    per_slot = [slot_sequences(ro, slot, num_goals, sparse=True) for slot in (0, 1)]
     fields = []
     for a, b in zip(*per_slot, strict=True):
         if a is None and b is None:
             fields.append(None)
+            continue
+        if isinstance(a, SparseRows):  # the observations, as their non-zeros
+            fields.append(cat_rows([a, b], dim=1))
             continue
         a = a if a is not None else torch.zeros_like(b)  # a slot whose kind has no z_other
         b = b if b is not None else torch.zeros_like(a)
@@ -477,7 +480,7 @@ def update_pool(
     first = agents[0]
     params = stack_parameters(agents, requires_grad=True)
     adv, returns = advantages(seq, config, dim=(0, 2))
-    if tc.sparse_observations:
+    if tc.sparse_observations and not isinstance(seq.obs, SparseRows):
         seq = seq._replace(obs=sparse_rows(seq.obs))
     P = len(agents)
     sums: dict[str, torch.Tensor] = {}

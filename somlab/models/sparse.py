@@ -47,6 +47,31 @@ class SparseRows:
         return out.scatter_add_(-1, self.idx, self.val)
 
 
+def _pad(rows: SparseRows, width: int) -> SparseRows:
+    extra = width - rows.idx.shape[-1]
+    if extra == 0:
+        return rows
+    return SparseRows(F.pad(rows.idx, (0, extra)), F.pad(rows.val, (0, extra)), rows.dim)
+
+
+def cat_rows(parts: list[SparseRows], dim: int) -> SparseRows:
+    """``torch.cat`` of the dense tensors, along a leading dimension ``dim`` (>= 0)."""
+    width = max(p.idx.shape[-1] for p in parts)
+    parts = [_pad(p, width) for p in parts]
+    return SparseRows(
+        torch.cat([p.idx for p in parts], dim), torch.cat([p.val for p in parts], dim), parts[0].dim
+    )
+
+
+def stack_rows(parts: list[SparseRows]) -> SparseRows:
+    """``torch.stack`` of the dense tensors (a new leading dimension)."""
+    width = max(p.idx.shape[-1] for p in parts)
+    parts = [_pad(p, width) for p in parts]
+    return SparseRows(
+        torch.stack([p.idx for p in parts]), torch.stack([p.val for p in parts]), parts[0].dim
+    )
+
+
 def sparse_rows(x: torch.Tensor) -> SparseRows:
     """The non-zero entries of each row of ``x`` ``[..., D]``, in feature order; one host
     sync (the most non-zeros of any row)."""
@@ -105,5 +130,5 @@ def sparse_matmul(x: SparseRows, w: torch.Tensor) -> torch.Tensor:
         raise ValueError(f"sparse rows of width {x.dim} cannot multiply a [{w.shape[1]}, ·] weight")
     P, lead = w.shape[0], x.idx.shape[1:-1]
     idx = x.idx.reshape(P, -1, x.idx.shape[-1])
-    val = x.val.reshape(P, -1, x.val.shape[-1])
+    val = x.val.reshape(P, -1, x.val.shape[-1]).to(w.dtype)
     return _SparseMatmul.apply(w, idx, val).view(P, *lead, w.shape[-1])

@@ -24,7 +24,7 @@ from somlab.models.agents import MODEL_KINDS, Agent
 from somlab.models.inference import advance_other_state, infer_other_goal
 from somlab.models.network import LSTMState
 from somlab.models.pool import group_by_kind, group_rows, stack_agents, stack_parameters
-from somlab.models.sparse import sparse_rows
+from somlab.models.sparse import SparseRows, sparse_rows
 from somlab.rollout import InferenceSettings, Rollout, play_batch
 from somlab.train import (
     StackedAdam,
@@ -513,6 +513,8 @@ def as_double(ro: Rollout) -> Rollout:
     for name in ("obs", "logp", "values", "rewards"):
         setattr(out, name, getattr(ro, name).double())
     out.z_other_in = {s: z.double() for s, z in ro.z_other_in.items()}
+    if ro.obs_rows is not None:
+        out.obs_rows = SparseRows(ro.obs_rows.idx, ro.obs_rows.val.double(), ro.obs_rows.dim)
     return out
 
 

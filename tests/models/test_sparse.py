@@ -6,7 +6,7 @@ import pytest
 import torch
 
 from somlab.games import make
-from somlab.models.sparse import SparseRows, sparse_matmul, sparse_rows
+from somlab.models.sparse import SparseRows, cat_rows, sparse_matmul, sparse_rows, stack_rows
 from tests.models import single_thread  # noqa: F401 (autouse fixture)
 
 
@@ -80,3 +80,33 @@ def test_game_observations_are_few_hot(game: str):
     sp = sparse_rows(obs)
     assert isinstance(sp, SparseRows) and torch.equal(sp.to_dense(), obs)
     assert sp.idx.shape[-1] <= obs.shape[-1] // 4
+
+
+def test_cat_and_stack_rows_pad_to_the_widest():
+    a, b = few_hot((2, 3, 20), 0.1, seed=4), few_hot((2, 3, 20), 0.5, seed=5)
+    sa, sb = sparse_rows(a), sparse_rows(b)
+    assert sa.idx.shape[-1] < sb.idx.shape[-1]
+    assert torch.equal(cat_rows([sa, sb], dim=1).to_dense(), torch.cat([a, b], dim=1))
+    assert torch.equal(stack_rows([sa, sb]).to_dense(), torch.stack([a, b]))
+
+
+def test_rollout_records_the_observations_sparse_and_sequences_read_them():
+    """play_batch's ``obs_rows`` are its dense ``obs``; the learner's sequences built from
+    them are those built from the dense observations."""
+    from somlab.config import RunConfig, apply_overrides
+    from somlab.rollout import InferenceSettings, play_batch
+    from somlab.train import build_agents, build_game, learner_kinds, pool_sequences
+
+    config = apply_overrides(RunConfig(), ["game=coin", "model=som", "train.batch_size=6"])
+    game = build_game(config, torch.Generator().manual_seed(1))
+    agents = build_agents(config, game, learner_kinds(config))
+    ids = torch.tensor([[0, 1]] * 6)
+    ro = play_batch(game, agents, ids, torch.Generator().manual_seed(0), InferenceSettings())
+    assert torch.equal(ro.obs_rows.to_dense(), ro.obs)
+    sparse_seq, counts = pool_sequences(ro, [0, 1], game.num_goals)
+    ro.obs_rows = None
+    dense_seq, counts_dense = pool_sequences(ro, [0, 1], game.num_goals)
+    assert isinstance(sparse_seq.obs, SparseRows) and torch.equal(counts, counts_dense)
+    assert torch.equal(sparse_seq.obs.to_dense(), dense_seq.obs)
+    for a, b in zip(sparse_seq[1:], dense_seq[1:], strict=True):
+        assert (a is None and b is None) or torch.equal(a, b)
