@@ -49,6 +49,12 @@ GAMES = ("coin", "recipe", "door")
 MODELS = ("som", "tog", "nom", "ipp", "spp")
 # Timed batches per repeat: a Door batch (5 learners) costs ~5x a Coin batch.
 BATCHES = {"coin": 4, "recipe": 3, "door": 2}
+# Coin variants of the default timed after the main table (label, model, overrides).
+VARIANTS = (
+    ("som dense projection", "som", ["train.sparse_observations=false"]),
+    ("tog B=256", "tog", ["train.batch_size=256"]),
+    ("tog B=1024", "tog", ["train.batch_size=1024"]),
+)
 
 
 def peak_rss_mib() -> float:
@@ -146,6 +152,35 @@ def run_bench(args: argparse.Namespace) -> None:
     )
     say()
 
+    # ---- variants of the default, side by side: the exact saving of the sparse input
+    # projection, and TOG's throughput at other batch sizes (for time-to-target)
+    variants: dict[str, Measurement] = {}
+    if "coin" in args.games and not args.no_variants:
+        for label, model, overrides in VARIANTS:
+            if model not in args.models:
+                continue
+            waited += wait_until_quiet(args.max_wait)
+            bench = TrainerBench("coin", model, overrides)
+            m = measure(bench, args.warmup, args.repeats, args.batches or BATCHES["coin"], 1)
+            variants[label] = m
+            sps = m.steps_per_s()
+            say(
+                f"coin   {model:<6}{bench.batch_size:>5}{m.steps_per_batch():>12.0f}"
+                f"{statistics.median(sps):>9.0f}{fmt_range(sps):>15}"
+                f"{statistics.median(m.batch_s()):>9.2f}"
+                f"{100 * statistics.median(m.act_share()):>6.0f}"
+                f"{100 * max(m.busy):>6.0f}{'*' if m.contended else ' '}{peak_rss_mib():>9.0f}"
+                f"  {label}"
+            )
+            del bench
+        if ("coin", "som") in results and "som dense projection" in variants:
+            ratio = (
+                results["coin", "som"].median_steps_per_s()
+                / variants["som dense projection"].median_steps_per_s()
+            )
+            say(f"sparse input projection (default) vs dense, SOM on Coin: {ratio:.2f}x")
+        say()
+
     # ---- per-episode reference (one A3C worker), SOM on Coin
     diff = check_inference()
     waited += wait_until_quiet(args.max_wait)
@@ -180,6 +215,10 @@ def run_bench(args: argparse.Namespace) -> None:
         metrics[f"steps_per_batch/{game}/{model}"] = m.steps_per_batch()
         metrics[f"other_cpu_share/{game}/{model}"] = max(m.busy)
     metrics["reference/som_coin/other_cpu_share"] = max(ref.busy)
+    for label, m in variants.items():
+        metrics[f"variant/{label.replace(' ', '_').replace('=', '')}/steps_per_s"] = (
+            m.median_steps_per_s()
+        )
 
     # ---- SOM's cost per env step relative to NOM's
     say()
@@ -320,6 +359,11 @@ def parse(argv: list[str] | None = None) -> argparse.Namespace:
         help="torch threads of the per-episode reference (1, as one A3C worker; 0 = default)",
     )
     p.add_argument("--threads", type=int, default=0, help="torch threads (0 = torch default)")
+    p.add_argument(
+        "--no-variants",
+        action="store_true",
+        help="skip the Coin variants (dense projection; TOG at batch 256 and 1024)",
+    )
     p.add_argument(
         "--retries", type=int, default=1, help="retries of a repeat disturbed by other processes"
     )

@@ -24,7 +24,7 @@ from dataclasses import dataclass, field
 import psutil
 import torch
 
-from somlab.config import RunConfig
+from somlab.config import RunConfig, apply_overrides
 from somlab.metrics import batch_metrics
 from somlab.rollout import InferenceSettings, play_batch
 from somlab.train import (
@@ -155,10 +155,11 @@ class Measurement:
 
 
 class TrainerBench:
-    """One game/model with its default config, as ``Trainer`` would train it."""
+    """One game/model with its default config (or ``overrides`` of it, ``["a.b=v"]``), as
+    ``Trainer`` would train it."""
 
-    def __init__(self, game: str, model: str) -> None:
-        self.config = config = RunConfig(game=game, model=model)
+    def __init__(self, game: str, model: str, overrides: list[str] | None = None) -> None:
+        self.config = config = apply_overrides(RunConfig(game=game, model=model), overrides or [])
         torch.manual_seed(config.seed)
         self.generator = make_generator(config)
         self.device = torch.device(config.train.device)
