@@ -353,6 +353,16 @@ def _unfinished_run(job: Job) -> tuple[str, dict[str, Any]] | None:
     return None
 
 
+def _in_progress(study, key: str) -> bool:
+    """Whether a live worker is running job ``key`` now."""
+    from optuna.trial import TrialState
+
+    return any(
+        t.user_attrs.get("job") == key and worker_alive(t)
+        for t in study.get_trials(deepcopy=False, states=(TrialState.RUNNING,))
+    )
+
+
 def finished_run_ids(study) -> dict[str, str]:
     from optuna.trial import TrialState
 
@@ -393,8 +403,15 @@ def work(profile: str, storage_url: str, threads: int = 0, show_progress: bool =
             trial.set_user_attr("pid", os.getpid())
             job = jobs[key]
             if job.kind == "eval":  # wait for its training run if another worker has it
-                while job.source not in finished_run_ids(study):
+                while job.source not in finished_run_ids(study) and _in_progress(study, job.source):
                     time.sleep(5)
+                if job.source not in finished_run_ids(study):
+                    # Its training run is still queued (e.g. re-queued after its worker died,
+                    # behind this eval): hand the ticket back, to the end of the queue, and
+                    # take the next one — waiting here could deadlock every worker.
+                    study.tell(trial, state=TrialState.FAIL)
+                    study.enqueue_trial({"job": key}, user_attrs={"job": key})
+                    continue
             if bar is not None:
                 bar.set_description(job.key)
             try:

@@ -1,0 +1,57 @@
+"""The protocol's queue with the ticket order a restart can leave: an evaluation ahead of
+the training run it evaluates (the training ticket re-queued after its worker died). A real
+Optuna journal and a real MLflow store in a temporary folder; the ``smoke`` budgets."""
+
+from __future__ import annotations
+
+import os
+import socket
+import threading
+
+import pytest
+from optuna.distributions import CategoricalDistribution
+
+from somlab import reproduce
+
+
+def test_an_eval_queued_ahead_of_its_training_does_not_block_the_worker(somlab_home, monkeypatch):
+    """The worker hands the eval ticket back to the end of the queue, trains, then evaluates
+    (it used to wait for the training forever: with N workers, N such evals deadlocked the
+    protocol)."""
+    from optuna.trial import TrialState
+
+    jobs = reproduce.plan("smoke")
+    ev = next(j for j in jobs if j.kind == "eval" and j.game == "coin")
+    train = next(j for j in jobs if j.key == ev.source)
+    monkeypatch.setattr(reproduce, "plan", lambda profile: [train, ev])
+    url = str(somlab_home / "optuna.journal")
+    study = reproduce._job_study(reproduce.open_storage(url), "smoke")
+    study.enqueue_trial({"job": ev.key}, user_attrs={"job": ev.key})  # the eval first
+    reproduce.sync_queue(study, [train, ev])  # then its training, behind it
+
+    result: dict[str, int] = {}
+    worker = threading.Thread(
+        target=lambda: result.update(ran=reproduce.work("smoke", url, 1, False)), daemon=True
+    )
+    worker.start()
+    worker.join(timeout=120)
+    assert not worker.is_alive(), "the worker is stuck waiting for a queued training run"
+    assert result["ran"] == 2
+    done = reproduce.finished_run_ids(study)
+    assert set(done) == {train.key, ev.key}
+    complete = study.get_trials(deepcopy=False, states=(TrialState.COMPLETE,))
+    assert sorted(t.user_attrs["job"] for t in complete) == sorted([train.key, ev.key])
+    assert not study.get_trials(deepcopy=False, states=(TrialState.WAITING,))
+
+
+@pytest.mark.parametrize("state", ["live worker", "dead worker"])
+def test_in_progress_only_for_a_live_worker(somlab_home, state):
+    url = str(somlab_home / "optuna.journal")
+    study = reproduce._job_study(reproduce.open_storage(url), "unit")
+    study.enqueue_trial({"job": "a"}, user_attrs={"job": "a"})
+    assert not reproduce._in_progress(study, "a")  # waiting in the queue
+    trial = study.ask({"job": CategoricalDistribution(["a"])})
+    trial.set_user_attr("host", socket.gethostname())
+    trial.set_user_attr("pid", os.getpid() if state == "live worker" else 2**22 + 12345)
+    assert reproduce._in_progress(study, "a") == (state == "live worker")
+    assert not reproduce._in_progress(study, "b")
