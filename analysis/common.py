@@ -447,13 +447,17 @@ def yardsticks(game: str, key: str, names: Sequence[str]) -> tuple[dict[str, flo
 
 
 def draw_yardsticks(ax: Axes, values: dict[str, float]) -> None:
-    """Horizontal dashed grey lines, each labelled with its player's name at the right."""
+    """Horizontal dashed grey lines, each labelled with its player's name at the right;
+    players at the same value (to two decimals) share one label instead of overprinting."""
     styles = ("--", "-.", ":", (0, (5, 1)))
+    groups: dict[str, list[str]] = {}
     for i, (name, value) in enumerate(values.items()):
         ax.axhline(value, color="0.45", lw=1.0, ls=styles[i % len(styles)], zorder=1)
+        groups.setdefault(f"{value:.2f}", []).append(LABEL.get(name, name))
+    for shown, names in groups.items():
         ax.annotate(
-            f"{LABEL.get(name, name)} ({value:.2f})",
-            xy=(1.0, value),
+            f"{' = '.join(names)} ({shown})",
+            xy=(1.0, float(shown)),
             xycoords=("axes fraction", "data"),
             xytext=(-2, 2),
             textcoords="offset points",
