@@ -3,8 +3,9 @@
 :class:`TrainerBench` builds what ``Trainer`` builds for the default :class:`RunConfig` of a
 game and model (game, learners, Adam optimisers, inference settings, generator) and
 :meth:`TrainerBench.batch` does what one iteration of ``Trainer._run_phase`` does with
-``learn=True``: draw the agents of each episode, play one batch (acting and SOM's online
-inference), compute the batch metrics, then :func:`update_learners` (one vectorised update
+``learn=True``: :func:`~somlab.train.play_training_batch` (the trainer's own: draw the
+agents of each episode, play one batch — acting and SOM's online inference — and compute
+its metrics), then :func:`update_learners` (one vectorised update
 of each group of same-kind learners, as ``Trainer._learn``). Logging and checkpoints are
 left out (``Trainer`` writes them every 10 000 episodes, not every batch).
 
@@ -25,15 +26,14 @@ import psutil
 import torch
 
 from somlab.config import RunConfig, apply_overrides
-from somlab.metrics import batch_metrics
-from somlab.rollout import InferenceSettings, play_batch
+from somlab.rollout import InferenceSettings
 from somlab.train import (
     build_agents,
     build_game,
     build_learners,
-    draw_agent_ids,
     learner_kinds,
     make_generator,
+    play_training_batch,
     update_learners,
 )
 
@@ -162,7 +162,6 @@ class TrainerBench:
         self.config = config = apply_overrides(RunConfig(game=game, model=model), overrides or [])
         torch.manual_seed(config.seed)
         self.generator = make_generator(config)
-        self.device = torch.device(config.train.device)
         self.kinds = learner_kinds(config)
         self.inference = InferenceSettings(
             config.inference.num_steps, config.inference.lr, config.inference.temperature
@@ -180,18 +179,7 @@ class TrainerBench:
         cfg, game = self.config, self.game
         t0 = time.perf_counter()
         with torch.profiler.record_function("bench/act"):
-            ids = draw_agent_ids(cfg, game.batch_size, self.generator, self.device)
-            for a in self.agents:
-                a.eval()
-            ro = play_batch(
-                game,
-                self.agents,
-                ids,
-                self.generator,
-                self.inference,
-                sparse_obs=cfg.train.sparse_observations,
-            )
-            batch_metrics(cfg.game, ro, [a.kind for a in self.agents])
+            ro, _ = play_training_batch(cfg, game, self.agents, self.generator, self.inference)
         t1 = time.perf_counter()
         with torch.profiler.record_function("bench/update"):
             for a in self.agents:

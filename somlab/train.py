@@ -664,6 +664,24 @@ def draw_agent_ids(
     return torch.stack([first, second], 1)
 
 
+def play_training_batch(
+    config: RunConfig,
+    game: TurnBasedGame,
+    agents: list[Agent],
+    generator: torch.Generator,
+    inference: InferenceSettings,
+) -> tuple[Rollout, dict[str, float]]:
+    """One batch as the trainer plays it (before any update): each episode's agents drawn,
+    the agents in eval mode, the batch played, its metrics."""
+    ids = draw_agent_ids(config, game.batch_size, generator, game.device)
+    for a in agents:
+        a.eval()
+    ro = play_batch(
+        game, agents, ids, generator, inference, sparse_obs=config.train.sparse_observations
+    )
+    return ro, batch_metrics(config.game, ro, [a.kind for a in agents])
+
+
 def make_generator(config: RunConfig) -> torch.Generator:
     g = torch.Generator(device=config.train.device)
     g.manual_seed(config.seed)
@@ -828,18 +846,9 @@ class Trainer:
             if tc.time_limit_s and time.perf_counter() - self.started > tc.time_limit_s:
                 self.stopped_early = True
                 break
-            ids = draw_agent_ids(self.config, game.batch_size, self.generator, self.device)
-            for a in self.agents:
-                a.eval()
-            ro = play_batch(
-                game,
-                self.agents,
-                ids,
-                self.generator,
-                self.inference,
-                sparse_obs=self.config.train.sparse_observations,
+            ro, metrics = play_training_batch(
+                self.config, game, self.agents, self.generator, self.inference
             )
-            metrics = batch_metrics(self.config.game, ro, [a.kind for a in self.agents])
             if learn:
                 metrics.update(self._learn(ro, game.num_goals))
             for k, v in metrics.items():
