@@ -98,6 +98,19 @@ def fmt_range(values: list[float], spec: str = ".0f") -> str:
     return f"[{min(values):{spec}}-{max(values):{spec}}]"
 
 
+def table_row(game: str, model: str, batch_size: int, m: Measurement, label: str = "") -> str:
+    """One line of the throughput table (``label``: what the row varies, for the variants)."""
+    sps = m.steps_per_s()
+    return (
+        f"{game:<7}{model:<6}{batch_size:>5}{m.steps_per_batch():>12.0f}"
+        f"{statistics.median(sps):>9.0f}{fmt_range(sps):>15}"
+        f"{statistics.median(m.batch_s()):>9.2f}"
+        f"{100 * statistics.median(m.act_share()):>6.0f}"
+        f"{100 * max(m.busy):>6.0f}{'*' if m.contended else ' '}{peak_rss_mib():>9.0f}"
+        + (f"  {label}" if label else "")
+    )
+
+
 def run_bench(args: argparse.Namespace) -> None:
     out_lines: list[str] = []
 
@@ -135,14 +148,7 @@ def run_bench(args: argparse.Namespace) -> None:
             batches = args.batches or BATCHES[game]
             m = measure(bench, args.warmup, args.repeats, batches, args.retries)
             results[game, model] = m
-            sps = m.steps_per_s()
-            say(
-                f"{game:<7}{model:<6}{bench.batch_size:>5}{m.steps_per_batch():>12.0f}"
-                f"{statistics.median(sps):>9.0f}{fmt_range(sps):>15}"
-                f"{statistics.median(m.batch_s()):>9.2f}"
-                f"{100 * statistics.median(m.act_share()):>6.0f}"
-                f"{100 * max(m.busy):>6.0f}{'*' if m.contended else ' '}{peak_rss_mib():>9.0f}"
-            )
+            say(table_row(game, model, bench.batch_size, m))
             del bench
     say(
         "steps/s: env steps per second of whole training batches (acting + inference + "
@@ -163,15 +169,7 @@ def run_bench(args: argparse.Namespace) -> None:
             bench = TrainerBench("coin", model, overrides)
             m = measure(bench, args.warmup, args.repeats, args.batches or BATCHES["coin"], 1)
             variants[label] = m
-            sps = m.steps_per_s()
-            say(
-                f"coin   {model:<6}{bench.batch_size:>5}{m.steps_per_batch():>12.0f}"
-                f"{statistics.median(sps):>9.0f}{fmt_range(sps):>15}"
-                f"{statistics.median(m.batch_s()):>9.2f}"
-                f"{100 * statistics.median(m.act_share()):>6.0f}"
-                f"{100 * max(m.busy):>6.0f}{'*' if m.contended else ' '}{peak_rss_mib():>9.0f}"
-                f"  {label}"
-            )
+            say(table_row("coin", model, bench.batch_size, m, label))
             del bench
         if ("coin", "som") in results and "som dense projection" in variants:
             ratio = (
