@@ -65,11 +65,7 @@ def cat_rows(parts: list[SparseRows], dim: int) -> SparseRows:
 
 def stack_rows(parts: list[SparseRows]) -> SparseRows:
     """``torch.stack`` of the dense tensors (a new leading dimension)."""
-    width = max(p.idx.shape[-1] for p in parts)
-    parts = [_pad(p, width) for p in parts]
-    return SparseRows(
-        torch.stack([p.idx for p in parts]), torch.stack([p.val for p in parts]), parts[0].dim
-    )
+    return cat_rows([p[None] for p in parts], dim=0)
 
 
 def sparse_rows(x: torch.Tensor) -> SparseRows:
