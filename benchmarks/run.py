@@ -54,6 +54,7 @@ VARIANTS = (
     ("som dense projection", "som", ["train.sparse_observations=false"]),
     ("tog B=256", "tog", ["train.batch_size=256"]),
     ("tog B=1024", "tog", ["train.batch_size=1024"]),
+    ("som a2c", "som", ["train.algorithm=a2c"]),
 )
 
 
@@ -159,7 +160,8 @@ def run_bench(args: argparse.Namespace) -> None:
     say()
 
     # ---- variants of the default, side by side: the exact saving of the sparse input
-    # projection, and TOG's throughput at other batch sizes (for time-to-target)
+    # projection, TOG's throughput at other batch sizes (for time-to-target), and SOM with
+    # one update pass per batch (the reference's update work; the default makes four)
     variants: dict[str, Measurement] = {}
     if "coin" in args.games and not args.no_variants:
         for label, model, overrides in VARIANTS:
@@ -178,6 +180,7 @@ def run_bench(args: argparse.Namespace) -> None:
             )
             say(f"sparse input projection (default) vs dense, SOM on Coin: {ratio:.2f}x")
         say()
+    a2c = variants.get("som a2c")
 
     # ---- per-episode reference (one A3C worker), SOM on Coin
     diff = check_inference()
@@ -241,6 +244,14 @@ def run_bench(args: argparse.Namespace) -> None:
             f"per-episode worker {ref_med:.1f} steps/s; vs {workers} such workers in parallel "
             f"(ideal scaling, one per core): {speedup / workers:.1f}x"
         )
+        if a2c is not None:
+            # the default (PPO, 4 epochs) learns per episode with 4 passes over each batch;
+            # the reference makes one update per episode: this is the ratio at equal work
+            metrics["speedup/som_coin_a2c_vs_per_episode"] = a2c.median_steps_per_s() / ref_med
+            say(
+                f"at the reference's update work (train.algorithm=a2c, one pass per batch; "
+                f"not the default): {a2c.median_steps_per_s() / ref_med:.1f}x"
+            )
     disturbed = [k for k, m in results.items() if m.contended]
     metrics["disturbed_figures"] = len(disturbed) + (max(ref.busy) > BUSY_LIMIT)
     if metrics["disturbed_figures"]:

@@ -5,7 +5,8 @@ The games' observations are few-hot (SPEC §3): on Coin's default egocentric fra
 product of acting and of the learner's unroll; computed from the non-zero features only it is
 the same sum over far fewer terms (exact up to the order of the summation): a forward pass
 is one ``embedding_bag`` (a weighted sum of the rows of ``W`` the features pick), and the
-weight gradient ``obsᵀ @ grad`` is one sparse-dense matrix product.
+weight gradient ``obsᵀ @ grad`` is another ``embedding_bag``, over the rows of ``grad``
+grouped by feature.
 
 :class:`SparseRows` holds a ``[..., D]`` tensor as ``idx``/``val`` ``[..., F]`` (F = most
 non-zeros of any row; padding entries have value 0 and add exactly 0); indexing and
@@ -104,17 +105,24 @@ class _SparseMatmul(torch.autograd.Function):
 
     @staticmethod
     def backward(ctx, grad: torch.Tensor):
+        # grad_w[f] = sum of val * grad[bag] over the entries (bag, f): group the entries by
+        # feature (a stable sort of their indices, so the order of summation is fixed) and
+        # sum each group's rows of ``grad`` with one embedding_bag over ``grad``.
         flat_idx, flat_val = ctx.saved_tensors
         P, D, O = ctx.w_shape
         bags, width = flat_idx.shape
-        bag = torch.arange(bags, device=flat_idx.device).repeat_interleave(width)
-        x_t = torch.sparse_coo_tensor(
-            torch.stack([flat_idx.reshape(-1), bag]),
-            flat_val.reshape(-1),
-            (P * D, bags),
-            check_invariants=False,
+        keys = flat_idx.reshape(-1)
+        if P * D < 2**31:
+            keys = keys.to(torch.int32)  # sorts several times faster than int64 on CPU
+        keys, order = torch.sort(keys, stable=True)
+        counts = torch.bincount(keys, minlength=P * D)
+        grad_w = F.embedding_bag(
+            order.div(width, rounding_mode="floor"),
+            grad.reshape(bags, O).to(flat_val.dtype),
+            offsets=counts.cumsum(0) - counts,
+            per_sample_weights=flat_val.reshape(-1)[order],
+            mode="sum",
         )
-        grad_w = torch.sparse.mm(x_t, grad.reshape(bags, O).to(flat_val.dtype))
         return grad_w.view(P, D, O), None, None
 
 
