@@ -7,8 +7,11 @@ same game code (scripted greedy-both, greedy-own, random), with the ratios the i
 for: TOG / greedy-both, NOM / greedy-own, SOM vs NOM at the same number of episodes.
 
     .venv/bin/python experiments/coin_learning.py --minutes 30 --jobs 2
+    .venv/bin/python experiments/coin_learning.py --models nom --jobs 1 --threads 2
+    .venv/bin/python experiments/coin_learning.py --runs nom=RUN_ID,som=RUN_ID  # read back
 
-Not a test: it takes ``minutes × ceil(3 / jobs)`` of wall clock.
+Not a test: it takes ``minutes × ceil(models / jobs)`` of wall clock. ``--runs`` reads runs
+already made (e.g. each trained alone with the whole machine) instead of training them.
 """
 
 from __future__ import annotations
@@ -36,7 +39,7 @@ def yardsticks(episodes: int = 20_000, seed: int = 123) -> dict[str, float]:
     return out
 
 
-def train(model: str, minutes: float, seed: int, extra: list[str]) -> str:
+def train(model: str, minutes: float, seed: int, threads: int, extra: list[str]) -> str:
     cmd = [
         sys.executable,
         "-m",
@@ -53,7 +56,7 @@ def train(model: str, minutes: float, seed: int, extra: list[str]) -> str:
         "--set",
         f"train.time_limit_s={minutes * 60}",
         "--set",
-        "train.threads=1",
+        f"train.threads={threads}",
         "--set",
         "train.log_every=20000",
         "--set",
@@ -87,36 +90,36 @@ def curve(run_id: str) -> dict[int, dict[str, float]]:
     return dict(sorted(points.items()))
 
 
-def at_episodes(points: dict[int, dict[str, float]], episodes: int) -> float:
-    """Reward at the last logged point at or before ``episodes``."""
-    best = None
-    for step, values in points.items():
-        if step <= episodes:
-            best = values.get("train/reward")
-    return float("nan") if best is None else best
-
-
 def main() -> int:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--minutes", type=float, default=30.0, help="wall clock per run")
-    p.add_argument("--jobs", type=int, default=2, help="runs at once (one thread each)")
+    p.add_argument("--jobs", type=int, default=2, help="runs at once")
+    p.add_argument("--threads", type=int, default=1, help="torch threads of each run")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--models", default="tog,nom,som")
     p.add_argument("--set", action="append", default=[], help="extra config override")
+    p.add_argument(
+        "--runs", default="", help="model=RUN_ID,... : read these runs instead of training"
+    )
     args = p.parse_args()
     tracking.setup()
-    models = args.models.split(",")
-    with ThreadPoolExecutor(args.jobs) as pool:
-        ids = dict(
-            zip(
-                models,
-                pool.map(lambda m: train(m, args.minutes, args.seed, args.set), models),
-                strict=True,
-            )
-        )
+    if args.runs:
+        try:
+            ids = dict(item.split("=", 1) for item in args.runs.split(","))
+        except ValueError:
+            p.error("--runs takes model=RUN_ID pairs separated by commas")
+    else:
+        models = args.models.split(",")
+        with ThreadPoolExecutor(args.jobs) as pool:
+            run = lambda m: train(m, args.minutes, args.seed, args.threads, args.set)  # noqa: E731
+            ids = dict(zip(models, pool.map(run, models), strict=True))
     ys = yardsticks()
     print("yardsticks (20k episodes):", {k: round(v, 2) for k, v in ys.items()})
     curves = {m: curve(i) for m, i in ids.items()}
+    for model, points in curves.items():
+        if not points:
+            print(f"run {ids[model]} ({model}) has no logged reward (give the full run id)")
+            return 2
     for model, points in curves.items():
         print(f"\n{model} run {ids[model]}")
         print(
@@ -145,11 +148,17 @@ def main() -> int:
             f"NOM final {final('nom'):.2f} = {final('nom') / ys['greedy-own']:.0%} of "
             f"greedy-own {ys['greedy-own']:.2f} (target 70%)"
         )
-    if "som" in curves and "nom" in curves:
-        som_eps = max(curves["som"])
+    if "som" in curves and "nom" in curves and set(curves["som"]) & set(curves["nom"]):
+        common = sorted(set(curves["som"]) & set(curves["nom"]))
+        reward = {m: [curves[m][e]["train/reward"] for e in common] for m in ("som", "nom")}
+        above = sum(s > n for s, n in zip(reward["som"], reward["nom"], strict=True))
+        tail = max(1, len(common) // 10)
+        som_tail, nom_tail = (sum(reward[m][-tail:]) / tail for m in ("som", "nom"))
         print(
-            f"at {som_eps} episodes: SOM {at_episodes(curves['som'], som_eps):.2f} vs NOM "
-            f"{at_episodes(curves['nom'], som_eps):.2f}"
+            f"at {common[-1]} episodes: SOM {reward['som'][-1]:.2f} vs NOM {reward['nom'][-1]:.2f};"
+            f" SOM above NOM at {above} of {len(common)} common log points; mean over the last"
+            f" {tail} ({common[-tail]}-{common[-1]} episodes): SOM"
+            f" {som_tail:.2f} vs NOM {nom_tail:.2f}"
         )
     return 0
 

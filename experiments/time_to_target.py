@@ -60,7 +60,7 @@ def main() -> int:
 
         def one(b: int) -> str:
             extra = [f"train.batch_size={b}", f"train.log_every={args.log_every}"]
-            return train(args.model, args.minutes, args.seed, extra)
+            return train(args.model, args.minutes, args.seed, 1, extra)
 
         with ThreadPoolExecutor(args.jobs) as pool:
             ids = dict(zip(sizes, pool.map(one, sizes), strict=True))
