@@ -1,13 +1,14 @@
 """Does it learn? TOG, NOM and SOM on Coin, each for a fixed wall-clock budget.
 
 Trains the three models with the default config (the one the core issue asks to learn),
-each as a normal MLflow-logged run (``somlab train``), ``--jobs`` at a time with one torch
-thread each, then prints every run's curve and the SPEC §4 yardsticks computed with the
-same game code (scripted greedy-both, greedy-own, random), with the ratios the issue asks
-for: TOG / greedy-both, NOM / greedy-own, SOM vs NOM at the same number of episodes.
+each as a normal MLflow-logged run (``somlab train``), by default one at a time with the
+whole machine (``--jobs 1``, ``--threads`` = the CPU count), then prints every run's curve
+and the SPEC §4 yardsticks computed with the same game code (scripted greedy-both,
+greedy-own, random), with the ratios the issue asks for: TOG / greedy-both, NOM /
+greedy-own, SOM vs NOM at the same number of episodes.
 
-    .venv/bin/python experiments/coin_learning.py --minutes 30 --jobs 2
-    .venv/bin/python experiments/coin_learning.py --models nom --jobs 1 --threads 2
+    .venv/bin/python experiments/coin_learning.py --minutes 30            # 90 minutes
+    .venv/bin/python experiments/coin_learning.py --jobs 2 --threads 1    # side by side
     .venv/bin/python experiments/coin_learning.py --runs nom=RUN_ID,som=RUN_ID  # read back
 
 Not a test: it takes ``minutes × ceil(models / jobs)`` of wall clock. ``--runs`` reads runs
@@ -93,8 +94,13 @@ def curve(run_id: str) -> dict[int, dict[str, float]]:
 def main() -> int:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--minutes", type=float, default=30.0, help="wall clock per run")
-    p.add_argument("--jobs", type=int, default=2, help="runs at once")
-    p.add_argument("--threads", type=int, default=1, help="torch threads of each run")
+    p.add_argument("--jobs", type=int, default=1, help="runs at once")
+    p.add_argument(
+        "--threads",
+        type=int,
+        default=len(os.sched_getaffinity(0)),
+        help="torch threads of each run (default: the CPUs this process may use)",
+    )
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--models", default="tog,nom,som")
     p.add_argument("--set", action="append", default=[], help="extra config override")
