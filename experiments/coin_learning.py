@@ -146,12 +146,12 @@ def main() -> int:
     print()
     if "tog" in curves:
         print(
-            f"TOG final {final('tog'):.2f} = {final('tog') / ys['greedy-both']:.0%} of "
+            f"TOG final {final('tog'):.2f} = {final('tog') / ys['greedy-both']:.1%} of "
             f"greedy-both {ys['greedy-both']:.2f} (target 70%)"
         )
     if "nom" in curves:
         print(
-            f"NOM final {final('nom'):.2f} = {final('nom') / ys['greedy-own']:.0%} of "
+            f"NOM final {final('nom'):.2f} = {final('nom') / ys['greedy-own']:.1%} of "
             f"greedy-own {ys['greedy-own']:.2f} (target 70%)"
         )
     if "som" in curves and "nom" in curves and set(curves["som"]) & set(curves["nom"]):
