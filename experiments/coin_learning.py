@@ -91,6 +91,14 @@ def curve(run_id: str) -> dict[int, dict[str, float]]:
     return dict(sorted(points.items()))
 
 
+def parse_runs(text: str) -> dict[str, str]:
+    """``key=RUN_ID,key=RUN_ID`` -> {key: run id}; ValueError on an item without ``=``."""
+    pairs = [item.split("=", 1) for item in text.split(",")]
+    if any(len(pair) != 2 for pair in pairs):
+        raise ValueError(f"expected key=RUN_ID pairs separated by commas, got {text!r}")
+    return dict(pairs)
+
+
 def main() -> int:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--minutes", type=float, default=30.0, help="wall clock per run")
@@ -111,7 +119,7 @@ def main() -> int:
     tracking.setup()
     if args.runs:
         try:
-            ids = dict(item.split("=", 1) for item in args.runs.split(","))
+            ids = parse_runs(args.runs)
         except ValueError:
             p.error("--runs takes model=RUN_ID pairs separated by commas")
     else:

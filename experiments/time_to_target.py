@@ -22,7 +22,7 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
-from coin_learning import curve, train, yardsticks  # noqa: E402
+from coin_learning import curve, parse_runs, train, yardsticks  # noqa: E402
 
 from somlab import tracking  # noqa: E402
 
@@ -49,7 +49,7 @@ def main() -> int:
     try:
         fractions = [float(f) for f in args.fractions.split(",")]
         if args.runs:
-            ids = {int(b): r for b, r in (x.split("=") for x in args.runs.split(","))}
+            ids = {int(b): r for b, r in parse_runs(args.runs).items()}
         else:
             sizes = [int(b) for b in args.batch_sizes.split(",")]
     except ValueError as err:
