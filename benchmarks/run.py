@@ -247,10 +247,11 @@ def run_bench(args: argparse.Namespace) -> None:
         if a2c is not None:
             # the default (PPO, 4 epochs) learns per episode with 4 passes over each batch;
             # the reference makes one update per episode: this is the ratio at equal work
-            metrics["speedup/som_coin_a2c_vs_per_episode"] = a2c.median_steps_per_s() / ref_med
+            a2c_speedup = a2c.median_steps_per_s() / ref_med
+            metrics["speedup/som_coin_a2c_vs_per_episode"] = a2c_speedup
             say(
                 f"at the reference's update work (train.algorithm=a2c, one pass per batch; "
-                f"not the default): {a2c.median_steps_per_s() / ref_med:.1f}x"
+                f"not the default): {a2c_speedup:.1f}x"
             )
     disturbed = [k for k, m in results.items() if m.contended]
     metrics["disturbed_figures"] = len(disturbed) + (max(ref.busy) > BUSY_LIMIT)
