@@ -47,13 +47,14 @@ from benchmarks.throughput import (  # noqa: E402
 
 GAMES = ("coin", "recipe", "door")
 MODELS = ("som", "tog", "nom", "ipp", "spp")
-# Timed batches per repeat: a Door batch (5 learners) costs ~5x a Coin batch.
-BATCHES = {"coin": 4, "recipe": 3, "door": 2}
+# Timed batches per repeat: a Door batch (5 learners) costs ~5x a Coin batch of the same
+# size, and Coin's batch (1024) is twice the others'.
+BATCHES = {"coin": 2, "recipe": 3, "door": 2}
 # Coin variants of the default timed after the main table (label, model, overrides).
 VARIANTS = (
     ("som dense projection", "som", ["train.sparse_observations=false"]),
     ("tog B=256", "tog", ["train.batch_size=256"]),
-    ("tog B=1024", "tog", ["train.batch_size=1024"]),
+    ("tog B=512", "tog", ["train.batch_size=512"]),
     ("som a2c", "som", ["train.algorithm=a2c"]),
 )
 
@@ -372,7 +373,7 @@ def parse(argv: list[str] | None = None) -> argparse.Namespace:
     p.add_argument(
         "--no-variants",
         action="store_true",
-        help="skip the Coin variants (dense projection; TOG at batch 256 and 1024)",
+        help="skip the Coin variants (dense projection; TOG at batch 256 and 512; SOM with a2c)",
     )
     p.add_argument(
         "--retries", type=int, default=1, help="retries of a repeat disturbed by other processes"

@@ -20,6 +20,10 @@ SCRIPTED_MODELS = {
     "door": ("random", "greedy-own", "greedy-both"),
 }
 HIDDEN_DEFAULT = {"coin": 64, "recipe": 64, "door": 128}  # paper §4 "Training Details"
+BATCH_DEFAULT = {"coin": 1024, "recipe": 512, "door": 512}
+"""Episodes per batched update when ``train.batch_size`` is 0 (the paper, with A3C, has
+none). Coin: 1024 learns faster per second than 512 or 256 (docs/DECISIONS.md); Recipe and
+Door keep 512, where Door's pool at 1024 would double the peak memory."""
 
 
 class ConfigError(ValueError):
@@ -113,9 +117,10 @@ class TrainConfig:
 
     algorithm: str = "ppo"
     """"ppo" (clipped objective, several epochs per batch) or "a2c" (one gradient step)."""
-    batch_size: int = 512
-    """Episodes played in parallel and used for one update (measured against 128 and 1024
-    on Coin, docs/DECISIONS.md)."""
+    batch_size: int = 0
+    """Episodes played in parallel and used for one update; 0 = the game's default,
+    :data:`BATCH_DEFAULT` (Coin 1024, Recipe and Door 512; measured on Coin against 256 and
+    512, docs/DECISIONS.md)."""
     lr: float = 1e-3
     """Adam learning rate (paper: 1e-4 with one A3C update per episode)."""
     adam_beta1: float = 0.9
@@ -159,8 +164,10 @@ class TrainConfig:
     def validate(self) -> None:
         if self.algorithm not in ("ppo", "a2c"):
             raise ConfigError(f"train.algorithm must be 'ppo' or 'a2c', got {self.algorithm!r}")
-        if self.batch_size < 1:
-            raise ConfigError(f"train.batch_size must be >= 1, got {self.batch_size}")
+        if self.batch_size < 0:
+            raise ConfigError(
+                f"train.batch_size must be >= 1 (or 0 = the game's default), got {self.batch_size}"
+            )
         if not (self.lr > 0 and math.isfinite(self.lr)):
             raise ConfigError(f"train.lr must be a finite number > 0, got {self.lr}")
         for name in ("gamma", "gae_lambda"):
@@ -168,11 +175,6 @@ class TrainConfig:
                 raise ConfigError(f"train.{name} must be in [0, 1], got {getattr(self, name)}")
         if self.ppo_epochs < 1 or self.ppo_minibatches < 1:
             raise ConfigError("train.ppo_epochs and train.ppo_minibatches must be >= 1")
-        if self.ppo_minibatches > self.batch_size:
-            raise ConfigError(
-                f"train.ppo_minibatches ({self.ppo_minibatches}) cannot exceed "
-                f"train.batch_size ({self.batch_size})"
-            )
         if self.device not in ("cpu", "cuda") and not self.device.startswith("cuda:"):
             raise ConfigError(f"train.device must be 'cpu' or 'cuda', got {self.device!r}")
         for name in ("log_every", "checkpoint_every"):
@@ -231,6 +233,11 @@ class RunConfig:
         return self.net.hidden_size or HIDDEN_DEFAULT[self.game]
 
     @property
+    def batch_size(self) -> int:
+        """Episodes per batch: ``train.batch_size``, or the game's default when it is 0."""
+        return self.train.batch_size or BATCH_DEFAULT[self.game]
+
+    @property
     def run_name(self) -> str:
         if self.game == "recipe" and self.opponent_model != self.model:
             return f"{self.model}-vs-{self.opponent_model}-s{self.seed}"
@@ -258,6 +265,11 @@ class RunConfig:
             raise ConfigError(f"episodes must be >= 1, got {self.episodes}")
         for section in (self.game_options, self.net, self.inference, self.train):
             section.validate()
+        if self.train.ppo_minibatches > self.batch_size:
+            raise ConfigError(
+                f"train.ppo_minibatches ({self.train.ppo_minibatches}) cannot exceed "
+                f"the batch size ({self.batch_size}, train.batch_size)"
+            )
 
     # -- (de)serialisation -------------------------------------------------------
     def to_dict(self) -> dict[str, Any]:
@@ -272,6 +284,11 @@ class RunConfig:
             else:
                 out[key] = value
         return out
+
+    def effective(self) -> dict[str, int]:
+        """The values that 0 leaves to the game (``{"effective.batch_size": 1024, ...}``),
+        logged beside the params so that the MLflow UI shows what a run used."""
+        return {"effective.batch_size": self.batch_size, "effective.hidden_size": self.hidden_size}
 
     def to_json(self) -> str:
         return json.dumps(self.to_dict(), indent=2, sort_keys=True)

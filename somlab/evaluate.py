@@ -69,7 +69,7 @@ def evaluate(
     played_config = eval_config(config, seed)
     generator = make_generator(played_config)
     game = build_game(
-        played_config, generator, overlap=True, batch_size=min(config.train.batch_size, episodes)
+        played_config, generator, overlap=True, batch_size=min(config.batch_size, episodes)
     )
     inference = InferenceSettings(
         config.inference.num_steps, config.inference.lr, config.inference.temperature

@@ -471,7 +471,7 @@ def measure_throughput(jobs: list[Job]) -> dict[tuple[str, str], float]:
         if pair in rates or job.kind != "train" or job.config().is_scripted:
             continue
         config = job.config()
-        batch = config.train.batch_size
+        batch = config.batch_size
         over = {
             "episodes": batch,
             "train.recipe_pretrain_episodes": 0,

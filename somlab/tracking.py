@@ -322,7 +322,7 @@ class TrainingRun:
             experiment_id=exp, run_name=run_name or config.run_name, tags=tags, nested=nested
         )
         self.run_id = self.run.info.run_id
-        mlflow.log_params(config.flat())
+        mlflow.log_params({**config.flat(), **config.effective()})
         mlflow.log_text(config.to_json(), CONFIG_PATH)
 
     def log_metrics(self, metrics: dict[str, float], step: int) -> None:

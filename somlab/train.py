@@ -616,7 +616,7 @@ def build_game(
         options["reward_timing"] = config.game_options.coin_reward_timing
     return make(
         config.game,
-        batch_size=batch_size or config.train.batch_size,
+        batch_size=batch_size or config.batch_size,
         device=config.train.device,
         generator=generator,
         **options,
@@ -933,7 +933,7 @@ def run_scripted(config: RunConfig, log: Logger, progress: Any = None) -> dict[s
     from somlab.games.scripted import play_scripted
 
     generator = make_generator(config)
-    game = build_game(config, generator, batch_size=min(config.train.batch_size, config.episodes))
+    game = build_game(config, generator, batch_size=min(config.batch_size, config.episodes))
     done = 0
     window: dict[str, list[float]] = defaultdict(list)
     next_log = config.train.log_every

@@ -79,7 +79,7 @@ OUT_OF_RANGE: dict[str, list[str]] = {
     "inference.num_steps": ["-1", "1001"],
     "inference.lr": ["0", "-0.1", "nan", "inf"],
     "inference.temperature": ["0", "-1", "nan"],
-    "train.batch_size": ["0", "-4"],
+    "train.batch_size": ["-1", "-4"],
     "train.lr": ["0", "-1e-3", "nan", "inf"],
     "train.adam_beta1": ["-0.1", "1.5"],
     "train.adam_beta2": ["-0.1", "1.5"],

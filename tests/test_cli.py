@@ -202,10 +202,12 @@ def test_train_run_is_finished_named_tagged(coin_som):
 def test_train_logs_every_config_field_as_param(coin_som):
     params = client(coin_som.home).get_run(coin_som.run_id).data.params
     flat = coin_config().flat()
-    assert set(params) == set(flat)
+    assert set(params) == set(flat) | {"effective.batch_size", "effective.hidden_size"}
     for key, value in flat.items():
         assert params[key] == str(value), key
     assert params["train.batch_size"] == "32"
+    assert params["effective.batch_size"] == "32"
+    assert params["effective.hidden_size"] == "64"
     assert params["inference.num_steps"] == "2"
 
 
@@ -416,7 +418,7 @@ BAD_TRAIN = [
         id="unknown-field",
     ),
     pytest.param(
-        ["train", "--game", "coin", "--model", "som", "--set", "train.batch_size=0"],
+        ["train", "--game", "coin", "--model", "som", "--set", "train.batch_size=-1"],
         "train.batch_size",
         id="out-of-range",
     ),

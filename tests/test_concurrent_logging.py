@@ -61,7 +61,7 @@ def test_sixteen_processes_logging_at_once_lose_nothing(tmp_path: Path):
     (exp,) = client.search_experiments(filter_string="name = 'coin'")
     stored = client.search_runs([exp.experiment_id], max_results=100)
     assert sorted(r.info.run_id for r in stored) == sorted(run_ids.values())
-    params = len(RunConfig().flat())
+    params = len(RunConfig().flat()) + len(RunConfig().effective())
     for index, run_id in sorted(run_ids.items()):
         run = client.get_run(run_id)
         assert run.info.status == "FINISHED", index

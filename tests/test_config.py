@@ -45,6 +45,21 @@ def test_hidden_size_per_game(game, hidden):
     assert apply_overrides(RunConfig(game=game), {"net.hidden_size": 32}).hidden_size == 32
 
 
+@pytest.mark.parametrize(("game", "batch"), [("coin", 1024), ("recipe", 512), ("door", 512)])
+def test_batch_size_per_game(game, batch):
+    assert RunConfig(game=game).train.batch_size == 0
+    assert RunConfig(game=game).batch_size == batch
+    assert apply_overrides(RunConfig(game=game), {"train.batch_size": 64}).batch_size == 64
+    # the game's default follows the game, also when the game is changed by an override
+    assert apply_overrides(RunConfig(game="door"), ["game=" + game]).batch_size == batch
+
+
+def test_minibatches_are_checked_against_the_games_default_batch():
+    apply_overrides(RunConfig(game="coin"), {"train.ppo_minibatches": 1024})
+    with pytest.raises(ConfigError, match="ppo_minibatches"):
+        apply_overrides(RunConfig(game="door"), {"train.ppo_minibatches": 1024})
+
+
 def test_every_game_accepts_every_learned_model_and_its_scripted_players():
     for game in GAME_NAMES:
         for model in LEARNED_MODELS + SCRIPTED_MODELS[game]:
@@ -74,7 +89,6 @@ def _make(spec):
 # (input, substrings the message must contain: the field's --set name and what is allowed)
 INVALID = [
     pytest.param(["train.batch_size=-4"], ["train.batch_size", ">= 1", "-4"], id="batch-neg"),
-    pytest.param(["train.batch_size=0"], ["train.batch_size", ">= 1"], id="batch-zero"),
     pytest.param(["train.lr=0"], ["train.lr", "> 0"], id="lr-zero"),
     pytest.param(["train.lr=-1e-3"], ["train.lr", "> 0"], id="lr-neg"),
     pytest.param(["train.lr=nan"], ["train.lr", "> 0"], id="lr-nan"),
