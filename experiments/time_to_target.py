@@ -64,11 +64,16 @@ def main() -> int:
 
         with ThreadPoolExecutor(args.jobs) as pool:
             ids = dict(zip(sizes, pool.map(one, sizes), strict=True))
+    curves = {b: curve(run_id) for b, run_id in ids.items()}
+    for b, points in curves.items():
+        if not points:
+            print(f"run {ids[b]} (B={b}) has no logged reward (give the full run id)")
+            return 2
     greedy_both = yardsticks()["greedy-both"]
     print(f"greedy-both mean reward (20k episodes): {greedy_both:.2f}")
     print(f"{'B':>5} {'run':<34} {'final':>16} " + " ".join(f"{f:>17.0%}" for f in fractions))
     for b, run_id in sorted(ids.items()):
-        points = curve(run_id)
+        points = curves[b]
         last_step, last = list(points.items())[-1]
         cells = []
         for f in fractions:
