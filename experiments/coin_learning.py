@@ -91,6 +91,18 @@ def curve(run_id: str) -> dict[int, dict[str, float]]:
     return dict(sorted(points.items()))
 
 
+def read_curves(ids: dict, label: str = "") -> dict:
+    """``{key: curve(run id)}``; ValueError naming the first run with no logged reward (a
+    wrong or shortened id), so that a script stops before it plays the yardsticks."""
+    curves = {key: curve(run_id) for key, run_id in ids.items()}
+    for key, points in curves.items():
+        if not points:
+            raise ValueError(
+                f"run {ids[key]} ({label}{key}) has no logged reward (give the full run id)"
+            )
+    return curves
+
+
 def parse_runs(text: str) -> dict[str, str]:
     """``key=RUN_ID,key=RUN_ID`` -> {key: run id}; ValueError on an item without ``=``."""
     pairs = [item.split("=", 1) for item in text.split(",")]
@@ -127,13 +139,13 @@ def main() -> int:
         with ThreadPoolExecutor(args.jobs) as pool:
             run = lambda m: train(m, args.minutes, args.seed, args.threads, args.set)  # noqa: E731
             ids = dict(zip(models, pool.map(run, models), strict=True))
+    try:
+        curves = read_curves(ids)
+    except ValueError as err:
+        print(err)
+        return 2
     ys = yardsticks()
     print("yardsticks (20k episodes):", {k: round(v, 2) for k, v in ys.items()})
-    curves = {m: curve(i) for m, i in ids.items()}
-    for model, points in curves.items():
-        if not points:
-            print(f"run {ids[model]} ({model}) has no logged reward (give the full run id)")
-            return 2
     for model, points in curves.items():
         print(f"\n{model} run {ids[model]}")
         print(

@@ -22,7 +22,7 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
-from coin_learning import curve, parse_runs, train, yardsticks  # noqa: E402
+from coin_learning import parse_runs, read_curves, train, yardsticks  # noqa: E402
 
 from somlab import tracking  # noqa: E402
 
@@ -64,16 +64,16 @@ def main() -> int:
 
         with ThreadPoolExecutor(args.jobs) as pool:
             ids = dict(zip(sizes, pool.map(one, sizes), strict=True))
-    curves = {b: curve(run_id) for b, run_id in ids.items()}
-    for b, points in curves.items():
-        if not points:
-            print(f"run {ids[b]} (B={b}) has no logged reward (give the full run id)")
-            return 2
+    try:
+        curves = read_curves(ids, label="B=")
+    except ValueError as err:
+        print(err)
+        return 2
     greedy_both = yardsticks()["greedy-both"]
     print(f"greedy-both mean reward (20k episodes): {greedy_both:.2f}")
     print(f"{'B':>5} {'run':<34} {'final':>16} " + " ".join(f"{f:>17.0%}" for f in fractions))
-    for b, run_id in sorted(ids.items()):
-        points = curves[b]
+    for b, points in sorted(curves.items()):
+        run_id = ids[b]
         last_step, last = list(points.items())[-1]
         cells = []
         for f in fractions:
