@@ -34,7 +34,7 @@ import torch.nn.functional as F
 
 from somlab.models.agents import Agent
 from somlab.models.inference import sgd_on_estimate
-from somlab.models.network import LSTMState, NetOutput, lstm_update
+from somlab.models.network import LSTMState, NetOutput, elu, lstm_update
 from somlab.models.sparse import SparseRows, sparse_matmul
 
 # ----------------------------------------------------------------------------- rows
@@ -249,7 +249,7 @@ def cell(net: StackedPolicy, gates_in: torch.Tensor, state: LSTMState) -> LSTMSt
 
 
 def _trunk(net: StackedPolicy, h: torch.Tensor) -> torch.Tensor:
-    return F.elu(_linear(F.elu(_linear(h, net.w_fc1, net.b_fc1)), net.w_fc2, net.b_fc2))
+    return elu(_linear(elu(_linear(h, net.w_fc1, net.b_fc1)), net.w_fc2, net.b_fc2))
 
 
 def heads(net: StackedPolicy, h: torch.Tensor) -> NetOutput:
@@ -290,8 +290,8 @@ def unroll(
     gates_in = input_gates(net, per_agent(obs), per_agent(z_a), per_agent(z_b))  # [P, T, M, 4H]
     state = initial_state(net, M)
     hs = []
-    for t in range(T):
-        state = cell(net, gates_in[:, t], state)
+    for gates_t in gates_in.unbind(1):  # not gates_in[:, t]: its backward is T full-size zeros
+        state = cell(net, gates_t, state)
         hs.append(state.h)
     h = torch.stack(hs, dim=1)  # [P, T, M, H]
     out = heads(net, h)
