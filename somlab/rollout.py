@@ -125,8 +125,8 @@ def play_batch(
     (:mod:`somlab.models.pool`). Random numbers per step: one ``multinomial`` over the B
     episodes for the actions (unless ``greedy``), then per inference iteration one
     ``[N, K]`` Gumbel draw over the N episodes whose observer is a SOM agent. With
-    ``sparse_obs`` the networks read each step's observation as its non-zero features
-    (:mod:`somlab.models.sparse`; the same sums).
+    ``sparse_obs`` the networks read each step's observation as the viewer's empty-board
+    row and the non-zero features beyond it (:mod:`somlab.models.sparse`; the same sums).
     """
     game.reset()
     B, T, dev = game.batch_size, game.max_steps, game.device
@@ -165,13 +165,15 @@ def play_batch(
     ]  # the kind of a slot is the same in every episode of a batch
     z_other_in = torch.zeros(2, T, B, K_goals, device=dev) if z_other_slots else None
     obs_rows: list[SparseRows] = []
+    basis = game.observation_basis() if sparse_obs else None
 
     for t in range(T):
         acting = game.acting_agent()
         observer = 1 - acting
         live = ~game.done
         obs = game.observe(acting)
-        obs_in = sparse_rows(obs) if sparse_obs else obs  # what the networks read
+        # what the networks read: the non-zeros beyond the viewer's empty-board base row
+        obs_in = sparse_rows(obs, game.observation_base(acting), basis) if sparse_obs else obs
         if sparse_obs:
             obs_rows.append(obs_in)
         for stack, rows, rg in groups.rows(agent_ids[ar, acting]):

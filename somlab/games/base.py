@@ -160,11 +160,47 @@ class TurnBasedGame:
         """
         viewer = viewer.to(self.device).long()
         other = 1 - viewer
-        planes = self._object_planes()
-        self_pos = self.pos[self._arange, viewer]
-        other_pos = self.pos[self._arange, other]
+        feats = self._agent_features()
+        per_agent = torch.cat([feats[self._arange, viewer], feats[self._arange, other]], dim=1)
+        return self._observation(
+            self._object_planes(),
+            self.pos[self._arange, viewer],
+            self._location_plane(self.pos[self._arange, other]),
+            per_agent,
+        )
+
+    def observation_basis(self) -> torch.Tensor:
+        """The empty board seen from each cell, ``[H*W, obs_dim]`` (no objects, no other
+        agent, no agent features; row ``row * W + col``). An observation is its viewer's
+        row (:meth:`observation_base`) plus a few non-zeros: the objects and the other
+        agent, each +1 in its plane and -1 in "empty" (:mod:`somlab.models.sparse`, "base
+        rows")."""
+        if getattr(self, "_basis", None) is None:
+            cells = torch.arange(self.height * self.width, device=self.device)
+            pos = torch.stack([cells // self.width, cells % self.width], dim=1)
+            n = cells.shape[0]
+            planes = torch.zeros(n, self.num_object_planes, self.height, self.width)
+            no_other = torch.zeros(n, self.height, self.width, device=self.device)
+            no_feats = torch.zeros(n, 2 * self.num_agent_features, device=self.device)
+            self._basis = self._observation(planes.to(self.device), pos, no_other, no_feats)
+        return self._basis
+
+    def observation_base(self, viewer: torch.Tensor) -> torch.Tensor:
+        """Each episode's row of :meth:`observation_basis` for ``viewer`` ``[B]``: the cell
+        the viewer stands in, ``[B]`` long."""
+        pos = self.pos[self._arange, viewer.to(self.device).long()]
+        return pos[:, 0] * self.width + pos[:, 1]
+
+    def _observation(
+        self,
+        planes: torch.Tensor,
+        self_pos: torch.Tensor,
+        other_plane: torch.Tensor,
+        per_agent: torch.Tensor,
+    ) -> torch.Tensor:
+        """The observation of ``n`` boards: object planes ``[n, C, H, W]``, the viewer's cell
+        ``[n, 2]``, the other's plane ``[n, H, W]`` and the agent features ``[n, ·]``."""
         self_plane = self._location_plane(self_pos)
-        other_plane = self._location_plane(other_pos)
         occupied = planes.amax(dim=1) + self_plane + other_plane
         empty = (occupied == 0).float()
         if self.frame == "egocentric":
@@ -173,25 +209,27 @@ class TurnBasedGame:
         grid = torch.cat([planes, self_plane[:, None], other_plane[:, None], empty[:, None]], dim=1)
         if self.frame == "egocentric":
             grid = self._recentre(grid, self_pos)
-        feats = self._agent_features()
-        per_agent = torch.cat([feats[self._arange, viewer], feats[self._arange, other]], dim=1)
         return torch.cat([grid.flatten(1), per_agent], dim=1)
 
     def _recentre(self, grid: torch.Tensor, centre: torch.Tensor) -> torch.Tensor:
-        """``[B, C, H, W]`` -> ``[B, C, 2H-1, 2W-1]`` with ``centre`` ``[B, 2]`` in the middle;
+        """``[n, C, H, W]`` -> ``[n, C, 2H-1, 2W-1]`` with ``centre`` ``[n, 2]`` in the middle;
         cells beyond the grid are zero in every plane (so "inside" tells them apart)."""
         H, W = self.height, self.width
-        padded = grid.new_zeros(grid.shape[0], grid.shape[1], 3 * H - 2, 3 * W - 2)
+        n, C = grid.shape[:2]
+        padded = grid.new_zeros(n, C, 3 * H - 2, 3 * W - 2)
         padded[:, :, H - 1 : 2 * H - 1, W - 1 : 2 * W - 1] = grid
-        rows = centre[:, 0, None] + torch.arange(2 * H - 1, device=self.device)  # [B, 2H-1]
-        cols = centre[:, 1, None] + torch.arange(2 * W - 1, device=self.device)  # [B, 2W-1]
-        view = padded[self._arange[:, None, None], :, rows[:, :, None], cols[:, None, :]]
-        return view.permute(0, 3, 1, 2)  # advanced indexing put C last
+        # the window's cells as flat indices into each padded plane, gathered in one pass
+        rows = centre[:, 0, None] + torch.arange(2 * H - 1, device=self.device)  # [n, 2H-1]
+        cols = centre[:, 1, None] + torch.arange(2 * W - 1, device=self.device)  # [n, 2W-1]
+        flat = (rows[:, :, None] * (3 * W - 2) + cols[:, None, :]).view(n, 1, -1)
+        view = padded.view(n, C, -1).gather(2, flat.expand(n, C, -1))
+        return view.view(n, C, 2 * H - 1, 2 * W - 1)
 
     def _location_plane(self, pos: torch.Tensor) -> torch.Tensor:
-        plane = torch.zeros(self.batch_size, self.height * self.width, device=self.device)
-        plane[self._arange, pos[:, 0] * self.width + pos[:, 1]] = 1.0
-        return plane.view(self.batch_size, self.height, self.width)
+        n = pos.shape[0]
+        plane = torch.zeros(n, self.height * self.width, device=self.device)
+        plane[torch.arange(n, device=self.device), pos[:, 0] * self.width + pos[:, 1]] = 1.0
+        return plane.view(n, self.height, self.width)
 
     # ----------------------------------------------------------------- helpers for rules
     def _deltas(self, actions: torch.Tensor, table: torch.Tensor) -> torch.Tensor:

@@ -11,6 +11,16 @@ grouped by feature.
 :class:`SparseRows` holds a ``[..., D]`` tensor as ``idx``/``val`` ``[..., F]`` (F = most
 non-zeros of any row; padding entries have value 0 and add exactly 0); indexing and
 transposing act on the leading dimensions, so it goes wherever the dense rows went.
+
+**Base rows.** Most of a grid observation's non-zeros say where the grid is and which of
+its cells are empty ("inside" and "empty" planes: 127 of Coin's ~128), and they are the
+same for every episode with the viewer in the same cell. A game can name such a *basis*
+(``basis`` ``[nb, D]``, e.g. the empty board seen from each cell) and each row's entry in
+it (``base`` ``[...]``): the row is then ``basis[base] + residual`` and only the residual's
+non-zeros are listed (Coin: ~26 instead of ~128: the coins and the other agent, each +1 in
+its plane and -1 in "empty"). The projection adds ``(basis @ W)[base]``, one small matrix
+product and a row gather; both parts are exact sums of the same terms up to their order
+(the residual's values are exact differences of the games' 0/1 features).
 """
 
 from __future__ import annotations
@@ -29,22 +39,33 @@ class SparseRows:
     idx: torch.Tensor
     val: torch.Tensor
     dim: int
+    base: torch.Tensor | None = None
+    """``[...]`` long: each row's base row in ``basis`` (None: no base rows)."""
+    basis: torch.Tensor | None = None
+    """``[nb, dim]`` dense base rows, shared by all rows (not indexed with them)."""
 
     @property
     def shape(self) -> torch.Size:
         """The dense shape ``[..., dim]``."""
         return torch.Size((*self.idx.shape[:-1], self.dim))
 
+    def _with(self, idx: torch.Tensor, val: torch.Tensor, base: torch.Tensor | None) -> SparseRows:
+        return SparseRows(idx, val, self.dim, base, self.basis)
+
     def __getitem__(self, key) -> SparseRows:
         """Indexes the leading dimensions (any key that leaves the last one alone)."""
-        return SparseRows(self.idx[key], self.val[key], self.dim)
+        base = self.base[key] if self.base is not None else None
+        return self._with(self.idx[key], self.val[key], base)
 
     def transpose(self, a: int, b: int) -> SparseRows:
         """Swaps two leading dimensions (non-negative ``a``, ``b``)."""
-        return SparseRows(self.idx.transpose(a, b), self.val.transpose(a, b), self.dim)
+        base = self.base.transpose(a, b) if self.base is not None else None
+        return self._with(self.idx.transpose(a, b), self.val.transpose(a, b), base)
 
     def to_dense(self) -> torch.Tensor:
         out = self.val.new_zeros(self.shape)
+        if self.base is not None:
+            out += self.basis[self.base].to(out.dtype)
         return out.scatter_add_(-1, self.idx, self.val)
 
 
@@ -52,15 +73,19 @@ def _pad(rows: SparseRows, width: int) -> SparseRows:
     extra = width - rows.idx.shape[-1]
     if extra == 0:
         return rows
-    return SparseRows(F.pad(rows.idx, (0, extra)), F.pad(rows.val, (0, extra)), rows.dim)
+    return rows._with(F.pad(rows.idx, (0, extra)), F.pad(rows.val, (0, extra)), rows.base)
 
 
 def cat_rows(parts: list[SparseRows], dim: int) -> SparseRows:
-    """``torch.cat`` of the dense tensors, along a leading dimension ``dim`` (>= 0)."""
+    """``torch.cat`` of the dense tensors, along a leading dimension ``dim`` (>= 0); the
+    parts have the same basis (the same tensor) or none."""
+    if len({id(p.basis) for p in parts}) != 1:
+        raise ValueError("only sparse rows over the same basis can be concatenated")
     width = max(p.idx.shape[-1] for p in parts)
     parts = [_pad(p, width) for p in parts]
-    return SparseRows(
-        torch.cat([p.idx for p in parts], dim), torch.cat([p.val for p in parts], dim), parts[0].dim
+    base = torch.cat([p.base for p in parts], dim) if parts[0].base is not None else None
+    return parts[0]._with(
+        torch.cat([p.idx for p in parts], dim), torch.cat([p.val for p in parts], dim), base
     )
 
 
@@ -69,10 +94,22 @@ def stack_rows(parts: list[SparseRows]) -> SparseRows:
     return cat_rows([p[None] for p in parts], dim=0)
 
 
-def sparse_rows(x: torch.Tensor) -> SparseRows:
+def sparse_rows(
+    x: torch.Tensor, base: torch.Tensor | None = None, basis: torch.Tensor | None = None
+) -> SparseRows:
     """The non-zero entries of each row of ``x`` ``[..., D]``, in feature order; one host
-    sync (the most non-zeros of any row)."""
+    sync (the most non-zeros of any row). With ``base`` ``[...]`` and ``basis`` ``[nb, D]``
+    (see the module's docstring), those of ``x - basis[base]``."""
     lead, dim = x.shape[:-1], x.shape[-1]
+    if (base is None) != (basis is None):
+        raise ValueError("base and basis go together")
+    if basis is not None:
+        if basis.shape[-1] != dim or base.shape != lead:
+            raise ValueError(
+                f"a basis {tuple(basis.shape)} and base {tuple(base.shape)} "
+                f"do not fit rows {tuple(x.shape)}"
+            )
+        x = x - basis[base].to(x.dtype)
     flat = x.reshape(-1, dim)
     rows, cols = (flat != 0).nonzero(as_tuple=True)
     counts = torch.bincount(rows, minlength=flat.shape[0])
@@ -82,7 +119,7 @@ def sparse_rows(x: torch.Tensor) -> SparseRows:
     val = torch.zeros(flat.shape[0], width, dtype=x.dtype, device=x.device)
     idx[rows, pos] = cols
     val[rows, pos] = flat[rows, cols]
-    return SparseRows(idx.view(*lead, width), val.view(*lead, width), dim)
+    return SparseRows(idx.view(*lead, width), val.view(*lead, width), dim, base, basis)
 
 
 class _SparseMatmul(torch.autograd.Function):
@@ -126,13 +163,67 @@ class _SparseMatmul(torch.autograd.Function):
         return grad_w.view(P, D, O), None, None
 
 
+class _ZeroGradientOf(torch.autograd.Function):
+    """The identity on ``w`` ``[P, D, O]`` whose backward zeroes the rows ``~keep`` ``[P, D]``."""
+
+    @staticmethod
+    def forward(ctx, w: torch.Tensor, keep: torch.Tensor) -> torch.Tensor:
+        ctx.save_for_backward(keep)
+        return w.view_as(w)
+
+    @staticmethod
+    def backward(ctx, grad: torch.Tensor):
+        (keep,) = ctx.saved_tensors
+        return torch.where(keep[..., None], grad, torch.zeros_like(grad)), None
+
+
+def _features_present(x: SparseRows, P: int, D: int) -> torch.Tensor:
+    """``[P, D]`` bool: which features any of agent p's rows of ``x`` (base rows given) has.
+
+    Counts the rows per feature: those whose base row has it, plus the residual's entries
+    that add it, minus those that take it away (whole numbers, exact in float32)."""
+    nb, d = x.basis.shape
+    base = x.base.reshape(P, -1)
+    dev = base.device
+    rows_per_base = torch.zeros(P, nb, device=dev).scatter_add_(
+        1, base, torch.ones(base.shape, device=dev)
+    )
+    count = torch.zeros(P, D, device=dev)
+    count[:, :d] = rows_per_base @ (x.basis != 0).float()
+    idx = x.idx.reshape(P, -1, x.idx.shape[-1])
+    before = x.basis[base[..., None].expand_as(idx), idx]
+    after = before + x.val.reshape(idx.shape).to(before.dtype)
+    change = (after != 0).float() - (before != 0).float()
+    flat = idx + torch.arange(P, device=dev).view(P, 1, 1) * D
+    count.view(-1).index_add_(0, flat.reshape(-1), change.reshape(-1))
+    return count > 0
+
+
 def sparse_matmul(x: SparseRows, w: torch.Tensor) -> torch.Tensor:
     """``x.to_dense() @ w[:, :D]`` per agent: x ``[P, ..., D]`` (sparse rows), w
     ``[P, D', O]`` with ``D' >= D`` (only its first D rows are used, so the LSTM's whole input
-    weight can be passed without a copy) -> ``[P, ..., O]``; the gradient flows to ``w``."""
+    weight can be passed without a copy) -> ``[P, ..., O]``; the gradient flows to ``w``.
+
+    With base rows, ``(basis @ W)[base]`` is added: the basis's own non-zeros through the
+    same product (a ``[P, nb, O]`` table), then one row gather. A feature that no row has
+    (its base rows list it, every row's residual takes it away again) gets exactly zero
+    gradient, as in the dense product, not the rounding left of a sum minus the same sum
+    (which Adam would turn into a full step)."""
     if x.dim > w.shape[1]:
         raise ValueError(f"sparse rows of width {x.dim} cannot multiply a [{w.shape[1]}, ·] weight")
-    P, lead = w.shape[0], x.idx.shape[1:-1]
+    P, D, O = w.shape
+    lead = x.idx.shape[1:-1]
+    if x.base is not None and w.requires_grad and torch.is_grad_enabled():
+        w = _ZeroGradientOf.apply(w, _features_present(x, P, D))
     idx = x.idx.reshape(P, -1, x.idx.shape[-1])
     val = x.val.reshape(P, -1, x.val.shape[-1]).to(w.dtype)
-    return _SparseMatmul.apply(w, idx, val).view(P, *lead, w.shape[-1])
+    out = _SparseMatmul.apply(w, idx, val)
+    if x.base is not None:
+        basis = sparse_rows(x.basis)
+        nb = x.basis.shape[0]
+        table = _SparseMatmul.apply(
+            w, basis.idx.expand(P, -1, -1), basis.val.to(w.dtype).expand(P, -1, -1)
+        )  # [P, nb, O]
+        rows = x.base.reshape(P, -1) + torch.arange(P, device=w.device)[:, None] * nb
+        out = out + F.embedding(rows, table.reshape(P * nb, O))
+    return out.view(P, *lead, O)

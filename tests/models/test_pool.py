@@ -12,6 +12,7 @@ Adam, clipping, PPO epochs and minibatches) against ``update_agent`` with one
 from __future__ import annotations
 
 import copy
+import dataclasses
 
 import pytest
 import torch
@@ -24,7 +25,7 @@ from somlab.models.agents import MODEL_KINDS, Agent
 from somlab.models.inference import advance_other_state, infer_other_goal
 from somlab.models.network import LSTMState
 from somlab.models.pool import group_by_kind, group_rows, stack_agents, stack_parameters
-from somlab.models.sparse import SparseRows, sparse_rows
+from somlab.models.sparse import sparse_rows
 from somlab.rollout import InferenceSettings, Rollout, play_batch
 from somlab.train import (
     StackedAdam,
@@ -514,7 +515,7 @@ def as_double(ro: Rollout) -> Rollout:
         setattr(out, name, getattr(ro, name).double())
     out.z_other_in = {s: z.double() for s, z in ro.z_other_in.items()}
     if ro.obs_rows is not None:
-        out.obs_rows = SparseRows(ro.obs_rows.idx, ro.obs_rows.val.double(), ro.obs_rows.dim)
+        out.obs_rows = dataclasses.replace(ro.obs_rows, val=ro.obs_rows.val.double())
     return out
 
 
@@ -705,7 +706,15 @@ def test_trainer_learn_equals_the_per_agent_loop(game: str, kind: str):
     assert torch.equal(generator.get_state(), trainer.generator.get_state())
     for mine, ref in zip(trainer.agents, loop_agents, strict=True):
         for (n, p), (_, q) in zip(mine.named_parameters(), ref.named_parameters(), strict=True):
-            close(p, q, msg=n)
+            if n.endswith("w_in.weight"):
+                # The observation's weights see the base rows' sums minus the residual's
+                # (the loop: the dense product); where a feature's gradient nearly cancels,
+                # Adam's normalised step turns float32 rounding into a visible difference:
+                # allow it for a few elements in 10^4 (float64: tested to 1e-9 above).
+                close(p, q, msg=n, atol=1e-4)
+                assert ((p - q).abs() > ATOL + RTOL * q.abs()).float().mean() < 1e-4, n
+            else:
+                close(p, q, msg=n)
     # the checkpoint keeps torch.optim.Adam's per-agent format
     for ours, opt in zip(trainer.state_dict()["optimizers"], optimizers, strict=True):
         theirs = opt.state_dict()

@@ -110,3 +110,113 @@ def test_rollout_records_the_observations_sparse_and_sequences_read_them():
     assert torch.equal(sparse_seq.obs.to_dense(), dense_seq.obs)
     for a, b in zip(sparse_seq[1:], dense_seq[1:], strict=True):
         assert (a is None and b is None) or torch.equal(a, b)
+
+
+# --------------------------------------------------------------------------- base rows
+
+
+def based(x: torch.Tensor, nb: int, seed: int) -> tuple[torch.Tensor, torch.Tensor]:
+    """A 0/1 basis ``[nb, D]`` and each row's base so that ``x`` (0/1 rows) is mostly its
+    base row: rows are the base row with a few features flipped either way."""
+    g = torch.Generator().manual_seed(seed)
+    D = x.shape[-1]
+    basis = (torch.rand(nb, D, generator=g) < 0.5).float()
+    base = torch.randint(0, nb, x.shape[:-1], generator=g)
+    flip = torch.rand(x.shape, generator=g) < 0.1
+    rows = torch.where(flip, 1.0 - basis[base], basis[base])
+    return rows, base, basis
+
+
+def test_sparse_rows_over_a_basis_round_trip_and_keep_their_base():
+    x, base, basis = based(torch.zeros(3, 4, 30), nb=5, seed=6)
+    sp = sparse_rows(x, base, basis)
+    plain = sparse_rows(x)
+    assert sp.idx.shape[-1] < plain.idx.shape[-1]  # only the differences are listed
+    assert torch.equal(sp.to_dense(), x)
+    assert set(sp.val.unique().tolist()) <= {-1.0, 0.0, 1.0}
+    assert torch.equal(sp[1].to_dense(), x[1])
+    assert torch.equal(sp[:, torch.tensor([3, 0])].to_dense(), x[:, [3, 0]])
+    assert torch.equal(sp.transpose(0, 1).to_dense(), x.transpose(0, 1))
+    assert torch.equal(cat_rows([sp, sp[:, :2]], dim=1).to_dense(), torch.cat([x, x[:, :2]], 1))
+    assert torch.equal(stack_rows([sp[0], sp[2]]).to_dense(), torch.stack([x[0], x[2]]))
+    with pytest.raises(ValueError, match="same basis"):
+        cat_rows([sp, sparse_rows(x)], dim=0)
+    with pytest.raises(ValueError, match="do not fit"):
+        sparse_rows(x, base[0], basis)
+    with pytest.raises(ValueError, match="go together"):
+        sparse_rows(x, base)
+
+
+@pytest.mark.parametrize("extra_rows", [0, 6])
+def test_sparse_matmul_over_a_basis_equals_the_dense(extra_rows: int):
+    """With base rows: the same products and weight gradient as the dense ``x @ w``, and a
+    feature that no row has gets exactly zero gradient although base rows list it."""
+    P, N, D, O = 3, 9, 24, 8
+    x, base, basis = based(torch.zeros(P, 2, N, D), nb=4, seed=7)
+    x[..., 5] = 0.0  # in some base rows, in no row: the residual takes it away everywhere
+    assert basis[:, 5].any()
+    g = torch.Generator().manual_seed(8)
+    w = torch.randn(P, D + extra_rows, O, generator=g, dtype=torch.float64)
+    w_dense = w.clone().requires_grad_(True)
+    w_sparse = w.clone().requires_grad_(True)
+    dense = torch.einsum("pand,pdo->pano", x.double(), w_dense[:, :D])
+    sparse = sparse_matmul(sparse_rows(x.double(), base, basis), w_sparse)
+    torch.testing.assert_close(sparse, dense)
+    upstream = torch.randn(P, 2, N, O, generator=g, dtype=torch.float64)
+    (dense * upstream).sum().backward()
+    (sparse * upstream).sum().backward()
+    torch.testing.assert_close(w_sparse.grad, w_dense.grad)
+    assert torch.equal(w_sparse.grad[:, 5], torch.zeros_like(w_sparse.grad[:, 5]))
+    assert (w_sparse.grad[:, :5] != 0).any()
+
+
+def test_sparse_matmul_over_a_basis_zeroes_a_cancelled_feature_in_float32():
+    """In float32 a base row's sum minus the residual's is rounding, not zero; the feature
+    that no row has must still get exactly 0 (Adam would make a full step of rounding)."""
+    P, N, D, O = 1, 300, 10, 16
+    basis = torch.ones(3, D)
+    x = torch.ones(P, N, D)
+    x[..., 0] = 0.0  # every row's residual takes feature 0 away
+    base = torch.randint(0, 3, (P, N), generator=torch.Generator().manual_seed(13))
+    w = torch.randn(P, D, O, generator=torch.Generator().manual_seed(9), requires_grad=True)
+    out = sparse_matmul(sparse_rows(x, base, basis), w)
+    (out * torch.randn(out.shape, generator=torch.Generator().manual_seed(10))).sum().backward()
+    assert torch.equal(w.grad[:, 0], torch.zeros_like(w.grad[:, 0]))
+    assert (w.grad[:, 1:] != 0).all()
+
+
+def test_sparse_matmul_over_a_basis_gradcheck():
+    x, base, basis = based(torch.zeros(2, 5, 9), nb=3, seed=11)
+    rows = sparse_rows(x.double(), base, basis)
+    w = torch.randn(2, 9, 4, dtype=torch.float64, requires_grad=True)
+    assert torch.autograd.gradcheck(lambda w: sparse_matmul(rows, w), (w,))
+
+
+@pytest.mark.parametrize("frame", ["egocentric", "absolute"])
+@pytest.mark.parametrize("game", ["coin", "recipe", "door"])
+def test_game_observation_is_its_base_row_plus_few_non_zeros(game: str, frame: str):
+    """Every observation (both viewers, every step) is the empty board seen from the
+    viewer's cell plus a residual far sparser than the observation itself."""
+    env = make(game, batch_size=32, seed=0, frame=frame)
+    env.reset()
+    basis = env.observation_basis()
+    assert basis.shape == (env.height * env.width, env.obs_dim)
+    g = torch.Generator().manual_seed(12)
+    for _ in range(env.max_steps):
+        for viewer in (env.acting_agent(), 1 - env.acting_agent()):
+            obs = env.observe(viewer)
+            base = env.observation_base(viewer)
+            sp = sparse_rows(obs, base, basis)
+            assert torch.equal(sp.to_dense(), obs)
+            plain = sparse_rows(obs).idx.shape[-1]
+            assert sp.idx.shape[-1] <= (plain // 2 if frame == "egocentric" else plain * 3 // 4)
+        if env.done.all():
+            break
+        env.step(torch.randint(0, env.num_actions, (32,), generator=g))
+    # on Coin's default frame: 26 residual non-zeros (12 coins and the other agent, each +1
+    # in its plane and -1 in "empty") instead of 127
+    if game == "coin" and frame == "egocentric":
+        env.reset()
+        viewer = env.acting_agent()
+        sp = sparse_rows(env.observe(viewer), env.observation_base(viewer), basis)
+        assert sp.idx.shape[-1] == 26
