@@ -27,7 +27,7 @@ from somlab.models import pool
 from somlab.models.agents import Agent
 from somlab.models.network import LSTMState
 from somlab.models.pool import RowGroups, StackedAgent, group_by_kind, group_rows, stack_agents
-from somlab.models.sparse import SparseRows, sparse_rows, stack_rows
+from somlab.models.sparse import SparseRows, rows_from_entries, stack_rows
 
 
 @dataclass
@@ -57,7 +57,7 @@ class Rollout:
 
     first_mover: torch.Tensor  # [B]
     acting: torch.Tensor  # [T, B]
-    obs: torch.Tensor  # [T, B, D] acting slot's view
+    obs: torch.Tensor | None  # [T, B, D] acting slot's view; None: in ``obs_rows`` only
     actions: torch.Tensor  # [T, B]
     logp: torch.Tensor  # [T, B]
     values: torch.Tensor  # [T, B]
@@ -70,6 +70,10 @@ class Rollout:
     estimate: torch.Tensor | None = None  # [T, B] argmax estimate of the observer after step t
     pred_correct: torch.Tensor | None = None  # [T, B] float: predicted other's next action
     stats: dict[str, torch.Tensor] = field(default_factory=dict)
+
+    def dense_obs(self) -> torch.Tensor:
+        """``obs``, from ``obs_rows`` when the batch recorded only those (sparse_obs)."""
+        return self.obs if self.obs is not None else self.obs_rows.to_dense()
 
 
 def _sample(logits: torch.Tensor, generator: torch.Generator) -> torch.Tensor:
@@ -126,7 +130,9 @@ def play_batch(
     episodes for the actions (unless ``greedy``), then per inference iteration one
     ``[N, K]`` Gumbel draw over the N episodes whose observer is a SOM agent. With
     ``sparse_obs`` the networks read each step's observation as the viewer's empty-board
-    row and the non-zero features beyond it (:mod:`somlab.models.sparse`; the same sums).
+    row and the non-zero features beyond it (:mod:`somlab.models.sparse`; the same sums),
+    built without the dense rows, and the rollout keeps only those (``obs_rows``;
+    ``dense_obs()`` gives the dense ``[T, B, D]``).
     """
     game.reset()
     B, T, dev = game.batch_size, game.max_steps, game.device
@@ -145,7 +151,7 @@ def play_batch(
     ro = Rollout(
         first_mover=game.first_mover.clone(),
         acting=torch.zeros(T, B, dtype=torch.long, device=dev),
-        obs=torch.zeros(T, B, game.obs_dim, device=dev),
+        obs=None if sparse_obs else torch.zeros(T, B, game.obs_dim, device=dev),
         actions=torch.zeros(T, B, dtype=torch.long, device=dev),
         logp=torch.zeros(T, B, device=dev),
         values=torch.zeros(T, B, device=dev),
@@ -171,11 +177,12 @@ def play_batch(
         acting = game.acting_agent()
         observer = 1 - acting
         live = ~game.done
-        obs = game.observe(acting)
-        # what the networks read: the non-zeros beyond the viewer's empty-board base row
-        obs_in = sparse_rows(obs, game.observation_base(acting), basis) if sparse_obs else obs
-        if sparse_obs:
+        if sparse_obs:  # the viewer's empty-board base row and the non-zeros beyond it
+            base, *entries = game.observe_sparse(acting)
+            obs_in = rows_from_entries(*entries, (B,), game.obs_dim, base, basis)
             obs_rows.append(obs_in)
+        else:
+            obs_in = game.observe(acting)
         for stack, rows, rg in groups.rows(agent_ids[ar, acting]):
             slot = acting[rows]
             obs_g = rg.gather(obs_in[rows])
@@ -235,7 +242,8 @@ def play_batch(
                 other_c[rows, slot] = torch.where(keep, advanced.c, saved.c)
                 ro.estimate[t, rows] = z_new.argmax(-1)
         ro.acting[t] = acting
-        ro.obs[t] = obs
+        if not sparse_obs:
+            ro.obs[t] = obs_in
         ro.actions[t] = actions
         ro.step_valid[t] = live
         ro.rewards[t] = game.step(actions).rewards
@@ -293,7 +301,7 @@ def slot_sequences(ro: Rollout, slot: int, num_goals: int, sparse: bool = False)
     z_self = F.one_hot(ro.goals[:, slot], num_goals).float()[None].expand(K, -1, -1)
     z_other = ro.z_other_in.get(slot)
     return Sequences(
-        obs=pick(ro.obs_rows if sparse and ro.obs_rows is not None else ro.obs),
+        obs=pick(ro.obs_rows if sparse and ro.obs_rows is not None else ro.dense_obs()),
         z_self=z_self,
         z_other=pick(z_other) if z_other is not None else None,
         actions=pick(ro.actions),

@@ -47,7 +47,8 @@ def test_play_batch_coin_shapes(kind: str):
     assert ro.first_mover.shape == (B,)
     for name in ("acting", "actions", "logp", "values", "step_valid", "pred_correct"):
         assert getattr(ro, name).shape == (T, B), name
-    assert ro.obs.shape == (T, B, D)
+    assert ro.obs is None  # the default records the observations sparse only
+    assert ro.dense_obs().shape == ro.obs_rows.shape == (T, B, D)
     assert ro.rewards.shape == (T, B, 2)
     assert ro.goals.shape == ro.agent_ids.shape == (B, 2)
     assert ro.actions.dtype == torch.long
@@ -161,6 +162,7 @@ def test_play_batch_som_inference_equals_manual_replay():
     other_h, other_c = som.net.initial_state(B)
     z = torch.full((B, G), 1.0 / G)
     estimate = torch.full((T, B), -1, dtype=torch.long)
+    recorded = ro.dense_obs()  # built from the sparse rows the networks read
     with torch.no_grad():
         for t in range(T):
             acting = game.acting_agent()
@@ -191,7 +193,7 @@ def test_play_batch_som_inference_equals_manual_replay():
                 adv = advance_other_state(som.net, obs[rows], goal[rows, 0], z_new, saved)
                 other_h[rows], other_c[rows] = adv.h, adv.c
                 estimate[t, rows] = z_new.argmax(-1)
-            torch.testing.assert_close(ro.obs[t], obs)
+            assert torch.equal(recorded[t], obs)
             assert torch.equal(ro.actions[t], actions)
             game.step(actions)
     assert torch.equal(ro.estimate, estimate)

@@ -169,6 +169,47 @@ class TurnBasedGame:
             per_agent,
         )
 
+    def observe_sparse(
+        self, viewer: torch.Tensor
+    ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
+        """:meth:`observe` as its base row and the non-zeros beyond it, without building the
+        dense rows: ``base`` ``[B]`` (:meth:`observation_base`) and ``rows``, ``features``,
+        ``values`` ``[n]``, the non-zeros of ``observe(viewer) - observation_basis()[base]``
+        row by row in feature order (tests/models/test_sparse.py checks the equality).
+
+        The residual lives on the board: the objects, the other agent, and "empty" minus the
+        empty board's (-1 where something but the viewer stands); the "self"/"inside" plane
+        is all in the base row. The egocentric window only moves a cell by the viewer's
+        offset, which keeps the feature order.
+        """
+        viewer = viewer.to(self.device).long()
+        other = 1 - viewer
+        planes = self._object_planes()
+        self_pos = self.pos[self._arange, viewer]
+        self_plane = self._location_plane(self_pos)
+        other_plane = self._location_plane(self.pos[self._arange, other])
+        occupied = planes.amax(dim=1) + self_plane + other_plane
+        empty = (occupied == 0).float() - (1.0 - self_plane)
+        board = torch.cat(
+            [planes, torch.zeros_like(planes[:, :1]), other_plane[:, None], empty[:, None]], dim=1
+        )
+        feats = self._agent_features()
+        per_agent = torch.cat([feats[self._arange, viewer], feats[self._arange, other]], dim=1)
+        flat = torch.cat([board.flatten(1), per_agent], dim=1)
+        rows, cols = (flat != 0).nonzero(as_tuple=True)
+        values = flat[rows, cols]
+        if self.frame == "egocentric":
+            H, W = self.height, self.width
+            cells, window = H * W, (2 * H - 1) * (2 * W - 1)
+            grid = board.shape[1] * cells
+            on_board = cols < grid
+            plane, cell = cols // cells, cols % cells
+            r = cell // W - self_pos[rows, 0] + H - 1
+            c = cell % W - self_pos[rows, 1] + W - 1
+            moved = plane * window + r * (2 * W - 1) + c
+            cols = torch.where(on_board, moved, cols - grid + board.shape[1] * window)
+        return self.observation_base(viewer), rows, cols, values
+
     def observation_basis(self) -> torch.Tensor:
         """The empty board seen from each cell, ``[H*W, obs_dim]`` (no objects, no other
         agent, no agent features; row ``row * W + col``). An observation is its viewer's

@@ -112,13 +112,32 @@ def sparse_rows(
         x = x - basis[base].to(x.dtype)
     flat = x.reshape(-1, dim)
     rows, cols = (flat != 0).nonzero(as_tuple=True)
-    counts = torch.bincount(rows, minlength=flat.shape[0])
-    width = max(int(counts.max()), 1) if flat.shape[0] else 1
-    pos = torch.arange(rows.shape[0], device=x.device) - (counts.cumsum(0) - counts)[rows]
-    idx = torch.zeros(flat.shape[0], width, dtype=torch.long, device=x.device)
-    val = torch.zeros(flat.shape[0], width, dtype=x.dtype, device=x.device)
+    return rows_from_entries(rows, cols, flat[rows, cols], lead, dim, base, basis)
+
+
+def rows_from_entries(
+    rows: torch.Tensor,
+    cols: torch.Tensor,
+    vals: torch.Tensor,
+    lead: tuple[int, ...] | torch.Size,
+    dim: int,
+    base: torch.Tensor | None = None,
+    basis: torch.Tensor | None = None,
+) -> SparseRows:
+    """:class:`SparseRows` ``[*lead, dim]`` from its entries ``(rows, cols, vals)`` ``[n]``
+    (rows index the flattened leading dimensions; entries row by row, in feature order);
+    one host sync (the most entries of any row)."""
+    n = 1
+    for size in lead:
+        n *= size
+    dev = vals.device
+    counts = torch.bincount(rows, minlength=n)
+    width = max(int(counts.max()), 1) if n else 1
+    pos = torch.arange(rows.shape[0], device=dev) - (counts.cumsum(0) - counts)[rows]
+    idx = torch.zeros(n, width, dtype=torch.long, device=dev)
+    val = torch.zeros(n, width, dtype=vals.dtype, device=dev)
     idx[rows, pos] = cols
-    val[rows, pos] = flat[rows, cols]
+    val[rows, pos] = vals
     return SparseRows(idx.view(*lead, width), val.view(*lead, width), dim, base, basis)
 
 

@@ -464,7 +464,7 @@ def test_play_batch_equals_the_per_agent_loop(game_name: str, kinds: list[str]):
     ref = play_batch_per_agent(fresh_game(), agents, ids, gen(16), settings)
     if game_name == "door":
         assert not ro.step_valid.all()  # early ends: frozen estimates are exercised
-    assert torch.equal(ro.obs, ref["obs"])
+    assert torch.equal(ro.dense_obs(), ref["obs"])
     assert torch.equal(ro.actions, ref["actions"])
     close(ro.logp, ref["logp"])
     close(ro.values, ref["values"])
@@ -512,7 +512,8 @@ def rollout_for(game_name: str, agents: list[Agent], B: int, seed: int) -> Rollo
 def as_double(ro: Rollout) -> Rollout:
     out = copy.copy(ro)
     for name in ("obs", "logp", "values", "rewards"):
-        setattr(out, name, getattr(ro, name).double())
+        if getattr(ro, name) is not None:
+            setattr(out, name, getattr(ro, name).double())
     out.z_other_in = {s: z.double() for s, z in ro.z_other_in.items()}
     if ro.obs_rows is not None:
         out.obs_rows = dataclasses.replace(ro.obs_rows, val=ro.obs_rows.val.double())

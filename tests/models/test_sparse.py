@@ -6,7 +6,14 @@ import pytest
 import torch
 
 from somlab.games import make
-from somlab.models.sparse import SparseRows, cat_rows, sparse_matmul, sparse_rows, stack_rows
+from somlab.models.sparse import (
+    SparseRows,
+    cat_rows,
+    rows_from_entries,
+    sparse_matmul,
+    sparse_rows,
+    stack_rows,
+)
 from tests.models import single_thread  # noqa: F401 (autouse fixture)
 
 
@@ -91,8 +98,9 @@ def test_cat_and_stack_rows_pad_to_the_widest():
 
 
 def test_rollout_records_the_observations_sparse_and_sequences_read_them():
-    """play_batch's ``obs_rows`` are its dense ``obs``; the learner's sequences built from
-    them are those built from the dense observations."""
+    """play_batch records the observations as sparse rows over the game's basis only
+    (tests/test_rollout.py checks them against the game's dense observations); the
+    learner's sequences built from them are those built from the dense observations."""
     from somlab.config import RunConfig, apply_overrides
     from somlab.rollout import InferenceSettings, play_batch
     from somlab.train import build_agents, build_game, learner_kinds, pool_sequences
@@ -102,9 +110,9 @@ def test_rollout_records_the_observations_sparse_and_sequences_read_them():
     agents = build_agents(config, game, learner_kinds(config))
     ids = torch.tensor([[0, 1]] * 6)
     ro = play_batch(game, agents, ids, torch.Generator().manual_seed(0), InferenceSettings())
-    assert torch.equal(ro.obs_rows.to_dense(), ro.obs)
+    assert ro.obs is None and ro.obs_rows.base is not None
     sparse_seq, counts = pool_sequences(ro, [0, 1], game.num_goals)
-    ro.obs_rows = None
+    ro.obs, ro.obs_rows = ro.dense_obs(), None
     dense_seq, counts_dense = pool_sequences(ro, [0, 1], game.num_goals)
     assert isinstance(sparse_seq.obs, SparseRows) and torch.equal(counts, counts_dense)
     assert torch.equal(sparse_seq.obs.to_dense(), dense_seq.obs)
@@ -196,7 +204,8 @@ def test_sparse_matmul_over_a_basis_gradcheck():
 @pytest.mark.parametrize("game", ["coin", "recipe", "door"])
 def test_game_observation_is_its_base_row_plus_few_non_zeros(game: str, frame: str):
     """Every observation (both viewers, every step) is the empty board seen from the
-    viewer's cell plus a residual far sparser than the observation itself."""
+    viewer's cell plus a residual far sparser than the observation itself, and
+    ``observe_sparse`` gives that residual without the dense rows."""
     env = make(game, batch_size=32, seed=0, frame=frame)
     env.reset()
     basis = env.observation_basis()
@@ -208,6 +217,11 @@ def test_game_observation_is_its_base_row_plus_few_non_zeros(game: str, frame: s
             base = env.observation_base(viewer)
             sp = sparse_rows(obs, base, basis)
             assert torch.equal(sp.to_dense(), obs)
+            # the same rows, entry for entry, built without the dense observation
+            got_base, rows, features, values = env.observe_sparse(viewer)
+            built = rows_from_entries(rows, features, values, (32,), env.obs_dim, got_base, basis)
+            assert torch.equal(built.base, base)
+            assert torch.equal(built.idx, sp.idx) and torch.equal(built.val, sp.val)
             plain = sparse_rows(obs).idx.shape[-1]
             assert sp.idx.shape[-1] <= (plain // 2 if frame == "egocentric" else plain * 3 // 4)
         if env.done.all():
