@@ -26,7 +26,7 @@ from collections.abc import Callable
 import torch
 import torch.nn.functional as F
 
-from somlab.models.network import LSTMState, PolicyNetwork, elu, lstm_update
+from somlab.models.network import LSTMState, PolicyNetwork, lstm_update
 
 
 def gumbel_softmax(
@@ -95,9 +95,9 @@ def infer_other_goal(
 
     def policy_logits(g: torch.Tensor) -> torch.Tensor:
         h = lstm_update(fixed + g @ w_goal_a_d.T, saved_state.c).h
-        x = elu(
+        x = F.elu(
             F.linear(
-                elu(F.linear(h, net.fc1.weight.detach(), net.fc1.bias.detach())),
+                F.elu(F.linear(h, net.fc1.weight.detach(), net.fc1.bias.detach())),
                 net.fc2.weight.detach(),
                 net.fc2.bias.detach(),
             )

@@ -16,6 +16,7 @@ from __future__ import annotations
 from typing import NamedTuple
 
 import torch
+import torch.nn.functional as F
 from torch import nn
 
 
@@ -36,27 +37,6 @@ def lstm_update(gates: torch.Tensor, c: torch.Tensor) -> LSTMState:
     i, f, g, o = gates.chunk(4, dim=-1)
     c_new = torch.sigmoid(f) * c + torch.sigmoid(i) * torch.tanh(g)
     return LSTMState(torch.sigmoid(o) * torch.tanh(c_new), c_new)
-
-
-class _ELU(torch.autograd.Function):
-    @staticmethod
-    def forward(ctx, x: torch.Tensor) -> torch.Tensor:
-        y = x.clamp(max=0.0).exp_().sub_(1.0).add_(x.clamp(min=0.0))
-        ctx.save_for_backward(y)
-        return y
-
-    @staticmethod
-    def backward(ctx, grad: torch.Tensor) -> torch.Tensor:
-        (y,) = ctx.saved_tensors
-        return torch.ops.aten.elu_backward(grad, 1.0, 1.0, 1.0, True, y)
-
-
-def elu(x: torch.Tensor) -> torch.Tensor:
-    """``F.elu`` (α = 1) as ``exp(min(x, 0)) - 1 + max(x, 0)``, its gradient from the output
-    (``exp(x) = y + 1`` for x <= 0): equal up to float rounding (~5e-8 in float32) and,
-    with this CPU's vector maths, about half the time of ``expm1`` forward and a fifth of
-    ``elu_backward`` from the input."""
-    return _ELU.apply(x)
 
 
 def _init(module: nn.Linear) -> nn.Linear:
@@ -111,7 +91,7 @@ class PolicyNetwork(nn.Module):
         return lstm_update(input_gates + self.w_hh(state.h), state.c)
 
     def trunk(self, h: torch.Tensor) -> torch.Tensor:
-        return elu(self.fc2(elu(self.fc1(h))))
+        return F.elu(self.fc2(F.elu(self.fc1(h))))
 
     def heads(self, h: torch.Tensor) -> NetOutput:
         x = self.trunk(h)

@@ -34,7 +34,7 @@ import torch.nn.functional as F
 
 from somlab.models.agents import Agent
 from somlab.models.inference import sgd_on_estimate
-from somlab.models.network import LSTMState, NetOutput, elu, lstm_update
+from somlab.models.network import LSTMState, NetOutput, lstm_update
 from somlab.models.sparse import SparseRows, sparse_matmul
 
 # ----------------------------------------------------------------------------- rows
@@ -249,7 +249,7 @@ def cell(net: StackedPolicy, gates_in: torch.Tensor, state: LSTMState) -> LSTMSt
 
 
 def _trunk(net: StackedPolicy, h: torch.Tensor) -> torch.Tensor:
-    return elu(_linear(elu(_linear(h, net.w_fc1, net.b_fc1)), net.w_fc2, net.b_fc2))
+    return F.elu(_linear(F.elu(_linear(h, net.w_fc1, net.b_fc1)), net.w_fc2, net.b_fc2))
 
 
 def heads(net: StackedPolicy, h: torch.Tensor) -> NetOutput:

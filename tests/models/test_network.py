@@ -8,7 +8,7 @@ import torch.nn.functional as F
 
 from somlab.games import make
 from somlab.models.agents import MODEL_KINDS, Agent
-from somlab.models.network import LSTMState, PolicyNetwork, elu
+from somlab.models.network import LSTMState, PolicyNetwork
 from somlab.rollout import Sequences
 from somlab.train import action_prediction_loss, agent_outputs
 from tests.models import single_thread  # noqa: F401 (autouse fixture)
@@ -144,23 +144,6 @@ def test_cell_is_pytorch_lstm_cell():
     h_ref, c_ref = ref(x, (h0, c0))
     torch.testing.assert_close(new.h, h_ref)
     torch.testing.assert_close(new.c, c_ref)
-
-
-def test_elu_is_torch_elu_with_its_gradient():
-    """The trunk's ELU (exp form, gradient from the output) is F.elu: values and gradients
-    on both sides of 0, at 0, and for large |x|; gradcheck in float64."""
-    x = torch.cat([torch.linspace(-30, 30, 601), torch.tensor([0.0, -1e-8, 1e-8])])
-    x = x.double().requires_grad_(True)
-    ref = x.detach().clone().requires_grad_(True)
-    torch.testing.assert_close(elu(x), F.elu(ref), rtol=0, atol=1e-15)
-    upstream = torch.randn(x.shape, dtype=torch.float64, generator=torch.Generator().manual_seed(3))
-    (elu(x) * upstream).sum().backward()
-    (F.elu(ref) * upstream).sum().backward()
-    torch.testing.assert_close(x.grad, ref.grad, rtol=1e-12, atol=1e-15)
-    y = torch.randn(40, dtype=torch.float64, requires_grad=True)
-    assert torch.autograd.gradcheck(elu, (y,))
-    x32 = torch.randn(10_000) * 4
-    assert (elu(x32) - F.elu(x32)).abs().max() < 1e-6
 
 
 # --------------------------------------------------------------------------- unroll
