@@ -4,7 +4,7 @@ Every game steps a batch of ``B`` independent episodes at once as torch tensors.
 (slots 0 and 1) alternate; which slot moves first is drawn per episode. Observations are
 few-hot vectors built for a given *viewer* slot: the viewer's location goes in the "self"
 channel and the other agent's in the "other" channel. That swap happens here, in
-:meth:`TurnBasedGame.observe`, and nowhere else.
+:meth:`TurnBasedGame._board` (read by ``observe`` and ``observe_sparse``), and nowhere else.
 
 Observation layout (all games, ``frame="absolute"``, the paper's): ``[C, H, W]`` planes
 flattened channel-major, i.e. feature ``c * H * W + row * W + col``; the planes are the
@@ -156,18 +156,10 @@ class TurnBasedGame:
     def observe(self, viewer: torch.Tensor) -> torch.Tensor:
         """Observation ``[B, obs_dim]`` from the point of view of slot ``viewer`` ``[B]``.
 
-        This is the single place where "self" and "other" are assigned.
+        "Self" and "other" are assigned in :meth:`_board` only, which this and
+        :meth:`observe_sparse` read.
         """
-        viewer = viewer.to(self.device).long()
-        other = 1 - viewer
-        feats = self._agent_features()
-        per_agent = torch.cat([feats[self._arange, viewer], feats[self._arange, other]], dim=1)
-        return self._observation(
-            self._object_planes(),
-            self.pos[self._arange, viewer],
-            self._location_plane(self.pos[self._arange, other]),
-            per_agent,
-        )
+        return self._observation(*self._board(viewer))
 
     def observe_sparse(
         self, viewer: torch.Tensor
@@ -182,19 +174,13 @@ class TurnBasedGame:
         is all in the base row. The egocentric window only moves a cell by the viewer's
         offset, which keeps the feature order.
         """
-        viewer = viewer.to(self.device).long()
-        other = 1 - viewer
-        planes = self._object_planes()
-        self_pos = self.pos[self._arange, viewer]
+        planes, self_pos, other_plane, per_agent = self._board(viewer)
         self_plane = self._location_plane(self_pos)
-        other_plane = self._location_plane(self.pos[self._arange, other])
         occupied = planes.amax(dim=1) + self_plane + other_plane
         empty = (occupied == 0).float() - (1.0 - self_plane)
         board = torch.cat(
             [planes, torch.zeros_like(planes[:, :1]), other_plane[:, None], empty[:, None]], dim=1
         )
-        feats = self._agent_features()
-        per_agent = torch.cat([feats[self._arange, viewer], feats[self._arange, other]], dim=1)
         flat = torch.cat([board.flatten(1), per_agent], dim=1)
         rows, cols = (flat != 0).nonzero(as_tuple=True)
         values = flat[rows, cols]
@@ -210,6 +196,18 @@ class TurnBasedGame:
             cols = torch.where(on_board, moved, cols - grid + board.shape[1] * window)
         return self.observation_base(viewer), rows, cols, values
 
+    def _board(
+        self, viewer: torch.Tensor
+    ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
+        """What ``viewer`` ``[B]`` sees, before the layout: the object planes, its cell
+        ``[B, 2]``, the other's plane ``[B, H, W]`` and the agent features (its own first)."""
+        viewer = viewer.to(self.device).long()
+        other = 1 - viewer
+        feats = self._agent_features()
+        per_agent = torch.cat([feats[self._arange, viewer], feats[self._arange, other]], dim=1)
+        other_plane = self._location_plane(self.pos[self._arange, other])
+        return self._object_planes(), self.pos[self._arange, viewer], other_plane, per_agent
+
     def observation_basis(self) -> torch.Tensor:
         """The empty board seen from each cell, ``[H*W, obs_dim]`` (no objects, no other
         agent, no agent features; row ``row * W + col``). An observation is its viewer's
@@ -220,10 +218,11 @@ class TurnBasedGame:
             cells = torch.arange(self.height * self.width, device=self.device)
             pos = torch.stack([cells // self.width, cells % self.width], dim=1)
             n = cells.shape[0]
-            planes = torch.zeros(n, self.num_object_planes, self.height, self.width)
-            no_other = torch.zeros(n, self.height, self.width, device=self.device)
-            no_feats = torch.zeros(n, 2 * self.num_agent_features, device=self.device)
-            self._basis = self._observation(planes.to(self.device), pos, no_other, no_feats)
+            dev = self.device
+            no_objects = torch.zeros(n, self.num_object_planes, self.height, self.width, device=dev)
+            no_other = torch.zeros(n, self.height, self.width, device=dev)
+            no_feats = torch.zeros(n, 2 * self.num_agent_features, device=dev)
+            self._basis = self._observation(no_objects, pos, no_other, no_feats)
         return self._basis
 
     def observation_base(self, viewer: torch.Tensor) -> torch.Tensor:
