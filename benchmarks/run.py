@@ -336,7 +336,7 @@ def run_profile(args: argparse.Namespace) -> None:
         "models/pool.py:infer_and_advance",
         "models/inference.py:sgd_on_estimate",
         "models/pool.py:step",
-        "games/base.py:observe",
+        "games/base.py:observe_sparse",
         "games/base.py:step",
         "somlab/metrics.py:batch_metrics",
         "somlab/train.py:update_learners",
