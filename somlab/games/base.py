@@ -69,6 +69,7 @@ class TurnBasedGame:
         self.generator = generator
         self.t = 0
         self._arange = torch.arange(batch_size, device=self.device)
+        self._basis: torch.Tensor | None = None  # observation_basis(), built on first use
 
     # ----------------------------------------------------------------- sizes
     @property
@@ -214,7 +215,7 @@ class TurnBasedGame:
         row (:meth:`observation_base`) plus a few non-zeros: the objects and the other
         agent, each +1 in its plane and -1 in "empty" (:mod:`somlab.models.sparse`, "base
         rows")."""
-        if getattr(self, "_basis", None) is None:
+        if self._basis is None:
             cells = torch.arange(self.height * self.width, device=self.device)
             pos = torch.stack([cells // self.width, cells % self.width], dim=1)
             n = cells.shape[0]

@@ -25,6 +25,7 @@ product and a row gather; both parts are exact sums of the same terms up to thei
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import torch
@@ -127,9 +128,7 @@ def rows_from_entries(
     """:class:`SparseRows` ``[*lead, dim]`` from its entries ``(rows, cols, vals)`` ``[n]``
     (rows index the flattened leading dimensions; entries row by row, in feature order);
     one host sync (the most entries of any row)."""
-    n = 1
-    for size in lead:
-        n *= size
+    n = math.prod(lead)
     dev = vals.device
     counts = torch.bincount(rows, minlength=n)
     width = max(int(counts.max()), 1) if n else 1
