@@ -163,9 +163,7 @@ class TrainerBench:
         torch.manual_seed(config.seed)
         self.generator = make_generator(config)
         self.kinds = learner_kinds(config)
-        self.inference = InferenceSettings(
-            config.inference.num_steps, config.inference.lr, config.inference.temperature
-        )
+        self.inference = InferenceSettings.from_config(config)
         self.game = build_game(config, self.generator, overlap=True)
         self.agents = build_agents(config, self.game, self.kinds)
         self.learners = build_learners(self.agents, config)

@@ -24,6 +24,10 @@ BATCH_DEFAULT = {"coin": 1024, "recipe": 512, "door": 512}
 """Episodes per batched update when ``train.batch_size`` is 0 (the paper, with A3C, has
 none). Coin: 1024 learns faster per second than 512 or 256 (docs/DECISIONS.md); Recipe and
 Door keep 512, where Door's pool at 1024 would double the peak memory."""
+COMPILE_MIN_BATCHES = 50
+"""``train.compile = "auto"`` compiles the kernels for a job of at least this many batches:
+compiling costs ~10-30 s once per process and saves ~15% of each SOM batch (0.25 s of 1.85 s
+on Coin), so it pays after ~100 batches; below 50 a run stays eager."""
 
 
 class ConfigError(ValueError):
@@ -145,6 +149,12 @@ class TrainConfig:
     """Compute the LSTM input projection from the observations' non-zero features only
     (:mod:`somlab.models.sparse`; the same sum, exact up to its order, ~10x fewer terms on
     the default frame). False: the dense matrix product (may be faster on a GPU)."""
+    compile: str = "auto"
+    """Run the hot loops (SOM's inference iteration, the LSTM cell of the learner's unroll)
+    as ``torch.compile`` kernels (:mod:`somlab.models.kernels`; their gradients are written
+    by hand either way, the same arithmetic up to float rounding): "on", "off", or "auto" =
+    on for a run of at least :data:`COMPILE_MIN_BATCHES` batches (compiling costs ~10-30 s
+    once per process; a short run stays eager). Eager, with a warning, if compiling fails."""
     device: str = "cpu"
     """"cpu" or "cuda" (never required)."""
     threads: int = 0
@@ -175,6 +185,8 @@ class TrainConfig:
                 raise ConfigError(f"train.{name} must be in [0, 1], got {getattr(self, name)}")
         if self.ppo_epochs < 1 or self.ppo_minibatches < 1:
             raise ConfigError("train.ppo_epochs and train.ppo_minibatches must be >= 1")
+        if self.compile not in ("auto", "on", "off"):
+            raise ConfigError(f"train.compile must be 'auto', 'on' or 'off', got {self.compile!r}")
         if self.device not in ("cpu", "cuda") and not self.device.startswith("cuda:"):
             raise ConfigError(f"train.device must be 'cpu' or 'cuda', got {self.device!r}")
         for name in ("log_every", "checkpoint_every"):
@@ -238,6 +250,21 @@ class RunConfig:
         return self.train.batch_size or BATCH_DEFAULT[self.game]
 
     @property
+    def played_episodes(self) -> int:
+        """Episodes the run plays in all (Recipe: with pre-training and frozen episodes)."""
+        tc = self.train
+        extra = tc.recipe_pretrain_episodes + tc.recipe_frozen_episodes
+        return self.episodes + (extra if self.game == "recipe" else 0)
+
+    def compiles(self, episodes: int | None = None) -> bool:
+        """Whether the kernels run compiled (``train.compile``) for a job of ``episodes``
+        (default: this run's :attr:`played_episodes`)."""
+        if self.train.compile != "auto":
+            return self.train.compile == "on"
+        played = self.played_episodes if episodes is None else episodes
+        return played >= COMPILE_MIN_BATCHES * self.batch_size
+
+    @property
     def run_name(self) -> str:
         if self.game == "recipe" and self.opponent_model != self.model:
             return f"{self.model}-vs-{self.opponent_model}-s{self.seed}"
@@ -288,7 +315,11 @@ class RunConfig:
     def effective(self) -> dict[str, int]:
         """The values that 0 leaves to the game (``{"effective.batch_size": 1024, ...}``),
         logged beside the params so that the MLflow UI shows what a run used."""
-        return {"effective.batch_size": self.batch_size, "effective.hidden_size": self.hidden_size}
+        return {
+            "effective.batch_size": self.batch_size,
+            "effective.hidden_size": self.hidden_size,
+            "effective.compile": int(self.compiles()),
+        }
 
     def to_json(self) -> str:
         return json.dumps(self.to_dict(), indent=2, sort_keys=True)

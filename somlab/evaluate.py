@@ -71,9 +71,7 @@ def evaluate(
     game = build_game(
         played_config, generator, overlap=True, batch_size=min(config.batch_size, episodes)
     )
-    inference = InferenceSettings(
-        config.inference.num_steps, config.inference.lr, config.inference.temperature
-    )
+    inference = InferenceSettings.from_config(config, episodes)
     kinds = [a.kind for a in agents]
     sums: dict[str, list[float]] = defaultdict(list)
     trace: list[dict[str, Any]] = []

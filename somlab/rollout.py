@@ -22,6 +22,7 @@ from typing import NamedTuple
 import torch
 import torch.nn.functional as F
 
+from somlab.config import RunConfig
 from somlab.games.base import TurnBasedGame
 from somlab.models import pool
 from somlab.models.agents import Agent
@@ -32,9 +33,19 @@ from somlab.models.sparse import SparseRows, rows_from_entries, stack_rows
 
 @dataclass
 class InferenceSettings:
+    """SOM's inference iterations (:class:`~somlab.config.InferenceConfig`) and whether each
+    runs as a compiled kernel (``train.compile``; :mod:`somlab.models.kernels`)."""
+
     num_steps: int = 10
     lr: float = 0.1
     temperature: float = 1.0
+    compile: bool = False
+
+    @classmethod
+    def from_config(cls, config: RunConfig, episodes: int | None = None) -> InferenceSettings:
+        """The settings of ``config`` for a job of ``episodes`` (default: the whole run)."""
+        inf = config.inference
+        return cls(inf.num_steps, inf.lr, inf.temperature, config.compiles(episodes))
 
 
 class Sequences(NamedTuple):
@@ -234,6 +245,7 @@ def play_batch(
                     inference.temperature,
                     generator,
                     live=live[rows].float(),
+                    compile=inference.compile,
                 )
                 keep = live[rows, None]
                 z_new = torch.where(keep, z_new, z_old)

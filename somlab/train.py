@@ -322,10 +322,16 @@ def pool_sequences(
     return _mask_columns(seq, rg.mask), rg.mask.sum(1)
 
 
-def pool_outputs(pool: StackedAgent, seq: Sequences, detach_opponent: bool = True):
-    """:func:`agent_outputs` for P stacked agents over pooled ``[K, P, N, ...]`` sequences."""
-    opponent = partial(unroll, pool.opponent) if pool.opponent is not None else None
-    return model_outputs(pool.kind, partial(unroll, pool.net), opponent, seq, detach_opponent)
+def pool_outputs(
+    pool: StackedAgent, seq: Sequences, detach_opponent: bool = True, compile: bool = False
+):
+    """:func:`agent_outputs` for P stacked agents over pooled ``[K, P, N, ...]`` sequences
+    (``compile``: the recurrence's compiled kernels, :func:`somlab.models.pool.unroll`)."""
+    net = partial(unroll, pool.net, compile=compile)
+    opponent = (
+        partial(unroll, pool.opponent, compile=compile) if pool.opponent is not None else None
+    )
+    return model_outputs(pool.kind, net, opponent, seq, detach_opponent)
 
 
 def clip_grad_norm_per_agent_(grads: list[torch.Tensor], max_norm: float) -> torch.Tensor:
@@ -477,6 +483,7 @@ def update_pool(
     Returns each loss term's mean over each agent's steps, ``[P]`` (NaN: no step).
     """
     tc = config.train
+    compile = config.compiles()
     first = agents[0]
     params = stack_parameters(agents, requires_grad=True)
     adv, returns = advantages(seq, config, dim=(0, 2))
@@ -488,7 +495,7 @@ def update_pool(
     for mb in minibatches:
         part = _columns(seq, mb.cols, mb.mask)
         pool = stacked_agent(first.kind, params, first.net.obs_dim, first.net.goal_dim)
-        out, aux_logits = pool_outputs(pool, part, config.net.spp_detach_opponent)
+        out, aux_logits = pool_outputs(pool, part, config.net.spp_detach_opponent, compile)
         loss, terms = actor_critic_loss(
             out, aux_logits, part, _take(adv, mb.cols), _take(returns, mb.cols), config, dim=(0, 2)
         )
@@ -738,9 +745,7 @@ class Trainer:
         self.save = checkpoint
         self.progress = progress
         self.kinds = learner_kinds(config)
-        self.inference = InferenceSettings(
-            config.inference.num_steps, config.inference.lr, config.inference.temperature
-        )
+        self.inference = InferenceSettings.from_config(config)
         game = build_game(config, self.generator)
         self.obs_dim = game.obs_dim
         pre = [("nom" if k == "som" else k) for k in self.kinds]

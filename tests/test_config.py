@@ -54,6 +54,21 @@ def test_batch_size_per_game(game, batch):
     assert apply_overrides(RunConfig(game="door"), ["game=" + game]).batch_size == batch
 
 
+def test_compile_auto_compiles_runs_of_at_least_fifty_batches():
+    coin = RunConfig(game="coin")  # 100,000 episodes of 1024
+    assert coin.compiles() and coin.effective()["effective.compile"] == 1
+    short = apply_overrides(coin, {"episodes": 50 * 1024 - 1})
+    assert not short.compiles() and short.effective()["effective.compile"] == 0
+    assert apply_overrides(coin, {"episodes": 50 * 1024}).compiles()
+    assert not coin.compiles(episodes=2048)  # a short evaluation of a long run
+    # Recipe counts its pre-training: 100k + 1k episodes of 512
+    assert apply_overrides(RunConfig(game="recipe"), {"episodes": 1000}).compiles()
+    assert apply_overrides(short, {"train.compile": "on"}).compiles()
+    assert not apply_overrides(coin, {"train.compile": "off"}).compiles()
+    with pytest.raises(ConfigError, match="train.compile must be 'auto', 'on' or 'off'"):
+        apply_overrides(coin, {"train.compile": "yes"})
+
+
 def test_minibatches_are_checked_against_the_games_default_batch():
     apply_overrides(RunConfig(game="coin"), {"train.ppo_minibatches": 1024})
     with pytest.raises(ConfigError, match="ppo_minibatches"):

@@ -15,8 +15,10 @@ Two formulations give the same result: :func:`infer_other_goal` precomputes, onc
 the contributions of the observation, the own goal and the saved recurrent state to the
 LSTM gates (identical for every iteration) and recomputes only the goal slot's;
 :func:`infer_other_goal_plain` runs the whole network each iteration. A test checks that
-they agree. :func:`somlab.models.pool.infer_and_advance` is the fast path for the rows of
-several agents at once (stacked weights), built on the same :func:`sgd_on_estimate`.
+they agree. :func:`somlab.models.pool.infer_and_advance` is the path the trainer takes, for
+the rows of several agents at once (stacked weights): the same iterations with the gradient
+written out by hand (:func:`somlab.models.kernels.inference_iteration`, checked against
+autograd and against these two).
 """
 
 from __future__ import annotations

@@ -11,11 +11,13 @@ agent has) and put back in row order afterwards; padding rows are computed and d
 The method is unchanged: each function is the stacked twin of a per-agent one —
 :func:`step` / :func:`unroll` of ``PolicyNetwork.step`` / ``unroll``, and
 :func:`infer_and_advance` of :func:`~somlab.models.inference.infer_other_goal` followed by
-:func:`~somlab.models.inference.advance_other_state` (the same SGD loop
-:func:`~somlab.models.inference.sgd_on_estimate` on ``z̃_other`` only, the same saved
-recurrent state for every iteration, the same once-per-step precomputation of the
-observation, own-goal and recurrent parts of the gates); tests/models/test_pool.py checks
-each against its twin. The ``Agent`` modules stay the owners of the weights (checkpoints,
+:func:`~somlab.models.inference.advance_other_state` (the same SGD iterations on ``z̃_other``
+only, the same saved recurrent state for every iteration, the same once-per-step
+precomputation of the observation, own-goal and recurrent parts of the gates; each
+iteration's gradient written out by hand, :func:`~somlab.models.kernels.inference_iteration`,
+and the unroll's backpropagation through time too, :class:`_Recurrence`);
+tests/models/test_pool.py and tests/models/test_kernels.py check each against its twin and
+against autograd. The ``Agent`` modules stay the owners of the weights (checkpoints,
 ``load_run``, evaluation): a pool is a stacked copy (:func:`stack_parameters`, and
 :func:`write_back` after an update).
 
@@ -32,8 +34,8 @@ from typing import NamedTuple
 import torch
 import torch.nn.functional as F
 
+from somlab.models import kernels
 from somlab.models.agents import Agent
-from somlab.models.inference import sgd_on_estimate
 from somlab.models.network import LSTMState, NetOutput, lstm_update
 from somlab.models.sparse import SparseRows, sparse_matmul
 
@@ -277,23 +279,74 @@ def step(
     return heads(net, new.h), new
 
 
+class _Recurrence(torch.autograd.Function):
+    """The LSTM recurrence of P agents from a zero state: input gates ``[P, T, M, 4H]``
+    (``w_in`` part, its bias included) -> hidden states ``[P, T, M, H]``, differentiable in
+    the input gates, ``w_hh`` ``[P, H, 4H]`` and ``b_hh`` ``[P, 1, 4H]``.
+
+    The backward pass is backpropagation through time written out: per step (last to first)
+    :func:`~somlab.models.kernels.lstm_cell_backward` and one product with ``w_hhᵀ``; the
+    weight gradient is then one product over all steps, not one per step. ``compile`` runs
+    the cell's two kernels compiled."""
+
+    @staticmethod
+    def forward(ctx, gates_in, w_hh, b_hh, compile: bool):
+        step = kernels.compiled(kernels.lstm_cell_forward) if compile else kernels.lstm_cell_forward
+        P, T, M, G = gates_in.shape
+        h = c = gates_in.new_zeros(P, M, G // 4)
+        hs, cs, saved = [], [], []
+        for t in range(T):
+            cs.append(c)  # the cell state each step starts from
+            h, c, acts = step(gates_in[:, t] + torch.baddbmm(b_hh, h, w_hh), c)
+            hs.append(h)
+            saved.append(acts)
+        hs_all = torch.stack(hs, dim=1)
+        ctx.save_for_backward(w_hh, hs_all, torch.stack(cs, dim=1), torch.stack(saved, dim=1))
+        ctx.compile = compile
+        return hs_all
+
+    @staticmethod
+    @torch.autograd.function.once_differentiable
+    def backward(ctx, d_hs):
+        w_hh, hs, cs, saved = ctx.saved_tensors
+        back = kernels.lstm_cell_backward
+        step = kernels.compiled(back) if ctx.compile else back
+        P, T, M, H = hs.shape
+        w_hh_t = w_hh.transpose(1, 2)
+        d_gates = []
+        d_h = d_hs[:, T - 1]
+        d_c = torch.zeros_like(d_h)
+        for t in reversed(range(T)):
+            g, d_c = step(d_h, d_c, saved[:, t], cs[:, t])
+            d_gates.append(g)
+            if t:
+                d_h = d_hs[:, t - 1] + torch.bmm(g, w_hh_t)
+        d_gates_in = torch.stack(d_gates[::-1], dim=1)  # [P, T, M, 4H]
+        # h before step t is hs[:, t - 1] (zero before the first): one product for all t
+        d_w = torch.bmm(
+            hs[:, :-1].reshape(P, (T - 1) * M, H).transpose(1, 2),
+            d_gates_in[:, 1:].reshape(P, (T - 1) * M, 4 * H),
+        )
+        d_b = d_gates_in.sum((1, 2)).unsqueeze(1)
+        return d_gates_in, d_w, d_b, None
+
+
 def unroll(
-    net: StackedPolicy, obs: torch.Tensor, z_a: torch.Tensor, z_b: torch.Tensor | None
+    net: StackedPolicy,
+    obs: torch.Tensor,
+    z_a: torch.Tensor,
+    z_b: torch.Tensor | None,
+    compile: bool = False,
 ) -> tuple[NetOutput, torch.Tensor]:
     """``PolicyNetwork.unroll`` for P agents: from a zero state over ``[T, P, M, ...]`` inputs;
-    returns outputs ``[T, P, M, ...]`` and hidden states ``[T, P, M, H]``."""
-    T, P, M = obs.shape[:3]
+    returns outputs ``[T, P, M, ...]`` and hidden states ``[T, P, M, H]``. The recurrence is
+    :class:`_Recurrence` (its gradient by hand; compiled kernels with ``compile``)."""
 
     def per_agent(x):  # [T, P, M, d] -> [P, T, M, d] (tensor, SparseRows or None)
         return None if x is None else x.transpose(0, 1)
 
     gates_in = input_gates(net, per_agent(obs), per_agent(z_a), per_agent(z_b))  # [P, T, M, 4H]
-    state = initial_state(net, M)
-    hs = []
-    for gates_t in gates_in.unbind(1):  # not gates_in[:, t]: its backward is T full-size zeros
-        state = cell(net, gates_t, state)
-        hs.append(state.h)
-    h = torch.stack(hs, dim=1)  # [P, T, M, H]
+    h = _Recurrence.apply(gates_in, net.w_hh, net.b_hh, compile)  # [P, T, M, H]
     out = heads(net, h)
     pred = out.pred_logits.transpose(0, 1) if out.pred_logits is not None else None
     return NetOutput(out.logits.transpose(0, 1), out.value.transpose(0, 1), pred), h.transpose(0, 1)
@@ -315,6 +368,7 @@ def infer_and_advance(
     temperature: float = 1.0,
     generator: torch.Generator | None = None,
     live: torch.Tensor | None = None,
+    compile: bool = False,
 ) -> tuple[torch.Tensor, LSTMState]:
     """SOM's inference for ``N`` rows of P agents (``groups``): the updated estimate ``[N, K]``
     and ``f_other``'s next state (one step on with ``onehot(argmax)`` of it).
@@ -322,7 +376,9 @@ def infer_and_advance(
     The inputs are those of :func:`~somlab.models.inference.infer_other_goal`, ``[N, ...]``
     in row order; row n uses the weights of agent ``groups`` puts it with. The loss is a sum
     over rows and the padding rows feed no loss, so each row's estimate receives exactly its
-    own gradient; the Gumbel noise is one ``[N, K]`` draw per iteration, as for one agent.
+    own gradient; the Gumbel noise is one ``[N, K]`` draw per iteration in row order, as
+    for one agent. Each iteration is :func:`~somlab.models.kernels.inference_iteration`
+    (the gradient written out by hand), as a ``torch.compile`` kernel with ``compile``.
     """
     w_obs, w_goal_a, w_goal_b = (w.detach() for w in net.input_blocks())
     with torch.no_grad():
@@ -339,17 +395,38 @@ def infer_and_advance(
             + torch.bmm(groups.gather(z_self), w_goal_b)
             + torch.bmm(groups.gather(saved_state.h), net.w_hh)
         )
-    detached = StackedPolicy(*(x.detach() if isinstance(x, torch.Tensor) else x for x in net))
-
-    def policy_logits(g: torch.Tensor) -> torch.Tensor:
-        h = lstm_update(torch.baddbmm(fixed, groups.gather(g), w_goal_a), c).h
-        x = _trunk(detached, h)
-        return groups.scatter(_linear(x, detached.w_policy, detached.b_policy))
-
-    z = sgd_on_estimate(
-        z_logits, actions, num_steps, lr, temperature, generator, policy_logits, live
-    )
-    with torch.no_grad():
+        z = groups.gather(z_logits.to(fixed.dtype))
+        if num_steps:
+            iteration = (
+                kernels.compiled(kernels.inference_iteration)
+                if compile
+                else (kernels.inference_iteration)
+            )
+            w_goal_a = w_goal_a.contiguous()
+            num_actions = net.w_policy.shape[-1]
+            target = F.one_hot(groups.gather(actions), num_actions).to(fixed.dtype)
+            weight = groups.mask.to(fixed.dtype)
+            if live is not None:
+                weight = weight * groups.gather(live.to(fixed.dtype))
+            lr_t = torch.tensor(lr, dtype=fixed.dtype, device=fixed.device)
+            inv_t = torch.tensor(1.0 / temperature, dtype=fixed.dtype, device=fixed.device)
+            weights = [x.detach() for x in (net.w_fc1, net.b_fc1, net.w_fc2, net.b_fc2)]
+            policy = [net.w_policy.detach(), net.b_policy.detach()]
+            for _ in range(num_steps):
+                uniform = torch.rand(z_logits.shape, generator=generator, device=z.device)
+                z = iteration(
+                    z,
+                    groups.gather(uniform),
+                    fixed,
+                    c,
+                    w_goal_a,
+                    *weights,
+                    *policy,
+                    target,
+                    weight,
+                    lr_t,
+                    inv_t,
+                )
         onehot = F.one_hot(z.argmax(-1), z.shape[-1]).to(z.dtype)
-        new = lstm_update(torch.baddbmm(fixed, groups.gather(onehot), w_goal_a), c)
-    return z, LSTMState(groups.scatter(new.h), groups.scatter(new.c))
+        new = lstm_update(torch.baddbmm(fixed, onehot, w_goal_a), c)
+    return groups.scatter(z), LSTMState(groups.scatter(new.h), groups.scatter(new.c))

@@ -248,11 +248,22 @@ def inference_problem(P: int, N: int, dims: tuple[int, int, int], seed: int):
     return agents, member, obs, z_self, z, saved, actions
 
 
-@pytest.mark.parametrize("sparse", [False, True])
-@pytest.mark.parametrize("game,P", [("door", 5), ("coin", 2)])
-def test_pool_inference_equals_algorithm_1_per_agent(game: str, P: int, sparse: bool):
+@pytest.mark.parametrize(
+    "game,P,sparse,compile",
+    [
+        ("door", 5, False, False),
+        ("door", 5, True, False),
+        ("coin", 2, False, False),
+        ("coin", 2, True, False),
+        ("door", 5, True, True),
+    ],
+)
+def test_pool_inference_equals_algorithm_1_per_agent(
+    game: str, P: int, sparse: bool, compile: bool
+):
     """Estimates after several iterations and f_other's next state, per agent, with the
-    noise of each row (one [N, K] draw per iteration, as the pool draws it)."""
+    noise of each row (one [N, K] draw per iteration, as the pool draws it); the iteration
+    eager and as the compiled kernel (``train.compile``)."""
     dims = game_dims(game)
     N, steps, lr, seed = 21, 4, 0.3, 7
     agents, member, obs, z_self, z, saved, actions = inference_problem(P, N, dims, seed)
@@ -269,6 +280,7 @@ def test_pool_inference_equals_algorithm_1_per_agent(game: str, P: int, sparse: 
         lr,
         1.0,
         gen(8),
+        compile=compile,
     )
     g = gen(8)
     noise = [torch.rand((N, dims[1]), generator=g) for _ in range(steps)]
@@ -678,15 +690,26 @@ def test_stacked_adam_is_torch_adam_per_agent_with_skips():
 # --------------------------------------------------------------------------- trainer
 
 
-TRAINER_CASES = [("door", "som"), ("door", "spp"), ("coin", "ipp"), ("recipe", "som")]
+TRAINER_CASES = [
+    ("door", "som", "off"),
+    ("door", "spp", "off"),
+    ("coin", "ipp", "off"),
+    ("recipe", "som", "off"),
+    ("door", "som", "on"),
+]
 
 
-@pytest.mark.parametrize("game,kind", TRAINER_CASES)
-def test_trainer_learn_equals_the_per_agent_loop(game: str, kind: str):
+@pytest.mark.parametrize("game,kind,compile", TRAINER_CASES)
+def test_trainer_learn_equals_the_per_agent_loop(game: str, kind: str, compile: str):
     """Trainer._learn (pooled) against the loop it replaced, on the trainer's own agents,
-    config (defaults but small) and generator, float32. Recipe: SOM against NOM, two
-    kinds, so two pools of one."""
-    over = {"train.batch_size": 16, "train.ppo_minibatches": 4, "inference.num_steps": 2}
+    config (defaults but small) and generator, float32; its kernels eager and compiled
+    (``train.compile``). Recipe: SOM against NOM, two kinds, so two pools of one."""
+    over = {
+        "train.batch_size": 16,
+        "train.ppo_minibatches": 4,
+        "inference.num_steps": 2,
+        "train.compile": compile,
+    }
     if game == "recipe":
         over |= {"opponent": "nom", "train.recipe_pretrain_episodes": 0}
     config = tiny_config(game, kind, **over)

@@ -1,0 +1,169 @@
+"""The hand-differentiated kernels (somlab.models.kernels) against autograd, eager and compiled.
+
+Each kernel's forward is checked against the network's own layers (``torch.tanh``,
+``F.elu``, ``lstm_update``) and its gradient against ``torch.autograd`` through them, in
+float64 at 1e-10; the compiled kernels against the eager ones in float32; and the recurrence
+(``pool._Recurrence``) against autograd through the per-step cell, for the input gates and
+both recurrent parameters.
+"""
+
+from __future__ import annotations
+
+import warnings
+
+import pytest
+import torch
+import torch.nn.functional as F
+
+from somlab.models import kernels, pool
+from somlab.models.network import lstm_update
+from tests.models import single_thread  # noqa: F401 (autouse fixture)
+
+P, M, K, H, A = 3, 7, 4, 5, 6
+
+
+def gen(seed: int) -> torch.Generator:
+    return torch.Generator().manual_seed(seed)
+
+
+def randn(*shape, seed: int, scale: float = 1.0, dtype=torch.float64) -> torch.Tensor:
+    return (scale * torch.randn(shape, generator=gen(seed))).to(dtype)
+
+
+def test_tanh_and_elu_identities():
+    x = torch.linspace(-30, 30, 20001, dtype=torch.float64)
+    assert torch.allclose(kernels.tanh(x), torch.tanh(x), rtol=0, atol=1e-15)
+    elu, slope = kernels.elu_and_slope(x)
+    assert torch.allclose(elu, F.elu(x), rtol=0, atol=1e-15)
+    pos = x > 0
+    assert torch.equal(elu[pos], x[pos])  # exact on the positive side
+    xx = x.clone().requires_grad_(True)
+    (d,) = torch.autograd.grad(F.elu(xx).sum(), xx)
+    assert torch.allclose(slope, d, rtol=0, atol=1e-15)
+    x32 = x.float()
+    assert (kernels.tanh(x32) - torch.tanh(x32)).abs().max() < 3e-7
+    assert (kernels.elu_and_slope(x32)[0] - F.elu(x32)).abs().max() < 3e-7
+
+
+def iteration_problem(dtype=torch.float64, seed: int = 0):
+    """Inputs of ``inference_iteration``: padding/frozen rows (weight 0) included."""
+    actions = torch.randint(A, (P, M), generator=gen(seed))
+    weight = (torch.rand(P, M, generator=gen(seed + 1)) > 0.3).to(dtype)
+    return dict(
+        z=randn(P, M, K, seed=seed + 2, dtype=dtype),
+        uniform=torch.rand(P, M, K, generator=gen(seed + 3)),
+        fixed=randn(P, M, 4 * H, seed=seed + 4, dtype=dtype),
+        c=randn(P, M, H, seed=seed + 5, dtype=dtype),
+        w_goal=randn(P, K, 4 * H, seed=seed + 6, scale=1.5, dtype=dtype),
+        w_fc1=randn(P, H, H, seed=seed + 7, dtype=dtype),
+        b_fc1=randn(P, 1, H, seed=seed + 8, scale=0.3, dtype=dtype),
+        w_fc2=randn(P, H, H, seed=seed + 9, dtype=dtype),
+        b_fc2=randn(P, 1, H, seed=seed + 10, scale=0.3, dtype=dtype),
+        w_policy=randn(P, H, A, seed=seed + 11, scale=2.0, dtype=dtype),
+        b_policy=randn(P, 1, A, seed=seed + 12, scale=0.3, dtype=dtype),
+        target=F.one_hot(actions, A).to(dtype),
+        weight=weight,
+        lr=torch.tensor(0.3, dtype=dtype),
+        inv_temperature=torch.tensor(1 / 0.7, dtype=dtype),
+    )
+
+
+def autograd_iteration(a: dict) -> torch.Tensor:
+    """The same iteration through the network's own layers, gradient by autograd."""
+    z = a["z"].clone().requires_grad_(True)
+    gumbel = -torch.log(-torch.log(a["uniform"]))
+    g = F.softmax((z + gumbel) * a["inv_temperature"], dim=-1)
+    h = lstm_update(a["fixed"] + torch.bmm(g, a["w_goal"]), a["c"]).h
+    x = F.elu(torch.baddbmm(a["b_fc1"], h, a["w_fc1"]))
+    x = F.elu(torch.baddbmm(a["b_fc2"], x, a["w_fc2"]))
+    logits = torch.baddbmm(a["b_policy"], x, a["w_policy"])
+    ce = F.cross_entropy(
+        logits.reshape(-1, A), a["target"].argmax(-1).reshape(-1), reduction="none"
+    )
+    (grad,) = torch.autograd.grad((ce.view(P, M) * a["weight"]).sum(), z)
+    return (a["z"] - a["lr"] * grad).detach()
+
+
+def test_inference_iteration_equals_autograd():
+    a = iteration_problem()
+    expected = autograd_iteration(a)
+    got = kernels.inference_iteration(**a)
+    assert (got - a["z"]).abs().max() > 1e-2  # a real step
+    assert torch.allclose(got, expected, rtol=0, atol=1e-10)
+    frozen = a["weight"] == 0
+    assert torch.equal(got[frozen], a["z"][frozen])  # no loss, no step
+
+
+def test_lstm_cell_forward_and_backward_equal_autograd():
+    gates = randn(P, M, 4 * H, seed=20).requires_grad_(True)
+    c = randn(P, M, H, seed=21).requires_grad_(True)
+    d_h, d_c_next = randn(P, M, H, seed=22), randn(P, M, H, seed=23)
+    ref = lstm_update(gates, c)
+    h, c_new, saved = kernels.lstm_cell_forward(gates.detach(), c.detach())
+    assert torch.allclose(h, ref.h, rtol=0, atol=1e-12)
+    assert torch.allclose(c_new, ref.c, rtol=0, atol=1e-12)
+    d_gates_ref, d_c_ref = torch.autograd.grad(
+        (ref.h * d_h).sum() + (ref.c * d_c_next).sum(), (gates, c)
+    )
+    d_gates, d_c = kernels.lstm_cell_backward(d_h, d_c_next, saved, c.detach())
+    assert torch.allclose(d_gates, d_gates_ref, rtol=0, atol=1e-12)
+    assert torch.allclose(d_c, d_c_ref, rtol=0, atol=1e-12)
+
+
+@pytest.mark.parametrize("compile", [False, True])
+def test_recurrence_equals_autograd_through_the_cell(compile: bool):
+    """Hidden states and the gradients of the input gates, w_hh and b_hh (BPTT by hand)
+    against autograd through ``lstm_update`` step by step."""
+    T = 4
+    dtype = torch.float32 if compile else torch.float64
+    tol = 1e-5 if compile else 1e-10
+    gates_in = randn(P, T, M, 4 * H, seed=30, dtype=dtype).requires_grad_(True)
+    w_hh = randn(P, H, 4 * H, seed=31, scale=0.7, dtype=dtype).requires_grad_(True)
+    b_hh = randn(P, 1, 4 * H, seed=32, scale=0.3, dtype=dtype).requires_grad_(True)
+    d_out = randn(P, T, M, H, seed=33, dtype=dtype)
+
+    h = c = torch.zeros(P, M, H, dtype=dtype)
+    hs = []
+    for t in range(T):
+        h, c = lstm_update(gates_in[:, t] + torch.baddbmm(b_hh, h, w_hh), c)
+        hs.append(h)
+    ref = torch.stack(hs, 1)
+    ref_grads = torch.autograd.grad((ref * d_out).sum(), (gates_in, w_hh, b_hh))
+
+    got = pool._Recurrence.apply(gates_in, w_hh, b_hh, compile)
+    grads = torch.autograd.grad((got * d_out).sum(), (gates_in, w_hh, b_hh))
+    assert torch.allclose(got, ref, rtol=0, atol=tol)
+    for g, r in zip(grads, ref_grads, strict=True):
+        assert r.abs().max() > 1e-2
+        assert torch.allclose(g, r, rtol=0, atol=tol)
+
+
+def test_compiled_inference_iteration_equals_eager():
+    a = iteration_problem(torch.float32, seed=3)
+    eager = kernels.inference_iteration(**a)
+    got = kernels.compiled(kernels.inference_iteration)(*a.values())
+    assert torch.allclose(got, eager, rtol=1e-5, atol=1e-5)
+    # every batch size through the one kernel (dynamic shapes), a frozen row included
+    rows = ("z", "uniform", "fixed", "c", "target", "weight")
+    b = {k: (v[:, :3] if k in rows else v) for k, v in a.items()}
+    got = kernels.compiled(kernels.inference_iteration)(*b.values())
+    assert torch.allclose(got, kernels.inference_iteration(**b), rtol=1e-5, atol=1e-5)
+
+
+def doubled(x: torch.Tensor) -> torch.Tensor:
+    return 2 * x + 1
+
+
+def test_a_kernel_that_cannot_be_compiled_runs_eagerly_with_a_warning():
+    """No usable C++ compiler: one warning, then the eager function (the same result)."""
+    import torch._inductor.config as inductor_config
+
+    kernels._COMPILED.pop(doubled, None)
+    x = torch.arange(5.0)
+    with inductor_config.patch({"cpp.cxx": ("/nonexistent/c++",), "fx_graph_cache": False}):
+        with pytest.warns(RuntimeWarning, match="torch.compile failed for doubled"):
+            assert torch.equal(kernels.compiled(doubled)(x), doubled(x))
+        with warnings.catch_warnings():
+            warnings.simplefilter("error")  # no second warning
+            assert torch.equal(kernels.compiled(doubled)(x + 1), doubled(x + 1))
+    kernels._COMPILED.pop(doubled, None)
