@@ -301,23 +301,24 @@ class _Recurrence(torch.autograd.Function):
             hs.append(h)
             saved.append(acts)
         hs_all = torch.stack(hs, dim=1)
-        ctx.save_for_backward(w_hh, hs_all, torch.stack(cs, dim=1), torch.stack(saved, dim=1))
+        ctx.save_for_backward(w_hh, hs_all, *cs, *saved)  # per step: no stacking copies
         ctx.compile = compile
         return hs_all
 
     @staticmethod
     @torch.autograd.function.once_differentiable
     def backward(ctx, d_hs):
-        w_hh, hs, cs, saved = ctx.saved_tensors
+        w_hh, hs, *per_step = ctx.saved_tensors
         back = kernels.lstm_cell_backward
         step = kernels.compiled(back) if ctx.compile else back
         P, T, M, H = hs.shape
+        cs, saved = per_step[:T], per_step[T:]
         w_hh_t = w_hh.transpose(1, 2)
         d_gates = []
         d_h = d_hs[:, T - 1]
         d_c = torch.zeros_like(d_h)
         for t in reversed(range(T)):
-            g, d_c = step(d_h, d_c, saved[:, t], cs[:, t])
+            g, d_c = step(d_h, d_c, saved[t], cs[t])
             d_gates.append(g)
             if t:
                 d_h = d_hs[:, t - 1] + torch.bmm(g, w_hh_t)
