@@ -334,7 +334,7 @@ def run_profile(args: argparse.Namespace) -> None:
     for key in (
         "somlab/rollout.py:play_batch",
         "models/pool.py:infer_and_advance",
-        "models/inference.py:sgd_on_estimate",
+        "models/kernels.py:__call__",
         "models/pool.py:step",
         "games/base.py:observe_sparse",
         "games/base.py:step",
@@ -343,6 +343,8 @@ def run_profile(args: argparse.Namespace) -> None:
         "somlab/train.py:update_pool",
         "somlab/train.py:pool_outputs",
         "models/pool.py:unroll",
+        "models/pool.py:forward",
+        "models/pool.py:backward",
         "somlab/train.py:pool_sequences",
     ):
         if key in cum:

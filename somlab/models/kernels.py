@@ -109,6 +109,21 @@ def inference_iteration(
     return z - lr * d_z
 
 
+ITERATIONS_PER_CALL = 5
+"""How many inference iterations one kernel call runs (:func:`inference_iterations`): 10
+iterations as two calls of 5 cost 16 ms per step instead of 19 as ten calls (Coin, B=1024;
+each call has a fixed cost of ~0.25 ms), while one kernel of 5 compiles in ~25 s (one of
+10: ~50 s). A remainder (``num_steps`` not a multiple of 5) is one more, shorter kernel."""
+
+
+def inference_iterations(z: torch.Tensor, uniforms: torch.Tensor, *rest: torch.Tensor):
+    """:func:`inference_iteration` once per ``uniforms[s]`` (``[S, P, M, K]``), in order: the
+    arguments after ``uniform`` are the same for every iteration."""
+    for uniform in uniforms.unbind(0):
+        z = inference_iteration(z, uniform, *rest)
+    return z
+
+
 def lstm_cell_forward(
     gates: torch.Tensor, c: torch.Tensor
 ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:

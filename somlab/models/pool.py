@@ -398,11 +398,8 @@ def infer_and_advance(
         )
         z = groups.gather(z_logits.to(fixed.dtype))
         if num_steps:
-            iteration = (
-                kernels.compiled(kernels.inference_iteration)
-                if compile
-                else (kernels.inference_iteration)
-            )
+            iterations = kernels.inference_iterations
+            iterations = kernels.compiled(iterations) if compile else iterations
             w_goal_a = w_goal_a.contiguous()
             num_actions = net.w_policy.shape[-1]
             target = F.one_hot(groups.gather(actions), num_actions).to(fixed.dtype)
@@ -413,20 +410,13 @@ def infer_and_advance(
             inv_t = torch.tensor(1.0 / temperature, dtype=fixed.dtype, device=fixed.device)
             weights = [x.detach() for x in (net.w_fc1, net.b_fc1, net.w_fc2, net.b_fc2)]
             policy = [net.w_policy.detach(), net.b_policy.detach()]
-            for _ in range(num_steps):
-                uniform = torch.rand(z_logits.shape, generator=generator, device=z.device)
-                z = iteration(
-                    z,
-                    groups.gather(uniform),
-                    fixed,
-                    c,
-                    w_goal_a,
-                    *weights,
-                    *policy,
-                    target,
-                    weight,
-                    lr_t,
-                    inv_t,
+            # the iterations' noise in one draw: on the CPU the same numbers as one [N, K]
+            # draw per iteration (the generator fills a tensor in order)
+            shape = (num_steps, *z_logits.shape)
+            uniforms = torch.rand(shape, generator=generator, device=z.device)[:, groups.index]
+            for chunk in uniforms.split(kernels.ITERATIONS_PER_CALL):
+                z = iterations(
+                    z, chunk, fixed, c, w_goal_a, *weights, *policy, target, weight, lr_t, inv_t
                 )
         onehot = F.one_hot(z.argmax(-1), z.shape[-1]).to(z.dtype)
         new = lstm_update(torch.baddbmm(fixed, onehot, w_goal_a), c)

@@ -94,6 +94,18 @@ def test_inference_iteration_equals_autograd():
     assert torch.equal(got[frozen], a["z"][frozen])  # no loss, no step
 
 
+def test_inference_iterations_run_one_iteration_per_uniform_in_order():
+    a = iteration_problem(seed=5)
+    uniforms = torch.rand(7, P, M, K, generator=gen(6))
+    z = a["z"]
+    rest = list(a.values())[2:]
+    for u in uniforms:
+        z = kernels.inference_iteration(z, u, *rest)
+    got = kernels.inference_iterations(a["z"], uniforms, *rest)
+    assert torch.equal(got, z)
+    assert not torch.equal(got, kernels.inference_iterations(a["z"], uniforms.flip(0), *rest))
+
+
 def test_lstm_cell_forward_and_backward_equal_autograd():
     gates = randn(P, M, 4 * H, seed=20).requires_grad_(True)
     c = randn(P, M, H, seed=21).requires_grad_(True)
