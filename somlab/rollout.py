@@ -39,7 +39,7 @@ class InferenceSettings:
     num_steps: int = 10
     lr: float = 0.1
     temperature: float = 1.0
-    compile: bool = False
+    compiled: bool = False
 
     @classmethod
     def from_config(cls, config: RunConfig, episodes: int | None = None) -> InferenceSettings:
@@ -245,7 +245,7 @@ def play_batch(
                     inference.temperature,
                     generator,
                     live=live[rows].float(),
-                    compile=inference.compile,
+                    compiled=inference.compiled,
                 )
                 keep = live[rows, None]
                 z_new = torch.where(keep, z_new, z_old)

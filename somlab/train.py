@@ -323,13 +323,13 @@ def pool_sequences(
 
 
 def pool_outputs(
-    pool: StackedAgent, seq: Sequences, detach_opponent: bool = True, compile: bool = False
+    pool: StackedAgent, seq: Sequences, detach_opponent: bool = True, compiled: bool = False
 ):
     """:func:`agent_outputs` for P stacked agents over pooled ``[K, P, N, ...]`` sequences
-    (``compile``: the recurrence's compiled kernels, :func:`somlab.models.pool.unroll`)."""
-    net = partial(unroll, pool.net, compile=compile)
+    (``compiled``: the recurrence's compiled kernels, :func:`somlab.models.pool.unroll`)."""
+    net = partial(unroll, pool.net, compiled=compiled)
     opponent = (
-        partial(unroll, pool.opponent, compile=compile) if pool.opponent is not None else None
+        partial(unroll, pool.opponent, compiled=compiled) if pool.opponent is not None else None
     )
     return model_outputs(pool.kind, net, opponent, seq, detach_opponent)
 
@@ -483,7 +483,7 @@ def update_pool(
     Returns each loss term's mean over each agent's steps, ``[P]`` (NaN: no step).
     """
     tc = config.train
-    compile = config.compiles()
+    compiled = config.compiles()
     first = agents[0]
     params = stack_parameters(agents, requires_grad=True)
     adv, returns = advantages(seq, config, dim=(0, 2))
@@ -495,7 +495,7 @@ def update_pool(
     for mb in minibatches:
         part = _columns(seq, mb.cols, mb.mask)
         pool = stacked_agent(first.kind, params, first.net.obs_dim, first.net.goal_dim)
-        out, aux_logits = pool_outputs(pool, part, config.net.spp_detach_opponent, compile)
+        out, aux_logits = pool_outputs(pool, part, config.net.spp_detach_opponent, compiled)
         loss, terms = actor_critic_loss(
             out, aux_logits, part, _take(adv, mb.cols), _take(returns, mb.cols), config, dim=(0, 2)
         )

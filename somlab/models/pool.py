@@ -286,12 +286,12 @@ class _Recurrence(torch.autograd.Function):
 
     The backward pass is backpropagation through time written out: per step (last to first)
     :func:`~somlab.models.kernels.lstm_cell_backward` and one product with ``w_hhᵀ``; the
-    weight gradient is then one product over all steps, not one per step. ``compile`` runs
+    weight gradient is then one product over all steps, not one per step. ``compiled`` runs
     the cell's two kernels compiled."""
 
     @staticmethod
-    def forward(ctx, gates_in, w_hh, b_hh, compile: bool):
-        step = kernels.compiled(kernels.lstm_cell_forward) if compile else kernels.lstm_cell_forward
+    def forward(ctx, gates_in, w_hh, b_hh, compiled: bool):
+        step = kernels.compiled(kernels.lstm_cell_forward) if compiled else kernels.lstm_cell_forward
         P, T, M, G = gates_in.shape
         h = c = gates_in.new_zeros(P, M, G // 4)
         hs, cs, saved = [], [], []
@@ -302,7 +302,7 @@ class _Recurrence(torch.autograd.Function):
             saved.append(acts)
         hs_all = torch.stack(hs, dim=1)
         ctx.save_for_backward(w_hh, hs_all, *cs, *saved)  # per step: no stacking copies
-        ctx.compile = compile
+        ctx.compiled = compiled
         return hs_all
 
     @staticmethod
@@ -310,7 +310,7 @@ class _Recurrence(torch.autograd.Function):
     def backward(ctx, d_hs):
         w_hh, hs, *per_step = ctx.saved_tensors
         back = kernels.lstm_cell_backward
-        step = kernels.compiled(back) if ctx.compile else back
+        step = kernels.compiled(back) if ctx.compiled else back
         P, T, M, H = hs.shape
         cs, saved = per_step[:T], per_step[T:]
         w_hh_t = w_hh.transpose(1, 2)
@@ -337,17 +337,17 @@ def unroll(
     obs: torch.Tensor,
     z_a: torch.Tensor,
     z_b: torch.Tensor | None,
-    compile: bool = False,
+    compiled: bool = False,
 ) -> tuple[NetOutput, torch.Tensor]:
     """``PolicyNetwork.unroll`` for P agents: from a zero state over ``[T, P, M, ...]`` inputs;
     returns outputs ``[T, P, M, ...]`` and hidden states ``[T, P, M, H]``. The recurrence is
-    :class:`_Recurrence` (its gradient by hand; compiled kernels with ``compile``)."""
+    :class:`_Recurrence` (its gradient by hand; compiled kernels with ``compiled``)."""
 
     def per_agent(x):  # [T, P, M, d] -> [P, T, M, d] (tensor, SparseRows or None)
         return None if x is None else x.transpose(0, 1)
 
     gates_in = input_gates(net, per_agent(obs), per_agent(z_a), per_agent(z_b))  # [P, T, M, 4H]
-    h = _Recurrence.apply(gates_in, net.w_hh, net.b_hh, compile)  # [P, T, M, H]
+    h = _Recurrence.apply(gates_in, net.w_hh, net.b_hh, compiled)  # [P, T, M, H]
     out = heads(net, h)
     pred = out.pred_logits.transpose(0, 1) if out.pred_logits is not None else None
     return NetOutput(out.logits.transpose(0, 1), out.value.transpose(0, 1), pred), h.transpose(0, 1)
@@ -369,7 +369,7 @@ def infer_and_advance(
     temperature: float = 1.0,
     generator: torch.Generator | None = None,
     live: torch.Tensor | None = None,
-    compile: bool = False,
+    compiled: bool = False,
 ) -> tuple[torch.Tensor, LSTMState]:
     """SOM's inference for ``N`` rows of P agents (``groups``): the updated estimate ``[N, K]``
     and ``f_other``'s next state (one step on with ``onehot(argmax)`` of it).
@@ -379,7 +379,7 @@ def infer_and_advance(
     over rows and the padding rows feed no loss, so each row's estimate receives exactly its
     own gradient; the Gumbel noise is one ``[N, K]`` draw per iteration in row order, as
     for one agent. Each iteration is :func:`~somlab.models.kernels.inference_iteration`
-    (the gradient written out by hand), as a ``torch.compile`` kernel with ``compile``.
+    (the gradient written out by hand), as a ``torch.compile`` kernel with ``compiled``.
     """
     w_obs, w_goal_a, w_goal_b = (w.detach() for w in net.input_blocks())
     with torch.no_grad():
@@ -399,7 +399,7 @@ def infer_and_advance(
         z = groups.gather(z_logits.to(fixed.dtype))
         if num_steps:
             iterations = kernels.inference_iterations
-            iterations = kernels.compiled(iterations) if compile else iterations
+            iterations = kernels.compiled(iterations) if compiled else iterations
             w_goal_a = w_goal_a.contiguous()
             num_actions = net.w_policy.shape[-1]
             target = F.one_hot(groups.gather(actions), num_actions).to(fixed.dtype)

@@ -249,7 +249,7 @@ def inference_problem(P: int, N: int, dims: tuple[int, int, int], seed: int):
 
 
 @pytest.mark.parametrize(
-    "game,P,sparse,compile",
+    "game,P,sparse,compiled",
     [
         ("door", 5, False, False),
         ("door", 5, True, False),
@@ -259,7 +259,7 @@ def inference_problem(P: int, N: int, dims: tuple[int, int, int], seed: int):
     ],
 )
 def test_pool_inference_equals_algorithm_1_per_agent(
-    game: str, P: int, sparse: bool, compile: bool
+    game: str, P: int, sparse: bool, compiled: bool
 ):
     """Estimates after several iterations and f_other's next state, per agent, with the
     noise of each row (one [N, K] draw per iteration, as the pool draws it); the iteration
@@ -280,7 +280,7 @@ def test_pool_inference_equals_algorithm_1_per_agent(
         lr,
         1.0,
         gen(8),
-        compile=compile,
+        compiled=compiled,
     )
     g = gen(8)
     noise = [torch.rand((N, dims[1]), generator=g) for _ in range(steps)]
