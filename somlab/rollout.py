@@ -98,9 +98,11 @@ class _Groups:
     two kinds. ``group_of`` / ``member_of`` ``[num agents]`` map an agent to its group and to
     its position in it."""
 
-    def __init__(self, agents: list[Agent], device: torch.device) -> None:
+    def __init__(
+        self, agents: list[Agent], device: torch.device, basis: torch.Tensor | None = None
+    ) -> None:
         self.members = group_by_kind(agents)
-        self.stacks = [stack_agents([agents[i] for i in m]) for m in self.members]
+        self.stacks = [stack_agents([agents[i] for i in m], basis) for m in self.members]
         group_of, member_of = [0] * len(agents), [0] * len(agents)
         for g, members in enumerate(self.members):
             for j, i in enumerate(members):
@@ -171,7 +173,8 @@ def play_batch(
         goals=game.goals.clone(),
         agent_ids=agent_ids.clone(),
     )
-    groups = _Groups(agents, dev)
+    basis = game.observation_basis() if sparse_obs else None
+    groups = _Groups(agents, dev, basis)
     kinds = {agents[int(i)].kind for i in agent_ids.unique()}
     has_som = "som" in kinds
     if has_som:
@@ -182,7 +185,6 @@ def play_batch(
     ]  # the kind of a slot is the same in every episode of a batch
     z_other_in = torch.zeros(2, T, B, K_goals, device=dev) if z_other_slots else None
     obs_rows: list[SparseRows] = []
-    basis = game.observation_basis() if sparse_obs else None
 
     for t in range(T):
         acting = game.acting_agent()

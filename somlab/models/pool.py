@@ -37,7 +37,7 @@ import torch.nn.functional as F
 from somlab.models import kernels
 from somlab.models.agents import Agent
 from somlab.models.network import LSTMState, NetOutput, lstm_update
-from somlab.models.sparse import SparseRows, sparse_matmul
+from somlab.models.sparse import SparseRows, basis_table, sparse_matmul
 
 # ----------------------------------------------------------------------------- rows
 
@@ -103,6 +103,10 @@ class StackedPolicy(NamedTuple):
     b_value: torch.Tensor
     w_predict: torch.Tensor | None
     b_predict: torch.Tensor | None
+    obs_table: torch.Tensor | None = None
+    """``[P, nb, 4H]``: the observation basis through ``w_in``
+    (:func:`~somlab.models.sparse.basis_table`), for acting with fixed weights; None: each
+    projection computes it."""
 
     @property
     def size(self) -> int:
@@ -210,12 +214,20 @@ def stacked_agent(
     return StackedAgent(kind, net, opponent)
 
 
-def stack_agents(agents: list[Agent]) -> StackedAgent:
-    """The agents' current weights stacked for acting (no gradient)."""
+def stack_agents(agents: list[Agent], basis: torch.Tensor | None = None) -> StackedAgent:
+    """The agents' current weights stacked for acting (no gradient); with the observation
+    ``basis`` (sparse observations), its table through ``w_in`` once (``obs_table``)."""
     first = agents[0]
-    return stacked_agent(
+    stack = stacked_agent(
         first.kind, stack_parameters(agents), first.net.obs_dim, first.net.goal_dim
     )
+    if basis is None:
+        return stack
+
+    def with_table(net: StackedPolicy | None) -> StackedPolicy | None:
+        return None if net is None else net._replace(obs_table=basis_table(basis, net.w_in))
+
+    return stack._replace(net=with_table(stack.net), opponent=with_table(stack.opponent))
 
 
 # ----------------------------------------------------------------------------- network
@@ -242,7 +254,7 @@ def input_gates(
         return _linear(torch.cat(parts, dim=-1), net.w_in, net.b_in)
     goals = (z_a if no_b else torch.cat([z_a, z_b], dim=-1)).to(net.w_in.dtype)
     w_goals = net.input_blocks()[1] if no_b else net.w_in[:, net.obs_dim :]
-    return sparse_matmul(obs, net.w_in) + _linear(goals, w_goals, net.b_in)
+    return sparse_matmul(obs, net.w_in, net.obs_table) + _linear(goals, w_goals, net.b_in)
 
 
 def cell(net: StackedPolicy, gates_in: torch.Tensor, state: LSTMState) -> LSTMState:
@@ -291,7 +303,9 @@ class _Recurrence(torch.autograd.Function):
 
     @staticmethod
     def forward(ctx, gates_in, w_hh, b_hh, compiled: bool):
-        step = kernels.compiled(kernels.lstm_cell_forward) if compiled else kernels.lstm_cell_forward
+        step = (
+            kernels.compiled(kernels.lstm_cell_forward) if compiled else kernels.lstm_cell_forward
+        )
         P, T, M, G = gates_in.shape
         h = c = gates_in.new_zeros(P, M, G // 4)
         hs, cs, saved = [], [], []
@@ -387,7 +401,7 @@ def infer_and_advance(
         # Constant over the iterations: observation, own goal, recurrence and biases.
         obs_g = groups.gather(obs_other_view)
         fixed = (
-            sparse_matmul(obs_g, net.w_in.detach()) + net.b_in + net.b_hh
+            sparse_matmul(obs_g, net.w_in.detach(), net.obs_table) + net.b_in + net.b_hh
             if isinstance(obs_g, SparseRows)
             else torch.baddbmm(net.b_in + net.b_hh, obs_g, w_obs)
         )

@@ -217,7 +217,21 @@ def _features_present(x: SparseRows, P: int, D: int) -> torch.Tensor:
     return count > 0
 
 
-def sparse_matmul(x: SparseRows, w: torch.Tensor) -> torch.Tensor:
+def basis_table(basis: torch.Tensor, w: torch.Tensor) -> torch.Tensor:
+    """``basis @ w[p, :D]`` for each agent p: basis ``[nb, D]`` (dense base rows), w
+    ``[P, D', O]`` (``D' >= D``) -> ``[P, nb, O]``, from the basis's own non-zeros (the same
+    kernel as the residual's; differentiable in ``w``). :func:`sparse_matmul` computes it on
+    every call unless given it: acting computes it once per batch (the weights are fixed)."""
+    rows = sparse_rows(basis)
+    P = w.shape[0]
+    return _SparseMatmul.apply(
+        w, rows.idx.expand(P, -1, -1), rows.val.to(w.dtype).expand(P, -1, -1)
+    )
+
+
+def sparse_matmul(
+    x: SparseRows, w: torch.Tensor, table: torch.Tensor | None = None
+) -> torch.Tensor:
     """``x.to_dense() @ w[:, :D]`` per agent: x ``[P, ..., D]`` (sparse rows), w
     ``[P, D', O]`` with ``D' >= D`` (only its first D rows are used, so the LSTM's whole input
     weight can be passed without a copy) -> ``[P, ..., O]``; the gradient flows to ``w``.
@@ -226,7 +240,8 @@ def sparse_matmul(x: SparseRows, w: torch.Tensor) -> torch.Tensor:
     same product (a ``[P, nb, O]`` table), then one row gather. A feature that no row has
     (its base rows list it, every row's residual takes it away again) gets exactly zero
     gradient, as in the dense product, not the rounding left of a sum minus the same sum
-    (which Adam would turn into a full step)."""
+    (which Adam would turn into a full step). ``table``: :func:`basis_table` of ``x.basis``
+    and ``w``, when the caller has it (then no gradient flows through it)."""
     if x.dim > w.shape[1]:
         raise ValueError(f"sparse rows of width {x.dim} cannot multiply a [{w.shape[1]}, ·] weight")
     P, D, O = w.shape
@@ -237,11 +252,11 @@ def sparse_matmul(x: SparseRows, w: torch.Tensor) -> torch.Tensor:
     val = x.val.reshape(P, -1, x.val.shape[-1]).to(w.dtype)
     out = _SparseMatmul.apply(w, idx, val)
     if x.base is not None:
-        basis = sparse_rows(x.basis)
         nb = x.basis.shape[0]
-        table = _SparseMatmul.apply(
-            w, basis.idx.expand(P, -1, -1), basis.val.to(w.dtype).expand(P, -1, -1)
-        )  # [P, nb, O]
+        if table is None:
+            table = basis_table(x.basis, w)  # [P, nb, O]
+        elif table.shape != (P, nb, O):
+            raise ValueError(f"a basis table {tuple(table.shape)} does not fit {(P, nb, O)}")
         rows = x.base.reshape(P, -1) + torch.arange(P, device=w.device)[:, None] * nb
         out = out + F.embedding(rows, table.reshape(P * nb, O))
     return out.view(P, *lead, O)

@@ -8,6 +8,7 @@ import torch
 from somlab.games import make
 from somlab.models.sparse import (
     SparseRows,
+    basis_table,
     cat_rows,
     rows_from_entries,
     sparse_matmul,
@@ -176,6 +177,19 @@ def test_sparse_matmul_over_a_basis_equals_the_dense(extra_rows: int):
     torch.testing.assert_close(w_sparse.grad, w_dense.grad)
     assert torch.equal(w_sparse.grad[:, 5], torch.zeros_like(w_sparse.grad[:, 5]))
     assert (w_sparse.grad[:, :5] != 0).any()
+
+
+def test_sparse_matmul_with_its_basis_table_given_is_the_same_product():
+    """Acting computes ``basis_table`` once per batch and passes it: the same numbers."""
+    P, N, D, O = 2, 7, 20, 6
+    x, base, basis = based(torch.zeros(P, N, D), nb=4, seed=12)
+    rows = sparse_rows(x, base, basis)
+    w = torch.randn(P, D + 3, O, generator=torch.Generator().manual_seed(14))
+    table = basis_table(basis, w)
+    torch.testing.assert_close(table, torch.einsum("bd,pdo->pbo", basis, w[:, :D]))
+    assert torch.equal(sparse_matmul(rows, w, table), sparse_matmul(rows, w))
+    with pytest.raises(ValueError, match="basis table"):
+        sparse_matmul(rows, w, table[:, :2])
 
 
 def test_sparse_matmul_over_a_basis_zeroes_a_cancelled_feature_in_float32():
