@@ -6,11 +6,14 @@ and a backward pass through the policy network with respect to the estimate alon
 such iteration is written out by hand, forward and gradient, as one pure function of
 tensors: :func:`inference_iteration`. It computes the same quantity as
 ``autograd.grad(cross_entropy(f(s, gumbel_softmax(z̃), z_self), a).sum(), z̃)`` and takes the
-same SGD step; the tests check it against that autograd formulation (float64, 1e-10).
+same SGD step; the tests check it against that autograd formulation (float64, 1e-10). The
+learner's unroll has the same treatment for its LSTM cell (:func:`lstm_cell_forward`,
+:func:`lstm_cell_backward`; backpropagation through time in
+:class:`somlab.models.pool._Recurrence`).
 
 Why by hand: autograd builds and walks a graph of ~60 small nodes each iteration, and the
 transcendental functions dominate what is left. Written out, the iteration is a chain of
-elementwise expressions between five small batched matrix products, which inductor
+elementwise expressions between a few small batched matrix products, which inductor
 (``torch.compile``) fuses into a handful of loops. Two expressions are rewritten into
 identities that compile to cheaper code, with the same values up to float rounding
 (~1e-7 in float32, ~1e-16 in float64):
@@ -20,7 +23,7 @@ identities that compile to cheaper code, with the same values up to float roundi
 
 :func:`compiled` wraps a kernel in ``torch.compile(dynamic=True)`` (one compilation for all
 batch sizes), and falls back to the eager function, with one warning, where compiling fails
-(no C++ compiler; no Triton on a GPU). ``train.compile = false`` runs them eagerly.
+(no C++ compiler; no Triton on a GPU). ``train.compile`` ("auto", "on", "off") chooses.
 """
 
 from __future__ import annotations
@@ -174,7 +177,7 @@ class _Compiled:
                 first_line = str(error).splitlines()[0] if str(error) else ""
                 warnings.warn(
                     f"torch.compile failed for {self.fn.__name__} ({type(error).__name__}: "
-                    f"{first_line}); running it eagerly (train.compile=false skips compiling)",
+                    f"{first_line}); running it eagerly (train.compile=off skips compiling)",
                     RuntimeWarning,
                     stacklevel=2,
                 )
