@@ -109,10 +109,20 @@ class _Groups:
                 group_of[i], member_of[i] = g, j
         self.group_of = torch.tensor(group_of, device=device)
         self.member_of = torch.tensor(member_of, device=device)
+        self._recent: list[tuple[torch.Tensor, list]] = []
 
     def rows(self, ids: torch.Tensor) -> list[tuple[StackedAgent, torch.Tensor, RowGroups]]:
         """For episode rows played by agents ``ids`` ``[B]``: per group with rows, its stack,
-        its rows ``[N]`` and their grouping per agent."""
+        its rows ``[N]`` and their grouping per agent. The last few answers are kept: the
+        acting and observing agents of a step repeat every two steps (Coin, Recipe)."""
+        for seen, answer in self._recent:
+            if torch.equal(seen, ids):
+                return answer
+        answer = self._rows(ids)
+        self._recent = [(ids, answer), *self._recent[:3]]
+        return answer
+
+    def _rows(self, ids: torch.Tensor) -> list[tuple[StackedAgent, torch.Tensor, RowGroups]]:
         out = []
         for g, stack in enumerate(self.stacks):
             if len(self.stacks) == 1:

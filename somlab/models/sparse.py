@@ -209,7 +209,7 @@ def _features_present(x: SparseRows, P: int, D: int) -> torch.Tensor:
     count = torch.zeros(P, D, device=dev)
     count[:, :d] = rows_per_base @ (x.basis != 0).float()
     idx = x.idx.reshape(P, -1, x.idx.shape[-1])
-    before = x.basis[base[..., None].expand_as(idx), idx]
+    before = x.basis.reshape(-1)[base[..., None] * d + idx]
     after = before + x.val.reshape(idx.shape).to(before.dtype)
     change = (after != 0).float() - (before != 0).float()
     flat = idx + torch.arange(P, device=dev).view(P, 1, 1) * D
@@ -217,12 +217,26 @@ def _features_present(x: SparseRows, P: int, D: int) -> torch.Tensor:
     return count > 0
 
 
+_BASIS_ROWS: list[tuple[torch.Tensor, int, SparseRows]] = []
+
+
+def _basis_rows(basis: torch.Tensor) -> SparseRows:
+    """``sparse_rows(basis)``, kept for the last few bases (a game's basis is one tensor for
+    the whole run; the entry holds it, so its identity cannot be reused, and its version)."""
+    for seen, version, rows in _BASIS_ROWS:
+        if seen is basis and version == basis._version:
+            return rows
+    rows = sparse_rows(basis)
+    _BASIS_ROWS[:] = [(basis, basis._version, rows), *_BASIS_ROWS[:3]]
+    return rows
+
+
 def basis_table(basis: torch.Tensor, w: torch.Tensor) -> torch.Tensor:
     """``basis @ w[p, :D]`` for each agent p: basis ``[nb, D]`` (dense base rows), w
     ``[P, D', O]`` (``D' >= D``) -> ``[P, nb, O]``, from the basis's own non-zeros (the same
     kernel as the residual's; differentiable in ``w``). :func:`sparse_matmul` computes it on
     every call unless given it: acting computes it once per batch (the weights are fixed)."""
-    rows = sparse_rows(basis)
+    rows = _basis_rows(basis)
     P = w.shape[0]
     return _SparseMatmul.apply(
         w, rows.idx.expand(P, -1, -1), rows.val.to(w.dtype).expand(P, -1, -1)
