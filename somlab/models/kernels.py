@@ -83,12 +83,7 @@ def inference_iteration(
     """
     gumbel = -torch.log((-torch.log(uniform.clamp_min(1e-10))).clamp_min(1e-10))
     g = torch.softmax((z + gumbel) * inv_temperature, dim=-1)
-    gates = torch.baddbmm(fixed, g, w_goal)
-    i, f, gg, o = gates.chunk(4, dim=-1)
-    s_i, s_f, s_o, t_g = torch.sigmoid(i), torch.sigmoid(f), torch.sigmoid(o), tanh(gg)
-    c_new = s_f * c + s_i * t_g
-    t_c = tanh(c_new)
-    h = s_o * t_c
+    h, _, saved = lstm_cell_forward(torch.baddbmm(fixed, g, w_goal), c)
     x1, slope1 = elu_and_slope(torch.baddbmm(b_fc1, h, w_fc1))
     x2, slope2 = elu_and_slope(torch.baddbmm(b_fc2, x1, w_fc2))
     logits = torch.baddbmm(b_policy, x2, w_policy)
@@ -97,16 +92,7 @@ def inference_iteration(
     d_a2 = torch.bmm(d_logits, w_policy.transpose(1, 2)) * slope2
     d_a1 = torch.bmm(d_a2, w_fc2.transpose(1, 2)) * slope1
     d_h = torch.bmm(d_a1, w_fc1.transpose(1, 2))
-    d_c = d_h * s_o * (1 - t_c * t_c)
-    d_gates = torch.cat(
-        [
-            d_c * t_g * s_i * (1 - s_i),
-            d_c * c * s_f * (1 - s_f),
-            d_c * s_i * (1 - t_g * t_g),
-            d_h * t_c * s_o * (1 - s_o),
-        ],
-        dim=-1,
-    )
+    d_gates, _ = lstm_cell_backward(d_h, None, saved, c)  # c' feeds nothing further
     d_g = torch.bmm(d_gates, w_goal.transpose(1, 2))
     d_z = g * (d_g - (g * d_g).sum(-1, keepdim=True)) * inv_temperature
     return z - lr * d_z
@@ -141,13 +127,15 @@ def lstm_cell_forward(
 
 
 def lstm_cell_backward(
-    d_h: torch.Tensor, d_c_next: torch.Tensor, saved: torch.Tensor, c: torch.Tensor
+    d_h: torch.Tensor, d_c_next: torch.Tensor | None, saved: torch.Tensor, c: torch.Tensor
 ) -> tuple[torch.Tensor, torch.Tensor]:
     """The gradient of one :func:`lstm_cell_forward` step: from ``∂/∂h'`` and the ``∂/∂c'``
-    coming back from the next step, the activations ``saved`` and the previous cell state
-    ``c``, returns ``∂/∂gates`` ``[..., 4H]`` and ``∂/∂c`` ``[..., H]``."""
+    coming back from the next step (None: none), the activations ``saved`` and the previous
+    cell state ``c``, returns ``∂/∂gates`` ``[..., 4H]`` and ``∂/∂c`` ``[..., H]``."""
     s_i, s_f, t_g, s_o, t_c = saved.chunk(5, dim=-1)
-    d_c = d_c_next + d_h * s_o * (1 - t_c * t_c)
+    d_c = d_h * s_o * (1 - t_c * t_c)
+    if d_c_next is not None:
+        d_c = d_c_next + d_c
     d_gates = torch.cat(
         [
             d_c * t_g * s_i * (1 - s_i),
