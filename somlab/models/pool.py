@@ -37,7 +37,7 @@ import torch.nn.functional as F
 from somlab.models import kernels
 from somlab.models.agents import Agent
 from somlab.models.network import LSTMState, NetOutput, lstm_update
-from somlab.models.sparse import SparseRows, basis_table, sparse_matmul
+from somlab.models.sparse import SparseRows, append_columns, bag_weight, sparse_matmul
 
 # ----------------------------------------------------------------------------- rows
 
@@ -103,10 +103,10 @@ class StackedPolicy(NamedTuple):
     b_value: torch.Tensor
     w_predict: torch.Tensor | None
     b_predict: torch.Tensor | None
-    obs_table: torch.Tensor | None = None
-    """``[P, nb, 4H]``: the observation basis through ``w_in``
-    (:func:`~somlab.models.sparse.basis_table`), for acting with fixed weights; None: each
-    projection computes it."""
+    obs_bag: torch.Tensor | None = None
+    """The rows the sparse input projection sums, :func:`~somlab.models.sparse.bag_weight`
+    of ``w_in``, the observation basis and ``b_in``, for acting with fixed weights; None:
+    each projection builds them."""
 
     @property
     def size(self) -> int:
@@ -216,7 +216,7 @@ def stacked_agent(
 
 def stack_agents(agents: list[Agent], basis: torch.Tensor | None = None) -> StackedAgent:
     """The agents' current weights stacked for acting (no gradient); with the observation
-    ``basis`` (sparse observations), its table through ``w_in`` once (``obs_table``)."""
+    ``basis`` (sparse observations), the rows of the input projection once (``obs_bag``)."""
     first = agents[0]
     stack = stacked_agent(
         first.kind, stack_parameters(agents), first.net.obs_dim, first.net.goal_dim
@@ -224,19 +224,23 @@ def stack_agents(agents: list[Agent], basis: torch.Tensor | None = None) -> Stac
     if basis is None:
         return stack
 
-    def with_table(net: StackedPolicy | None) -> StackedPolicy | None:
-        return None if net is None else net._replace(obs_table=basis_table(basis, net.w_in))
+    def with_bag(net: StackedPolicy | None) -> StackedPolicy | None:
+        return (
+            None if net is None else net._replace(obs_bag=bag_weight(net.w_in, basis, (net.b_in,)))
+        )
 
-    return stack._replace(net=with_table(stack.net), opponent=with_table(stack.opponent))
+    return stack._replace(net=with_bag(stack.net), opponent=with_bag(stack.opponent))
 
 
 # ----------------------------------------------------------------------------- network
 
 
-def _linear(x: torch.Tensor, w: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
-    """``x @ w + b`` per agent: x ``[P, ..., in]``, w ``[P, in, out]``, b ``[P, 1, out]``."""
+def _linear(x: torch.Tensor, w: torch.Tensor, b: torch.Tensor | None = None) -> torch.Tensor:
+    """``x @ w + b`` per agent: x ``[P, ..., in]``, w ``[P, in, out]``, b ``[P, 1, out]``
+    (None: no bias)."""
     shape = x.shape
-    out = torch.baddbmm(b, x.reshape(shape[0], -1, shape[-1]), w)
+    flat = x.reshape(shape[0], -1, shape[-1])
+    out = torch.bmm(flat, w) if b is None else torch.baddbmm(b, flat, w)
     return out.view(*shape[:-1], w.shape[-1])
 
 
@@ -245,16 +249,28 @@ def input_gates(
     obs: torch.Tensor | SparseRows,
     z_a: torch.Tensor,
     z_b: torch.Tensor | None,
+    with_b_hh: bool = False,
 ) -> torch.Tensor:
-    """``PolicyNetwork.input_gates`` for ``[P, ..., ·]`` inputs; ``obs`` dense or, the fast
-    path, :class:`~somlab.models.sparse.SparseRows` (the same sum over its non-zeros)."""
+    """``PolicyNetwork.input_gates`` for ``[P, ..., ·]`` inputs (``with_b_hh``: plus the
+    recurrent bias, as the unroll wants them); ``obs`` dense or, the fast path,
+    :class:`~somlab.models.sparse.SparseRows` (the same sum over its non-zeros, the goals
+    and the biases: one ``embedding_bag``)."""
     no_b = z_b is None or net.w_in.shape[1] == net.obs_dim + net.goal_dim
     if not isinstance(obs, SparseRows):
         parts = [obs, z_a] if no_b else [obs, z_a, z_b]
-        return _linear(torch.cat(parts, dim=-1), net.w_in, net.b_in)
-    goals = (z_a if no_b else torch.cat([z_a, z_b], dim=-1)).to(net.w_in.dtype)
-    w_goals = net.input_blocks()[1] if no_b else net.w_in[:, net.obs_dim :]
-    return sparse_matmul(obs, net.w_in, net.obs_table) + _linear(goals, w_goals, net.b_in)
+        out = _linear(torch.cat(parts, dim=-1), net.w_in, net.b_in)
+        return (
+            (out.view(net.size, -1, out.shape[-1]) + net.b_hh).view(out.shape) if with_b_hh else out
+        )
+    biases = (net.b_in, net.b_hh) if with_b_hh else (net.b_in,)
+    bag = net.obs_bag if not with_b_hh else None  # acting's bag holds b_in only
+    goals = z_a if no_b else torch.cat([z_a, z_b], dim=-1)
+    if goals.requires_grad and torch.is_grad_enabled():  # SPP's z_b = h_opp, not detached:
+        # the bag sum is differentiable in the weights only, so the goals go through a product
+        w_goals = net.input_blocks()[1] if no_b else net.w_in[:, net.obs_dim :]
+        out = sparse_matmul(obs, net.w_in, biases, bag)
+        return out + _linear(goals.to(w_goals.dtype), w_goals)
+    return sparse_matmul(append_columns(obs, goals, net.obs_dim), net.w_in, biases, bag)
 
 
 def cell(net: StackedPolicy, gates_in: torch.Tensor, state: LSTMState) -> LSTMState:
@@ -266,12 +282,64 @@ def _trunk(net: StackedPolicy, h: torch.Tensor) -> torch.Tensor:
     return F.elu(_linear(F.elu(_linear(h, net.w_fc1, net.b_fc1)), net.w_fc2, net.b_fc2))
 
 
+class _Heads(torch.autograd.Function):
+    """The output layers of P agents as one product: ``x`` ``[P, n, H]`` through the heads'
+    weights ``[P, H, k_i]`` and biases ``[P, 1, k_i]`` (given as ``w_1, b_1, w_2, b_2, ...``)
+    -> each head's ``[P, n, k_i]``; the same values and gradients as one linear layer each.
+
+    The heads are narrow (k = 5 actions, 1 value), and MKL's batched product is slow for
+    narrow outputs in the layouts autograd picks: ``x @ w`` with ``w`` stored out-major and
+    the weight gradient as ``(dᵀ @ x)ᵀ`` instead of ``xᵀ @ d`` measured 2x and 4x faster
+    (``[2, 2560, 64]`` rows). A head whose output the loss does not use gets no gradient
+    (None), as its own layer would (SPP's opponent value head)."""
+
+    @staticmethod
+    def forward(ctx, x, *params):
+        sizes = [w.shape[-1] for w in params[0::2]]
+        w_t = torch.cat(params[0::2], -1).transpose(1, 2).contiguous()  # [P, K, H]
+        out = torch.baddbmm(torch.cat(params[1::2], -1), x, w_t.transpose(1, 2))
+        ctx.save_for_backward(x, w_t)
+        ctx.sizes = sizes
+        ctx.set_materialize_grads(False)
+        return tuple(o.contiguous() for o in out.split(sizes, -1))
+
+    @staticmethod
+    @torch.autograd.function.once_differentiable
+    def backward(ctx, *grads):
+        x, w_t = ctx.saved_tensors
+        P, n, _ = x.shape
+        d = torch.cat(
+            [
+                g if g is not None else x.new_zeros(P, n, k)
+                for g, k in zip(grads, ctx.sizes, strict=True)
+            ],
+            -1,
+        )
+        d_x = torch.bmm(d, w_t)
+        d_w = torch.bmm(d.transpose(1, 2), x).transpose(1, 2)  # [P, H, K]
+        d_b = d.sum(1, keepdim=True)
+        out, start = [], 0
+        for g, k in zip(grads, ctx.sizes, strict=True):
+            if g is None:
+                out += [None, None]
+            else:
+                out += [d_w[..., start : start + k], d_b[..., start : start + k]]
+            start += k
+        return (d_x, *out)
+
+
 def heads(net: StackedPolicy, h: torch.Tensor) -> NetOutput:
-    """``PolicyNetwork.heads`` for ``[P, ..., H]`` hidden states."""
+    """``PolicyNetwork.heads`` for ``[P, ..., H]`` hidden states (one :class:`_Heads`
+    product for the policy, value and, IPP, prediction layers)."""
     x = _trunk(net, h)
-    pred = _linear(x, net.w_predict, net.b_predict) if net.w_predict is not None else None
-    value = _linear(x, net.w_value, net.b_value).squeeze(-1)
-    return NetOutput(_linear(x, net.w_policy, net.b_policy), value, pred)
+    params = [net.w_policy, net.b_policy, net.w_value, net.b_value]
+    if net.w_predict is not None:
+        params += [net.w_predict, net.b_predict]
+    outs = _Heads.apply(x.reshape(x.shape[0], -1, x.shape[-1]), *params)
+    lead = x.shape[:-1]
+    logits, value = outs[0].view(*lead, -1), outs[1].view(lead)
+    pred = outs[2].view(*lead, -1) if net.w_predict is not None else None
+    return NetOutput(logits, value, pred)
 
 
 def initial_state(net: StackedPolicy, m: int) -> LSTMState:
@@ -293,8 +361,8 @@ def step(
 
 class _Recurrence(torch.autograd.Function):
     """The LSTM recurrence of P agents from a zero state: input gates ``[P, T, M, 4H]``
-    (``w_in`` part, its bias included) -> hidden states ``[P, T, M, H]``, differentiable in
-    the input gates, ``w_hh`` ``[P, H, 4H]`` and ``b_hh`` ``[P, 1, 4H]``.
+    (``w_in`` part, both biases included) -> hidden states ``[P, T, M, H]``, differentiable
+    in the input gates and ``w_hh`` ``[P, H, 4H]``.
 
     The backward pass is backpropagation through time written out: per step (last to first)
     :func:`~somlab.models.kernels.lstm_cell_backward` and one product with ``w_hhᵀ``; the
@@ -302,7 +370,7 @@ class _Recurrence(torch.autograd.Function):
     the cell's two kernels compiled."""
 
     @staticmethod
-    def forward(ctx, gates_in, w_hh, b_hh, compiled: bool):
+    def forward(ctx, gates_in, w_hh, compiled: bool):
         step = (
             kernels.compiled(kernels.lstm_cell_forward) if compiled else kernels.lstm_cell_forward
         )
@@ -311,7 +379,9 @@ class _Recurrence(torch.autograd.Function):
         hs, cs, saved = [], [], []
         for t in range(T):
             cs.append(c)  # the cell state each step starts from
-            h, c, acts = step(gates_in[:, t] + torch.baddbmm(b_hh, h, w_hh), c)
+            # from the zero state the first step's recurrent product is zero: not computed
+            gates = torch.baddbmm(gates_in[:, t], h, w_hh) if t else gates_in[:, 0]
+            h, c, acts = step(gates, c)
             hs.append(h)
             saved.append(acts)
         hs_all = torch.stack(hs, dim=1)
@@ -342,8 +412,7 @@ class _Recurrence(torch.autograd.Function):
             hs[:, :-1].reshape(P, (T - 1) * M, H).transpose(1, 2),
             d_gates_in[:, 1:].reshape(P, (T - 1) * M, 4 * H),
         )
-        d_b = d_gates_in.sum((1, 2)).unsqueeze(1)
-        return d_gates_in, d_w, d_b, None
+        return d_gates_in, d_w, None
 
 
 def unroll(
@@ -360,8 +429,9 @@ def unroll(
     def per_agent(x):  # [T, P, M, d] -> [P, T, M, d] (tensor, SparseRows or None)
         return None if x is None else x.transpose(0, 1)
 
-    gates_in = input_gates(net, per_agent(obs), per_agent(z_a), per_agent(z_b))  # [P, T, M, 4H]
-    h = _Recurrence.apply(gates_in, net.w_hh, net.b_hh, compiled)  # [P, T, M, H]
+    # [P, T, M, 4H], both biases in: the recurrence adds only h @ w_hh
+    gates_in = input_gates(net, per_agent(obs), per_agent(z_a), per_agent(z_b), with_b_hh=True)
+    h = _Recurrence.apply(gates_in, net.w_hh, compiled)  # [P, T, M, H]
     out = heads(net, h)
     pred = out.pred_logits.transpose(0, 1) if out.pred_logits is not None else None
     return NetOutput(out.logits.transpose(0, 1), out.value.transpose(0, 1), pred), h.transpose(0, 1)
@@ -399,17 +469,13 @@ def infer_and_advance(
     with torch.no_grad():
         c = groups.gather(saved_state.c)
         # Constant over the iterations: observation, own goal, recurrence and biases.
-        obs_g = groups.gather(obs_other_view)
-        fixed = (
-            sparse_matmul(obs_g, net.w_in.detach(), net.obs_table) + net.b_in + net.b_hh
-            if isinstance(obs_g, SparseRows)
-            else torch.baddbmm(net.b_in + net.b_hh, obs_g, w_obs)
-        )
-        fixed = (
-            fixed
-            + torch.bmm(groups.gather(z_self), w_goal_b)
-            + torch.bmm(groups.gather(saved_state.h), net.w_hh)
-        )
+        obs_g, z_self_g = groups.gather(obs_other_view), groups.gather(z_self)
+        if isinstance(obs_g, SparseRows):  # observation, own goal and b_in: one bag sum
+            rows = append_columns(obs_g, z_self_g, net.obs_dim + net.goal_dim)
+            fixed = sparse_matmul(rows, net.w_in.detach(), (net.b_in.detach(),), net.obs_bag)
+        else:
+            fixed = torch.baddbmm(net.b_in, obs_g, w_obs).baddbmm_(z_self_g, w_goal_b)
+        fixed = fixed.baddbmm_(groups.gather(saved_state.h), net.w_hh).add_(net.b_hh)
         z = groups.gather(z_logits.to(fixed.dtype))
         if num_steps:
             iterations = kernels.inference_iterations

@@ -6,7 +6,9 @@ product of acting and of the learner's unroll; computed from the non-zero featur
 the same sum over far fewer terms (exact up to the order of the summation): a forward pass
 is one ``embedding_bag`` (a weighted sum of the rows of ``W`` the features pick), and the
 weight gradient ``obsᵀ @ grad`` is another ``embedding_bag``, over the rows of ``grad``
-grouped by feature.
+grouped by feature. The goal inputs (dense, a few columns) and the biases join the same
+sum as entries of each row (:func:`append_columns`, :func:`bag_weight`), so that the LSTM's
+whole input projection is one ``embedding_bag`` forward and one backward.
 
 :class:`SparseRows` holds a ``[..., D]`` tensor as ``idx``/``val`` ``[..., F]`` (F = most
 non-zeros of any row; padding entries have value 0 and add exactly 0); indexing and
@@ -66,7 +68,7 @@ class SparseRows:
     def to_dense(self) -> torch.Tensor:
         out = self.val.new_zeros(self.shape)
         if self.base is not None:
-            out += self.basis[self.base].to(out.dtype)
+            out[..., : self.basis.shape[-1]] += self.basis[self.base].to(out.dtype)
         return out.scatter_add_(-1, self.idx, self.val)
 
 
@@ -140,45 +142,38 @@ def rows_from_entries(
     return SparseRows(idx.view(*lead, width), val.view(*lead, width), dim, base, basis)
 
 
-class _SparseMatmul(torch.autograd.Function):
-    """``x @ w[p]`` for each agent p: x sparse rows ``[P, N, F]`` (indices < D), w ``[P, D, O]``;
-    differentiable in ``w`` only (the observations never need a gradient)."""
+class _BagSum(torch.autograd.Function):
+    """Weighted sums of rows of a weight: ``out[b] = Σ_j val[b, j] · weight[idx[b, j]]``;
+    weight ``[R, O]``, idx/val ``[bags, F]`` -> ``[bags, O]``. Differentiable in ``weight``
+    only (the observations never need a gradient)."""
 
     @staticmethod
-    def forward(ctx, w: torch.Tensor, idx: torch.Tensor, val: torch.Tensor) -> torch.Tensor:
-        P, D, O = w.shape
-        width = idx.shape[-1]
-        offset = torch.arange(P, device=idx.device).view(P, 1, 1) * D
-        flat_idx = (idx + offset).reshape(-1, width)  # [P * N, F] rows of w viewed [P * D, O]
-        flat_val = val.reshape(-1, width)
-        out = F.embedding_bag(
-            flat_idx, w.reshape(P * D, O), per_sample_weights=flat_val, mode="sum"
-        )
-        ctx.save_for_backward(flat_idx, flat_val)
-        ctx.w_shape = (P, D, O)
-        return out.view(P, -1, O)
+    def forward(ctx, weight: torch.Tensor, idx: torch.Tensor, val: torch.Tensor) -> torch.Tensor:
+        ctx.save_for_backward(idx, val)
+        ctx.rows = weight.shape[0]
+        return F.embedding_bag(idx, weight, per_sample_weights=val, mode="sum")
 
     @staticmethod
     def backward(ctx, grad: torch.Tensor):
-        # grad_w[f] = sum of val * grad[bag] over the entries (bag, f): group the entries by
-        # feature (a stable sort of their indices, so the order of summation is fixed) and
-        # sum each group's rows of ``grad`` with one embedding_bag over ``grad``.
-        flat_idx, flat_val = ctx.saved_tensors
-        P, D, O = ctx.w_shape
-        bags, width = flat_idx.shape
-        keys = flat_idx.reshape(-1)
-        if P * D < 2**31:
+        # grad_w[r] = sum of val * grad[bag] over the entries (bag, r): group the entries by
+        # row (a stable sort of their indices, so the order of summation is fixed) and sum
+        # each group's rows of ``grad`` with one embedding_bag over ``grad``.
+        idx, val = ctx.saved_tensors
+        rows = ctx.rows
+        width = idx.shape[1]
+        keys = idx.reshape(-1)
+        if rows < 2**31:
             keys = keys.to(torch.int32)  # sorts several times faster than int64 on CPU
         keys, order = torch.sort(keys, stable=True)
-        counts = torch.bincount(keys, minlength=P * D)
+        counts = torch.bincount(keys, minlength=rows)
         grad_w = F.embedding_bag(
             order.div(width, rounding_mode="floor"),
-            grad.reshape(bags, O).to(flat_val.dtype),
+            grad.contiguous().to(val.dtype),
             offsets=counts.cumsum(0) - counts,
-            per_sample_weights=flat_val.reshape(-1)[order],
+            per_sample_weights=val.reshape(-1)[order],
             mode="sum",
         )
-        return grad_w.view(P, D, O), None, None
+        return grad_w, None, None
 
 
 class _ZeroGradientOf(torch.autograd.Function):
@@ -196,7 +191,9 @@ class _ZeroGradientOf(torch.autograd.Function):
 
 
 def _features_present(x: SparseRows, P: int, D: int) -> torch.Tensor:
-    """``[P, D]`` bool: which features any of agent p's rows of ``x`` (base rows given) has.
+    """``[P, D]`` bool: which features any of agent p's rows of ``x`` (base rows given) has;
+    every feature beyond the basis's (appended columns, :func:`append_columns`) counts as
+    present (no base row cancels there: their gradient sums are exact).
 
     Counts the rows per feature: those whose base row has it, plus the residual's entries
     that add it, minus those that take it away (whole numbers, exact in float32)."""
@@ -206,12 +203,13 @@ def _features_present(x: SparseRows, P: int, D: int) -> torch.Tensor:
     rows_per_base = torch.zeros(P, nb, device=dev).scatter_add_(
         1, base, torch.ones(base.shape, device=dev)
     )
-    count = torch.zeros(P, D, device=dev)
+    count = torch.ones(P, D, device=dev)
     count[:, :d] = rows_per_base @ (x.basis != 0).float()
     idx = x.idx.reshape(P, -1, x.idx.shape[-1])
-    before = x.basis.reshape(-1)[base[..., None] * d + idx]
+    inside = idx < d
+    before = x.basis.reshape(-1)[base[..., None] * d + idx.clamp(max=d - 1)] * inside
     after = before + x.val.reshape(idx.shape).to(before.dtype)
-    change = (after != 0).float() - (before != 0).float()
+    change = ((after != 0).float() - (before != 0).float()) * inside
     flat = idx + torch.arange(P, device=dev).view(P, 1, 1) * D
     count.view(-1).index_add_(0, flat.reshape(-1), change.reshape(-1))
     return count > 0
@@ -234,43 +232,93 @@ def _basis_rows(basis: torch.Tensor) -> SparseRows:
 def basis_table(basis: torch.Tensor, w: torch.Tensor) -> torch.Tensor:
     """``basis @ w[p, :D]`` for each agent p: basis ``[nb, D]`` (dense base rows), w
     ``[P, D', O]`` (``D' >= D``) -> ``[P, nb, O]``, from the basis's own non-zeros (the same
-    kernel as the residual's; differentiable in ``w``). :func:`sparse_matmul` computes it on
-    every call unless given it: acting computes it once per batch (the weights are fixed)."""
+    kernel as the residual's; differentiable in ``w``)."""
     rows = _basis_rows(basis)
-    P = w.shape[0]
-    return _SparseMatmul.apply(
-        w, rows.idx.expand(P, -1, -1), rows.val.to(w.dtype).expand(P, -1, -1)
+    P, D, O = w.shape
+    idx = rows.idx + torch.arange(P, device=w.device).view(P, 1, 1) * D  # [P, nb, F]
+    val = rows.val.to(w.dtype).expand(P, -1, -1)
+    out = _BagSum.apply(w.reshape(P * D, O), idx.flatten(0, 1), val.flatten(0, 1))
+    return out.view(P, -1, O)
+
+
+def bag_weight(
+    w: torch.Tensor, basis: torch.Tensor | None = None, biases: tuple[torch.Tensor, ...] = ()
+) -> torch.Tensor:
+    """The rows that :func:`sparse_matmul` sums, ``[R, O]``: those of ``w`` ``[P, D, O]``,
+    then (with a ``basis``) the :func:`basis_table`'s ``[P, nb, O]``, then each bias's
+    ``[P, O]`` (``[P, 1, O]`` accepted). Acting builds it once per batch (the weights are
+    fixed) and passes it; the learner's unroll builds it on every call (differentiable)."""
+    P, D, O = w.shape
+    parts = [w.reshape(P * D, O)]
+    if basis is not None:
+        parts.append(basis_table(basis, w).reshape(-1, O))
+    parts += [b.reshape(P, O) for b in biases]
+    return torch.cat(parts)
+
+
+def append_columns(x: SparseRows, values: torch.Tensor, first: int) -> SparseRows:
+    """``x`` with the dense features ``values`` ``[..., g]`` (the same leading shape) at
+    columns ``first .. first + g`` (``first >= x.dim``), as entries: the goal inputs
+    after the observation, so that one :func:`sparse_matmul` computes the LSTM's whole
+    input projection. The new columns are none of the basis's."""
+    if first < x.dim:
+        raise ValueError(f"columns from {first} would overlap the rows' {x.dim} features")
+    g = values.shape[-1]
+    cols = torch.arange(first, first + g, device=x.idx.device).expand(*x.idx.shape[:-1], g)
+    return SparseRows(
+        torch.cat([x.idx, cols], -1),
+        torch.cat([x.val, values.to(x.val.dtype)], -1),
+        first + g,
+        x.base,
+        x.basis,
     )
 
 
 def sparse_matmul(
-    x: SparseRows, w: torch.Tensor, table: torch.Tensor | None = None
+    x: SparseRows,
+    w: torch.Tensor,
+    biases: tuple[torch.Tensor, ...] = (),
+    bag: torch.Tensor | None = None,
 ) -> torch.Tensor:
-    """``x.to_dense() @ w[:, :D]`` per agent: x ``[P, ..., D]`` (sparse rows), w
+    """``x.to_dense() @ w[:, :D] + Σ biases`` per agent: x ``[P, ..., D]`` (sparse rows), w
     ``[P, D', O]`` with ``D' >= D`` (only its first D rows are used, so the LSTM's whole input
-    weight can be passed without a copy) -> ``[P, ..., O]``; the gradient flows to ``w``.
+    weight can be passed without a copy), biases ``[P, 1, O]`` -> ``[P, ..., O]``; the
+    gradient flows to ``w`` and the biases. The whole sum is one ``embedding_bag`` over the
+    rows of :func:`bag_weight`: each row's non-zeros, its base row and each bias (value 1).
 
     With base rows, ``(basis @ W)[base]`` is added: the basis's own non-zeros through the
-    same product (a ``[P, nb, O]`` table), then one row gather. A feature that no row has
-    (its base rows list it, every row's residual takes it away again) gets exactly zero
-    gradient, as in the dense product, not the rounding left of a sum minus the same sum
-    (which Adam would turn into a full step). ``table``: :func:`basis_table` of ``x.basis``
-    and ``w``, when the caller has it (then no gradient flows through it)."""
+    same product (a ``[P, nb, O]`` table), summed as one more entry of each row. A feature
+    that no row has (its base rows list it, every row's residual takes it away again) gets
+    exactly zero gradient, as in the dense product, not the rounding left of a sum minus the
+    same sum (which Adam would turn into a full step). ``bag``: :func:`bag_weight` of ``w``,
+    ``x.basis`` and ``biases``, when the caller has it (then no gradient flows)."""
     if x.dim > w.shape[1]:
         raise ValueError(f"sparse rows of width {x.dim} cannot multiply a [{w.shape[1]}, ·] weight")
+    if x.val.requires_grad and torch.is_grad_enabled():
+        raise ValueError("sparse_matmul is differentiable in the weights only, not in x")
     P, D, O = w.shape
     lead = x.idx.shape[1:-1]
-    if x.base is not None and w.requires_grad and torch.is_grad_enabled():
-        w = _ZeroGradientOf.apply(w, _features_present(x, P, D))
+    dev = w.device
+    agent = torch.arange(P, device=dev).view(P, 1, 1)
     idx = x.idx.reshape(P, -1, x.idx.shape[-1])
-    val = x.val.reshape(P, -1, x.val.shape[-1]).to(w.dtype)
-    out = _SparseMatmul.apply(w, idx, val)
+    n = idx.shape[1]
+    columns, values = [idx + agent * D], [x.val.reshape(P, n, -1).to(w.dtype)]
+    start = P * D
     if x.base is not None:
         nb = x.basis.shape[0]
-        if table is None:
-            table = basis_table(x.basis, w)  # [P, nb, O]
-        elif table.shape != (P, nb, O):
-            raise ValueError(f"a basis table {tuple(table.shape)} does not fit {(P, nb, O)}")
-        rows = x.base.reshape(P, -1) + torch.arange(P, device=w.device)[:, None] * nb
-        out = out + F.embedding(rows, table.reshape(P * nb, O))
+        columns.append(x.base.reshape(P, n, 1) + start + agent * nb)
+        start += P * nb
+    for _ in biases:
+        columns.append((start + agent).expand(P, n, 1))
+        start += P
+    values += [values[0].new_ones(P, n, 1)] * (len(columns) - 1)
+    if bag is None:
+        if x.base is not None and w.requires_grad and torch.is_grad_enabled():
+            w = _ZeroGradientOf.apply(w, _features_present(x, P, D))
+        bag = bag_weight(w, x.basis, biases)
+    elif bag.shape != (start, O):
+        raise ValueError(f"a bag weight {tuple(bag.shape)} does not fit {(start, O)}")
+    out = _BagSum.apply(
+        bag, torch.cat(columns, -1).flatten(0, 1), torch.cat(values, -1).flatten(0, 1)
+    )
     return out.view(P, *lead, O)

@@ -124,26 +124,25 @@ def test_lstm_cell_forward_and_backward_equal_autograd():
 
 @pytest.mark.parametrize("compiled", [False, True])
 def test_recurrence_equals_autograd_through_the_cell(compiled: bool):
-    """Hidden states and the gradients of the input gates, w_hh and b_hh (BPTT by hand)
-    against autograd through ``lstm_update`` step by step."""
+    """Hidden states and the gradients of the input gates and w_hh (BPTT by hand) against
+    autograd through ``lstm_update`` step by step (the biases are in the input gates)."""
     T = 4
     dtype = torch.float32 if compiled else torch.float64
     tol = 1e-5 if compiled else 1e-10
     gates_in = randn(P, T, M, 4 * H, seed=30, dtype=dtype).requires_grad_(True)
     w_hh = randn(P, H, 4 * H, seed=31, scale=0.7, dtype=dtype).requires_grad_(True)
-    b_hh = randn(P, 1, 4 * H, seed=32, scale=0.3, dtype=dtype).requires_grad_(True)
     d_out = randn(P, T, M, H, seed=33, dtype=dtype)
 
     h = c = torch.zeros(P, M, H, dtype=dtype)
     hs = []
     for t in range(T):
-        h, c = lstm_update(gates_in[:, t] + torch.baddbmm(b_hh, h, w_hh), c)
+        h, c = lstm_update(gates_in[:, t] + torch.bmm(h, w_hh), c)
         hs.append(h)
     ref = torch.stack(hs, 1)
-    ref_grads = torch.autograd.grad((ref * d_out).sum(), (gates_in, w_hh, b_hh))
+    ref_grads = torch.autograd.grad((ref * d_out).sum(), (gates_in, w_hh))
 
-    got = pool._Recurrence.apply(gates_in, w_hh, b_hh, compiled)
-    grads = torch.autograd.grad((got * d_out).sum(), (gates_in, w_hh, b_hh))
+    got = pool._Recurrence.apply(gates_in, w_hh, compiled)
+    grads = torch.autograd.grad((got * d_out).sum(), (gates_in, w_hh))
     assert torch.allclose(got, ref, rtol=0, atol=tol)
     for g, r in zip(grads, ref_grads, strict=True):
         assert r.abs().max() > 1e-2

@@ -744,3 +744,36 @@ def test_trainer_learn_equals_the_per_agent_loop(game: str, kind: str, compile: 
         theirs = opt.state_dict()
         assert ours["param_groups"] == theirs["param_groups"]
         assert set(ours["state"]) == set(theirs["state"])
+
+
+@pytest.mark.parametrize("used", [(True, True, True), (True, False, True), (False, True, False)])
+def test_heads_product_equals_one_linear_layer_per_head(used: tuple[bool, ...]):
+    """``_Heads`` (all output layers in one product) gives each head's ``x @ w + b`` and
+    the gradients of x, w and b in float64; a head whose output is unused gets None, as its
+    own layer would."""
+    P, n, Hd = 3, 7, 5
+    g = gen(40)
+    x = torch.randn(P, n, Hd, generator=g, dtype=torch.float64, requires_grad=True)
+    params = []
+    for k in (4, 1, 4):
+        params += [
+            torch.randn(P, Hd, k, generator=g, dtype=torch.float64, requires_grad=True),
+            torch.randn(P, 1, k, generator=g, dtype=torch.float64, requires_grad=True),
+        ]
+    outs = pool._Heads.apply(x, *params)
+    refs = [torch.baddbmm(params[2 * i + 1], x, params[2 * i]) for i in range(3)]
+    for o, r in zip(outs, refs, strict=True):
+        torch.testing.assert_close(o, r, rtol=0, atol=1e-12)
+    ups = [torch.randn(r.shape, generator=g, dtype=torch.float64) for r in refs]
+    loss = sum((o * u).sum() for o, u, on in zip(outs, ups, used, strict=True) if on)
+    ref = sum((r * u).sum() for r, u, on in zip(refs, ups, used, strict=True) if on)
+    inputs = [x, *params]
+    got = torch.autograd.grad(loss, inputs, allow_unused=True)
+    want = torch.autograd.grad(ref, inputs, allow_unused=True)
+    for a, b in zip(got, want, strict=True):
+        if b is None:
+            assert a is None
+        else:
+            torch.testing.assert_close(a, b, rtol=0, atol=1e-12)
+    assert sum(a is None for a in got) == 2 * used.count(False)
+    assert torch.autograd.gradcheck(lambda x, *p: pool._Heads.apply(x, *p), (x, *params))

@@ -8,6 +8,8 @@ import torch
 from somlab.games import make
 from somlab.models.sparse import (
     SparseRows,
+    append_columns,
+    bag_weight,
     basis_table,
     cat_rows,
     rows_from_entries,
@@ -179,17 +181,66 @@ def test_sparse_matmul_over_a_basis_equals_the_dense(extra_rows: int):
     assert (w_sparse.grad[:, :5] != 0).any()
 
 
-def test_sparse_matmul_with_its_basis_table_given_is_the_same_product():
-    """Acting computes ``basis_table`` once per batch and passes it: the same numbers."""
+def test_sparse_matmul_with_its_bag_weight_given_is_the_same_product():
+    """Acting builds ``bag_weight`` once per batch and passes it: the same numbers."""
     P, N, D, O = 2, 7, 20, 6
     x, base, basis = based(torch.zeros(P, N, D), nb=4, seed=12)
     rows = sparse_rows(x, base, basis)
     w = torch.randn(P, D + 3, O, generator=torch.Generator().manual_seed(14))
+    b = torch.randn(P, 1, O, generator=torch.Generator().manual_seed(15))
     table = basis_table(basis, w)
     torch.testing.assert_close(table, torch.einsum("bd,pdo->pbo", basis, w[:, :D]))
-    assert torch.equal(sparse_matmul(rows, w, table), sparse_matmul(rows, w))
-    with pytest.raises(ValueError, match="basis table"):
-        sparse_matmul(rows, w, table[:, :2])
+    bag = bag_weight(w, basis, (b,))
+    assert bag.shape == (P * (D + 3) + P * 4 + P, O)
+    assert torch.equal(sparse_matmul(rows, w, (b,), bag), sparse_matmul(rows, w, (b,)))
+    with pytest.raises(ValueError, match="bag weight"):
+        sparse_matmul(rows, w, (), bag)  # built with a bias, used without
+
+
+@pytest.mark.parametrize("with_basis", [False, True])
+def test_appended_goal_columns_and_biases_equal_the_dense_projection(with_basis: bool):
+    """The LSTM's input projection as one bag sum: observation rows (over a basis or not),
+    dense goal columns appended after them and two biases give the dense ``[x, z] @ w + b1 +
+    b2``, with the same gradients for ``w`` and both biases; the weight rows between the
+    observation's and the goals' (no input reaches them) get exactly zero gradient."""
+    P, N, D, G, O = 2, 9, 16, 3, 8
+    g = torch.Generator().manual_seed(21)
+    if with_basis:
+        x, base, basis = based(torch.zeros(P, N, D), nb=3, seed=22)
+        rows = sparse_rows(x.double(), base, basis)
+    else:
+        x = few_hot((P, N, D), 0.2, seed=22)
+        rows = sparse_rows(x.double())
+    z = torch.softmax(torch.randn(P, N, G, generator=g, dtype=torch.float64), -1)
+    first = D + 2  # two weight rows between the observation's and the goals'
+    w = torch.randn(P, first + G, O, generator=g, dtype=torch.float64)
+    b1, b2 = (torch.randn(P, 1, O, generator=g, dtype=torch.float64) for _ in range(2))
+    dense_in = [t.clone().requires_grad_(True) for t in (w, b1, b2)]
+    sparse_in = [t.clone().requires_grad_(True) for t in (w, b1, b2)]
+    wd, b1d, b2d = dense_in
+    full = torch.cat([x.double(), torch.zeros(P, N, 2, dtype=torch.float64), z], -1)
+    dense = torch.einsum("pnd,pdo->pno", full, wd) + b1d + b2d
+    wide = append_columns(rows, z, first)
+    assert wide.dim == first + G and torch.equal(wide.to_dense(), full)
+    sparse = sparse_matmul(wide, sparse_in[0], tuple(sparse_in[1:]))
+    torch.testing.assert_close(sparse, dense)
+    upstream = torch.randn(P, N, O, generator=g, dtype=torch.float64)
+    (dense * upstream).sum().backward()
+    (sparse * upstream).sum().backward()
+    for a, b in zip(sparse_in, dense_in, strict=True):
+        torch.testing.assert_close(a.grad, b.grad)
+    assert torch.equal(sparse_in[0].grad[:, D:first], torch.zeros(P, 2, O, dtype=torch.float64))
+    with pytest.raises(ValueError, match="overlap"):
+        append_columns(rows, z, D - 1)
+
+
+def test_sparse_matmul_refuses_values_that_want_a_gradient():
+    """The bag sum is differentiable in the weights only: values that need a gradient
+    (SPP's undetached h_opp) must not lose it silently."""
+    rows = sparse_rows(torch.eye(3)[None])
+    z = torch.ones(1, 3, 2, requires_grad=True)
+    with pytest.raises(ValueError, match="weights only"):
+        sparse_matmul(append_columns(rows, z, 3), torch.zeros(1, 5, 4))
 
 
 def test_sparse_matmul_over_a_basis_zeroes_a_cancelled_feature_in_float32():
@@ -211,7 +262,8 @@ def test_sparse_matmul_over_a_basis_gradcheck():
     x, base, basis = based(torch.zeros(2, 5, 9), nb=3, seed=11)
     rows = sparse_rows(x.double(), base, basis)
     w = torch.randn(2, 9, 4, dtype=torch.float64, requires_grad=True)
-    assert torch.autograd.gradcheck(lambda w: sparse_matmul(rows, w), (w,))
+    b = torch.randn(2, 1, 4, dtype=torch.float64, requires_grad=True)
+    assert torch.autograd.gradcheck(lambda w, b: sparse_matmul(rows, w, (b,)), (w, b))
 
 
 @pytest.mark.parametrize("frame", ["egocentric", "absolute"])
