@@ -86,14 +86,22 @@ def inference_iteration(
     h, _, saved = lstm_cell_forward(torch.baddbmm(fixed, g, w_goal), c)
     x1, slope1 = elu_and_slope(torch.baddbmm(b_fc1, h, w_fc1))
     x2, slope2 = elu_and_slope(torch.baddbmm(b_fc2, x1, w_fc2))
-    logits = torch.baddbmm(b_policy, x2, w_policy)
+    # the narrow policy product with its weight out-major: MKL's faster layout (pool._Heads)
+    w_policy_t = w_policy.transpose(1, 2).contiguous()
+    logits = torch.baddbmm(b_policy, x2, w_policy_t.transpose(1, 2))
     # Backward: ∂loss/∂logits = weight · (softmax − onehot), then down the same path.
     d_logits = (torch.softmax(logits, dim=-1) - target) * weight[..., None]
-    d_a2 = torch.bmm(d_logits, w_policy.transpose(1, 2)) * slope2
+    d_a2 = torch.bmm(d_logits, w_policy_t) * slope2
     d_a1 = torch.bmm(d_a2, w_fc2.transpose(1, 2)) * slope1
     d_h = torch.bmm(d_a1, w_fc1.transpose(1, 2))
     d_gates, _ = lstm_cell_backward(d_h, None, saved, c)  # c' feeds nothing further
-    d_g = torch.bmm(d_gates, w_goal.transpose(1, 2))
+    # ∂/∂g = d_gates @ w_goalᵀ, one row reduction per goal fused into the kernel: K is a
+    # handful (3 goals), and the extern product for 3 outputs costs more (7.7 against 8.0 ms
+    # per call of 5 iterations, Coin)
+    d_g = torch.cat(
+        [(d_gates * w_goal[:, k : k + 1]).sum(-1, keepdim=True) for k in range(w_goal.shape[1])],
+        -1,
+    )
     d_z = g * (d_g - (g * d_g).sum(-1, keepdim=True)) * inv_temperature
     return z - lr * d_z
 

@@ -162,8 +162,10 @@ class _BagSum(torch.autograd.Function):
         rows = ctx.rows
         width = idx.shape[1]
         keys = idx.reshape(-1)
-        if rows < 2**31:
-            keys = keys.to(torch.int32)  # sorts several times faster than int64 on CPU
+        if rows <= 2**15:  # narrower keys sort faster on CPU: int16 1.1 ms, int32 2.0,
+            keys = keys.to(torch.int16)  # int64 3.9 for Coin's 163840 entries
+        elif rows <= 2**31:
+            keys = keys.to(torch.int32)
         keys, order = torch.sort(keys, stable=True)
         counts = torch.bincount(keys, minlength=rows)
         grad_w = F.embedding_bag(
