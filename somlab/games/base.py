@@ -70,6 +70,7 @@ class TurnBasedGame:
         self.t = 0
         self._arange = torch.arange(batch_size, device=self.device)
         self._basis: torch.Tensor | None = None  # observation_basis(), built on first use
+        self._ego_cols: torch.Tensor | None = None  # _egocentric_columns(), on first use
 
     # ----------------------------------------------------------------- sizes
     @property
@@ -182,20 +183,34 @@ class TurnBasedGame:
         board = torch.cat(
             [planes, torch.zeros_like(planes[:, :1]), other_plane[:, None], empty[:, None]], dim=1
         )
-        flat = torch.cat([board.flatten(1), per_agent], dim=1)
+        flat = board.flatten(1)
+        if per_agent.shape[1]:
+            flat = torch.cat([flat, per_agent], dim=1)
         rows, cols = (flat != 0).nonzero(as_tuple=True)
         values = flat[rows, cols]
+        base = self.observation_base(viewer)
         if self.frame == "egocentric":
-            H, W = self.height, self.width
+            cols = self._egocentric_columns().view(-1)[base[rows] * flat.shape[1] + cols]
+        return base, rows, cols, values
+
+    def _egocentric_columns(self) -> torch.Tensor:
+        """``[H*W, C*H*W + F]`` long: where feature ``j`` of the absolute board (planes, then
+        agent features) lands in the egocentric observation of a viewer in cell ``v`` (the
+        window moves a cell by the viewer's offset; agent features follow the window's
+        planes). Built once: one gather per observation instead of the arithmetic."""
+        if self._ego_cols is None:
+            H, W, dev = self.height, self.width, self.device
             cells, window = H * W, (2 * H - 1) * (2 * W - 1)
-            grid = board.shape[1] * cells
-            on_board = cols < grid
-            plane, cell = cols // cells, cols % cells
-            r = cell // W - self_pos[rows, 0] + H - 1
-            c = cell % W - self_pos[rows, 1] + W - 1
-            moved = plane * window + r * (2 * W - 1) + c
-            cols = torch.where(on_board, moved, cols - grid + board.shape[1] * window)
-        return self.observation_base(viewer), rows, cols, values
+            C = self.num_object_planes + 3
+            j = torch.arange(C * cells, device=dev)
+            plane, cell = j // cells, j % cells
+            v = torch.arange(cells, device=dev)[:, None]
+            r = cell // W - v // W + H - 1
+            c = cell % W - v % W + W - 1
+            board = plane * window + r * (2 * W - 1) + c  # [cells, C * cells]
+            feats = torch.arange(2 * self.num_agent_features, device=dev) + C * window
+            self._ego_cols = torch.cat([board, feats.expand(cells, -1)], dim=1)
+        return self._ego_cols
 
     def _board(
         self, viewer: torch.Tensor
