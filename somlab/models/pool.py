@@ -244,6 +244,12 @@ def _linear(x: torch.Tensor, w: torch.Tensor, b: torch.Tensor | None = None) -> 
     return out.view(*shape[:-1], w.shape[-1])
 
 
+BAG_GOAL_COLUMNS = 16
+"""Goal inputs up to this wide join the input projection's bag sum as entries (each costs
+about as much as a column of the matrix product, without the product's add and bias
+passes); wider ones (SPP's hidden state as z_b, 64 or 128 columns) go through a product."""
+
+
 def input_gates(
     net: StackedPolicy,
     obs: torch.Tensor | SparseRows,
@@ -265,8 +271,10 @@ def input_gates(
     biases = (net.b_in, net.b_hh) if with_b_hh else (net.b_in,)
     bag = net.obs_bag if not with_b_hh else None  # acting's bag holds b_in only
     goals = z_a if no_b else torch.cat([z_a, z_b], dim=-1)
-    if goals.requires_grad and torch.is_grad_enabled():  # SPP's z_b = h_opp, not detached:
-        # the bag sum is differentiable in the weights only, so the goals go through a product
+    wide = goals.shape[-1] > BAG_GOAL_COLUMNS  # SPP's z_b = h_opp, H columns
+    if wide or (goals.requires_grad and torch.is_grad_enabled()):
+        # a product for the goals: cheaper for many columns, and differentiable in them
+        # (the bag sum is in the weights only: SPP's h_opp, not detached, needs it)
         w_goals = net.input_blocks()[1] if no_b else net.w_in[:, net.obs_dim :]
         out = sparse_matmul(obs, net.w_in, biases, bag)
         return out + _linear(goals.to(w_goals.dtype), w_goals)
