@@ -776,7 +776,8 @@ class Trainer:
         return [("train", self.config.episodes, True, True)]
 
     def total_episodes(self) -> int:
-        return sum(p[1] for p in self.phases())
+        """The episodes of all phases (:attr:`RunConfig.played_episodes`)."""
+        return self.config.played_episodes
 
     def _enter_adversarial(self) -> None:
         """After pre-training: SOM agents start from their pre-trained NOM networks."""

@@ -65,6 +65,7 @@ def test_recipe_phases_and_som_starts_from_pretrained_nom():
     logged = []
     trainer = Trainer(config, log=lambda m, s: logged.append((s, m)))
     assert [p[0] for p in trainer.phases()] == ["pretrain", "frozen", "train"]
+    assert trainer.total_episodes() == sum(p[1] for p in trainer.phases()) == 8 + 8 + 16
     assert [a.kind for a in trainer.agents] == ["nom", "nom"]  # SOM pre-trains as NOM
     trainer.run()
     assert [a.kind for a in trainer.agents] == ["som", "nom"]
