@@ -264,10 +264,8 @@ def input_gates(
     no_b = z_b is None or net.w_in.shape[1] == net.obs_dim + net.goal_dim
     if not isinstance(obs, SparseRows):
         parts = [obs, z_a] if no_b else [obs, z_a, z_b]
-        out = _linear(torch.cat(parts, dim=-1), net.w_in, net.b_in)
-        return (
-            (out.view(net.size, -1, out.shape[-1]) + net.b_hh).view(out.shape) if with_b_hh else out
-        )
+        bias = net.b_in + net.b_hh if with_b_hh else net.b_in
+        return _linear(torch.cat(parts, dim=-1), net.w_in, bias)
     biases = (net.b_in, net.b_hh) if with_b_hh else (net.b_in,)
     bag = net.obs_bag if not with_b_hh else None  # acting's bag holds b_in only
     goals = z_a if no_b else torch.cat([z_a, z_b], dim=-1)
