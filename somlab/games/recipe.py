@@ -8,6 +8,7 @@ leftmost and rightmost columns at the same random row (side random); one item of
 at random in columns 2–3 (1-based) and its mirror image of the same type in columns 4–5.
 Actions: pass, up, down, left, right, pick. An agent holding all items of its recipe crafts
 it. Reward at the end: +1 for crafting, −0.1 per picked item its recipe does not need. 50 steps.
+``reward_timing="incremental"`` pays the same rewards on the picks that earn them.
 
 ``overlap=False`` is the pre-training variant: the two recipes share no item type.
 
@@ -36,6 +37,7 @@ RECIPE_NEEDS = torch.tensor(
 )
 RECIPE_DELTAS = torch.tensor([(0, 0), UP, DOWN, LEFT, RIGHT, (0, 0)])
 PICK = 5
+REWARD_TIMINGS = ("end", "incremental", "per_item")
 
 
 def recipe_reward(
@@ -73,8 +75,22 @@ class RecipeGame(TurnBasedGame):
         overlap: bool = True,
         allow_same_recipe: bool = False,
         unneeded_penalty: float = 0.1,
+        reward_timing: str = "end",
     ) -> None:
+        """``reward_timing`` (every timing's rewards sum to exactly the paper's per episode;
+        docs/DECISIONS.md):
+
+        - "end": the paper, the reward once at the end of the episode;
+        - "incremental": each pick pays the picking agent the change it makes to its reward
+          (−penalty for an unneeded item, +1 on the pick that crafts);
+        - "per_item": the +1 accrues by item: each needed pick pays 1/3 of it (an unneeded
+          one −penalty), and an agent that has not crafted by the end pays back what its
+          needed picks earned.
+        """
+        if reward_timing not in REWARD_TIMINGS:
+            raise ValueError(f"reward_timing must be 'end' or 'incremental', got {reward_timing!r}")
         super().__init__(batch_size, device, seed, generator, frame)
+        self.reward_timing = reward_timing
         self.overlap = overlap
         self.allow_same_recipe = allow_same_recipe
         self.unneeded_penalty = unneeded_penalty
@@ -123,13 +139,30 @@ class RecipeGame(TurnBasedGame):
         self.pos[self._arange, actor] = new
         item = self.items[self._arange, new[:, 0], new[:, 1]]
         got = (actions == PICK) & (item >= 0) & live
+        before = self._accrued() if self.reward_timing != "end" else None
         self.picked[self._arange[got], actor[got], item[got]] += 1
         self.items[self._arange[got], new[got, 0], new[got, 1]] = -1
         needs = RECIPE_NEEDS.to(self.device)[self.goals]
         self.crafted |= (self.picked >= needs).all(dim=2)
+        if before is not None:  # only the picking slot's reward can change
+            rewards += self._accrued() - before
+
+    def _reward(self) -> torch.Tensor:
+        return recipe_reward(self.picked, self.crafted, self.goals, self.unneeded_penalty)
+
+    def _accrued(self) -> torch.Tensor:
+        """``[B, 2]`` reward paid so far under ``reward_timing`` (before the last step)."""
+        if self.reward_timing == "incremental":
+            return self._reward()
+        needs = RECIPE_NEEDS.to(self.device)[self.goals]
+        needed = torch.minimum(self.picked, needs).sum(2).float()  # 3 = crafted
+        unneeded = (self.picked - needs).clamp(min=0).sum(2).float()
+        if self.reward_timing == "per_item":
+            return needed / 3 - self.unneeded_penalty * unneeded
+        return torch.zeros_like(needed)
 
     def _finish(self, rewards, live) -> None:
-        r = recipe_reward(self.picked, self.crafted, self.goals, self.unneeded_penalty)
+        r = self._reward() - self._accrued()  # what the timing has not paid yet
         rewards += torch.where(live[:, None], r, torch.zeros_like(r))
 
     def _object_planes(self) -> torch.Tensor:
@@ -146,7 +179,7 @@ class RecipeGame(TurnBasedGame):
         return {
             "crafted": self.crafted.float(),
             "unneeded": (self.picked - needs).clamp(min=0).sum(2).float(),
-            "reward": recipe_reward(self.picked, self.crafted, self.goals, self.unneeded_penalty),
+            "reward": self._reward(),
         }
 
     def render_text(self, index: int = 0) -> str:

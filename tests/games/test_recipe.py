@@ -228,3 +228,77 @@ def test_determinism_of_reset():
     for name in ("items", "pos", "goals", "first_mover"):
         assert torch.equal(getattr(a, name), getattr(b, name))
     assert not torch.equal(a.items, c.items)
+
+
+def test_incremental_reward_pays_each_pick_to_the_picker_and_sums_to_the_paper_reward():
+    game = blank(first_mover=1, reward_timing="incremental")
+    game.pos[0] = torch.tensor([[0, 0], [3, 0]])
+    for col, kind in enumerate([SUN, MOON, LIGHTNING], start=1):
+        game.items[0, 0, col] = kind
+    for col, kind in enumerate([STAR, STAR, MOON, SUN], start=1):
+        game.items[0, 3, col] = kind
+    walk = [RIGHT, PICK] * 4
+    results = play(game, walk[:6], walk)
+    paid = {t: res.rewards[0].tolist() for t, res in enumerate(results) if res.rewards.any()}
+    # agent 1 moves first (even steps): its picks at t=2 (star), 6 (star), 10 (moon: crafts,
+    # +1), 14 (sun: -0.1); agent 0's at t=7 (moon: -0.1) and t=11 (lightning: -0.1); agent 0's
+    # sun at t=3 is needed and pays nothing.
+    assert sorted(paid) == [7, 10, 11, 14]
+    torch.testing.assert_close(torch.tensor(paid[7]), torch.tensor([-0.1, 0.0]))
+    torch.testing.assert_close(torch.tensor(paid[10]), torch.tensor([0.0, 1.0]))
+    torch.testing.assert_close(torch.tensor(paid[11]), torch.tensor([-0.1, 0.0]))
+    torch.testing.assert_close(torch.tensor(paid[14]), torch.tensor([0.0, -0.1]))
+    total = sum(res.rewards for res in results)
+    torch.testing.assert_close(total, torch.tensor([[-0.2, 0.9]]))
+    torch.testing.assert_close(game.episode_stats()["reward"], total)
+
+
+def test_per_item_reward_pays_a_third_per_needed_pick_and_takes_it_back_without_a_craft():
+    game = blank(first_mover=1, reward_timing="per_item")
+    game.pos[0] = torch.tensor([[0, 0], [3, 0]])
+    for col, kind in enumerate([SUN, MOON, LIGHTNING], start=1):
+        game.items[0, 0, col] = kind
+    for col, kind in enumerate([STAR, STAR, MOON, SUN], start=1):
+        game.items[0, 3, col] = kind
+    walk = [RIGHT, PICK] * 4
+    results = play(game, walk[:6], walk)
+    paid = {t: res.rewards[0].tolist() for t, res in enumerate(results) if res.rewards.any()}
+    # agent 1 (star, star, moon) picks star (t=2), star (6), moon (10: crafts), sun (14:
+    # unneeded); agent 0 (sun, sun, star) picks sun (3: needed), moon (7), lightning (11)
+    # and, not having crafted, pays back its sun's third at the end (t=49).
+    third = 1 / 3
+    expected = {
+        2: [0.0, third],
+        3: [third, 0.0],
+        6: [0.0, third],
+        7: [-0.1, 0.0],
+        10: [0.0, third],
+        11: [-0.1, 0.0],
+        14: [0.0, -0.1],
+        49: [-third, 0.0],
+    }
+    assert sorted(paid) == sorted(expected)
+    for t, want in expected.items():
+        torch.testing.assert_close(torch.tensor(paid[t]), torch.tensor(want), msg=str(t))
+    total = sum(res.rewards for res in results)
+    torch.testing.assert_close(total, torch.tensor([[-0.2, 0.9]]))
+    torch.testing.assert_close(game.episode_stats()["reward"], total)
+
+
+@pytest.mark.parametrize("overlap", [False, True])
+def test_every_reward_timing_gives_the_end_returns_on_random_and_greedy_play(overlap):
+    from somlab.games.scripted import play_scripted
+
+    returns = {}
+    for timing in ("end", "incremental", "per_item"):
+        game = RecipeGame(2000, seed=3, overlap=overlap, reward_timing=timing)
+        out = play_scripted(game, ("greedy-own", "random"), torch.Generator().manual_seed(4))
+        returns[timing] = out["return"]
+    for timing in ("incremental", "per_item"):
+        torch.testing.assert_close(returns[timing], returns["end"])
+    assert (returns["end"][:, 0] == 1).any() and (returns["end"][:, 1] < 0).any()
+
+
+def test_unknown_recipe_reward_timing_is_refused():
+    with pytest.raises(ValueError, match="reward_timing"):
+        RecipeGame(1, reward_timing="sometimes")
