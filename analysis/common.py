@@ -8,7 +8,7 @@ Conventions every figure and claim shares:
 - **Runs used**: FINISHED runs with tag ``somlab.type`` = train of the game's experiment,
   except Optuna trials (tag ``somlab.study``). Figure 7 uses the runs tagged ``somlab.sweep``
   = ``ninf``; the other figures use every other run plus the sweep's points at the default
-  number of inference steps (:data:`MAIN_NUM_STEPS`, 10), which are the main SOM runs (the
+  number of inference steps (:data:`MAIN_NUM_STEPS`: 10, Recipe 5), which are the main SOM runs (the
   reproduce protocol tags them so). Where several runs share a model (pair), seed and number
   of inference steps, the most recently started one is used, so a rerun replaces the run it
   repeats.
@@ -40,7 +40,7 @@ from matplotlib.ticker import FuncFormatter
 from mlflow.exceptions import MlflowException
 
 from somlab import tracking
-from somlab.config import InferenceConfig
+from somlab.config import NUM_STEPS_DEFAULT
 
 GAMES = ("coin", "recipe", "door")
 MODELS = ("som", "tog", "nom", "ipp", "spp")
@@ -69,8 +69,9 @@ X_LABEL = "training episodes"
 X_LABEL_RECIPE = "training episodes (adversarial game, after pre-training)"
 NINF_SWEEP = "ninf"
 NINF_STEPS = (1, 5, 10, 20)
-MAIN_NUM_STEPS = InferenceConfig().num_steps
-"""The number of inference steps of the main runs (the config default, the paper's 10)."""
+MAIN_NUM_STEPS = NUM_STEPS_DEFAULT
+"""The number of inference steps of each game's main runs (the config default: the paper's 10,
+and 5 on Recipe)."""
 FINAL_FRACTION = 0.1
 MAX_GRID_POINTS = 400
 DEFAULT_OUT = Path("figures")
@@ -180,6 +181,13 @@ def train_runs(game: str, sweep: str | None = None) -> pd.DataFrame:
     return _remember(("train_runs", game, sweep), lambda: _train_runs(game, sweep)).copy()
 
 
+def _steps(frame: pd.DataFrame, game: str) -> pd.Series:
+    """SOM's inference steps of each run: ``inference.num_steps``, where 0 (the default)
+    stands for the game's :data:`MAIN_NUM_STEPS`."""
+    steps = _ints(_column(frame, "params.inference.num_steps"))
+    return steps.where(steps != 0, MAIN_NUM_STEPS[game])
+
+
 def _train_runs(game: str, sweep: str | None) -> pd.DataFrame:
     frame = tracking.runs_frame(game, run_type="train", status="FINISHED")
     columns = [
@@ -199,8 +207,8 @@ def _train_runs(game: str, sweep: str | None) -> pd.DataFrame:
     if sweep:
         frame = frame[sweep_tag == sweep]
     else:
-        num_steps = _ints(_column(frame, "params.inference.num_steps"))
-        frame = frame[(sweep_tag == "") | (num_steps == MAIN_NUM_STEPS)]
+        num_steps = _steps(frame, game)
+        frame = frame[(sweep_tag == "") | (num_steps == MAIN_NUM_STEPS[game])]
     if frame.empty:
         return pd.DataFrame(columns=columns)
     model = _column(frame, "params.model").fillna("").astype(str)
@@ -211,7 +219,7 @@ def _train_runs(game: str, sweep: str | None) -> pd.DataFrame:
             "model": model,
             "opponent": opponent.where(opponent != "", model),
             "seed": _ints(_column(frame, "params.seed")),
-            "num_steps": _ints(_column(frame, "params.inference.num_steps")),
+            "num_steps": _steps(frame, game),
             "episodes": _ints(_column(frame, "params.episodes")),
             "frozen": _ints(_column(frame, "params.train.recipe_frozen_episodes")),
             "start_time": frame["start_time"],

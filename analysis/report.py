@@ -27,6 +27,7 @@ from typing import Any
 from analysis import inference_cdf, inference_steps
 from analysis.common import (
     FINAL_FRACTION,
+    GAME_TITLE,
     GAMES,
     LABEL,
     MAIN_NUM_STEPS,
@@ -99,6 +100,10 @@ class Claim:
             "missing": list(self.missing),
             "verdict": self.verdict,
         }
+
+
+def _main_steps() -> str:
+    return ", ".join(f"{GAME_TITLE[g]} {n}" for g, n in MAIN_NUM_STEPS.items())
 
 
 def verdict(checks: dict[str, bool], missing: list[str]) -> str:
@@ -564,7 +569,8 @@ def write_report(
         "- Runs: FINISHED training runs of each game's experiment, Optuna trials (tag "
         "`somlab.study`) excluded. Figure 7 and the inference-steps claim use the runs tagged "
         "`somlab.sweep` = `ninf`; everything else uses the other runs plus the sweep's "
-        f"{MAIN_NUM_STEPS}-step points (the main SOM runs). Of several runs with the same "
+        f"points at the game's default number of steps ({_main_steps()}; the main SOM runs). "
+        "Of several runs with the same "
         "model(s), seed and inference steps, the latest started is used. Evaluation traces: "
         "every FINISHED eval run of those SOM training runs, pooled.",
         f"- {FINAL_TEXT[0].upper() + FINAL_TEXT[1:]}; ± is the sample standard deviation "

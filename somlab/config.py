@@ -20,6 +20,9 @@ SCRIPTED_MODELS = {
     "door": ("random", "greedy-own", "greedy-both"),
 }
 HIDDEN_DEFAULT = {"coin": 64, "recipe": 64, "door": 128}  # paper §4 "Training Details"
+NUM_STEPS_DEFAULT = {"coin": 10, "recipe": 5, "door": 10}
+"""SOM's inference steps when ``inference.num_steps`` is 0: the paper's 10 (§4 "Training
+Details"), and 5 on Recipe, whose figure caption says SOM used 5 updates there."""
 BATCH_DEFAULT = {"coin": 1024, "recipe": 512, "door": 512}
 """Episodes per batched update when ``train.batch_size`` is 0 (the paper, with A3C, has
 none). Coin: 1024 learns faster per second than 512 or 256 (docs/DECISIONS.md); Recipe and
@@ -51,16 +54,30 @@ class GameConfig:
     an episode's rewards sum to exactly the paper's R; the default because it learns ~1.5x
     faster per episode, docs/DECISIONS.md) or "end" (the paper: R paid once, at the end)."""
 
+    recipe_reward_timing: str = "per_item"
+    """Recipe: "end" (the paper: +1 for crafting and −0.1 per unneeded item, paid once at
+    the end), "incremental" (the same amounts paid on the picks that earn them) or
+    "per_item" (the +1 accrues by item, 1/3 per needed pick, paid back at the end by an
+    agent that did not craft). Each sums to exactly the paper's reward per episode. The
+    default because with "end" or "incremental" pre-training collapses to picking nothing
+    and never crafts, and with "per_item" NOM crafts 96% after 123k episodes
+    (docs/DECISIONS.md)."""
+
     def validate(self) -> None:
         if self.frame not in ("absolute", "egocentric"):
             raise ConfigError(
                 f"game_options.frame must be 'absolute' or 'egocentric', got {self.frame!r}"
             )
-        if self.coin_reward_timing not in ("end", "incremental"):
-            raise ConfigError(
-                "game_options.coin_reward_timing must be 'end' or 'incremental', "
-                f"got {self.coin_reward_timing!r}"
-            )
+        timings = {
+            "coin_reward_timing": ("end", "incremental"),
+            "recipe_reward_timing": ("end", "incremental", "per_item"),
+        }
+        for name, allowed in timings.items():
+            if getattr(self, name) not in allowed:
+                raise ConfigError(
+                    f"game_options.{name} must be one of {', '.join(allowed)}, "
+                    f"got {getattr(self, name)!r}"
+                )
         if self.door_pool_size < 2:
             raise ConfigError(
                 f"game_options.door_pool_size must be >= 2, got {self.door_pool_size}"
@@ -94,8 +111,9 @@ class ModelConfig:
 class InferenceConfig:
     """SOM goal inference (paper §3, §4 "Training Details")."""
 
-    num_steps: int = 10
-    """SGD iterations on z̃_other after each observed action (paper: 10)."""
+    num_steps: int = 0
+    """SGD iterations on z̃_other after each observed action; 0 = the paper's per-game
+    value, :data:`NUM_STEPS_DEFAULT` (10; Recipe 5)."""
     lr: float = 0.1
     """SGD learning rate on z̃_other (paper: 0.1)."""
     temperature: float = 1.0
@@ -166,8 +184,9 @@ class TrainConfig:
     """Episodes between logged metric points."""
     checkpoint_every: int = 100_000
     """Episodes between checkpoints (one is always written at the end)."""
-    recipe_pretrain_episodes: int = 100_000
-    """Recipe: episodes on the no-overlap variant before the adversarial game."""
+    recipe_pretrain_episodes: int = 150_000
+    """Recipe: episodes on the no-overlap variant before the adversarial game (the paper
+    gives no number; NOM crafts 90% by ~113k, docs/DECISIONS.md)."""
     recipe_frozen_episodes: int = 0
     """Recipe: adversarial episodes played without learning first (paper's figure: 100k)."""
 
@@ -245,6 +264,11 @@ class RunConfig:
         return self.net.hidden_size or HIDDEN_DEFAULT[self.game]
 
     @property
+    def num_inference_steps(self) -> int:
+        """SOM's inference steps: ``inference.num_steps``, or the game's default when 0."""
+        return self.inference.num_steps or NUM_STEPS_DEFAULT[self.game]
+
+    @property
     def batch_size(self) -> int:
         """Episodes per batch: ``train.batch_size``, or the game's default when it is 0."""
         return self.train.batch_size or BATCH_DEFAULT[self.game]
@@ -318,6 +342,7 @@ class RunConfig:
         return {
             "effective.batch_size": self.batch_size,
             "effective.hidden_size": self.hidden_size,
+            "effective.num_steps": self.num_inference_steps,
             "effective.compile": int(self.compiles()),
         }
 

@@ -22,7 +22,7 @@ from typing import Any
 
 from optuna.storages import JournalStorage, RDBStorage
 
-from somlab.config import RunConfig, apply_overrides
+from somlab.config import NUM_STEPS_DEFAULT, RunConfig, apply_overrides
 
 MODELS = ("som", "tog", "nom", "ipp", "spp")
 RECIPE_PAIRS = (("som", "nom"), ("som", "ipp"), ("som", "spp"), ("som", "tog"), ("nom", "spp"))
@@ -173,13 +173,12 @@ def plan(profile_name: str) -> list[Job]:
         for model in MODELS:
             add_train("recipe", model, model, seed)
     for seed in range(prof.ninf_seeds or prof.seeds):
-        for steps in NINF_STEPS:
-            if steps == 10:
-                continue  # the main SOM runs are the 10-step points
-            extra = (("inference.num_steps", steps),)
-            add_train("coin", "som", "", seed, extra, ninf_tag)
-            add_train("door", "som", "", seed, extra, ninf_tag)
-            add_train("recipe", "som", "nom", seed, extra, ninf_tag)
+        for game, opponent in (("coin", ""), ("door", ""), ("recipe", "nom")):
+            for steps in NINF_STEPS:
+                if steps == NUM_STEPS_DEFAULT[game]:
+                    continue  # the main SOM runs are the points at the game's default
+                extra = (("inference.num_steps", steps),)
+                add_train(game, "som", opponent, seed, extra, ninf_tag)
     for job in list(jobs):
         if job.model == "som" and "num_steps" not in job.key:  # not a sweep-only point
             jobs.append(

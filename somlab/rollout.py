@@ -45,7 +45,7 @@ class InferenceSettings:
     def from_config(cls, config: RunConfig, episodes: int | None = None) -> InferenceSettings:
         """The settings of ``config`` for a job of ``episodes`` (default: the whole run)."""
         inf = config.inference
-        return cls(inf.num_steps, inf.lr, inf.temperature, config.compiles(episodes))
+        return cls(config.num_inference_steps, inf.lr, inf.temperature, config.compiles(episodes))
 
 
 class Sequences(NamedTuple):

@@ -618,6 +618,7 @@ def build_game(
         options |= {
             "overlap": overlap,
             "allow_same_recipe": config.game_options.recipe_allow_same_recipe,
+            "reward_timing": config.game_options.recipe_reward_timing,
         }
     if config.game == "coin":
         options["reward_timing"] = config.game_options.coin_reward_timing

@@ -15,6 +15,7 @@ from somlab.config import (
     RunConfig,
     apply_overrides,
 )
+from somlab.rollout import InferenceSettings
 
 SECTIONS = ("game_options", "net", "inference", "train")
 
@@ -23,7 +24,7 @@ SECTIONS = ("game_options", "net", "inference", "train")
 def test_defaults_are_the_papers():
     c = RunConfig()
     # SOM inference (paper §4 "Training Details"): 10 SGD steps on z_other, lr 0.1
-    assert c.inference.num_steps == 10
+    assert c.inference.num_steps == 0 and c.num_inference_steps == 10
     assert c.inference.lr == 0.1
     # loss coefficients and discount
     assert c.train.entropy_coef == 0.01
@@ -52,6 +53,17 @@ def test_batch_size_per_game(game, batch):
     assert apply_overrides(RunConfig(game=game), {"train.batch_size": 64}).batch_size == 64
     # the game's default follows the game, also when the game is changed by an override
     assert apply_overrides(RunConfig(game="door"), ["game=" + game]).batch_size == batch
+
+
+@pytest.mark.parametrize(("game", "steps"), [("coin", 10), ("recipe", 5), ("door", 10)])
+def test_inference_steps_per_game(game, steps):
+    # the paper: 10 updates of z_other, 5 in its Recipe figure
+    config = RunConfig(game=game)
+    assert config.num_inference_steps == steps
+    assert config.effective()["effective.num_steps"] == steps
+    assert InferenceSettings.from_config(config).num_steps == steps
+    assert apply_overrides(config, {"inference.num_steps": 3}).num_inference_steps == 3
+    assert apply_overrides(RunConfig(game="coin"), ["game=" + game]).num_inference_steps == steps
 
 
 def test_compile_auto_compiles_runs_of_at_least_fifty_batches():
