@@ -40,14 +40,24 @@ def yardsticks(episodes: int = 20_000, seed: int = 123) -> dict[str, float]:
     return out
 
 
-def train(model: str, minutes: float, seed: int, threads: int, extra: list[str]) -> str:
+def train(
+    model: str,
+    minutes: float,
+    seed: int,
+    threads: int,
+    extra: list[str],
+    game: str = "coin",
+    opponent: str = "",
+) -> str:
+    """One ``somlab train`` run for ``minutes`` of wall clock (Recipe: pre-training
+    included); returns its MLflow run id."""
     cmd = [
         sys.executable,
         "-m",
         "somlab.cli",
         "train",
         "--game",
-        "coin",
+        game,
         "--model",
         model,
         "--seed",
@@ -63,6 +73,8 @@ def train(model: str, minutes: float, seed: int, threads: int, extra: list[str])
         "--set",
         "train.checkpoint_every=200000",
     ]
+    if opponent:
+        cmd += ["--opponent", opponent]
     for item in extra:
         cmd += ["--set", item]
     env = dict(os.environ, TQDM_MININTERVAL="30")
@@ -73,32 +85,36 @@ def train(model: str, minutes: float, seed: int, threads: int, extra: list[str])
     return match.group(1)
 
 
-def curve(run_id: str) -> dict[int, dict[str, float]]:
+COIN_KEYS = (
+    "train/reward",
+    "coin/self",
+    "coin/other",
+    "coin/neither",
+    "som/inference_acc",
+    "perf/wall_s",
+)
+
+
+def curve(run_id: str, keys: tuple[str, ...] = COIN_KEYS) -> dict[int, dict[str, float]]:
+    """``{episodes: {metric: value}}`` of a run's logged points, for ``keys``."""
     from mlflow.tracking import MlflowClient
 
     client = MlflowClient()
     points: dict[int, dict[str, float]] = {}
-    for key in (
-        "train/reward",
-        "coin/self",
-        "coin/other",
-        "coin/neither",
-        "som/inference_acc",
-        "perf/wall_s",
-    ):
+    for key in keys:
         for m in client.get_metric_history(run_id, key):
             points.setdefault(m.step, {})[key] = m.value
     return dict(sorted(points.items()))
 
 
-def read_curves(ids: dict, label: str = "") -> dict:
-    """``{key: curve(run id)}``; ValueError naming the first run with no logged reward (a
+def read_curves(ids: dict, label: str = "", keys: tuple[str, ...] = COIN_KEYS) -> dict:
+    """``{key: curve(run id)}``; ValueError naming the first run with no logged point (a
     wrong or shortened id), so that a script stops before it plays the yardsticks."""
-    curves = {key: curve(run_id) for key, run_id in ids.items()}
+    curves = {key: curve(run_id, keys) for key, run_id in ids.items()}
     for key, points in curves.items():
         if not points:
             raise ValueError(
-                f"run {ids[key]} ({label}{key}) has no logged reward (give the full run id)"
+                f"run {ids[key]} ({label}{key}) has no logged point (give the full run id)"
             )
     return curves
 
