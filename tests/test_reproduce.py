@@ -76,3 +76,19 @@ def test_smoke_profile_end_to_end(tmp_path):
     assert ", 0 left" in again.stdout
     runs_after = client.search_runs(exps, "tags.`somlab.type` = 'train'", max_results=10_000)
     assert len(runs_after) == len(runs)
+
+
+def test_the_inference_steps_sweep_runs_each_game_around_its_own_default():
+    # the main SOM runs are the sweep's points at the game's default (Recipe 5, else 10)
+    jobs = [j for j in plan("paper") if j.kind == "train" and j.model == "som" and j.seed == 0]
+    for game, default in (("coin", 10), ("door", 10), ("recipe", 5)):
+        steps = sorted(
+            j.config().num_inference_steps
+            for j in jobs
+            if j.game == game and dict(j.tags).get("somlab.sweep") == "ninf"
+        )
+        assert steps == [1, 5, 10, 20], game
+        main = [
+            j for j in jobs if j.game == game and "inference.num_steps" not in dict(j.overrides)
+        ]
+        assert {j.config().num_inference_steps for j in main} == {default}

@@ -30,7 +30,7 @@ from mlflow.entities import Metric
 from mlflow.tracking import MlflowClient
 
 from analysis import FIGURES, common, draw_all
-from analysis.common import Missing, band, final_value
+from analysis.common import MAIN_NUM_STEPS, Missing, band, final_value
 from analysis.report import measure_claims
 from somlab import tracking
 from somlab.config import InferenceConfig, RunConfig
@@ -119,7 +119,7 @@ def log_run(
     seed: int,
     curves: dict[str, list[float]],
     opponent: str = "",
-    num_steps: int = 10,
+    num_steps: int = 0,
     tags: dict[str, str] | None = None,
 ) -> str:
     points = max(len(v) for v in curves.values())
@@ -196,7 +196,8 @@ SWEEP = {  # num_steps: (coin reward, recipe SOM win, door success, inference ac
     5: (11.0, 0.70, 0.70, 0.70),
     20: (11.52, 0.76, 0.80, 0.75),
 }
-"""The sweep's other points; its 10-step points are the main SOM runs (tagged like it)."""
+"""The sweep's other points; its points at the game's default (10; Recipe 5, where the
+sweep's 5 stands for 10) are the main SOM runs (tagged like it)."""
 T_INF = {  # cycles of t_inf per eval episode; -1 = not inferred
     "coin": [1, 2, 3, 4, 5, 7, 2, 3, 1, 9, -1, -1],  # 8 of 10 inferred within 5
     "recipe": [1, 2, 3, 5, 4, 2, 3, 12, 1, 2, -1],  # 9 of 10
@@ -254,7 +255,8 @@ def log_everything(logged: Logged) -> dict[str, str]:
             "recipe/win_opponent": ramp(0.2, 0),
             "som/inference_acc": ramp(acc_n, 0),
         }
-        log_run(logged, f"recipe/ninf/{n}", "recipe", "som", 0, curves, "nom", n, ninf)
+        steps = 10 if n == MAIN_NUM_STEPS["recipe"] else n  # the main runs are Recipe's 5
+        log_run(logged, f"recipe/ninf/{steps}", "recipe", "som", 0, curves, "nom", steps, ninf)
     # Door
     for model, success in DOOR.items():
         curves = {"door/success": ramp(success, 0)}
