@@ -106,6 +106,45 @@ def yardsticks(game: str, episodes: int = 20_000, seed: int = 123) -> dict[str, 
     return {k: float(v) for k, v in out.items()}
 
 
+def scarce_roles(goals: torch.Tensor) -> torch.Tensor:
+    """``[B]`` slot whose recipe needs one item of the scarce type (the other needs both of
+    its two copies), from the adversarial game's ``[B, 2]`` recipes."""
+    needs = RECIPE_NEEDS[goals]  # [B, 2, 4]
+    shared = (needs[:, 0] > 0) & (needs[:, 1] > 0)
+    return ((needs[:, 0] * shared).sum(1) != 1).long()
+
+
+def wins_by_role(crafted: torch.Tensor, goals: torch.Tensor) -> dict[str, float]:
+    """Win rates of the slot needing one scarce item and of the one needing two, and of
+    slot 0 in each role: under competent play the role decides most races."""
+    single = scarce_roles(goals)
+    rows = torch.arange(len(goals))
+    out = {
+        "single": crafted[rows, single].float().mean(),
+        "double": crafted[rows, 1 - single].float().mean(),
+        "slot0_single": crafted[single == 0, 0].float().mean(),
+        "slot0_double": crafted[single == 1, 0].float().mean(),
+    }
+    return {k: float(v) for k, v in out.items()}
+
+
+def recipe_roles(run_id: str, episodes: int = 4096, seed: int = 1_000) -> dict[str, float]:
+    """:func:`wins_by_role` of a Recipe run's final policies (played without learning)."""
+    from somlab.evaluate import evaluate
+    from somlab.tracking import load_run
+
+    run = load_run(run_id)
+    _, trace = evaluate(run.config, run.agents, episodes, seed)
+    slot0 = [r for r in trace if r["slot"] == 0]
+    slot1 = [r for r in trace if r["slot"] == 1]
+    pairs = list(zip(slot0, slot1, strict=True))
+    goals = torch.tensor([[a["goal"], b["goal"]] for a, b in pairs])
+    crafted = torch.tensor(
+        [[a["outcome"] == "crafted", b["outcome"] == "crafted"] for a, b in pairs]
+    )
+    return wins_by_role(crafted, goals)
+
+
 def first_reaching(
     points: dict[int, dict[str, float]], key: str, target: float, wall_key: str = "perf/wall_s"
 ) -> tuple[int, float] | None:
@@ -177,6 +216,13 @@ def report_recipe(ids: dict[str, str], curves: dict, ys: dict[str, float]) -> No
         cells = target_cells(pre, "pretrain/recipe/win", own_pre, "pretrain/perf/wall_s")
         print(f"  {name:<8} final {final:>16} {cells}")
     print("  (each cell: the first logged point at or above the fraction, and its wall clock)")
+    greedy = make("recipe", batch_size=20_000, seed=5)
+    played = play_scripted(greedy, ("greedy-own", "greedy-own"), torch.Generator().manual_seed(5))
+    roles = wins_by_role(played["crafted"].bool(), greedy.goals)
+    print(
+        f"\ngreedy-own against itself: the agent needing one item of the scarce type wins "
+        f"{roles['single']:.3f}, the one needing both copies {roles['double']:.3f}"
+    )
     print("\nadversarial (slot 0 = the first model of the pairing):")
     for name, points in curves.items():
         adv = adversarial(points)
@@ -194,6 +240,12 @@ def report_recipe(ids: dict[str, str], curves: dict, ys: dict[str, float]) -> No
             win = {s: v["recipe/win"] for s, v in adv.items()}
             opp = {s: v["recipe/win_opponent"] for s, v in adv.items()}
             print("   ", compare(win, opp, "SOM", name.split("-", 1)[1].upper()))
+        roles = recipe_roles(ids[name])
+        print(
+            f"    final policies, 4096 episodes: the agent needing one scarce item wins "
+            f"{roles['single']:.3f}, the one needing two {roles['double']:.3f}; slot 0 wins "
+            f"{roles['slot0_single']:.3f} as the one, {roles['slot0_double']:.3f} as the two"
+        )
 
 
 def report_door(ids: dict[str, str], curves: dict, ys: dict[str, float]) -> None:
