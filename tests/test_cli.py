@@ -202,7 +202,12 @@ def test_train_run_is_finished_named_tagged(coin_som):
 def test_train_logs_every_config_field_as_param(coin_som):
     params = client(coin_som.home).get_run(coin_som.run_id).data.params
     flat = coin_config().flat()
-    effective = {"effective.batch_size", "effective.hidden_size", "effective.compile"}
+    effective = {
+        "effective.batch_size",
+        "effective.hidden_size",
+        "effective.compile",
+        "effective.num_steps",
+    }
     assert set(params) == set(flat) | effective
     for key, value in flat.items():
         assert params[key] == str(value), key
@@ -211,6 +216,7 @@ def test_train_logs_every_config_field_as_param(coin_som):
     assert params["effective.hidden_size"] == "64"
     assert params["effective.compile"] == "0"  # a short run stays eager (train.compile=auto)
     assert params["inference.num_steps"] == "2"
+    assert params["effective.num_steps"] == "2"
 
 
 @pytest.mark.slow
