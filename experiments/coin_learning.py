@@ -127,6 +127,14 @@ def parse_runs(text: str) -> dict[str, str]:
     return dict(pairs)
 
 
+def runs_argument(parser: argparse.ArgumentParser, text: str) -> dict[str, str]:
+    """:func:`parse_runs` of a ``--runs`` value; a bad one ends the script (status 2)."""
+    try:
+        return parse_runs(text)
+    except ValueError:
+        parser.error("--runs takes model=RUN_ID pairs separated by commas")
+
+
 def main() -> int:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--minutes", type=float, default=30.0, help="wall clock per run")
@@ -146,10 +154,7 @@ def main() -> int:
     args = p.parse_args()
     tracking.setup()
     if args.runs:
-        try:
-            ids = parse_runs(args.runs)
-        except ValueError:
-            p.error("--runs takes model=RUN_ID pairs separated by commas")
+        ids = runs_argument(p, args.runs)
     else:
         models = args.models.split(",")
         with ThreadPoolExecutor(args.jobs) as pool:

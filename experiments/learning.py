@@ -34,7 +34,7 @@ import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
-from coin_learning import parse_runs, read_curves, train  # noqa: E402
+from coin_learning import read_curves, runs_argument, train  # noqa: E402
 
 from somlab import tracking  # noqa: E402
 from somlab.games import make  # noqa: E402
@@ -284,10 +284,7 @@ def main() -> int:
         p.error("--jobs must be >= 1 and --minutes > 0")
     tracking.setup()
     if args.runs:
-        try:
-            ids = parse_runs(args.runs)
-        except ValueError:
-            p.error("--runs takes model=RUN_ID pairs separated by commas")
+        ids = runs_argument(p, args.runs)
     else:
         models = (args.models or DEFAULT_MODELS[args.game]).split(",")
         threads = args.threads or max(1, len(os.sched_getaffinity(0)) // args.jobs)

@@ -37,6 +37,19 @@ def play(game: RecipeGame, plan0: list[int], plan1: list[int]) -> list:
     return results
 
 
+def play_two_rows(game: RecipeGame) -> list:
+    """Recipes (0, 1) (agent 0: sun, sun, star; agent 1: star, star, moon), agent 0 on row 0
+    over sun, moon, lightning and agent 1 on row 3 over star, star, moon, sun; each walks
+    right and picks, agent 0 three items, agent 1 four. Returns the StepResults."""
+    game.pos[0] = torch.tensor([[0, 0], [3, 0]])
+    for col, kind in enumerate([SUN, MOON, LIGHTNING], start=1):
+        game.items[0, 0, col] = kind
+    for col, kind in enumerate([STAR, STAR, MOON, SUN], start=1):
+        game.items[0, 3, col] = kind
+    walk = [RIGHT, PICK] * 4
+    return play(game, walk[:6], walk)
+
+
 def test_recipes_table():
     assert RECIPE_NEEDS.tolist() == [[2, 1, 0, 0], [0, 2, 1, 0], [0, 0, 2, 1], [1, 0, 0, 2]]
 
@@ -107,14 +120,7 @@ def test_crafting_when_holding_all_recipe_items_and_reward_at_step_50():
 
 def test_unneeded_penalty_per_picked_item():
     game = blank(first_mover=1)
-    game.goals[0] = torch.tensor([0, 1])  # agent 0: sun,sun,star; agent 1: star,star,moon
-    game.pos[0] = torch.tensor([[0, 0], [3, 0]])
-    for col, kind in enumerate([SUN, MOON, LIGHTNING], start=1):
-        game.items[0, 0, col] = kind
-    for col, kind in enumerate([STAR, STAR, MOON, SUN], start=1):
-        game.items[0, 3, col] = kind
-    walk = [RIGHT, PICK] * 4
-    results = play(game, walk[:6], walk)
+    results = play_two_rows(game)
     assert game.picked[0].tolist() == [[1, 0, 1, 1], [1, 2, 1, 0]]
     assert game.crafted[0].tolist() == [False, True]
     assert (game.items[0] >= 0).sum().item() == 0
@@ -232,13 +238,7 @@ def test_determinism_of_reset():
 
 def test_incremental_reward_pays_each_pick_to_the_picker_and_sums_to_the_paper_reward():
     game = blank(first_mover=1, reward_timing="incremental")
-    game.pos[0] = torch.tensor([[0, 0], [3, 0]])
-    for col, kind in enumerate([SUN, MOON, LIGHTNING], start=1):
-        game.items[0, 0, col] = kind
-    for col, kind in enumerate([STAR, STAR, MOON, SUN], start=1):
-        game.items[0, 3, col] = kind
-    walk = [RIGHT, PICK] * 4
-    results = play(game, walk[:6], walk)
+    results = play_two_rows(game)
     paid = {t: res.rewards[0].tolist() for t, res in enumerate(results) if res.rewards.any()}
     # agent 1 moves first (even steps): its picks at t=2 (star), 6 (star), 10 (moon: crafts,
     # +1), 14 (sun: -0.1); agent 0's at t=7 (moon: -0.1) and t=11 (lightning: -0.1); agent 0's
@@ -255,13 +255,7 @@ def test_incremental_reward_pays_each_pick_to_the_picker_and_sums_to_the_paper_r
 
 def test_per_item_reward_pays_a_third_per_needed_pick_and_takes_it_back_without_a_craft():
     game = blank(first_mover=1, reward_timing="per_item")
-    game.pos[0] = torch.tensor([[0, 0], [3, 0]])
-    for col, kind in enumerate([SUN, MOON, LIGHTNING], start=1):
-        game.items[0, 0, col] = kind
-    for col, kind in enumerate([STAR, STAR, MOON, SUN], start=1):
-        game.items[0, 3, col] = kind
-    walk = [RIGHT, PICK] * 4
-    results = play(game, walk[:6], walk)
+    results = play_two_rows(game)
     paid = {t: res.rewards[0].tolist() for t, res in enumerate(results) if res.rewards.any()}
     # agent 1 (star, star, moon) picks star (t=2), star (6), moon (10: crafts), sun (14:
     # unneeded); agent 0 (sun, sun, star) picks sun (3: needed), moon (7), lightning (11)
