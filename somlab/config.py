@@ -30,7 +30,7 @@ Door keep 512, where Door's pool at 1024 would double the peak memory."""
 COMPILE_MIN_BATCHES = 50
 """``train.compile = "auto"`` compiles the kernels for a job of at least this many batches:
 compiling costs ~10-30 s once per process and saves ~23% of each SOM batch (0.42 s of 1.80 s
-on Coin, session 8), so it pays after ~25-70 batches; below 50 a run stays eager."""
+on Coin, docs/PERFORMANCE.md), so it pays after ~25-70 batches; below 50 a run stays eager."""
 
 
 class ConfigError(ValueError):
