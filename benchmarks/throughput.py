@@ -17,15 +17,14 @@ actually played (``Rollout.step_valid``), so Door's early ends are not counted.
 
 from __future__ import annotations
 
-import os
 import statistics
 import time
 from dataclasses import dataclass, field
 
-import psutil
 import torch
 
 from somlab.config import RunConfig, apply_overrides
+from somlab.cpu import BUSY_LIMIT, CpuMonitor
 from somlab.rollout import InferenceSettings
 from somlab.train import (
     build_agents,
@@ -36,11 +35,6 @@ from somlab.train import (
     play_training_batch,
     update_learners,
 )
-
-BUSY_LIMIT = 0.10
-"""A repeat during which other processes (or the hypervisor's steal) took more than this
-share of the CPUs is contended: it is retried, and flagged if it stays so."""
-
 
 _deadline = float("inf")
 
@@ -53,33 +47,6 @@ def set_deadline(seconds_from_now: float) -> None:
 
 def _time_left() -> float:
     return _deadline - time.perf_counter()
-
-
-class CpuMonitor:
-    """Share of the machine's CPU time taken by everything but this process (incl. steal)
-    between :meth:`start` and :meth:`other_share`."""
-
-    def __init__(self) -> None:
-        self.proc = psutil.Process()
-        self.ncpu = len(os.sched_getaffinity(0))
-        self.start()
-
-    @staticmethod
-    def _busy() -> float:
-        t = psutil.cpu_times()
-        return t.user + t.nice + t.system + t.irq + t.softirq + t.steal
-
-    def _own(self) -> float:
-        t = self.proc.cpu_times()
-        return t.user + t.system
-
-    def start(self) -> None:
-        self.t0, self.busy0, self.own0 = time.perf_counter(), self._busy(), self._own()
-
-    def other_share(self) -> float:
-        wall = max(time.perf_counter() - self.t0, 1e-9)
-        other = (self._busy() - self.busy0) - (self._own() - self.own0)
-        return max(0.0, other / (wall * self.ncpu))
 
 
 def wait_until_quiet(max_wait_s: float, window_s: float = 1.0) -> float:

@@ -198,7 +198,7 @@ def cmd_reproduce(args: argparse.Namespace) -> int:
         args.profile, args.storage, args.workers, args.dry_run, args.figures_dir
     )
     if not args.dry_run:
-        print(f"{len(out['runs'])} runs finished; figures and REPORT.md in {args.figures_dir}/")
+        print(f"{len(out['runs'])} runs finished; figures and REPORT.md in {out['figures_dir']}/")
     return 0
 
 
@@ -366,7 +366,12 @@ def parser() -> argparse.ArgumentParser:
         "Prints the plan and an ETA first; re-running skips "
         "finished runs.",
     )
-    r.add_argument("--profile", default="paper", help="paper (default), quick or smoke")
+    r.add_argument(
+        "--profile",
+        default="overnight",
+        help="overnight (default: ~12 h on 2 cores with --workers 2), paper (the paper's "
+        "scale: 5 seeds, cluster-sized), quick (~1 h) or smoke (minutes, for tests)",
+    )
     r.add_argument("--workers", type=int, default=1, help="worker processes on this machine")
     r.add_argument(
         "--storage",
@@ -375,7 +380,13 @@ def parser() -> argparse.ArgumentParser:
         "./optuna.journal) or a postgresql:// URL shared by several machines",
     )
     r.add_argument("--dry-run", action="store_true", help="print the plan and ETA, run nothing")
-    r.add_argument("--figures-dir", default="figures", help="where figures and REPORT.md go")
+    r.add_argument(
+        "--out",
+        "--figures-dir",
+        dest="figures_dir",
+        default=None,
+        help="where figures and REPORT.md go (default $SOMLAB_HOME/figures/<profile>)",
+    )
     r.set_defaults(func=cmd_reproduce)
 
     st = sub.add_parser(

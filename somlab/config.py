@@ -23,7 +23,7 @@ HIDDEN_DEFAULT = {"coin": 64, "recipe": 64, "door": 128}  # paper §4 "Training 
 NUM_STEPS_DEFAULT = {"coin": 10, "recipe": 5, "door": 10}
 """SOM's inference steps when ``inference.num_steps`` is 0: the paper's 10 (§4 "Training
 Details"), and 5 on Recipe, whose figure caption says SOM used 5 updates there."""
-BATCH_DEFAULT = {"coin": 1024, "recipe": 512, "door": 512}
+BATCH_DEFAULT = {"coin": 1024, "recipe": 512, "door": 1024}
 """Episodes per batched update when ``train.batch_size`` is 0 (the paper, with A3C, has
 none). Coin: 1024 learns faster per second than 512 or 256 (docs/DECISIONS.md); Recipe and
 Door keep 512, where Door's pool at 1024 would double the peak memory."""
@@ -141,8 +141,8 @@ class TrainConfig:
     """"ppo" (clipped objective, several epochs per batch) or "a2c" (one gradient step)."""
     batch_size: int = 0
     """Episodes played in parallel and used for one update; 0 = the game's default,
-    :data:`BATCH_DEFAULT` (Coin 1024, Recipe and Door 512; measured on Coin against 256 and
-    512, docs/DECISIONS.md)."""
+    :data:`BATCH_DEFAULT` (Coin and Door 1024, Recipe 512; each measured against other sizes
+    by wall-clock time to skill, docs/DECISIONS.md)."""
     lr: float = 1e-3
     """Adam learning rate (paper: 1e-4 with one A3C update per episode)."""
     adam_beta1: float = 0.9

@@ -18,6 +18,7 @@ import socket
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
+from functools import partial
 from typing import Any
 
 from optuna.storages import JournalStorage, RDBStorage
@@ -37,13 +38,21 @@ RUN_OVERHEAD_S = 3.0  # MLflow run creation, artifacts, process start (measured:
 
 @dataclass(frozen=True)
 class Profile:
-    seeds: int
+    seeds: int | dict[str, int]  # one count for every game, or one per game
     episodes: dict[str, int]  # per game (Recipe: adversarial training episodes)
     eval_episodes: int
     overrides: dict[str, Any] = field(default_factory=dict)  # applied to every job
     game_overrides: dict[str, dict[str, Any]] = field(default_factory=dict)
     yardstick_episodes: int = 10_000
-    ninf_seeds: int = 0  # seeds of the inference-steps sweep (0 = same as seeds)
+    # seeds of the inference-steps sweep: 0 = the game's seeds; or one count per game
+    ninf_seeds: int | dict[str, int] = 0
+
+    def seeds_of(self, game: str) -> int:
+        return self.seeds[game] if isinstance(self.seeds, dict) else self.seeds
+
+    def ninf_seeds_of(self, game: str) -> int:
+        n = self.ninf_seeds.get(game, 0) if isinstance(self.ninf_seeds, dict) else self.ninf_seeds
+        return n or self.seeds_of(game)
 
 
 PROFILES: dict[str, Profile] = {
@@ -60,6 +69,15 @@ PROFILES: dict[str, Profile] = {
             }
         },
         overrides={"train.log_every": 20_000, "train.checkpoint_every": 200_000},
+    ),
+    # One night on a 2-core machine with --workers 2 (its dry-run ETA), sized from the
+    # learning curves of docs/DECISIONS.md ("Budgets of the overnight profile").
+    "overnight": Profile(
+        seeds={"coin": 3, "recipe": 2, "door": 2},
+        episodes={"coin": 700_000, "recipe": 150_000, "door": 600_000},
+        eval_episodes=1000,
+        ninf_seeds={"coin": 2, "recipe": 1, "door": 1},
+        overrides={"train.log_every": 10_240, "train.checkpoint_every": 51_200},
     ),
     "quick": Profile(
         seeds=2,
@@ -163,20 +181,22 @@ def plan(profile_name: str) -> list[Job]:
         for name in YARDSTICKS[game]:
             add_train(game, name, "", 0, learned=False, tags=(("somlab.protocol", "yardstick"),))
     ninf_tag = (("somlab.sweep", "ninf"),)
-    for seed in range(prof.seeds):
-        for model in MODELS:
-            tags = ninf_tag if model == "som" else ()
-            add_train("coin", model, "", seed, tags=tags)
-            add_train("door", model, "", seed, tags=tags)
-        for model, opponent in RECIPE_PAIRS:
-            add_train("recipe", model, opponent, seed, tags=ninf_tag if opponent == "nom" else ())
-        for model in MODELS:
-            add_train("recipe", model, model, seed)
-    for seed in range(prof.ninf_seeds or prof.seeds):
-        for game, opponent in (("coin", ""), ("door", ""), ("recipe", "nom")):
-            for steps in NINF_STEPS:
-                if steps == NUM_STEPS_DEFAULT[game]:
-                    continue  # the main SOM runs are the points at the game's default
+    # The queue's order: the slowest game first, then the main runs before the sweep, and the
+    # seeds of one model next to each other (with two workers they train side by side).
+    for game in ("door", "recipe", "coin"):
+        if game == "recipe":
+            pairs = [*RECIPE_PAIRS, *((m, m) for m in MODELS)]
+        else:
+            pairs = [(m, "") for m in MODELS]
+        for model, opponent in pairs:
+            swept = model == "som" and opponent in ("", "nom")
+            for seed in range(prof.seeds_of(game)):
+                add_train(game, model, opponent, seed, tags=ninf_tag if swept else ())
+    for game, opponent in (("coin", ""), ("door", ""), ("recipe", "nom")):
+        for steps in NINF_STEPS:
+            if steps == NUM_STEPS_DEFAULT[game]:
+                continue  # the main SOM runs are the points at the game's default
+            for seed in range(prof.ninf_seeds_of(game)):
                 extra = (("inference.num_steps", steps),)
                 add_train(game, "som", opponent, seed, extra, ninf_tag)
     for job in list(jobs):
@@ -427,36 +447,121 @@ def work(profile: str, storage_url: str, threads: int = 0, show_progress: bool =
     return ran
 
 
+def job_episodes(job: Job) -> int:
+    """The episodes ``job`` plays: all phases of a Recipe run."""
+    episodes = job.episodes
+    if job.kind == "train" and job.game == "recipe":
+        over = dict(job.overrides)
+        episodes += over.get("train.recipe_pretrain_episodes", 0)
+        episodes += over.get("train.recipe_frozen_episodes", 0)
+    return episodes
+
+
+def job_seconds(job: Job, eps_per_s: dict[tuple[str, str], float]) -> float:
+    """The seconds ``job`` takes at the measured rate (100 episodes/s where none is)."""
+    rate = eps_per_s.get((job.game, job.model), 0.0) or 100.0
+    return job_episodes(job) / rate + RUN_OVERHEAD_S
+
+
+def makespan(seconds: list[float], workers: int) -> float:
+    """The wall-clock of a queue drained in order by ``workers`` workers, each taking the next
+    job as soon as it is free (evaluations wait for their training run; they are short)."""
+    free = [0.0] * max(1, workers)
+    for s in seconds:
+        i = free.index(min(free))
+        free[i] += s
+    return max(free)
+
+
+def workers_for(seconds: list[float], hours: float) -> int:
+    """The fewest workers that drain the queue within ``hours`` (at least the longest job)."""
+    n = 1
+    while makespan(seconds, n) > hours * 3600 and n < len(seconds):
+        n += 1
+    return n
+
+
 def describe(
     jobs: list[Job], state: dict[str, str], eps_per_s: dict[tuple[str, str], float]
-) -> tuple[str, float]:
-    """A plan table (per game and kind: runs, episodes, left) and the ETA in seconds."""
-    rows: dict[tuple[str, str], list[int]] = {}
-    eta = 0.0
+) -> tuple[str, list[float]]:
+    """A plan table (per game and kind: runs, episodes, hours, left) and the seconds of each
+    job not yet complete, in queue order."""
+    rows: dict[tuple[str, str], list[float]] = {}
+    left_s: list[float] = []
     for job in jobs:
-        row = rows.setdefault((job.game, job.kind), [0, 0, 0])
-        cfg_eps = job.episodes
-        if job.kind == "train":
-            over = dict(job.overrides)
-            cfg_eps += over.get("train.recipe_pretrain_episodes", 0) if job.game == "recipe" else 0
-            cfg_eps += over.get("train.recipe_frozen_episodes", 0) if job.game == "recipe" else 0
+        row = rows.setdefault((job.game, job.kind), [0, 0, 0.0, 0])
+        seconds = job_seconds(job, eps_per_s)
         row[0] += 1
-        row[1] += cfg_eps
+        row[1] += job_episodes(job)
+        row[2] += seconds / 3600
         if state.get(job.key) != "COMPLETE":
-            row[2] += 1
-            rate = eps_per_s.get((job.game, job.model), 0.0) or 100.0
-            eta += cfg_eps / rate + RUN_OVERHEAD_S
-    lines = [f"{'game':<8}{'kind':<7}{'runs':>6}{'episodes':>14}{'left':>6}"]
-    for (game, kind), (n, eps, left) in sorted(rows.items()):
-        lines.append(f"{game:<8}{kind:<7}{n:>6}{eps:>14,}{left:>6}")
-    return "\n".join(lines), eta
+            row[3] += 1
+            left_s.append(seconds)
+    lines = [f"{'game':<8}{'kind':<7}{'runs':>6}{'episodes':>14}{'1-worker h':>12}{'left':>6}"]
+    for (game, kind), (n, eps, hours, left) in sorted(rows.items()):
+        lines.append(f"{game:<8}{kind:<7}{n:>6}{eps:>14,}{hours:>12.1f}{left:>6}")
+    return "\n".join(lines), left_s
 
 
-def measure_throughput(jobs: list[Job]) -> dict[tuple[str, str], float]:
-    """Episodes per second per (game, model): from finished runs' ``perf/episodes_per_s``
-    where MLflow has them, else from one short timed batch."""
-    from somlab import tracking
+@dataclass
+class Throughput:
+    """What the ETA stands on: episodes per second per (game, model) for one worker, the
+    largest share of the CPUs other processes took while probing, and the measured slowdown
+    of a worker when ``workers`` of them run at once (1.0 = none)."""
+
+    rates: dict[tuple[str, str], float]
+    busy: float = 0.0
+    side_by_side: float = 1.0
+
+
+def probe_config(job: Job) -> RunConfig:
+    """Two batches of ``job``'s run (Recipe in its adversarial phase, the slower one)."""
+    config = job.config()
+    batch = config.batch_size
+    over = {
+        "episodes": 2 * batch,
+        "train.recipe_pretrain_episodes": 0,
+        "train.recipe_frozen_episodes": 0,
+        "train.log_every": batch,
+        "train.threads": 0,
+    }
+    return apply_overrides(config, over)
+
+
+def probe_rate(config: RunConfig, threads: int, retries: int = 1) -> tuple[float, float]:
+    """Episodes per second of the second batch of ``config`` (the first warms up) on
+    ``threads`` torch threads, and the CPU share other processes took meanwhile. A probe
+    during which that share exceeds :data:`~somlab.cpu.BUSY_LIMIT` is repeated up to
+    ``retries`` times, keeping the fastest."""
+    import torch
+
+    from somlab.cpu import BUSY_LIMIT, CpuMonitor
     from somlab.train import Trainer
+
+    threads_before = torch.get_num_threads()
+    torch.set_num_threads(threads)
+    best, share = 0.0, 1.0
+    try:
+        for _ in range(1 + retries):
+            stamps: list[float] = []
+            monitor = CpuMonitor()
+            Trainer(config, log=partial(_stamp, stamps)).run()
+            share = monitor.other_share()
+            best = max(best, config.batch_size / max(stamps[-1] - stamps[-2], 1e-9))
+            if share <= BUSY_LIMIT:
+                break
+    finally:
+        torch.set_num_threads(threads_before)
+    return best, share
+
+
+def measure_throughput(jobs: list[Job], workers: int = 1, threads: int = 1) -> Throughput:
+    """The rates of every (game, model) of ``jobs``: the median ``perf/episodes_per_s`` of
+    finished runs where MLflow has them, else a probe (:func:`probe_rate`) on ``threads``
+    threads. With several workers, the heaviest probed run is also timed ``workers`` times at
+    once in as many processes, and the probed rates are scaled by the slowdown this shows
+    (workers share memory bandwidth and caches even with a core each)."""
+    from somlab import tracking
 
     rates: dict[tuple[str, str], float] = {}
     for game in ("coin", "recipe", "door"):
@@ -465,23 +570,36 @@ def measure_throughput(jobs: list[Job]) -> dict[tuple[str, str], float]:
             for model, value in frame.groupby("params.model")["metrics.perf/episodes_per_s"]:
                 if value.notna().any():
                     rates[(game, model)] = float(value.median())
+    out = Throughput(rates)
+    probed: dict[tuple[str, str], RunConfig] = {}
     for job in jobs:
         pair = (job.game, job.model)
         if pair in rates or job.kind != "train" or job.config().is_scripted:
             continue
-        config = job.config()
-        batch = config.batch_size
-        over = {
-            "episodes": batch,
-            "train.recipe_pretrain_episodes": 0,
-            "train.recipe_frozen_episodes": 0,
-            "train.log_every": batch,
-        }
-        trainer = Trainer(apply_overrides(config, over))
-        t0 = time.perf_counter()
-        trainer.run()
-        rates[pair] = batch / (time.perf_counter() - t0)
-    return rates
+        probed[pair] = probe_config(job)
+        rates[pair], share = probe_rate(probed[pair], threads)
+        out.busy = max(out.busy, share)
+    if workers > 1 and probed:
+        import multiprocessing as mp
+
+        heaviest = min(probed, key=lambda pair: rates[pair])
+        with mp.get_context("spawn").Pool(workers) as pool:
+            together = pool.starmap(probe_rate, [(probed[heaviest], threads)] * workers)
+        out.side_by_side = min(1.0, sum(r for r, _ in together) / workers / rates[heaviest])
+        for pair in probed:
+            rates[pair] *= out.side_by_side
+    return out
+
+
+def _stamp(stamps: list[float], metrics: dict[str, float], step: int) -> None:
+    stamps.append(time.perf_counter())
+
+
+def figures_home(profile: str) -> str:
+    """Where a profile's figures and report go by default: ``$SOMLAB_HOME/figures/<profile>``."""
+    from somlab.tracking import project_root
+
+    return str(project_root() / "figures" / profile)
 
 
 def reproduce(
@@ -489,35 +607,60 @@ def reproduce(
     storage_url: str | None = None,
     workers: int = 1,
     dry_run: bool = False,
-    figures_dir: str = "figures",
+    figures_dir: str | None = None,
 ) -> dict[str, Any]:
     """Prints the plan and ETA, drains the queue with ``workers`` processes, then draws the
-    figures and writes the report. Re-running continues where it stopped."""
+    figures and writes the report into ``figures_dir`` (default :func:`figures_home`).
+    Re-running continues where it stopped."""
     from somlab import tracking
+    from somlab.cpu import BUSY_LIMIT
 
     tracking.setup()
     storage_url = storage_url or default_storage()
+    figures_dir = figures_dir or figures_home(profile)
     jobs = plan(profile)
     study = _job_study(open_storage(storage_url), profile)
     state = sync_queue(study, jobs)
-    rates = measure_throughput(jobs) if profile != "smoke" else {}
-    table, eta = describe(jobs, state, rates)
-    left = sum(1 for j in jobs if state.get(j.key) != "COMPLETE")
-    print(f"profile {profile}: {len(jobs)} runs, {left} left; storage {storage_url}")
+    cpus = len(os.sched_getaffinity(0))
+    threads = max(1, cpus // max(1, workers))
+    if profile == "smoke":
+        measured = Throughput({})
+    else:
+        measured = measure_throughput(jobs, workers, threads)
+    table, left_s = describe(jobs, state, measured.rates)
+    print(f"profile {profile}: {len(jobs)} runs, {len(left_s)} left; queue {storage_url}")
     print(table)
+    eta = makespan(left_s, workers)
     print(
-        f"ETA: {eta / 3600:.2f} h with 1 worker"
-        + ("" if rates else " (assuming 100 episodes/s; no throughput measured)")
+        f"ETA on this machine: {eta / 3600:.1f} h with {workers} worker(s) of {threads} "
+        f"thread(s) ({sum(left_s) / 3600:.1f} worker-hours); "
+        f"to finish in 24 h: {workers_for(left_s, 24)} such workers"
     )
+    if not measured.rates:
+        print("  (no throughput measured: assuming 100 episodes/s)")
+    else:
+        if workers > 1:
+            print(
+                f"  ({workers} workers side by side measured at {measured.side_by_side:.2f}x "
+                "the speed of one)"
+            )
+        if measured.busy > BUSY_LIMIT:
+            print(
+                f"  warning: other processes took {100 * measured.busy:.0f}% of the CPUs "
+                "while the throughput was measured; the ETA is long by up to that share"
+            )
+        else:
+            print(f"  (measured with other processes at {100 * measured.busy:.0f}% of the CPUs)")
+    print(f"watch: MLflow UI at {tracking.tracking_uri().split('?')[0]} (make ui)")
+    print(f"figures and REPORT.md: {figures_dir}")
     if dry_run:
-        return {"jobs": len(jobs), "left": left, "eta_s": eta}
+        return {"jobs": len(jobs), "left": len(left_s), "eta_s": eta, "busy": measured.busy}
     if workers <= 1:
         work(profile, storage_url)
     else:
         import multiprocessing as mp
 
         ctx = mp.get_context("spawn")
-        threads = max(1, (os.cpu_count() or 1) // workers)
         procs = [
             ctx.Process(target=work, args=(profile, storage_url, threads, False))
             for _ in range(workers)
@@ -538,7 +681,7 @@ def reproduce(
     import analysis
 
     results = analysis.draw_all(figures_dir)
-    return {"jobs": len(jobs), "runs": done, "figures": results}
+    return {"jobs": len(jobs), "runs": done, "figures": results, "figures_dir": figures_dir}
 
 
 def _watch(study, jobs: list[Job], procs) -> None:

@@ -46,7 +46,7 @@ def test_hidden_size_per_game(game, hidden):
     assert apply_overrides(RunConfig(game=game), {"net.hidden_size": 32}).hidden_size == 32
 
 
-@pytest.mark.parametrize(("game", "batch"), [("coin", 1024), ("recipe", 512), ("door", 512)])
+@pytest.mark.parametrize(("game", "batch"), [("coin", 1024), ("recipe", 512), ("door", 1024)])
 def test_batch_size_per_game(game, batch):
     assert RunConfig(game=game).train.batch_size == 0
     assert RunConfig(game=game).batch_size == batch
@@ -84,7 +84,7 @@ def test_compile_auto_compiles_runs_of_at_least_fifty_batches():
 def test_minibatches_are_checked_against_the_games_default_batch():
     apply_overrides(RunConfig(game="coin"), {"train.ppo_minibatches": 1024})
     with pytest.raises(ConfigError, match="ppo_minibatches"):
-        apply_overrides(RunConfig(game="door"), {"train.ppo_minibatches": 1024})
+        apply_overrides(RunConfig(game="recipe"), {"train.ppo_minibatches": 1024})
 
 
 def test_every_game_accepts_every_learned_model_and_its_scripted_players():
