@@ -168,17 +168,21 @@ def _remember(key: tuple, compute: Callable[[], Any]) -> Any:
 # ----------------------------------------------------------------------------- runs
 
 
-def train_runs(game: str, sweep: str | None = None) -> pd.DataFrame:
+def train_runs(game: str, sweep: str | None = None, ablation: str | None = None) -> pd.DataFrame:
     """Finished training runs of ``game`` (not Optuna trials), one row per run, the latest
     per setting.
 
     ``sweep=None``: the main runs (no ``somlab.sweep`` tag, or the sweep's point at
     :data:`MAIN_NUM_STEPS`); else the runs with that ``somlab.sweep`` tag value.
+    ``ablation=None``: runs without a ``somlab.ablation`` tag (the defaults); else only the
+    runs with that tag value (the same models under a changed setting).
     Columns: run_id, model, opponent (the slot-1 model, never empty), seed (int), num_steps
     (int, ``inference.num_steps``), episodes (int, the ``episodes`` param), frozen (int,
     ``train.recipe_frozen_episodes``), start_time.
     """
-    return _remember(("train_runs", game, sweep), lambda: _train_runs(game, sweep)).copy()
+    return _remember(
+        ("train_runs", game, sweep, ablation), lambda: _train_runs(game, sweep, ablation)
+    ).copy()
 
 
 def _steps(frame: pd.DataFrame, game: str) -> pd.Series:
@@ -188,7 +192,7 @@ def _steps(frame: pd.DataFrame, game: str) -> pd.Series:
     return steps.where(steps != 0, MAIN_NUM_STEPS[game])
 
 
-def _train_runs(game: str, sweep: str | None) -> pd.DataFrame:
+def _train_runs(game: str, sweep: str | None, ablation: str | None = None) -> pd.DataFrame:
     frame = tracking.runs_frame(game, run_type="train", status="FINISHED")
     columns = [
         "run_id",
@@ -203,6 +207,7 @@ def _train_runs(game: str, sweep: str | None) -> pd.DataFrame:
     if frame.empty:
         return pd.DataFrame(columns=columns)
     frame = frame[_column(frame, "tags.somlab.study").fillna("").astype(str) == ""]
+    frame = frame[_column(frame, "tags.somlab.ablation").fillna("").astype(str) == (ablation or "")]
     sweep_tag = _column(frame, "tags.somlab.sweep").fillna("").astype(str)
     if sweep:
         frame = frame[sweep_tag == sweep]

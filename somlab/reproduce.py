@@ -33,6 +33,13 @@ YARDSTICKS = {
     "door": ("random", "greedy-own", "greedy-both"),
 }
 NINF_STEPS = (1, 5, 10, 20)
+ABLATIONS = {
+    # SOM and NOM on Coin under the paper's frame and reward timing, beside the defaults
+    "paper-frame-timing": (
+        ("game_options.coin_reward_timing", "end"),
+        ("game_options.frame", "absolute"),
+    ),
+}
 RUN_OVERHEAD_S = 3.0  # MLflow run creation, artifacts, process start (measured: 2-4 s)
 
 
@@ -46,6 +53,7 @@ class Profile:
     yardstick_episodes: int = 10_000
     # seeds of the inference-steps sweep: 0 = the game's seeds; or one count per game
     ninf_seeds: int | dict[str, int] = 0
+    ablation_seeds: int = 0  # seeds of SOM and NOM on Coin per entry of ABLATIONS (0 = none)
 
     def seeds_of(self, game: str) -> int:
         return self.seeds[game] if isinstance(self.seeds, dict) else self.seeds
@@ -77,6 +85,7 @@ PROFILES: dict[str, Profile] = {
         episodes={"coin": 700_000, "recipe": 150_000, "door": 500_000},
         eval_episodes=1000,
         ninf_seeds={"coin": 2, "recipe": 1, "door": 1},
+        ablation_seeds=2,
         overrides={"train.log_every": 10_240, "train.checkpoint_every": 51_200},
     ),
     "quick": Profile(
@@ -199,8 +208,14 @@ def plan(profile_name: str) -> list[Job]:
             for seed in range(prof.ninf_seeds_of(game)):
                 extra = (("inference.num_steps", steps),)
                 add_train(game, "som", opponent, seed, extra, ninf_tag)
+    for name, extra in ABLATIONS.items():
+        for model in ("som", "nom"):
+            for seed in range(prof.ablation_seeds):
+                add_train("coin", model, "", seed, extra, (("somlab.ablation", name),))
     for job in list(jobs):
-        if job.model == "som" and "num_steps" not in job.key:  # not a sweep-only point
+        ablation = dict(job.tags).get("somlab.ablation")
+        if job.model == "som" and "num_steps" not in job.key and not ablation:
+            # the main runs; not a sweep-only point nor an ablation
             jobs.append(
                 Job(
                     f"eval/{job.key}",
