@@ -6,6 +6,10 @@ STAMP   := $(VENV)/.installed
 HOST    := 127.0.0.1
 PORT    := 5000
 DASHBOARD_PORT := 8080
+# make reproduce-paper: the overnight profile (~12 h here, 2 workers); PROFILE=paper is the
+# paper's scale (its dry run says how many workers finish it in 24 h)
+PROFILE ?= overnight
+WORKERS ?= 2
 # the stores somlab writes by default: $SOMLAB_HOME, else this folder (somlab/tracking.py)
 HOME_DIR = $${SOMLAB_HOME:-$(CURDIR)}
 
@@ -43,10 +47,10 @@ dashboard: $(STAMP)
 	$(BIN)/optuna-dashboard "$$storage" --host $(HOST) --port $(DASHBOARD_PORT)
 
 reproduce-paper: $(STAMP)
-	$(BIN)/somlab reproduce --profile paper
+	$(BIN)/somlab reproduce --profile $(PROFILE) --workers $(WORKERS)
 
 reproduce-quick: $(STAMP)
-	$(BIN)/somlab reproduce --profile quick
+	$(BIN)/somlab reproduce --profile quick --workers $(WORKERS)
 
 bench: $(STAMP)
 	$(BIN)/python benchmarks/run.py
