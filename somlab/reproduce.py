@@ -7,8 +7,10 @@ the queue, so ``--workers N`` on one machine (journal file) or workers on severa
 COMPLETE is never run again; a FAILED job, or one left RUNNING by a dead process on this
 host, is enqueued again when the command is re-run. The figures and the report follow.
 
-Profiles: ``paper`` (the paper's protocol and budgets, docs/DECISIONS.md), ``quick`` (reduced
-budgets, meant to show the main orderings), ``smoke`` (minutes; used by a test).
+Profiles: ``overnight`` (the default: every figure and claim in about 12 hours on 2 cores),
+``paper`` (the paper's protocol and budgets), ``quick`` (about an hour; Coin learns) and
+``smoke`` (minutes; used by a test). docs/DECISIONS.md gives the budgets and the curves
+behind them.
 """
 
 from __future__ import annotations
@@ -88,20 +90,15 @@ PROFILES: dict[str, Profile] = {
         ablation_seeds=2,
         overrides={"train.log_every": 10_240, "train.checkpoint_every": 51_200},
     ),
+    # About an hour with --workers 2: Coin's TOG passes half of greedy-both at ~170k episodes
+    # (docs/DECISIONS.md); Recipe and Door only start to learn at these budgets.
     "quick": Profile(
-        seeds=2,
-        # sized to ~40 min on 2 cores with 2 workers (81 runs, ~0.5M episodes)
-        episodes={"coin": 12_288, "recipe": 6_144, "door": 6_144},
+        seeds=1,
+        episodes={"coin": 250_000, "recipe": 10_240, "door": 20_480},
         eval_episodes=1000,
         yardstick_episodes=4000,
-        ninf_seeds=2,
-        game_overrides={
-            "recipe": {
-                "train.recipe_pretrain_episodes": 6_144,
-                "train.recipe_frozen_episodes": 1_024,
-            }
-        },
-        overrides={"train.log_every": 1_024, "train.checkpoint_every": 4_096},
+        game_overrides={"recipe": {"train.recipe_pretrain_episodes": 20_480}},
+        overrides={"train.log_every": 5_120, "train.checkpoint_every": 51_200},
     ),
     "smoke": Profile(
         seeds=1,
