@@ -92,3 +92,85 @@ def test_the_inference_steps_sweep_runs_each_game_around_its_own_default():
             j for j in jobs if j.game == game and "inference.num_steps" not in dict(j.overrides)
         ]
         assert {j.config().num_inference_steps for j in main} == {default}
+
+
+def test_overnight_covers_the_seeds_sweep_and_ablation_it_promises():
+    from somlab.reproduce import ABLATIONS, PROFILES
+
+    prof = PROFILES["overnight"]
+    jobs = plan("overnight")
+    train = [j for j in jobs if j.kind == "train" and not j.config().is_scripted]
+    main = [
+        j
+        for j in train
+        if "somlab.sweep" not in dict(j.tags) or "inference.num_steps" not in dict(j.overrides)
+    ]
+    main = [j for j in main if "somlab.ablation" not in dict(j.tags)]
+    for game, seeds in (("coin", 3), ("recipe", 2), ("door", 2)):
+        assert {j.seed for j in main if j.game == game} == set(range(seeds)), game
+        per_setting = 10 if game == "recipe" else 5  # Recipe: 5 pairings + 5 same-type pairs
+        assert len([j for j in main if j.game == game]) == per_setting * seeds, game
+        assert {j.episodes for j in main if j.game == game} == {prof.episodes[game]}
+    sweep = [j for j in train if "inference.num_steps" in dict(j.overrides)]
+    assert len([j for j in sweep if j.game == "coin"]) == 3 * 2  # 1, 5, 20 steps; 2 seeds
+    assert len([j for j in sweep if j.game == "door"]) == 3
+    ablation = [j for j in train if dict(j.tags).get("somlab.ablation")]
+    assert sorted((j.model, j.seed) for j in ablation) == [
+        ("nom", 0),
+        ("nom", 1),
+        ("som", 0),
+        ("som", 1),
+    ]
+    for j in ablation:
+        config = j.config()
+        assert (config.game_options.frame, config.game_options.coin_reward_timing) == (
+            "absolute",
+            "end",
+        )
+        assert dict(ABLATIONS["paper-frame-timing"]).items() <= dict(j.overrides).items()
+    # the 1000-episode evaluations: every main SOM run, no sweep point, no ablation
+    evals = {j.source for j in jobs if j.kind == "eval"}
+    assert evals == {j.key for j in main if j.model == "som"}
+    # the queue's order: Door's main runs first, the seeds of one model side by side
+    learned = [j.key for j in jobs if j.kind == "train" and not j.config().is_scripted]
+    assert learned[:4] == ["door/som/s0", "door/som/s1", "door/tog/s0", "door/tog/s1"]
+    keys = [j.key for j in jobs]
+    assert len(keys) == len(set(keys))
+
+
+def test_makespan_plays_the_queue_in_order_on_the_workers():
+    from somlab.reproduce import makespan, workers_for
+
+    assert makespan([5, 3, 3, 1], 1) == 12
+    assert makespan([5, 3, 3, 1], 2) == 6  # 5+1 and 3+3
+    assert makespan([1, 1, 10], 2) == 11  # the long job comes last: in order, not sorted
+    assert makespan([], 3) == 0
+    assert workers_for([3600.0] * 48, 24) == 2
+    assert workers_for([3600.0] * 49, 24) == 3
+    assert workers_for([30 * 3600.0], 24) == 1  # no number of workers splits one job
+
+
+def test_the_dry_run_says_the_eta_where_to_watch_and_where_the_figures_go(tmp_path):
+    out = somlab(tmp_path, "reproduce", "--profile", "smoke", "--dry-run", "--workers", "2")
+    assert out.returncode == 0, out.stderr[-3000:]
+    text = out.stdout
+    assert "ETA on this machine:" in text and "with 2 worker(s)" in text
+    assert "to finish in 24 h:" in text
+    assert "MLflow UI" in text
+    assert f"{tmp_path.resolve() / 'figures' / 'smoke'}" in text
+    assert not (tmp_path / "figures").exists()  # a dry run draws nothing
+
+
+def test_the_throughput_probe_times_every_learned_run_and_workers_side_by_side(
+    tmp_path, monkeypatch
+):
+    from somlab.reproduce import measure_throughput
+
+    monkeypatch.setenv("SOMLAB_HOME", str(tmp_path))
+    monkeypatch.delenv("MLFLOW_TRACKING_URI", raising=False)
+    jobs = [j for j in plan("smoke") if j.kind == "train" and j.model in ("som", "nom")]
+    measured = measure_throughput(jobs, workers=2, threads=1)
+    assert set(measured.rates) == {(j.game, j.model) for j in jobs}
+    assert all(rate > 0 for rate in measured.rates.values())
+    assert 0 < measured.side_by_side <= 1
+    assert 0 <= measured.busy <= 1
