@@ -679,7 +679,7 @@ def reproduce(
         ]
         for p in procs:
             p.start()
-        _watch(study, jobs, procs)
+        _watch(study, jobs, procs, {j.key: job_seconds(j, measured.rates) for j in jobs})
         failed = [p.exitcode for p in procs if p.exitcode]
         if failed:
             raise RuntimeError(f"{len(failed)} worker(s) failed; re-run to retry their jobs")
@@ -696,14 +696,30 @@ def reproduce(
     return {"jobs": len(jobs), "runs": done, "figures": results, "figures_dir": figures_dir}
 
 
-def _watch(study, jobs: list[Job], procs) -> None:
+def _watch(study, jobs: list[Job], procs, seconds: dict[str, float]) -> None:
+    """A progress bar in worker-hours of the ETA (a finished job counts its estimated
+    seconds), so that its rate and time left are those of the whole queue, and the number
+    of finished runs beside it."""
     from tqdm.auto import tqdm
 
-    total = len(jobs)
-    with tqdm(total=total, unit="run", desc="protocol", dynamic_ncols=True) as bar:
+    def done() -> tuple[float, int]:
+        finished = finished_run_ids(study)
+        return sum(seconds.get(k, 0.0) for k in finished) / 3600, len(finished)
+
+    start, _ = done()
+    total = sum(seconds.values()) / 3600
+    fmt = (
+        "{desc}: {percentage:3.0f}%|{bar}| {n:.1f}/{total:.1f} worker-h "
+        "[{elapsed}<{remaining}{postfix}]"
+    )
+    with tqdm(
+        total=total, initial=start, desc="protocol", bar_format=fmt, dynamic_ncols=True
+    ) as bar:
         while any(p.is_alive() for p in procs):
-            bar.n = len(finished_run_ids(study))
-            bar.refresh()
+            hours, runs = done()
+            bar.update(hours - bar.n)
+            bar.set_postfix_str(f"{runs}/{len(jobs)} runs")
             time.sleep(5)
-        bar.n = len(finished_run_ids(study))
-        bar.refresh()
+        hours, runs = done()
+        bar.update(hours - bar.n)
+        bar.set_postfix_str(f"{runs}/{len(jobs)} runs")

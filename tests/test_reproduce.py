@@ -39,8 +39,11 @@ def final(values: list[float]) -> float:
 def test_smoke_profile_end_to_end(tmp_path):
     from mlflow.tracking import MlflowClient
 
-    out = somlab(tmp_path, "reproduce", "--profile", "smoke", "--figures-dir", "figs")
+    out = somlab(
+        tmp_path, "reproduce", "--profile", "smoke", "--figures-dir", "figs", "--workers", "2"
+    )
     assert out.returncode == 0, out.stderr[-3000:]
+    assert "worker-h" in out.stderr  # the progress bar of the queue
     figs = tmp_path / "figs"
     for name in FIGURES:
         assert (figs / f"{name}.png").stat().st_size > 0, name
