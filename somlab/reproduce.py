@@ -323,22 +323,42 @@ def worker_alive(trial) -> bool:
 
 
 def sync_queue(study, jobs: list[Job]) -> dict[str, str]:
-    """Enqueues every job that is neither complete, waiting nor running; marks trials of
-    dead local workers FAILED. Returns ``{job key: state}`` after syncing."""
+    """Enqueues every job that is neither complete, waiting nor running, and marks trials of
+    dead local workers FAILED. Returns ``{job key: state}`` after syncing.
+
+    Jobs that were started and did not finish (a FAILED or dead trial: killed, crashed, or
+    stopped with the sitting) go to the front of the queue, so that the runs with a
+    checkpoint continue before new ones start. Optuna hands out waiting trials oldest first,
+    so the waiting tickets behind them are failed and enqueued again in the plan's order.
+    Run it before this command's workers start; workers elsewhere may take a ticket meanwhile
+    (it then runs once, from its own ticket)."""
     from optuna.trial import TrialState
 
     state: dict[str, str] = {}
+    started: set[str] = set()
+    waiting = []
     for t in study.get_trials(deepcopy=False):
         key = t.user_attrs.get("job")
         if key is None:
             continue
         if t.state == TrialState.RUNNING and not worker_alive(t):
             study._storage.set_trial_state_values(t._trial_id, TrialState.FAIL)
+            started.add(key)
             continue
+        if t.state == TrialState.FAIL:
+            started.add(key)
+        if t.state == TrialState.WAITING:
+            waiting.append(t)
         if t.state in (TrialState.COMPLETE, TrialState.RUNNING, TrialState.WAITING):
             if state.get(key) != "COMPLETE":
                 state[key] = t.state.name
-    for job in jobs:
+    resumed = [j for j in jobs if j.key in started and j.key not in state]
+    if resumed and waiting:
+        for t in waiting:
+            study._storage.set_trial_state_values(t._trial_id, TrialState.FAIL)
+            del state[t.user_attrs["job"]]
+    order = resumed + [j for j in jobs if j not in resumed]
+    for job in order:
         if job.key not in state:
             study.enqueue_trial({"job": job.key}, user_attrs={"job": job.key})
             state[job.key] = "WAITING"

@@ -55,3 +55,38 @@ def test_in_progress_only_for_a_live_worker(somlab_home, state):
     trial.set_user_attr("pid", os.getpid() if state == "live worker" else 2**22 + 12345)
     assert reproduce._in_progress(study, "a") == (state == "live worker")
     assert not reproduce._in_progress(study, "b")
+
+
+def test_a_restart_puts_the_interrupted_jobs_at_the_front_of_the_queue(somlab_home):
+    """A job stopped with its sitting (its trial FAILED, or RUNNING under a dead process)
+    continues before the jobs that never started, whatever the plan's order."""
+    from optuna.trial import TrialState
+
+    jobs = [reproduce.Job(key, "train", "coin", "nom") for key in ("a", "b", "c", "d")]
+    url = str(somlab_home / "optuna.journal")
+    study = reproduce._job_study(reproduce.open_storage(url), "unit")
+    reproduce.sync_queue(study, jobs)
+    pick = {"job": CategoricalDistribution(sorted(j.key for j in jobs))}
+    first = study.ask(pick)  # "a": stopped with the sitting, its worker marked it FAILED
+    study.tell(first, state=TrialState.FAIL)
+    second = study.ask(pick)  # "b": its worker was killed, the trial is left RUNNING
+    second.set_user_attr("host", socket.gethostname())
+    second.set_user_attr("pid", 2**22 + 12345)
+    assert [first.params["job"], second.params["job"]] == ["a", "b"]
+
+    state = reproduce.sync_queue(study, jobs)
+    assert state == dict.fromkeys("abcd", "WAITING")
+    order = [study.ask(pick).params["job"] for _ in range(4)]
+    assert order == ["a", "b", "c", "d"]
+    # nothing is queued twice: four tickets taken, none left
+    assert not study.get_trials(deepcopy=False, states=(TrialState.WAITING,))
+
+
+def test_a_restart_without_interrupted_jobs_keeps_the_queue(somlab_home):
+    jobs = [reproduce.Job(key, "train", "coin", "nom") for key in ("a", "b")]
+    url = str(somlab_home / "optuna.journal")
+    study = reproduce._job_study(reproduce.open_storage(url), "unit")
+    reproduce.sync_queue(study, jobs)
+    before = [t.number for t in study.get_trials(deepcopy=False)]
+    reproduce.sync_queue(study, jobs)
+    assert [t.number for t in study.get_trials(deepcopy=False)] == before
