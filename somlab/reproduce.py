@@ -365,10 +365,12 @@ def sync_queue(study, jobs: list[Job]) -> dict[str, str]:
     return state
 
 
-def run_job(job: Job, run_ids: dict[str, str], progress: Any = None) -> str:
+def run_job(job: Job, run_ids: dict[str, str], progress: Any = None, profile: str = "") -> str:
     from somlab.runs import eval_run, train_run
 
     tags = dict(job.tags, **{"somlab.job": job.key})
+    if profile:
+        tags["somlab.profile"] = profile
     if job.kind == "eval":
         source = run_ids.get(job.source)
         if source is None:
@@ -466,7 +468,7 @@ def work(profile: str, storage_url: str, threads: int = 0, show_progress: bool =
             if bar is not None:
                 bar.set_description(job.key)
             try:
-                run_id = run_job(job, finished_run_ids(study), bar)
+                run_id = run_job(job, finished_run_ids(study), bar, profile)
             except Exception:
                 study.tell(trial, state=TrialState.FAIL)
                 raise

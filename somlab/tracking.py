@@ -148,23 +148,74 @@ def _create_sqlite_store(uri: str, db: Path, lock_path: Path) -> None:
         fcntl.flock(lock, fcntl.LOCK_UN)
 
 
+NOTE_TAG = "mlflow.note.content"
+"""The tag the MLflow UI shows as an experiment's or a run's description."""
+
+EXPERIMENT_NOTES = {
+    "coin": "Coin (cooperative): two agents collect coins of three colours; both score the "
+    "squares of the coins of each one's hidden colour, minus the square of the third "
+    "colour's. Training runs (tag somlab.type=train), their evaluations (eval) and the "
+    "parents of Optuna studies (study).",
+    "recipe": "Recipe (adversarial): two agents race for a scarce item to craft their hidden "
+    "recipes. Pre-training on the variant without overlap (metrics pretrain/*), then the "
+    "adversarial game. Training runs, evaluations and study parents.",
+    "door": "Door (cooperative): a door opens only while an agent stands on its switch; "
+    "both score when either reaches its hidden goal behind a door. A pool of 5 agents, two "
+    "per episode. Training runs, evaluations and study parents.",
+    "report": "The figures and REPORT.md of a reproduction (somlab reproduce / somlab "
+    "figures), one run per profile, tied to its runs by the tag somlab.report_run.",
+}
+"""Each experiment's description in the MLflow UI."""
+
+
 def experiment_id(name: str) -> str:
-    """The experiment ``name`` (created with artifacts under the project when local)."""
+    """The experiment ``name`` (created with artifacts under the project when local, and
+    with its description from :data:`EXPERIMENT_NOTES`)."""
     setup()
     client = MlflowClient()
     exp = client.get_experiment_by_name(name)
     if exp is not None:
+        if name in EXPERIMENT_NOTES and NOTE_TAG not in exp.tags:
+            client.set_experiment_tag(exp.experiment_id, NOTE_TAG, EXPERIMENT_NOTES[name])
         return exp.experiment_id
     location = None
     if tracking_uri().startswith("sqlite:"):
         location = (project_root() / "mlartifacts" / name).as_uri()
+    tags = {NOTE_TAG: EXPERIMENT_NOTES[name]} if name in EXPERIMENT_NOTES else None
     try:
-        return client.create_experiment(name, artifact_location=location)
+        return client.create_experiment(name, artifact_location=location, tags=tags)
     except mlflow.exceptions.MlflowException:  # created meanwhile by another process
         exp = client.get_experiment_by_name(name)
         if exp is None:
             raise
         return exp.experiment_id
+
+
+def run_note(config: RunConfig, run_type: str, tags: dict[str, str]) -> str:
+    """What a run is, for the MLflow UI's description: game, model(s), seed, episodes,
+    phase, and the profile, job, study, sweep or ablation it belongs to."""
+    models = config.model if not config.opponent else f"{config.model} against {config.opponent}"
+    kind = {"train": "training", "eval": "evaluation"}.get(run_type, run_type)
+    parts = [f"{config.game.capitalize()}: {models}, seed {config.seed}, {kind}"]
+    if run_type == "train":
+        if config.is_scripted:
+            parts.append(f"scripted players (a yardstick), {config.episodes:,} episodes")
+        else:
+            parts.append(f"{config.episodes:,} episodes")
+            if config.game == "recipe" and config.train.recipe_pretrain_episodes:
+                pre = config.train.recipe_pretrain_episodes
+                parts.append(f"after {pre:,} of pre-training on the no-overlap variant")
+    for tag, label in (
+        ("somlab.profile", "profile"),
+        ("somlab.job", "job"),
+        ("somlab.study", "study"),
+        ("somlab.sweep", "sweep"),
+        ("somlab.ablation", "ablation"),
+        ("somlab.source_run", "of run"),
+    ):
+        if tags.get(tag):
+            parts.append(f"{label} {tags[tag]}")
+    return "; ".join(parts) + "."
 
 
 def git_commit() -> str:
@@ -318,6 +369,7 @@ class TrainingRun:
             **owner_tags(),
         }
         tags.update(extra_tags or {})
+        tags.setdefault(NOTE_TAG, run_note(config, run_type, tags))
         self.run = mlflow.start_run(
             experiment_id=exp, run_name=run_name or config.run_name, tags=tags, nested=nested
         )

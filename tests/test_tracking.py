@@ -127,3 +127,38 @@ def test_checkpoint_round_trip_with_weights_only(model):
         _assert_same(trained.state_dict(), rebuilt.state_dict(), "agent")
     # the optimiser state survives too (Adam moments after one update)
     assert loaded["optimizers"][0]["state"], "optimizer state is empty after training"
+
+
+def test_runs_and_experiments_say_what_they_are_in_the_mlflow_ui(somlab_home):
+    from mlflow.tracking import MlflowClient
+
+    from somlab.runs import eval_run, train_run
+
+    config = apply_overrides(
+        RunConfig(game="recipe", model="som", opponent="nom", seed=3, episodes=8),
+        {
+            "train.batch_size": 8,
+            "train.log_every": 8,
+            "train.recipe_pretrain_episodes": 8,
+            "net.hidden_size": 8,
+        },
+    )
+    tags = {"somlab.profile": "smoke", "somlab.job": "recipe/som-vs-nom/s3"}
+    run_id, _ = train_run(config, extra_tags=tags)
+    eval_id, _ = eval_run(run_id, 4)
+    client = MlflowClient()
+    note = client.get_run(run_id).data.tags[tracking.NOTE_TAG]
+    assert note == (
+        "Recipe: som against nom, seed 3, training; 8 episodes; after 8 of pre-training on "
+        "the no-overlap variant; profile smoke; job recipe/som-vs-nom/s3."
+    )
+    eval_note = client.get_run(eval_id).data.tags[tracking.NOTE_TAG]
+    assert eval_note.startswith("Recipe: som against nom, seed 3, evaluation")
+    assert f"of run {run_id}" in eval_note
+    exp = client.get_experiment_by_name("recipe")
+    assert exp.tags[tracking.NOTE_TAG] == tracking.EXPERIMENT_NOTES["recipe"]
+    # an experiment made before descriptions existed gets one the next time it is used
+    old = client.create_experiment("door")
+    assert tracking.NOTE_TAG not in client.get_experiment(old).tags
+    tracking.experiment_id("door")
+    assert client.get_experiment(old).tags[tracking.NOTE_TAG] == tracking.EXPERIMENT_NOTES["door"]
