@@ -1,17 +1,28 @@
 """The report: each claim of SPEC §6 beside what the logged runs measure (``REPORT.md`` and
 ``report.json`` beside the figures).
 
-Every claim is measured on *final* values (:func:`analysis.common.final_value`: the mean of a
-run's last 10% of logged points of the metric; over seeds, the mean and the sample std),
-except the inference-step claims, which use the evaluation traces. Each claim has named
-checks; its verdict is
+Every claim quotes the paper's sentence and gives, for each quantity, the paper's value, the
+measured value ± the std over seeds, the seeds and the episodes. Quantities are
+
+- *measured* (:class:`~analysis.common.Final`): a run's final value
+  (:func:`analysis.common.final_value`: the mean of its last 10% of logged points of the
+  metric); over seeds, the mean and the sample std;
+- *derived* (:class:`Derived`): computed from measured ones (a difference, a relative
+  margin, a gain, an episode count, a fraction of evaluation episodes). Its value is computed
+  from the inputs' means (or the pooled episodes), and that is what the checks use; its ± is
+  the sample std of the same quantity computed seed by seed, where the inputs pair by seed.
+
+Each claim has named checks; its verdict is
 
 - "does not hold" when a check that could be made fails,
 - "no data (missing: ...)" when every check made passes but some runs it needs are absent
   (or none could be made),
 - "holds" when every check passes and nothing is missing.
 
-The tolerances that turn the paper's words into checks are the constants below.
+The tolerances that turn the paper's words into checks are the constants below. Claims about
+Coin are measured a second time on the ablation runs (SOM and NOM with the paper's frame and
+reward timing, tag ``somlab.ablation``): where a check holds only with somlab's defaults, the
+report says so under the claim.
 """
 
 from __future__ import annotations
@@ -23,6 +34,9 @@ from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
+
+import numpy as np
+import pandas as pd
 
 from analysis import inference_cdf, inference_steps
 from analysis.common import (
@@ -36,10 +50,14 @@ from analysis.common import (
     SCORE_KEY,
     DrawResult,
     Final,
+    RunCurve,
+    band,
     curves_of,
     eval_traces,
+    final_value,
     finals,
     histories,
+    mean_of_curves,
     missing_metric,
     missing_model,
     missing_pair,
@@ -52,22 +70,122 @@ from analysis.common import (
 )
 
 ABOUT_EQUAL = 0.15
-"""Two coin counts are "about as many" when they differ by less than 15% of the larger, and
-one is "clearly more" when it exceeds the other by at least that much."""
+"""Two quantities are "about as many" when they differ by less than 15% of the larger; one is
+"clearly more" (or the other "not as many") when it exceeds the other by at least that much,
+and "slightly more" when it exceeds it by less."""
 FEW = 0.25
 """"Few Neither coins": at most a quarter of the Self coins."""
 RANGE_SLACK = 0.05
-"""A stated range "about 75–80%" is checked as [75 − 5, 80 + 5]%."""
+"""A stated range "about 75–80%" is checked as [75 − 5, 80 + 5]%; "about 50%" as [45, 55]%."""
 TIE = 0.05
 """Two win fractions "tie" when they differ by at most 5 points."""
 CLEAR_MARGIN = 0.10
 """"Beats clearly": wins by at least 10 points more."""
 WITHIN_5_TARGET = 0.80
 """The paper: 80% of correct inferences within the first five steps (checked with the slack)."""
-THRESHOLD_RATIO = 4.0
-"""Inference steps help "up to a threshold": the 10→20 gain is at most 1/4 of the 1→5 gain
-(the paper: 6.9% vs < 0.45%)."""
+PAPER_GAIN_1_5 = 0.069
+"""Figure 7 text: "from 1 to 5 translates into a performance gain of 6.9% on the Coin game"."""
+PAPER_GAIN_10_20 = 0.0045
+"""Figure 7 text: "from 10 to 20 only translates into less than 0.45% performance gain"."""
+GAIN_SLACK = 0.03
+"""The 6.9% gain is checked as [6.9 − 3, 6.9 + 3]%."""
+LEVEL_FRACTION = 0.9
+"""A curve "reaches its level" at the first episode from which it stays above 90% of its rise
+from its first logged point to its final value."""
+COINCIDE = 0.2
+"""Two moments of training "coincide" when they are at most 20% of the training episodes
+apart (the paper: both at about 2M episodes)."""
 BASELINES = ("nom", "ipp", "spp")
+ABLATION = "paper-frame-timing"
+"""The ablation of somlab/reproduce.py's ``ABLATIONS``: SOM and NOM on Coin with
+``game_options.frame=absolute`` and ``game_options.coin_reward_timing=end``."""
+PAPER_SETTING = "the paper's absolute frame and Coin reward paid at the end"
+DEFAULT_SETTING = "somlab's defaults (egocentric frame, incremental Coin reward)"
+
+# ----------------------------------------------------------------------------- quantities
+
+
+@dataclass
+class Derived:
+    """A quantity computed from measured ones. ``value`` (from the inputs' means, or from the
+    pooled evaluation episodes) is what checks use; ``per_seed`` holds the same quantity
+    computed seed by seed where the inputs pair by seed (one run per seed), for the std."""
+
+    value: float
+    seeds: list[int]
+    """The seeds of the inputs (all of them)."""
+    episodes: list[int]
+    """The inputs' last logged episode counts (traces: the training budget of the runs)."""
+    per_seed: dict[int, float] = field(default_factory=dict)
+    detail: dict[str, Any] = field(default_factory=dict)
+    """Extra numbers for report.json (counts of evaluation episodes, run ids, ...)."""
+    note: str = ""
+    """Shown beside the value in REPORT.md."""
+
+    @property
+    def mean(self) -> float:
+        return self.value
+
+    @property
+    def std(self) -> float:
+        good = [v for v in self.per_seed.values() if math.isfinite(v)]
+        return float(np.std(good, ddof=1)) if len(good) > 1 else math.nan
+
+    def to_dict(self) -> dict[str, Any]:
+        return {
+            "mean": self.value,
+            "std": self.std,
+            "n_seeds": len(self.seeds),
+            "seeds": list(self.seeds),
+            "per_seed": {str(s): v for s, v in self.per_seed.items()},
+            "episodes": [min(self.episodes), max(self.episodes)] if self.episodes else [],
+            **self.detail,
+        }
+
+
+def derive(fn: Callable[..., float], *inputs: Final) -> Derived:
+    """``fn`` of the inputs' means; per seed where every input has one run per seed."""
+    value = fn(*(x.mean for x in inputs))
+    by_seed = [dict(zip(x.seeds, x.values.tolist(), strict=True)) for x in inputs]
+    per_seed: dict[int, float] = {}
+    if all(len(d) == len(x.seeds) for d, x in zip(by_seed, inputs, strict=True)):
+        common = set.intersection(*(set(d) for d in by_seed))
+        per_seed = {s: fn(*(d[s] for d in by_seed)) for s in sorted(common)}
+    seeds = sorted(set().union(*(x.seeds for x in inputs)))
+    episodes = [e for x in inputs for e in x.episodes]
+    return Derived(value, seeds, episodes, per_seed)
+
+
+def rel_diff(a: float, b: float) -> float:
+    """|a − b| relative to the larger magnitude (0 when both are 0)."""
+    scale = max(abs(a), abs(b))
+    return abs(a - b) / scale if scale else 0.0
+
+
+def rel_margin(a: float, b: float) -> float:
+    """(a − b) relative to the larger magnitude (0 when both are 0): the signed
+    :func:`rel_diff`, comparable across games whatever their units."""
+    scale = max(abs(a), abs(b))
+    return (a - b) / scale if scale else 0.0
+
+
+def gain(lo: float, hi: float) -> float:
+    """The relative gain from ``lo`` to ``hi``: (hi − lo) / |lo| (nan when lo is 0)."""
+    return (hi - lo) / abs(lo) if lo else math.nan
+
+
+def in_range(x: float, lo: float, hi: float) -> bool:
+    return lo - RANGE_SLACK <= x <= hi + RANGE_SLACK
+
+
+def _finite(*xs: float) -> bool:
+    return all(isinstance(x, int | float) and math.isfinite(x) for x in xs)
+
+
+FINAL_TEXT = (
+    f"final = the mean of each run's last {FINAL_FRACTION:.0%} of logged points (at least "
+    "one), then the mean over seeds"
+)
 
 
 # ----------------------------------------------------------------------------- claims
@@ -80,26 +198,57 @@ class Claim:
     """The paper's statement (SPEC §6)."""
     measurement: str
     """What is measured and how the check is made."""
+    quote: str = ""
+    """The paper's sentence, verbatim (paper.tex), with where it stands."""
     values: dict[str, Any] = field(default_factory=dict)
-    """Numbers: a series as :meth:`Final.to_dict` (mean, std, seeds, episodes, runs), or a
-    plain number."""
+    """Quantities by name: :class:`Final` or :class:`Derived`."""
+    paper: dict[str, str] = field(default_factory=dict)
+    """The paper's value of each quantity (its words where it gives no number)."""
+    units: dict[str, str] = field(default_factory=dict)
+    """How a quantity is shown: "" (a number), "%" (a fraction as a percentage), "+%" (a
+    relative change), "ep" (episodes)."""
     checks: dict[str, bool] = field(default_factory=dict)
     missing: list[str] = field(default_factory=list)
+    notes: list[str] = field(default_factory=list)
+    """Lines under the claim (what the ablation says about it)."""
+    ablation: Claim | None = None
+    """The same claim measured on the ablation's runs (only where some check could be)."""
+    table: list[dict[str, Any]] = field(default_factory=list)
+    """The ablation's SOM-vs-NOM rows at equal episodes (one claim carries them)."""
+
+    def add(self, name: str, value: Final | Derived, paper: str, unit: str = "") -> None:
+        self.values[name] = value
+        self.paper[name] = paper
+        self.units[name] = unit
 
     @property
     def verdict(self) -> str:
         return verdict(self.checks, self.missing)
 
     def to_dict(self) -> dict[str, Any]:
-        return {
+        out = {
             "id": self.id,
             "claim": self.claim,
+            "quote": self.quote,
             "measurement": self.measurement,
             "values": _jsonable(self.values),
+            "paper": dict(self.paper),
             "checks": {name: bool(ok) for name, ok in self.checks.items()},
             "missing": list(self.missing),
+            "notes": list(self.notes),
             "verdict": self.verdict,
         }
+        if self.ablation is not None:
+            a = self.ablation
+            out["ablation"] = {
+                "name": ABLATION,
+                "values": _jsonable(a.values),
+                "checks": {name: bool(ok) for name, ok in a.checks.items()},
+                "missing": list(a.missing),
+            }
+        if self.table:
+            out["ablation_table"] = _jsonable(self.table)
+        return out
 
 
 def _main_steps() -> str:
@@ -115,7 +264,7 @@ def verdict(checks: dict[str, bool], missing: list[str]) -> str:
 
 
 def _jsonable(value: Any) -> Any:
-    if isinstance(value, Final):
+    if isinstance(value, Final | Derived):
         return _jsonable(value.to_dict())
     if isinstance(value, dict):
         return {str(k): _jsonable(v) for k, v in value.items()}
@@ -128,37 +277,37 @@ def _jsonable(value: Any) -> Any:
     return value
 
 
-def rel_diff(a: float, b: float) -> float:
-    """|a − b| relative to the larger magnitude (0 when both are 0)."""
-    scale = max(abs(a), abs(b))
-    return abs(a - b) / scale if scale else 0.0
+# ----------------------------------------------------------------------------- measuring
 
-
-def in_range(x: float, lo: float, hi: float) -> bool:
-    return lo - RANGE_SLACK <= x <= hi + RANGE_SLACK
-
-
-FINAL_TEXT = (
-    f"final = the mean of each run's last {FINAL_FRACTION:.0%} of logged points (at least "
-    "one), then the mean over seeds"
-)
+PRETRAIN_KEYS = ("pretrain/recipe/win", "pretrain/recipe/win_opponent")
+PRED_KEY = "pred/action_acc"
+RATE_KEY = "perf/episodes_per_s"
+ACC_KEY = "som/inference_acc"
 
 
 class Measurements:
-    """Everything the claims need, read once from MLflow."""
+    """Everything the claims need, read once from MLflow: the main runs, or (``ablation``)
+    the runs tagged ``somlab.ablation`` = ``ablation`` (no eval traces, no sweep)."""
 
-    def __init__(self) -> None:
-        self.runs = {game: train_runs(game) for game in GAMES}
+    def __init__(self, ablation: str | None = None) -> None:
+        self.ablation = ablation
+        self.runs = {game: train_runs(game, ablation=ablation) for game in GAMES}
         keys = {
-            "coin": ["train/reward", "coin/self", "coin/other", "coin/neither"],
-            "recipe": ["recipe/win", "recipe/win_opponent"],
+            "coin": ["train/reward", "coin/self", "coin/other", "coin/neither", PRED_KEY],
+            "recipe": ["recipe/win", "recipe/win_opponent", *PRETRAIN_KEYS],
             "door": ["door/success"],
         }
         self.cache = {
-            game: histories(self.runs[game], [*keys[game], "som/inference_acc"]) for game in GAMES
+            game: histories(self.runs[game], [*keys[game], ACC_KEY, RATE_KEY]) for game in GAMES
         }
-        self.traces = {game: eval_traces(game) for game in GAMES}
-        self.sweeps = {game: inference_steps.sweep(game) for game in GAMES}
+        if ablation is None:
+            self.traces = {game: eval_traces(game) for game in GAMES}
+            self.sweeps = {game: inference_steps.sweep(game) for game in GAMES}
+        else:  # the protocol neither evaluates nor sweeps the ablation's runs
+            self.traces = {
+                g: (pd.DataFrame(), [f"{g}: ablation runs have no eval traces"]) for g in GAMES
+            }
+            self.sweeps = {g: ({}, [f"{g}: ablation runs have no sweep"]) for g in GAMES}
 
     def final(self, game: str, model: str, key: str) -> tuple[Final | None, list[str]]:
         """Final ``key`` of ``model`` playing itself, or the reason it is missing."""
@@ -190,6 +339,9 @@ def _finals_of(
     return out, missing
 
 
+# ----------------------------------------------------------------------------- Coin
+
+
 def coin_claims(m: Measurements) -> list[Claim]:
     claims = []
     reward, lacking = _finals_of(m, "coin", ("som", *BASELINES), "train/reward")
@@ -198,9 +350,11 @@ def coin_claims(m: Measurements) -> list[Claim]:
         "Coin: SOM earns more reward than NOM, IPP and SPP.",
         f"Final train/reward ({FINAL_TEXT}) of each model; check SOM's mean > each "
         "baseline's mean.",
-        values={f"reward/{k}": v for k, v in reward.items()},
+        quote="§4.2 (Coin Game): “Our model clearly outperforms all the baselines on this task.”",
         missing=lacking,
     )
+    for k, v in reward.items():
+        c.add(f"reward/{k}", v, "highest of the four" if k == "som" else "< SOM")
     if "som" in reward:
         for b in BASELINES:
             if b in reward:
@@ -213,9 +367,12 @@ def coin_claims(m: Measurements) -> list[Claim]:
         "Coin: TOG (told the other's true goal) is the upper bound.",
         f"Final train/reward ({FINAL_TEXT}); check TOG's mean >= the mean of each of SOM, "
         "NOM, IPP, SPP.",
-        values={f"reward/{k}": v for k, v in reward.items()},
+        quote="§4.2: “We also show the empirical upper bound on the reward using the model "
+        "which takes as input the true color assigned to the other agent.”",
         missing=lacking,
     )
+    for k, v in reward.items():
+        c.add(f"reward/{k}", v, "upper bound" if k == "tog" else "<= TOG")
     if "tog" in reward:
         for k in ("som", *BASELINES):
             if k in reward:
@@ -232,56 +389,207 @@ def coin_claims(m: Measurements) -> list[Claim]:
             if found is not None:
                 counts[model][kind] = found
     complete = {k for k, v in counts.items() if len(v) == 3}
+    coins = "coins per agent and episode"
 
     c = Claim(
         "coin-tog-strategy",
         "Coin: TOG collects as many Other as Self coins, and few Neither.",
-        f"Final coin/self, coin/other, coin/neither of TOG (coins per agent and episode; "
-        f"{FINAL_TEXT}); check |Other − Self| < {ABOUT_EQUAL:.0%} of the larger, and "
-        f"Neither <= {FEW:.0%} of Self.",
-        values={f"tog/{k}": v for k, v in counts["tog"].items()},
+        f"Final coin/self, coin/other, coin/neither of TOG ({coins}; {FINAL_TEXT}); check "
+        f"|Other − Self| < {ABOUT_EQUAL:.0%} of the larger, and Neither <= {FEW:.0%} of Self.",
+        quote="Figure 2 caption: “The TOG model learns to collect just as many Self as Other "
+        "coins”; the optimal strategy has “no Neither coins”.",
         missing=count_missing["tog"],
     )
+    paper = {"self": "= Other", "other": "= Self", "neither": "none (optimal)"}
+    for kind, v in counts["tog"].items():
+        c.add(f"tog/{kind}", v, paper[kind])
     if "tog" in complete:
-        t = {k: v.mean for k, v in counts["tog"].items()}
-        c.values["tog/rel_diff_other_self"] = rel_diff(t["other"], t["self"])
-        c.checks["Other ≈ Self"] = rel_diff(t["other"], t["self"]) < ABOUT_EQUAL
-        c.checks["few Neither"] = t["neither"] <= FEW * t["self"]
+        t = counts["tog"]
+        diff = derive(rel_diff, t["other"], t["self"])
+        c.add("tog/|Other − Self| / larger", diff, "0 (“just as many”)", "%")
+        c.checks["Other ≈ Self"] = diff.value < ABOUT_EQUAL
+        c.checks["few Neither"] = t["neither"].mean <= FEW * t["self"].mean
     claims.append(c)
 
     c = Claim(
         "coin-som-other-neither",
-        "Coin: SOM collects clearly more Other than Neither coins.",
-        f"Final coin/other and coin/neither of SOM ({FINAL_TEXT}); check Other > Neither by "
-        f"at least {ABOUT_EQUAL:.0%} of Other.",
-        values={f"som/{k}": v for k, v in counts["som"].items()},
+        "Coin: SOM collects clearly more Other than Neither coins, though not as many Other as "
+        "Self.",
+        f"Final coin/self, coin/other, coin/neither of SOM ({coins}; {FINAL_TEXT}); margins "
+        f"relative to the larger; check Other − Neither >= {ABOUT_EQUAL:.0%} of Other, and "
+        f"Self − Other >= {ABOUT_EQUAL:.0%} of Self (“not as many”: the negation of TOG's "
+        "“as many”).",
+        quote="§4.2: “SOM also learns to collect significantly more Other than Neither coins "
+        "(although not as many as Self coins)”.",
         missing=count_missing["som"],
     )
+    paper = {"self": "> Other", "other": "> Neither, < Self", "neither": "< Other"}
+    for kind, v in counts["som"].items():
+        c.add(f"som/{kind}", v, paper[kind])
     if "som" in complete:
-        s = {k: v.mean for k, v in counts["som"].items()}
-        c.values["som/rel_diff_other_neither"] = rel_diff(s["other"], s["neither"])
-        c.checks["Other clearly > Neither"] = (
-            s["other"] > s["neither"] and rel_diff(s["other"], s["neither"]) >= ABOUT_EQUAL
-        )
+        s = counts["som"]
+        on = derive(rel_margin, s["other"], s["neither"])
+        so = derive(rel_margin, s["self"], s["other"])
+        c.add("som/(Other − Neither) / larger", on, "“significantly more”", "%")
+        c.add("som/(Self − Other) / larger", so, "> 0 (“not as many”)", "%")
+        c.checks["Other clearly > Neither"] = on.value >= ABOUT_EQUAL
+        c.checks["Other clearly < Self"] = so.value >= ABOUT_EQUAL
     claims.append(c)
 
     c = Claim(
         "coin-baselines-other-neither",
-        "Coin: NOM, IPP and SPP collect about as many Other as Neither coins.",
-        f"Final coin/other and coin/neither of each baseline ({FINAL_TEXT}); check "
-        f"|Other − Neither| < {ABOUT_EQUAL:.0%} of the larger, for each.",
+        "Coin: NOM, IPP and SPP collect clearly more Self than Other coins, and about as many "
+        "Other as Neither.",
+        f"Final coin/self, coin/other, coin/neither of each baseline ({coins}; {FINAL_TEXT}); "
+        f"check, for each, Self − Other >= {ABOUT_EQUAL:.0%} of Self and |Other − Neither| < "
+        f"{ABOUT_EQUAL:.0%} of the larger.",
+        quote="§4.2: “the agents trained with the three baseline models collect significantly "
+        "more Self coins, and as many Other as Neither coins on average.”",
         missing=[x for b in BASELINES for x in count_missing[b]],
     )
+    paper = {"self": "> Other", "other": "= Neither", "neither": "= Other"}
     for b in BASELINES:
-        for kind in ("other", "neither"):
-            if kind in counts[b]:
-                c.values[f"{b}/{kind}"] = counts[b][kind]
+        for kind, v in counts[b].items():
+            c.add(f"{b}/{kind}", v, paper[kind])
         if b in complete:
-            o, n = counts[b]["other"].mean, counts[b]["neither"].mean
-            c.values[f"{b}/rel_diff_other_neither"] = rel_diff(o, n)
-            c.checks[f"{LABEL[b]}: Other ≈ Neither"] = rel_diff(o, n) < ABOUT_EQUAL
+            x = counts[b]
+            so = derive(rel_margin, x["self"], x["other"])
+            on = derive(rel_diff, x["other"], x["neither"])
+            c.add(f"{b}/(Self − Other) / larger", so, "“significantly more”", "%")
+            c.add(f"{b}/|Other − Neither| / larger", on, "0 (“as many”)", "%")
+            c.checks[f"{LABEL[b]}: Self clearly > Other"] = so.value >= ABOUT_EQUAL
+            c.checks[f"{LABEL[b]}: Other ≈ Neither"] = on.value < ABOUT_EQUAL
     claims.append(c)
+
+    acc, lacking = _finals_of(m, "coin", ("ipp", "spp"), PRED_KEY)
+    c = Claim(
+        "coin-prediction-accuracy",
+        "Coin: IPP and SPP predict the other's actions with an accuracy of about 50%.",
+        f"Final {PRED_KEY} (the fraction of the other's actions that the model's action "
+        f"predictor gets right; {FINAL_TEXT}) of IPP and SPP on Coin; check each in "
+        f"[{0.50 - RANGE_SLACK:.0%}, {0.50 + RANGE_SLACK:.0%}].",
+        quote="§4.2: “Even if IPP and SPP are able to predict the actions of the other player "
+        "with an accuracy of about 50%, they do not learn to distinguish between the coins”.",
+        missing=lacking,
+    )
+    for model, v in acc.items():
+        c.add(f"{model}/action prediction accuracy", v, "about 50%", "%")
+        c.checks[f"{LABEL[model]} ≈ 50%"] = in_range(v.mean, 0.50, 0.50)
+    claims.append(c)
+    claims.append(_coin_timing_claim(m))
     return claims
+
+
+def first_settled(steps: np.ndarray, ok: np.ndarray) -> float | None:
+    """The first episode of ``steps`` from which ``ok`` holds at every later point (None
+    when it fails at the last)."""
+    ok = np.asarray(ok, dtype=bool)
+    if ok.size == 0 or not ok[-1]:
+        return None
+    bad = np.flatnonzero(~ok)
+    return float(steps[bad[-1] + 1 if bad.size else 0])
+
+
+def level_episode(steps: np.ndarray, values: np.ndarray, final: float) -> float | None:
+    """Where a curve reaches its level (:data:`LEVEL_FRACTION` of its rise to ``final``)."""
+    if values.size == 0:
+        return None
+    threshold = values[0] + LEVEL_FRACTION * (final - values[0])
+    return first_settled(steps, values >= threshold)
+
+
+def _separation_curve(other: RunCurve, neither: RunCurve) -> RunCurve:
+    """Per logged point (1 − ABOUT_EQUAL) · Other − Neither: > 0 where Other is clearly
+    more than Neither (the check of ``coin-som-other-neither``)."""
+    common, io, ineither = np.intersect1d(other.steps, neither.steps, return_indices=True)
+    values = (1 - ABOUT_EQUAL) * other.values[io] - neither.values[ineither]
+    return RunCurve(other.run_id, other.seed, common, values)
+
+
+def _coin_timing_claim(m: Measurements) -> Claim:
+    c = Claim(
+        "coin-accuracy-with-separation",
+        "Coin: SOM's inference accuracy reaches its level (about 75%) at about the time SOM "
+        "starts to collect clearly more Other than Neither coins (both ≈ 2M episodes).",
+        f"SOM's curves on Coin, mean over seeds (Figures 2 and 5). Level episode: the first "
+        f"logged episode from which the mean {ACC_KEY} stays above {LEVEL_FRACTION:.0%} of "
+        "its rise from the first point to its final value. Separation episode: the first "
+        f"from which the mean coin/other stays more than coin/neither by >= {ABOUT_EQUAL:.0%} "
+        "of Other. Check that SOM separates, and that the two episodes are at most "
+        f"{COINCIDE:.0%} of the training episodes apart. ± from the same episodes found on "
+        "each seed's own curves.",
+        quote="§4.5: “the SOM agent starts distinguishing Other from Neither coins after "
+        "approximately 2M training epochs, which coincides with the time when the mean "
+        "accuracy of the inferred goal converges to ∼75%.”",
+    )
+    rows = runs_of(m.runs["coin"], "som")
+    if rows.empty:
+        c.missing.append(missing_model("coin", "som"))
+        return c
+    cache = m.cache["coin"]
+    acc = curves_of(rows, ACC_KEY, cache)
+    others = {x.run_id: x for x in curves_of(rows, "coin/other", cache)}
+    neithers = {x.run_id: x for x in curves_of(rows, "coin/neither", cache)}
+    sep = [_separation_curve(o, neithers[r]) for r, o in others.items() if r in neithers]
+    for curves, key in ((acc, ACC_KEY), (sep, "coin/other and coin/neither")):
+        if not curves:
+            c.missing.append(missing_metric("coin", "model som", key))
+    if not acc or not sep:
+        return c
+    acc_final = finals(acc)
+    c.add("som/inference accuracy (final)", acc_final, "∼75%", "%")
+    acc_band, sep_band = band(acc), band(sep)
+    t_level = level_episode(acc_band.grid, acc_band.mean, acc_final.mean)
+    t_sep = first_settled(sep_band.grid, sep_band.mean > 0)
+    length = float(max(acc_band.grid[-1], sep_band.grid[-1]))
+    seeds = sorted({x.seed for x in acc} | {x.seed for x in sep})
+    episodes = [x.last_step for x in acc]
+    per_level = {x.seed: level_episode(x.steps, x.values, x.final) for x in acc}
+    per_sep = {x.seed: first_settled(x.steps, x.values > 0) for x in sep}
+    nan = math.nan
+    c.add(
+        "som/episode accuracy levels",
+        Derived(
+            nan if t_level is None else t_level,
+            seeds,
+            episodes,
+            {s: v for s, v in per_level.items() if v is not None},
+        ),
+        "≈ 2M",
+        "ep",
+    )
+    c.add(
+        "som/episode Other separates from Neither",
+        Derived(
+            nan if t_sep is None else t_sep,
+            seeds,
+            episodes,
+            {s: v for s, v in per_sep.items() if v is not None},
+            note="" if t_sep is not None else "never (not at the last logged point)",
+        ),
+        "≈ 2M",
+        "ep",
+    )
+    c.checks["SOM separates Other from Neither"] = t_sep is not None
+    if t_level is not None and t_sep is not None:
+        per = {
+            s: abs(per_level[s] - per_sep[s]) / length
+            for s in per_level
+            if per_level.get(s) is not None and per_sep.get(s) is not None
+        }
+        apart = Derived(
+            abs(t_level - t_sep) / length,
+            seeds,
+            episodes,
+            per,
+            detail={"training_episodes": length},
+        )
+        c.add("som/|level − separation| / training episodes", apart, "≈ 0 (“coincides”)", "%")
+        c.checks["the two coincide"] = apart.value <= COINCIDE
+    return c
+
+
+# ----------------------------------------------------------------------------- Recipe
 
 
 def recipe_claims(m: Measurements) -> list[Claim]:
@@ -289,33 +597,47 @@ def recipe_claims(m: Measurements) -> list[Claim]:
         "final win fraction (recipe/win for the player in slot 0, recipe/win_opponent for "
         f"slot 1; runs of both slot orders pooled; {FINAL_TEXT})"
     )
-    claims = []
+    claims = [_pretrain_claim(m)]
     c = Claim(
         "recipe-som-wins",
         "Recipe: SOM wins about 75–80% of games against NOM, IPP and SPP.",
         f"SOM's {win_text} in the pairings SOM–NOM, SOM–IPP, SOM–SPP; check each in "
         f"[{0.75 - RANGE_SLACK:.0%}, {0.80 + RANGE_SLACK:.0%}].",
+        quote="§4.3 (Recipe Game): “SOM significantly outperfroms [sic] NOM, IPP, and SPP, winning "
+        "∼75-80% of the time”.",
+    )
+    d = Claim(
+        "recipe-baselines-win-little",
+        "Recipe: NOM, IPP and SPP win only about 15–20% of games against SOM.",
+        f"The baseline's {win_text} in the pairings SOM–NOM, SOM–IPP, SOM–SPP; check each in "
+        f"[{0.15 - RANGE_SLACK:.0%}, {0.20 + RANGE_SLACK:.0%}].",
+        quote="§4.3: “while the baselines can only win ∼15-20% of the games.”",
     )
     for b in BASELINES:
         som, other, miss = m.pair("som", b)
         c.missing += miss
+        d.missing += miss
         if som is not None:
-            c.values[f"som-vs-{b}/som"] = som
-            c.values[f"som-vs-{b}/{b}"] = other
+            c.add(f"som-vs-{b}/som", som, "∼75–80%", "%")
+            d.add(f"som-vs-{b}/{b}", other, "∼15–20%", "%")
             c.checks[f"SOM vs {LABEL[b]} in range"] = in_range(som.mean, 0.75, 0.80)
-    claims.append(c)
+            d.checks[f"{LABEL[b]} vs SOM in range"] = in_range(other.mean, 0.15, 0.20)
+    claims += [c, d]
 
     nom, spp, miss = m.pair("nom", "spp")
     c = Claim(
         "recipe-spp-ties-nom",
         "Recipe: SPP ties NOM.",
         f"Each player's {win_text} in NOM–SPP; check |SPP − NOM| <= {TIE:.0%} (absolute).",
+        quote="§4.3: “SPP ties against NOM”.",
         missing=miss,
     )
     if nom is not None:
-        c.values.update({"nom-vs-spp/nom": nom, "nom-vs-spp/spp": spp})
-        c.values["difference"] = spp.mean - nom.mean
-        c.checks["|SPP − NOM| <= tie"] = abs(spp.mean - nom.mean) <= TIE
+        c.add("nom-vs-spp/nom", nom, "= SPP", "%")
+        c.add("nom-vs-spp/spp", spp, "= NOM", "%")
+        diff = derive(lambda a, b: b - a, nom, spp)
+        c.add("difference", diff, "0 (a tie)", "%")
+        c.checks["|SPP − NOM| <= tie"] = abs(diff.value) <= TIE
     claims.append(c)
 
     som, tog, miss = m.pair("som", "tog")
@@ -323,12 +645,15 @@ def recipe_claims(m: Measurements) -> list[Claim]:
         "recipe-tog-beats-som",
         "Recipe: TOG beats SOM clearly.",
         f"Each player's {win_text} in SOM–TOG; check TOG − SOM >= {CLEAR_MARGIN:.0%} (absolute).",
+        quote="§4.3: “TOG outperforms SOM by a large margin.”",
         missing=miss,
     )
     if som is not None:
-        c.values.update({"som-vs-tog/som": som, "som-vs-tog/tog": tog})
-        c.values["difference"] = tog.mean - som.mean
-        c.checks["TOG − SOM >= clear margin"] = tog.mean - som.mean >= CLEAR_MARGIN
+        c.add("som-vs-tog/som", som, "< TOG", "%")
+        c.add("som-vs-tog/tog", tog, "> SOM", "%")
+        diff = derive(lambda a, b: b - a, som, tog)
+        c.add("difference", diff, "“a large margin”", "%")
+        c.checks["TOG − SOM >= clear margin"] = diff.value >= CLEAR_MARGIN
     claims.append(c)
 
     c = Claim(
@@ -337,125 +662,335 @@ def recipe_claims(m: Measurements) -> list[Claim]:
         "For each model playing itself, the win fraction of one player (per logged point the "
         f"mean of both slots' win fractions; {FINAL_TEXT}); check each in "
         f"[{0.40 - RANGE_SLACK:.0%}, {0.50 + RANGE_SLACK:.0%}].",
+        quote="§4.3: “We also played the same types of agents against each other and they all "
+        "win ∼40-50% of the games.”",
     )
     for model in MODELS:
         win, _, miss = m.pair(model, model)
         c.missing += miss
         if win is not None:
-            c.values[f"{model}-vs-{model}"] = win
+            c.add(f"{model}-vs-{model}", win, "∼40–50%", "%")
             c.checks[f"{LABEL[model]}–{LABEL[model]} in range"] = in_range(win.mean, 0.40, 0.50)
     claims.append(c)
     return claims
 
 
+def _pretrain_claim(m: Measurements) -> Claim:
+    c = Claim(
+        "recipe-pretrain-crafting",
+        "Recipe: every model crafts its recipe about 90% of the time in pre-training (the "
+        "game without overlapping recipes).",
+        "For each model playing itself, the final crafting fraction of pre-training "
+        f"({' and '.join(PRETRAIN_KEYS)}, per logged point the mean of both slots; "
+        f"{FINAL_TEXT}). SOM pre-trains as NOM (it starts from a pre-trained NOM network). "
+        f"Check each in [{0.90 - RANGE_SLACK:.0%}, {0.90 + RANGE_SLACK:.0%}].",
+        quote="§4.3: “All of the models learn to craft their assigned recipes ∼90% of the time "
+        "on this simpler task.”",
+    )
+    runs, cache = m.runs["recipe"], m.cache["recipe"]
+    a, b = PRETRAIN_KEYS
+    for model in MODELS:
+        rows = runs_of(runs, model)
+        if rows.empty:
+            c.missing.append(missing_pair(model, model))
+            continue
+        both = [
+            mean_of_curves(cache[(r, a)], cache[(r, b)])
+            for r in rows["run_id"]
+            if (r, a) in cache and (r, b) in cache
+        ]
+        found = finals(both)
+        if found is None:
+            c.missing.append(missing_metric("recipe", f"pair {model}-vs-{model}", a))
+            continue
+        c.add(f"{model}-vs-{model}/pre-training crafting", found, "∼90%", "%")
+        c.checks[f"{LABEL[model]} ≈ 90%"] = in_range(found.mean, 0.90, 0.90)
+    return c
+
+
+# ----------------------------------------------------------------------------- Door
+
+
 def door_claims(m: Measurements) -> list[Claim]:
     success, lacking = _finals_of(m, "door", ("som", *BASELINES), "door/success")
-    text = f"Final door/success ({FINAL_TEXT}) of each model"
     c = Claim(
         "door-som-beats-baselines",
         "Door: SOM beats NOM, IPP and SPP.",
-        f"{text}; check SOM's mean > each baseline's mean.",
-        values={f"success/{k}": v for k, v in success.items()},
+        f"Final door/success ({FINAL_TEXT}) of each model; check SOM's mean > each baseline's "
+        "mean.",
+        quote="§4.4 (Door Game): “While our model is still able to outperform the three "
+        "baselines”; Figure 4: “On average, SOM performs better than all the baselines.”",
         missing=list(lacking),
     )
-    d = Claim(
-        "door-smaller-margin",
-        "Door: SOM's margin is smaller over IPP and SPP than over NOM.",
-        f"{text}; margin = SOM − baseline; check margin(NOM) > margin(IPP) and > margin(SPP).",
-        missing=list(lacking),
-    )
+    for k, v in success.items():
+        c.add(f"success/{k}", v, "highest of the four" if k == "som" else "< SOM", "%")
     if "som" in success:
         for b in BASELINES:
             if b in success:
                 c.checks[f"SOM > {LABEL[b]}"] = success["som"].mean > success[b].mean
-                d.values[f"margin/{b}"] = success["som"].mean - success[b].mean
-        if "nom" in success:
-            for b in ("ipp", "spp"):
-                if b in success:
-                    d.checks[f"margin NOM > margin {LABEL[b]}"] = (
-                        d.values["margin/nom"] > d.values[f"margin/{b}"]
-                    )
-    return [c, d]
+    return [c, _door_margin_claim(m, success, lacking)]
+
+
+def _door_margin_claim(m: Measurements, success: dict[str, Final], lacking: list[str]) -> Claim:
+    d = Claim(
+        "door-smaller-margin",
+        "Door: SOM's margin over IPP and SPP is smaller than its margins in Coin and Recipe, "
+        "and over SPP it is only slight.",
+        "Margin of SOM over a baseline = (SOM − baseline) / the larger of the two (comparable "
+        "across games), on final scores "
+        f"({FINAL_TEXT}): Coin train/reward of each model playing itself, Recipe the win "
+        "fractions of SOM and of the baseline in their pairing, Door door/success. Check, for "
+        "IPP and SPP, Door's margin < Coin's and < Recipe's; and on Door 0 < margin over SPP < "
+        f"{ABOUT_EQUAL:.0%} (“slightly”).",
+        quote="§4.4: “the gap between the performance of our model and that of IPP or SPP "
+        "(…) is smaller than in the previous tasks.” §4.5: “This explains in part why the "
+        "SOM agent only slightly outperforms the SPP baseline.”",
+        missing=list(lacking),
+    )
+    reward, coin_missing = _finals_of(m, "coin", ("som", "ipp", "spp"), "train/reward")
+    d.missing += coin_missing
+    scores: dict[str, dict[str, tuple[Final, Final]]] = {"coin": {}, "recipe": {}, "door": {}}
+    for b in ("ipp", "spp"):
+        if "som" in reward and b in reward:
+            scores["coin"][b] = (reward["som"], reward[b])
+        som, other, miss = m.pair("som", b)
+        d.missing += miss
+        if som is not None:
+            scores["recipe"][b] = (som, other)
+        if "som" in success and b in success:
+            scores["door"][b] = (success["som"], success[b])
+    margins: dict[str, dict[str, Derived]] = {g: {} for g in GAMES}
+    paper = {"coin": "larger than Door's", "recipe": "larger than Door's", "door": "smaller"}
+    for game in GAMES:
+        for b, (som, other) in scores[game].items():
+            margins[game][b] = derive(rel_margin, som, other)
+            text = paper[game] + (" and slight" if game == "door" and b == "spp" else "")
+            d.add(f"{game}/margin over {b}", margins[game][b], text, "%")
+    for b in ("ipp", "spp"):
+        door = margins["door"].get(b)
+        if door is None:
+            continue
+        for game in ("coin", "recipe"):
+            if b in margins[game]:
+                d.checks[f"margin over {LABEL[b]}: Door < {GAME_TITLE[game]}"] = (
+                    door.value < margins[game][b].value
+                )
+    if "spp" in margins["door"]:
+        d.checks["Door: SOM beats SPP only slightly"] = (
+            0 < margins["door"]["spp"].value < ABOUT_EQUAL
+        )
+    return d
+
+
+# ----------------------------------------------------------------------------- inference
+
+
+def _trace_fraction(
+    rows: pd.DataFrame, runs: pd.DataFrame, of: Callable[[pd.DataFrame], tuple[int, int]]
+) -> Derived:
+    """A fraction ``hits / total`` over the pooled trace rows, and per seed; ``of(rows)``
+    returns ``(hits, total)``."""
+    hits, total = of(rows)
+    per_seed = {}
+    for seed, sub in rows.groupby("seed"):
+        h, t = of(sub)
+        if t:
+            per_seed[int(seed)] = h / t
+    sources = runs[runs["run_id"].isin(rows["source_run"].unique())]
+    return Derived(
+        hits / total if total else math.nan,
+        sorted(int(s) for s in rows["seed"].unique()),
+        [int(e) for e in sources["episodes"]],
+        per_seed,
+        detail={
+            "hits": int(hits),
+            "total": int(total),
+            "eval_runs": sorted(rows["eval_run"].unique().tolist()),
+        },
+        note=f"{hits} of {total}",
+    )
+
+
+def _within_5(rows: pd.DataFrame) -> tuple[int, int]:
+    t = rows.loc[rows["inferred"].astype(bool), "t_inf"].to_numpy(dtype=int)
+    return int((t <= inference_cdf.WITHIN).sum()), int(t.size)
+
+
+def _inferred(rows: pd.DataFrame) -> tuple[int, int]:
+    return int(rows["inferred"].astype(bool).sum()), int(len(rows))
 
 
 def inference_claims(m: Measurements) -> list[Claim]:
-    key = "som/inference_acc"
     acc: dict[str, Final] = {}
+    curves: dict[str, list[RunCurve]] = {}
     missing: list[str] = []
     for game in GAMES:
         groups = som_runs(m.runs[game], game)
         if not groups:
             missing.append(missing_model(game, "som"))
         for label, rows in groups.items():
-            found = finals(curves_of(rows, key, m.cache[game]))
-            if found is None:
-                missing.append(missing_metric(game, label, key))
+            found = curves_of(rows, ACC_KEY, m.cache[game])
+            if not found:
+                missing.append(missing_metric(game, label, ACC_KEY))
             else:
-                acc[f"{game}/{label}"] = found
+                acc[f"{game}/{label}"] = finals(found)
+                curves[f"{game}/{label}"] = found
     a = Claim(
         "inference-accuracy-range",
         "SOM's inference accuracy converges to about 60–80% in all games.",
-        f"Final som/inference_acc ({FINAL_TEXT}) of SOM's runs, per game (Recipe: per "
+        f"Final {ACC_KEY} ({FINAL_TEXT}) of SOM's runs, per game (Recipe: per "
         f"pairing SOM plays in); check each in [{0.60 - RANGE_SLACK:.0%}, "
         f"{0.80 + RANGE_SLACK:.0%}].",
-        values=dict(acc),
+        quote="§4.5: “In all the games, the SOM agent learns to infer the other player's goal "
+        "with a mean accuracy ranging from ∼60−80%.”",
         missing=list(missing),
     )
     for name, found in acc.items():
+        a.add(name, found, "∼60–80%", "%")
         a.checks[f"{name} in range"] = in_range(found.mean, 0.60, 0.80)
     b = Claim(
         "inference-accuracy-coin",
         "On Coin SOM's inference accuracy converges to about 75%.",
-        f"Final som/inference_acc of SOM on Coin ({FINAL_TEXT}); check in "
+        f"Final {ACC_KEY} of SOM on Coin ({FINAL_TEXT}); check in "
         f"[{0.75 - RANGE_SLACK:.0%}, {0.75 + RANGE_SLACK:.0%}].",
-        values={k: v for k, v in acc.items() if k.startswith("coin/")},
+        quote="§4.5: “the mean accuracy of the inferred goal converges to ∼75%.”",
         missing=[x for x in missing if x.startswith("coin:")],
     )
     if "coin/SOM" in acc:
+        b.add("coin/SOM", acc["coin/SOM"], "∼75%", "%")
         b.checks["Coin ≈ 75%"] = in_range(acc["coin/SOM"].mean, 0.75, 0.75)
+    return [a, b, _spread_claim(curves, missing), *_trace_claims(m)]
 
-    summaries: dict[str, dict[str, Any]] = {}
+
+def _spread_claim(curves: dict[str, list[RunCurve]], missing: list[str]) -> Claim:
+    c = Claim(
+        "inference-door-spread",
+        "SOM's inference accuracy varies most over seeds on Door.",
+        f"Spread of a game's {ACC_KEY} curves (Figure 5's band): the sample std over seeds at "
+        "each episode of the common grid, averaged over the grid; per game, and on Recipe per "
+        "pairing SOM plays in; only series of at least 2 seeds. Check Door's spread > every "
+        "other series'.",
+        quote="§4.5: “The Door Game (right) presents higher variance since the agents learn "
+        "to use and infer the other's goal at different stages during training.”",
+        missing=list(missing),
+    )
+    spread: dict[str, Derived] = {}
+    for name, found in curves.items():
+        if len(found) < 2:
+            c.notes.append(f"{name} left out: 1 seed (a spread needs 2).")
+            continue
+        b = band(found)
+        spread[name] = Derived(
+            float(b.std.mean()),
+            list(b.seeds),
+            [x.last_step for x in found],
+            detail={"grid_points": int(b.grid.size)},
+            note="itself a std over seeds",
+        )
+        c.add(
+            f"{name}/spread",
+            spread[name],
+            "largest" if name.startswith("door/") else "< Door's",
+            "%",
+        )
+    for game in GAMES:
+        if any(name.startswith(f"{game}/") for name in curves) and not any(
+            name.startswith(f"{game}/") for name in spread
+        ):
+            c.missing.append(f"{game}: SOM's {ACC_KEY} has 1 seed per series (a spread needs 2)")
+    door = spread.get("door/SOM")
+    if door is not None:
+        for name, s in spread.items():
+            if not name.startswith("door/"):
+                c.checks[f"Door > {name}"] = door.value > s.value
+    return c
+
+
+def _trace_claims(m: Measurements) -> list[Claim]:
     trace_missing: dict[str, list[str]] = {}
+    within: dict[str, Derived] = {}
+    inferred: dict[str, Derived] = {}
     for game in GAMES:
         rows, lacking = m.traces[game]
         trace_missing[game] = list(lacking)
-        if not rows.empty:
-            summaries[game] = inference_cdf.summary(rows)
-            if not summaries[game]["inferred"]:
-                trace_missing[game].append(f"{game}: the SOM eval traces hold no inferred episode")
-                del summaries[game]
+        if rows.empty:
+            continue
+        inferred[game] = _trace_fraction(rows, m.runs[game], _inferred)
+        if not inferred[game].detail["hits"]:
+            trace_missing[game].append(f"{game}: the SOM eval traces hold no inferred episode")
+            continue
+        within[game] = _trace_fraction(rows, m.runs[game], _within_5)
+    source = (
+        "From the eval_trace.json tables of evaluation runs of SOM's finished training runs "
+        "(the SOM slots' episodes, all evaluations of a run pooled; per seed for the ±)"
+    )
     trace_text = (
-        "From the eval_trace.json tables of evaluation runs of SOM's finished training runs: "
-        "over the SOM slots' episodes whose goal was inferred (inferred = true), the fraction "
+        f"{source}: over the episodes whose goal was inferred (inferred = true), the fraction "
         f"with t_inf <= {inference_cdf.WITHIN} (t_inf = game step, 1-based, both agents' "
         "turns counted)"
     )
+    f = Claim(
+        "inference-inferred-fraction",
+        "The other's goal is inferred in roughly 70–80% of the evaluation episodes.",
+        f"{source}: the fraction of episodes whose goal was inferred (the estimate is right "
+        "at the end and stays right from some step on); check each game in "
+        f"[{0.70 - RANGE_SLACK:.0%}, {0.80 + RANGE_SLACK:.0%}].",
+        quote="Figure 6 caption: “The distribution is computed over the subset of runs in "
+        "which the goal is correctly inferred before the end of the game (∼70−80% of all "
+        "runs).”",
+        missing=[x for g in GAMES for x in trace_missing[g] if "no inferred episode" not in x],
+    )
+    for game, v in inferred.items():
+        f.add(f"{game}/inferred", v, "∼70–80%", "%")
+        f.checks[f"{game} in range"] = in_range(v.value, 0.70, 0.80)
     c = Claim(
         "inference-within-5",
         "In Coin and Recipe, 80% of correct inferences happen within the first five steps.",
         f"{trace_text}; check >= {WITHIN_5_TARGET - RANGE_SLACK:.0%} in Coin and in Recipe.",
-        values={g: summaries[g] for g in ("coin", "recipe") if g in summaries},
+        quote="§4.5: “In the Coin (blue) and Recipe (red) games, 80% of the times the agent "
+        "correctly infers the goal of the other, it does so in the first five steps.”",
         missing=trace_missing["coin"] + trace_missing["recipe"],
     )
     for game in ("coin", "recipe"):
-        if game in summaries:
-            c.checks[f"{game} within 5 steps"] = (
-                summaries[game]["within_5"] >= WITHIN_5_TARGET - RANGE_SLACK
-            )
+        if game in within:
+            c.add(f"{game}/within_5", within[game], "80%", "%")
+            c.checks[f"{game} within 5 steps"] = within[game].value >= WITHIN_5_TARGET - RANGE_SLACK
     d = Claim(
         "inference-door-slower",
         "Door needs more steps to infer the other's goal than Coin and Recipe.",
         f"{trace_text}; check Door's fraction < Coin's and < Recipe's.",
-        values=dict(summaries),
+        quote="§4.5: “The distribution for the Door (green) game indicates that the agent "
+        "needs more steps on average to correctly infer the goal.”",
         missing=[x for g in GAMES for x in trace_missing[g]],
     )
-    if "door" in summaries:
+    for game, v in within.items():
+        d.add(f"{game}/within_5", v, "80%" if game != "door" else "< Coin's and Recipe's", "%")
+    if "door" in within:
         for game in ("coin", "recipe"):
-            if game in summaries:
-                d.checks[f"door slower than {game}"] = (
-                    summaries["door"]["within_5"] < summaries[game]["within_5"]
-                )
-    return [a, b, c, d]
+            if game in within:
+                d.checks[f"door slower than {game}"] = within["door"].value < within[game].value
+    return [f, c, d]
+
+
+# ----------------------------------------------------------------------------- inference steps
+
+
+def _sweep_text() -> str:
+    return (
+        "Runs of the sweep (tag somlab.sweep=ninf): SOM's final score (Coin train/reward, "
+        f"Recipe SOM's win fraction, Door door/success; {FINAL_TEXT}) and final {ACC_KEY} at "
+        "each inference.num_steps"
+    )
+
+
+def _series(m: Measurements) -> list[tuple[str, str, dict[int, tuple[Any, Any]]]]:
+    """``(game, prefix, {num_steps: (score, accuracy)})`` of every sweep series."""
+    out = []
+    for game in GAMES:
+        data, _ = m.sweeps[game]
+        for label, points in data.items():
+            out.append((game, game if game != "recipe" else f"{game}/{label}", points))
+    return out
 
 
 def ninf_claims(m: Measurements) -> list[Claim]:
@@ -463,33 +998,104 @@ def ninf_claims(m: Measurements) -> list[Claim]:
         "ninf-threshold",
         "More inference steps help up to a threshold: on Coin 1→5 steps gains 6.9% reward, "
         "10→20 less than 0.45%.",
-        "Runs of the sweep (tag somlab.sweep=ninf): SOM's final score (Coin train/reward, "
-        f"Recipe SOM's win fraction, Door door/success; {FINAL_TEXT}) at each "
-        "inference.num_steps; relative gain a→b = (score_b − score_a) / |score_a|; check on "
-        f"Coin: gain 1→5 > 0 and gain 10→20 <= gain 1→5 / {THRESHOLD_RATIO:g}. Recipe and "
-        "Door gains are reported, not checked.",
+        f"{_sweep_text()}; relative gain a→b = (score_b − score_a) / |score_a| of the means "
+        f"(± from seeds at both points). Check on Coin: gain 1→5 in "
+        f"[{PAPER_GAIN_1_5 - GAIN_SLACK:.1%}, {PAPER_GAIN_1_5 + GAIN_SLACK:.1%}] and gain "
+        f"10→20 < {PAPER_GAIN_10_20:.2%}. Recipe and Door gains are reported, not checked.",
+        quote="§4.5: “increasing the number of inference steps from 10 to 20 only translates "
+        "into less than 0.45% performance gain, while increasing it from 1 to 5 translates "
+        "into a performance gain of 6.9% on the Coin game”.",
+        missing=list(m.sweeps["coin"][1]),
+    )
+    paper_gain = {(1, 5): "+6.9%", (10, 20): "< 0.45%"}
+    for game, prefix, points in _series(m):
+        for n, (score, _) in points.items():
+            if score is not None and game == "coin":  # the others: in ninf-score-rises
+                c.add(f"{prefix}/score/{n}", score, "see the gains")
+        gains = {}
+        for lo, hi in ((1, 5), (10, 20)):
+            a, b = points.get(lo, (None,))[0], points.get(hi, (None,))[0]
+            if a is not None and b is not None:
+                gains[(lo, hi)] = derive(gain, a, b)
+                paper = paper_gain[(lo, hi)] if game == "coin" else "— (given for Coin)"
+                c.add(f"{prefix}/gain/{lo}-{hi}", gains[(lo, hi)], paper, "+%")
+        if game == "coin":
+            early, late = gains.get((1, 5)), gains.get((10, 20))
+            if early is not None:
+                c.checks["Coin: gain 1→5 ≈ 6.9%"] = (
+                    _finite(early.value) and abs(early.value - PAPER_GAIN_1_5) <= GAIN_SLACK
+                )
+            if late is not None:
+                c.checks["Coin: gain 10→20 < 0.45%"] = (
+                    _finite(late.value) and late.value < PAPER_GAIN_10_20
+                )
+    return [c, *(_rises_claim(m, index) for index in (0, 1))]
+
+
+def _rises_claim(m: Measurements, index: int) -> Claim:
+    """Score (index 0) or inference accuracy (index 1) vs the number of inference steps."""
+    what = ("score", "accuracy")[index]
+    c = Claim(
+        f"ninf-{what}-rises",
+        (
+            "SOM's score generally increases with the number of inference steps (all games).",
+            "SOM's inference accuracy rises with the number of inference steps (all games).",
+        )[index],
+        f"{_sweep_text()}; per game (Recipe per pairing), check that the mean at the most "
+        "steps > the mean at the fewest, and that at least half of the steps between "
+        "consecutive numbers of steps go up (“generally”).",
+        quote=(
+            "§4.5: “As expected, the agent's reward (blue) generally increases with the number "
+            "of inference steps”.",
+            "§4.5: “the agent's reward (blue) generally increases with the number of inference "
+            "steps, as does the fraction of episodes in which the goal is correctly inferred.”",
+        )[index],
     )
     for game in GAMES:
-        data, lacking = m.sweeps[game]
-        if game == "coin":
-            c.missing += lacking
-        for label, points in data.items():
-            prefix = game if game != "recipe" else f"{game}/{label}"
-            for n, (score, acc) in points.items():
-                if score is not None:
-                    c.values[f"{prefix}/score/{n}"] = score
-                if acc is not None:
-                    c.values[f"{prefix}/accuracy/{n}"] = acc
-            means = {n: p[0].mean for n, p in points.items() if p[0] is not None}
-            gains = {}
-            for lo, hi in ((1, 5), (10, 20)):
-                if lo in means and hi in means and means[lo] != 0:
-                    gains[(lo, hi)] = (means[hi] - means[lo]) / abs(means[lo])
-                    c.values[f"{prefix}/gain/{lo}-{hi}"] = gains[(lo, hi)]
-            if game == "coin" and len(gains) == 2:
-                early, late = gains[(1, 5)], gains[(10, 20)]
-                c.checks["Coin: gain 1→5 > 0"] = early > 0
-                c.checks["Coin: gain 10→20 <= gain 1→5 / ratio"] = late <= early / THRESHOLD_RATIO
+        c.missing += m.sweeps[game][1]
+    for game, prefix, points in _series(m):
+        series = {n: p[index] for n, p in sorted(points.items()) if p[index] is not None}
+        unit = "%" if index == 1 or game != "coin" else ""
+        for n, v in series.items():
+            c.add(f"{prefix}/{what}/{n}", v, "rises with the steps", unit)
+        if len(series) < 2:
+            continue
+        means = [v.mean for v in series.values()]
+        ups = sum(b > a for a, b in zip(means, means[1:], strict=False))
+        c.checks[f"{prefix}: most steps > fewest"] = means[-1] > means[0]
+        c.checks[f"{prefix}: mostly rising"] = 2 * ups >= len(means) - 1
+    return c
+
+
+# ----------------------------------------------------------------------------- training time
+
+
+def time_claims(m: Measurements) -> list[Claim]:
+    c = Claim(
+        "som-slower",
+        "SOM takes longer to train than the baselines (its inference costs compute).",
+        f"Final {RATE_KEY} (training episodes per second of wall-clock time over a log "
+        f"interval; {FINAL_TEXT}) of each model playing itself, per game; check SOM's rate < "
+        "each baseline's. Runs that trained side by side share the CPUs, so rates are "
+        "comparable only roughly.",
+        quote="§5: “One limitation of SOM is that it requires a longer training time than the "
+        "other baselines, since we back-propagate through the network at each step.”",
+    )
+    for game in GAMES:
+        rates, lacking = _finals_of(m, game, ("som", *BASELINES), RATE_KEY)
+        c.missing += lacking
+        for model, v in rates.items():
+            c.add(
+                f"{game}/{model}/episodes per s",
+                v,
+                "slowest" if model == "som" else "faster than SOM",
+            )
+        if "som" in rates:
+            for b in BASELINES:
+                if b in rates:
+                    c.checks[f"{GAME_TITLE[game]}: SOM slower than {LABEL[b]}"] = (
+                        rates["som"].mean < rates[b].mean
+                    )
     return [c]
 
 
@@ -499,47 +1105,191 @@ CLAIMS: tuple[Callable[[Measurements], list[Claim]], ...] = (
     door_claims,
     inference_claims,
     ninf_claims,
+    time_claims,
 )
 
 
+# ----------------------------------------------------------------------------- the ablation
+
+
+def final_upto(curve: RunCurve, episodes: float) -> float:
+    """The final value (:func:`final_value`) of a curve cut at ``episodes``."""
+    return final_value(curve.values[curve.steps <= episodes])
+
+
+def som_vs_nom(m: Measurements, setting: str) -> tuple[list[dict[str, Any]], list[str]]:
+    """Coin: SOM's and NOM's reward on each seed both trained, at the episodes both
+    reached (each run's final value up to that count)."""
+    runs, cache = m.runs["coin"], m.cache["coin"]
+    som = {x.seed: x for x in curves_of(runs_of(runs, "som"), "train/reward", cache)}
+    nom = {x.seed: x for x in curves_of(runs_of(runs, "nom"), "train/reward", cache)}
+    rows = []
+    for seed in sorted(set(som) & set(nom)):
+        episodes = min(som[seed].last_step, nom[seed].last_step)
+        s, n = final_upto(som[seed], episodes), final_upto(nom[seed], episodes)
+        rows.append(
+            {
+                "setting": setting,
+                "seed": seed,
+                "episodes": episodes,
+                "som": s,
+                "nom": n,
+                "som_minus_nom": s - n,
+            }
+        )
+    missing = [
+        f"coin ({setting}): seed {s} has SOM or NOM only" for s in sorted(set(som) ^ set(nom))
+    ]
+    if not rows:
+        missing.append(f"coin ({setting}): no seed with both SOM and NOM train/reward")
+    return rows, missing
+
+
+def _wins(rows: list[dict[str, Any]], setting: str) -> str:
+    mine = [r for r in rows if r["setting"] == setting]
+    if not mine:
+        return "no seed with both"
+    wins = sum(r["som_minus_nom"] > 0 for r in mine)
+    diffs = [r["som_minus_nom"] for r in mine]
+    std = f" ± {np.std(diffs, ddof=1):.3f}" if len(diffs) > 1 else ""
+    return f"SOM > NOM on {wins} of {len(mine)} seeds (SOM − NOM {np.mean(diffs):+.3f}{std})"
+
+
+def attach_ablation(claims: list[Claim], m: Measurements, ablation: Measurements) -> None:
+    """Measures every claim again on the ablation's runs and writes, under each claim with a
+    check that could be made there, how that check fares with the paper's setting. The
+    SOM-vs-NOM rows at equal episodes go to ``coin-som-beats-baselines``."""
+    again = {c.id: c for group in CLAIMS for c in group(ablation)}
+    for c in claims:
+        a = again.get(c.id)
+        if a is None or not a.checks:
+            continue
+        c.ablation = a
+        for name, ok in c.checks.items():
+            if name not in a.checks:
+                continue
+            if ok and not a.checks[name]:
+                c.notes.append(
+                    f"“{name}” holds only under somlab's deviations from the paper: "
+                    f"it fails with {PAPER_SETTING}."
+                )
+            elif ok:
+                c.notes.append(f"“{name}” holds with {PAPER_SETTING} too.")
+            elif a.checks[name]:
+                c.notes.append(
+                    f"“{name}” fails with {DEFAULT_SETTING} but holds with {PAPER_SETTING}."
+                )
+            else:
+                c.notes.append(f"“{name}” fails with {PAPER_SETTING} too.")
+    target = next((c for c in claims if c.id == "coin-som-beats-baselines"), None)
+    if target is None:
+        return
+    rows, _ = som_vs_nom(m, "defaults")
+    paper_rows, _ = som_vs_nom(ablation, "paper")
+    target.table = rows + paper_rows
+    if paper_rows:
+        target.notes.append(
+            "At equal episodes on each seed (section Ablation): with the defaults "
+            f"{_wins(target.table, 'defaults')}; with {PAPER_SETTING} "
+            f"{_wins(target.table, 'paper')}."
+        )
+
+
 def measure_claims() -> list[Claim]:
-    """Every SPEC §6 claim, measured from the runs in MLflow now."""
+    """Every SPEC §6 claim, measured from the runs in MLflow now (with the ablation's notes)."""
     m = Measurements()
-    return [claim for group in CLAIMS for claim in group(m)]
+    claims = [claim for group in CLAIMS for claim in group(m)]
+    attach_ablation(claims, m, Measurements(ablation=ABLATION))
+    return claims
 
 
 # ----------------------------------------------------------------------------- writing
 
 
-def _fmt(x: Any) -> str:
-    if isinstance(x, float):
-        return "n/a" if not math.isfinite(x) else f"{x:.3g}"
-    return str(x)
+def _fmt(x: float, unit: str = "") -> str:
+    """A number as REPORT.md shows it (see :attr:`Claim.units`)."""
+    if not isinstance(x, int | float) or not math.isfinite(x):
+        return "n/a"
+    if unit == "%":
+        return f"{100 * x:.1f}%"
+    if unit == "+%":
+        return f"{100 * x:+.2f}%"
+    if unit == "ep":
+        return f"{x:,.0f}"
+    return f"{x:,.1f}" if abs(x) >= 100 else f"{x:.3f}"
 
 
-def _value_rows(values: dict[str, Any]) -> list[str]:
-    rows = ["| quantity | value | seeds | episodes (last logged) |", "| --- | --- | --- | --- |"]
-    for name, value in values.items():
-        if isinstance(value, Final):
-            lo, hi = min(value.episodes), max(value.episodes)
-            episodes = f"{lo:,}" if lo == hi else f"{lo:,}–{hi:,}"
-            seeds = ", ".join(str(s) for s in value.seeds)
-            n = value.values.size
-            text = f"{value.mean:.3f} ± {value.std:.3f}" if n > 1 else f"{value.mean:.3f} (1 run)"
-            rows.append(f"| {name} | {text} | {seeds} | {episodes} |")
-        elif isinstance(value, dict):  # an eval-trace summary
-            seeds = ", ".join(str(s) for s in value.get("seeds", []))
-            text = (
-                f"within 5 steps: {_fmt(value['within_5'])}; median t_inf "
-                f"{_fmt(value['median_t_inf'])}; inferred {value['inferred']} of "
-                f"{value['rows']} SOM episode-slots; eval runs: {len(value['eval_runs'])}"
-            )
-            rows.append(f"| {name} | {text} | {seeds} | — |")
-        elif "gain" in name and isinstance(value, float):
-            rows.append(f"| {name} | {value:+.2%} | | |")
-        else:
-            rows.append(f"| {name} | {_fmt(value)} | | |")
+def _measured(value: Final | Derived, unit: str) -> str:
+    std = value.std if len(value.seeds) > 1 else math.nan
+    spread = _fmt(std, "%" if unit == "+%" else unit) if math.isfinite(std) else "—"
+    if unit in ("%", "+%") and math.isfinite(std):
+        spread = spread.rstrip("%") + " pts"
+    text = f"{_fmt(value.mean, unit)} ± {spread}"
+    note = getattr(value, "note", "")
+    return f"{text} ({note})" if note else text
+
+
+def _seeds(value: Final | Derived) -> str:
+    seeds = list(value.seeds)
+    return f"{len(seeds)} ({', '.join(str(s) for s in seeds)})" if seeds else "0"
+
+
+def _episodes(value: Final | Derived) -> str:
+    if not value.episodes:
+        return "—"
+    lo, hi = min(value.episodes), max(value.episodes)
+    return f"{lo:,}" if lo == hi else f"{lo:,}–{hi:,}"
+
+
+def _value_rows(c: Claim) -> list[str]:
+    rows = [
+        "| quantity | paper | measured (mean ± std over seeds) | seeds | episodes |",
+        "| --- | --- | --- | --- | --- |",
+    ]
+    for name, value in c.values.items():
+        unit = c.units.get(name, "")
+        rows.append(
+            f"| {name} | {c.paper.get(name, '—')} | {_measured(value, unit)} | "
+            f"{_seeds(value)} | {_episodes(value)} |"
+        )
     return rows
+
+
+def _ablation_section(claims: list[Claim]) -> list[str]:
+    table = next((c.table for c in claims if c.table), [])
+    lines = [
+        "## Ablation: Coin with the paper's frame and reward timing",
+        "",
+        f"SOM and NOM trained on Coin with {PAPER_SETTING} (tag `somlab.ablation` = "
+        f"`{ABLATION}`), beside the main runs, which use {DEFAULT_SETTING}. Each row: one seed, "
+        "both models' train/reward at the episodes both reached (each run's final value, "
+        f"the mean of its last {FINAL_FRACTION:.0%} of logged points, up to that count).",
+        "",
+    ]
+    if not any(r["setting"] == "paper" for r in table):
+        lines += [
+            f"No finished Coin runs of SOM and NOM tagged `somlab.ablation` = "
+            f"`{ABLATION}` on a common seed.",
+            "",
+        ]
+    if table:
+        lines += [
+            "| setting | seed | episodes | SOM reward | NOM reward | SOM − NOM |",
+            "| --- | --- | --- | --- | --- | --- |",
+        ]
+        names = {"defaults": DEFAULT_SETTING, "paper": PAPER_SETTING}
+        for r in table:
+            lines.append(
+                f"| {names[r['setting']]} | {r['seed']} | {r['episodes']:,} | "
+                f"{_fmt(r['som'])} | {_fmt(r['nom'])} | {r['som_minus_nom']:+.3f} |"
+            )
+        lines += [
+            "",
+            f"- defaults: {_wins(table, 'defaults')}",
+            f"- paper's setting: {_wins(table, 'paper')}",
+            "",
+        ]
+    return lines
 
 
 def _title(name: str) -> str:
@@ -547,6 +1297,30 @@ def _title(name: str) -> str:
         return importlib.import_module(f"analysis.{name}").TITLE
     except (ImportError, AttributeError):
         return name
+
+
+def _claim_lines(c: Claim) -> list[str]:
+    lines = [f"### `{c.id}`: {c.verdict}", "", f"**Paper.** {c.claim}", ""]
+    if c.quote:
+        lines += [f"> {c.quote}", ""]
+    lines += [f"**Measured.** {c.measurement}", ""]
+    if c.values:
+        lines += [*_value_rows(c), ""]
+    if c.checks:
+        lines += [f"- {'✓' if ok else '✗'} {name}" for name, ok in c.checks.items()]
+        lines.append("")
+    if c.missing:
+        lines += ["Missing: " + "; ".join(c.missing), ""]
+    if c.ablation is not None:
+        a = c.ablation
+        lines += [f"**With {PAPER_SETTING}** (ablation `{ABLATION}`):", ""]
+        if a.values:
+            lines += [*_value_rows(a), ""]
+        lines += [f"- {'✓' if ok else '✗'} {name}" for name, ok in a.checks.items()]
+        lines.append("")
+    if c.notes:
+        lines += ["**Notes.**", "", *(f"- {note}" for note in c.notes), ""]
+    return lines
 
 
 def write_report(
@@ -567,23 +1341,34 @@ def write_report(
         "## How it is measured",
         "",
         "- Runs: FINISHED training runs of each game's experiment, Optuna trials (tag "
-        "`somlab.study`) excluded. Figure 7 and the inference-steps claim use the runs tagged "
-        "`somlab.sweep` = `ninf`; everything else uses the other runs plus the sweep's "
+        "`somlab.study`) and ablation runs (tag `somlab.ablation`) excluded. Figure 7 and the "
+        "inference-steps claims use the runs tagged `somlab.sweep` = `ninf`; everything else "
+        "uses the other runs plus the sweep's "
         f"points at the game's default number of steps ({_main_steps()}; the main SOM runs). "
         "Of several runs with the same "
         "model(s), seed and inference steps, the latest started is used. Evaluation traces: "
         "every FINISHED eval run of those SOM training runs, pooled.",
         f"- {FINAL_TEXT[0].upper() + FINAL_TEXT[1:]}; ± is the sample standard deviation "
-        "(ddof = 1) over seeds. Episodes are the runs' last logged episode counts.",
+        "(ddof = 1) over seeds ('—' for one seed). Episodes are the runs' last logged episode "
+        "counts (for evaluation traces: the training budget of the evaluated runs).",
+        "- Derived quantities (differences, margins, gains, episode counts, fractions of "
+        "evaluation episodes): the value is computed from the inputs' means (or the pooled "
+        "evaluation episodes) and is what the checks use; ± is the std of the same quantity "
+        "computed seed by seed, where the inputs pair by seed. Percent-point spreads are 'pts'.",
         "- Curves: each seed interpolated onto a common episode grid over the range all seeds "
         "cover; mean ± std band over seeds. Yardsticks: the mean over a scripted player's runs "
         "of each run's mean over all its logged points.",
-        f"- Tolerances: 'about as many' = within {ABOUT_EQUAL:.0%} of the larger; 'few' = at "
-        f"most {FEW:.0%} of Self; stated ranges widened by {RANGE_SLACK * 100:.0f} points; "
-        f"'tie' = within {TIE * 100:.0f} points; 'clearly' = by {CLEAR_MARGIN * 100:.0f} points; "
-        f"threshold = later gain at most 1/{THRESHOLD_RATIO:g} of the early gain.",
+        f"- Tolerances: 'about as many' = within {ABOUT_EQUAL:.0%} of the larger, 'clearly "
+        f"more' / 'not as many' = by at least that, 'slightly' = by less; 'few' = at most "
+        f"{FEW:.0%} of Self; stated values and ranges widened by {RANGE_SLACK * 100:.0f} "
+        f"points; 'tie' = within {TIE * 100:.0f} points; 'clearly' (win fractions) = by "
+        f"{CLEAR_MARGIN * 100:.0f} points; the 6.9% gain within {GAIN_SLACK * 100:.0f} points; "
+        f"'reaches its level' = stays above {LEVEL_FRACTION:.0%} of its rise; 'coincides' = "
+        f"within {COINCIDE:.0%} of the training episodes.",
         "- Verdicts: 'does not hold' if any check that could be made fails; 'no data' if the "
-        "checks made pass but runs are missing; 'holds' otherwise.",
+        "checks made pass but runs are missing; 'holds' otherwise. Coin claims are measured "
+        f"again with {PAPER_SETTING} (section Ablation); notes under a claim say how its "
+        "checks fare there.",
         "",
         "## Summary",
         "",
@@ -591,17 +1376,9 @@ def write_report(
         "| --- | --- |",
     ]
     lines += [f"| {c.claim} | {c.verdict} |" for c in claims]
-    lines += ["", "## Claims", ""]
+    lines += ["", *_ablation_section(claims), "## Claims", ""]
     for c in claims:
-        lines += [f"### `{c.id}`: {c.verdict}", "", f"**Paper.** {c.claim}", ""]
-        lines += [f"**Measured.** {c.measurement}", ""]
-        if c.values:
-            lines += [*_value_rows(c.values), ""]
-        if c.checks:
-            lines += [f"- {'✓' if ok else '✗'} {name}" for name, ok in c.checks.items()]
-            lines.append("")
-        if c.missing:
-            lines += ["Missing: " + "; ".join(c.missing), ""]
+        lines += _claim_lines(c)
     lines += ["## Figures", ""]
     for name, result in results.items():
         lines += [f"### {_title(name)}", ""]
@@ -618,14 +1395,20 @@ def write_report(
         "definitions": {
             "final_fraction": FINAL_FRACTION,
             "final": FINAL_TEXT,
-            "std": "sample standard deviation over seeds (ddof=1; 0 for one seed)",
+            "std": "sample standard deviation over seeds (ddof=1; null for one seed)",
+            "derived": "value from the inputs' means; std of the per-seed values",
             "about_equal": ABOUT_EQUAL,
             "few": FEW,
             "range_slack": RANGE_SLACK,
             "tie": TIE,
             "clear_margin": CLEAR_MARGIN,
             "within_5_target": WITHIN_5_TARGET,
-            "threshold_ratio": THRESHOLD_RATIO,
+            "paper_gain_1_5": PAPER_GAIN_1_5,
+            "paper_gain_10_20": PAPER_GAIN_10_20,
+            "gain_slack": GAIN_SLACK,
+            "level_fraction": LEVEL_FRACTION,
+            "coincide": COINCIDE,
+            "ablation": ABLATION,
             "ninf_steps": list(NINF_STEPS),
             "score_keys": SCORE_KEY,
         },

@@ -183,6 +183,15 @@ COIN = {
     "ipp": {"train/reward": 8.5, "coin/self": 2.0, "coin/other": 0.7, "coin/neither": 0.68},
     "spp": {"train/reward": 9.0, "coin/self": 2.0, "coin/other": 0.72, "coin/neither": 0.7},
 }
+for _model, _targets in COIN.items():  # SOM trains slowest; IPP and SPP predict actions
+    _targets["perf/episodes_per_s"] = 50.0 if _model == "som" else 200.0
+    if _model in ("ipp", "spp"):
+        _targets["pred/action_acc"] = 0.5
+COIN_SOM_SHAPE = {  # SOM's accuracy levels off where its Other coins part from Neither
+    "som/inference_acc": [0.40, 0.47, 0.54, 0.61, 0.68] + [0.76] * 6,
+    "coin/other": [0.62] * 5 + [1.4] * 6,
+    "coin/neither": [0.6] * 11,
+}
 COIN_SCRIPTED = {"random": 0.8, "greedy-own": 5.0, "greedy-both": 15.0}
 RECIPE_PAIRS = {  # (slot 0, slot 1): (win of slot 0, win of slot 1)
     ("som", "ipp"): (0.77, 0.20),
@@ -192,7 +201,7 @@ RECIPE_PAIRS = {  # (slot 0, slot 1): (win of slot 0, win of slot 1)
 }
 DOOR = {"tog": 0.9, "som": 0.8, "nom": 0.5, "ipp": 0.7, "spp": 0.72}
 SWEEP = {  # num_steps: (coin reward, recipe SOM win, door success, inference accuracy)
-    1: (10.0, 0.60, 0.60, 0.60),
+    1: (10.3, 0.60, 0.60, 0.60),
     5: (11.0, 0.70, 0.70, 0.70),
     20: (11.52, 0.76, 0.80, 0.75),
 }
@@ -200,9 +209,10 @@ SWEEP = {  # num_steps: (coin reward, recipe SOM win, door success, inference ac
 sweep's 5 stands for 10) are the main SOM runs (tagged like it)."""
 T_INF = {  # cycles of t_inf per eval episode; -1 = not inferred
     "coin": [1, 2, 3, 4, 5, 7, 2, 3, 1, 9, -1, -1],  # 8 of 10 inferred within 5
-    "recipe": [1, 2, 3, 5, 4, 2, 3, 12, 1, 2, -1],  # 9 of 10
-    "door": [3, 6, 8, 10, 12, 5, 7, 14, 9, 2, -1],  # 3 of 10
+    "recipe": [1, 2, 3, 5, 4, 2, 3, 12, 1, 2, -1, -1],  # 9 of 10
+    "door": [3, 6, 8, 10, 12, 5, 7, 14, 9, 2, -1, -1],  # 3 of 10
 }
+"""10 of 12 episodes inferred in every game (the paper: 70–80%)."""
 
 
 def log_everything(logged: Logged) -> dict[str, str]:
@@ -215,7 +225,9 @@ def log_everything(logged: Logged) -> dict[str, str]:
             curves = {k: ramp(v, seed, points, spread=0.04 * v) for k, v in targets.items()}
             tags = None
             if model == "som":  # the main SOM runs are the sweep's 10-step points (reproduce)
-                curves["som/inference_acc"] = ramp(0.76, seed, points, spread=0.02)
+                curves.update(
+                    {k: [x + 0.02 * (seed - 0.5) for x in v] for k, v in COIN_SOM_SHAPE.items()}
+                )
                 tags = ninf
             ids[f"coin/{model}/{seed}"] = log_run(
                 logged, f"coin/{model}/{seed}", "coin", model, seed, curves, tags=tags
@@ -244,6 +256,9 @@ def log_everything(logged: Logged) -> dict[str, str]:
         log_run(logged, f"recipe/{a}-{b}/0", "recipe", a, 0, curves, opponent=b)
     for model in COIN:
         curves = {"recipe/win": ramp(0.45, 0), "recipe/win_opponent": ramp(0.44, 0)}
+        curves["pretrain/recipe/win"] = ramp(0.9, 0)
+        curves["pretrain/recipe/win_opponent"] = ramp(0.88, 0)
+        curves["perf/episodes_per_s"] = ramp(20.0 if model == "som" else 80.0, 0)
         if model == "som":
             curves.update(acc)
         log_run(logged, f"recipe/{model}-{model}/0", "recipe", model, 0, curves)
@@ -259,14 +274,16 @@ def log_everything(logged: Logged) -> dict[str, str]:
         log_run(logged, f"recipe/ninf/{steps}", "recipe", "som", 0, curves, "nom", steps, ninf)
     # Door
     for model, success in DOOR.items():
-        curves = {"door/success": ramp(success, 0)}
-        tags = None
-        if model == "som":
-            curves["som/inference_acc"] = ramp(0.65, 0)
-            tags = ninf
-        ids[f"door/{model}/0"] = log_run(
-            logged, f"door/{model}/0", "door", model, 0, curves, tags=tags
-        )
+        for seed in (0, 1) if model == "som" else (0,):
+            rate = 30.0 if model == "som" else 100.0
+            curves = {"door/success": ramp(success, 0), "perf/episodes_per_s": ramp(rate, 0)}
+            tags = None
+            if model == "som":  # two seeds that learn to infer at different stages
+                curves["som/inference_acc"] = ramp(0.65 + 0.1 * seed, 0)
+                tags = ninf
+            ids[f"door/{model}/{seed}"] = log_run(
+                logged, f"door/{model}/{seed}", "door", model, seed, curves, tags=tags
+            )
     for name, value in {"random": 0.1, "greedy-own": 0.3, "greedy-both": 0.6}.items():
         log_run(logged, f"door/{name}", "door", name, 0, {"door/success": [value] * 3})
     for n, (_, _, success, acc_n) in SWEEP.items():
@@ -336,7 +353,7 @@ def test_every_figure_is_drawn_as_png_and_pdf_when_all_runs_exist(full):
 
 def test_all_claims_hold_on_data_made_to_satisfy_them(full):
     claims = claims_by_id(full[2]["report_json"])
-    assert len(claims) == 16
+    assert len(claims) == 25
     assert {k: c["verdict"] for k, c in claims.items()} == {k: "holds" for k in claims}
 
 
@@ -359,7 +376,9 @@ def test_report_numbers_equal_those_recomputed_from_the_logged_values(full):
     neither = np.mean([final_of(runs[f"coin/som/{s}"]["coin/neither"]) for s in (0, 1)])
     values = claims["coin-som-other-neither"]["values"]
     assert values["som/other"]["mean"] == pytest.approx(other)
-    assert values["som/rel_diff_other_neither"] == pytest.approx((other - neither) / other)
+    rel = values["som/(Other − Neither) / larger"]
+    assert rel["mean"] == pytest.approx((other - neither) / other)
+    assert rel["n_seeds"] == 2 and rel["std"] > 0  # seed by seed
 
     # Recipe: SOM's win against NOM pools slot 0 (seed 0) and slot 1 (seed 1) runs
     som_wins = [
@@ -369,18 +388,21 @@ def test_report_numbers_equal_those_recomputed_from_the_logged_values(full):
     reported = claims["recipe-som-wins"]["values"]["som-vs-nom/som"]
     assert reported["per_run"] == pytest.approx(som_wins)
     assert reported["std"] == pytest.approx(np.std(som_wins, ddof=1))
-    same = final_of([(a + b) / 2 for a, b in zip(*runs["recipe/spp-spp/0"].values(), strict=True)])
+    spp = runs["recipe/spp-spp/0"]
+    wins = zip(spp["recipe/win"], spp["recipe/win_opponent"], strict=True)
+    same = final_of([(a + b) / 2 for a, b in wins])
     assert claims["recipe-same-type"]["values"]["spp-vs-spp"]["mean"] == pytest.approx(same)
     tog_minus_som = final_of(runs["recipe/som-tog/0"]["recipe/win_opponent"]) - final_of(
         runs["recipe/som-tog/0"]["recipe/win"]
     )
-    assert claims["recipe-tog-beats-som"]["values"]["difference"] == pytest.approx(tog_minus_som)
+    difference = claims["recipe-tog-beats-som"]["values"]["difference"]
+    assert difference["mean"] == pytest.approx(tog_minus_som)
 
-    # Door margins
-    margin = final_of(runs["door/som/0"]["door/success"]) - final_of(
-        runs["door/ipp/0"]["door/success"]
-    )
-    assert claims["door-smaller-margin"]["values"]["margin/ipp"] == pytest.approx(margin)
+    # Door margins: relative to the larger, SOM's mean over its two seeds
+    som = np.mean([final_of(runs[f"door/som/{s}"]["door/success"]) for s in (0, 1)])
+    ipp = final_of(runs["door/ipp/0"]["door/success"])
+    margin = claims["door-smaller-margin"]["values"]["door/margin over ipp"]
+    assert margin["mean"] == pytest.approx((som - ipp) / som)
 
     # Inference: accuracy and the share of inferred episodes within five steps
     acc = np.mean([final_of(runs[f"coin/som/{s}"]["som/inference_acc"]) for s in (0, 1)])
@@ -394,11 +416,13 @@ def test_report_numbers_equal_those_recomputed_from_the_logged_values(full):
     }
     for game in ("coin", "recipe", "door"):
         t = [r["t_inf"] for r in logged.traces[game] if r.get("inferred")]
-        summary = claims["inference-door-slower"]["values"][game]
-        assert summary["within_5"] == pytest.approx(np.mean([x <= 5 for x in t]))
-        assert summary["inferred"] == len(t)
-        assert summary["rows"] == len(logged.traces[game]) // 2  # the SOM slot only
-    assert claims["inference-within-5"]["values"]["coin"]["within_5"] == pytest.approx(0.8)
+        within = claims["inference-door-slower"]["values"][f"{game}/within_5"]
+        assert within["mean"] == pytest.approx(np.mean([x <= 5 for x in t]))
+        assert within["total"] == len(t)
+        inferred = claims["inference-inferred-fraction"]["values"][f"{game}/inferred"]
+        assert inferred["total"] == len(logged.traces[game]) // 2  # the SOM slot only
+        assert inferred["hits"] == len(t)
+    assert claims["inference-within-5"]["values"]["coin/within_5"]["mean"] == pytest.approx(0.8)
 
     # Inference steps: relative gains of the sweep's final rewards on Coin
     prefix = {1: "coin/ninf/1/", 5: "coin/ninf/5/", 10: "coin/som/", 20: "coin/ninf/20/"}
@@ -407,8 +431,9 @@ def test_report_numbers_equal_those_recomputed_from_the_logged_values(full):
         for n, p in prefix.items()
     }
     values = claims["ninf-threshold"]["values"]
-    assert values["coin/gain/1-5"] == pytest.approx((means[5] - means[1]) / means[1])
-    assert values["coin/gain/10-20"] == pytest.approx((means[20] - means[10]) / means[10])
+    assert values["coin/gain/1-5"]["mean"] == pytest.approx((means[5] - means[1]) / means[1])
+    gain = (means[20] - means[10]) / means[10]
+    assert values["coin/gain/10-20"]["mean"] == pytest.approx(gain)
     assert values["coin/score/5"]["mean"] == pytest.approx(means[5])
     assert values["coin/score/5"]["n_seeds"] == 2 and values["coin/score/20"]["n_seeds"] == 1
     assert values["coin/score/10"]["run_ids"] == [
@@ -519,10 +544,10 @@ def test_verdicts_follow_the_data(store):
     log_eval(logged, "slow", som_run, "coin", [6, 8, 3, 9, -1])
     claim = {c.id: c for c in measure_claims()}["inference-within-5"]
     assert claim.verdict == "does not hold"
-    assert claim.values["coin"]["within_5"] == pytest.approx(0.25)
+    assert claim.values["coin/within_5"].value == pytest.approx(0.25)
     log_eval(logged, "fast", som_run, "coin", [1, 2, 2, 3, 1, 2, 4, 1, 2, 3, 1, 2])
     claim = {c.id: c for c in measure_claims()}["inference-within-5"]
-    assert claim.values["coin"]["within_5"] == pytest.approx(13 / 16)  # both evals pooled
+    assert claim.values["coin/within_5"].value == pytest.approx(13 / 16)  # both evals pooled
     assert claim.checks == {"coin within 5 steps": True}
     assert claim.verdict.startswith("no data (missing: recipe: no finished runs of model som")
 
