@@ -3,9 +3,11 @@
 Each figure is a module with ``NAME``, ``TITLE`` and ``draw(out_dir) -> list[Path] |
 Missing``; :func:`draw_all` draws them all, writes ``REPORT.md``/``report.json`` and logs
 everything as artifacts of an MLflow run (tag ``somlab.type`` = report, experiment
-"report"). Analysis reads runs through :mod:`somlab.tracking` only; it never trains.
+"report"). Analysis reads runs through :mod:`analysis.source` only (the MLflow store via
+:mod:`somlab.tracking`, or an export of it made by ``somlab export``); it never trains.
 
     .venv/bin/python -m analysis --out figures
+    .venv/bin/python -m analysis --runs runs/ --out figures   # from an export, no store
 """
 
 from __future__ import annotations
@@ -32,6 +34,7 @@ from analysis.common import (
     snapshot,
 )
 from analysis.report import measure_claims, write_report
+from analysis.source import MlflowSource, RunSource, use_source
 
 FIGURES: dict[str, ModuleType] = {
     module.NAME: module
@@ -52,21 +55,31 @@ REPORT_EXPERIMENT = "report"
 __all__ = ["FIGURES", "Missing", "draw_all", "write_report"]
 
 
-def draw_all(out_dir: Path | str = DEFAULT_OUT, log_to_mlflow: bool = True) -> dict[str, Any]:
+def draw_all(
+    out_dir: Path | str = DEFAULT_OUT, log_to_mlflow: bool = True, runs: RunSource | None = None
+) -> dict[str, Any]:
     """Draws every figure into ``out_dir``, writes the report beside them, prints which
     figure lacks which runs, and (``log_to_mlflow``) logs figures and report as artifacts of
     a new run in the experiment "report".
+
+    ``runs``: where the runs are read, by default the MLflow store (:class:`MlflowSource`).
+    From an export (:class:`analysis.source.ExportSource`) nothing is logged whatever
+    ``log_to_mlflow`` says: there is no store to log into, and none is created.
 
     Returns ``{"figures": {name: list[Path] | Missing}, "claims": [Claim], "report":
     Path (REPORT.md), "report_json": Path, "run_id": str | None}``.
     """
     out = Path(out_dir)
-    with snapshot():
-        results = _draw_figures(out)
-        claims = measure_claims()
-    report = write_report(out, results, claims)
+    source = runs if runs is not None else MlflowSource()
+    with use_source(source):
+        with snapshot():
+            results = _draw_figures(out)
+            claims = measure_claims()
+        report = write_report(out, results, claims)
     report_json = out / "report.json"
-    run_id = _log_report(results, report, report_json, claims) if log_to_mlflow else None
+    run_id = None
+    if log_to_mlflow and isinstance(source, MlflowSource):
+        run_id = _log_report(results, report, report_json, claims)
     return {
         "figures": results,
         "claims": claims,

@@ -1,7 +1,7 @@
 """Reading logged runs back for the figures and the report (SPEC §5–6).
 
-Everything comes from MLflow through :mod:`somlab.tracking` (``runs_frame``,
-``metric_history``, ``load_table``); nothing here trains or plays a game.
+Everything comes from the current run source (:mod:`analysis.source`: the MLflow store
+through :mod:`somlab.tracking`, or an export of it); nothing here trains or plays a game.
 
 Conventions every figure and claim shares:
 
@@ -37,9 +37,8 @@ from matplotlib.axes import Axes
 from matplotlib.backends.backend_agg import FigureCanvasAgg
 from matplotlib.figure import Figure
 from matplotlib.ticker import FuncFormatter
-from mlflow.exceptions import MlflowException
 
-from somlab import tracking
+from analysis.source import current_source
 from somlab.config import NUM_STEPS_DEFAULT
 
 GAMES = ("coin", "recipe", "door")
@@ -144,9 +143,9 @@ _SNAPSHOT: dict[tuple, Any] | None = None
 
 @contextmanager
 def snapshot() -> Iterator[None]:
-    """Within this block every query to MLflow is made once and its answer reused, so that
-    all figures and the report of one :func:`analysis.draw_all` read the same runs (and
-    read them once). Outside it, every call reads the store afresh."""
+    """Within this block every query to the run source is made once and its answer reused,
+    so that all figures and the report of one :func:`analysis.draw_all` read the same runs
+    (and read them once). Outside it, every call reads the source afresh."""
     global _SNAPSHOT
     outer = _SNAPSHOT
     _SNAPSHOT = {} if outer is None else outer
@@ -159,7 +158,7 @@ def snapshot() -> Iterator[None]:
 def _remember(key: tuple, compute: Callable[[], Any]) -> Any:
     if _SNAPSHOT is None:
         return compute()
-    key = (tracking.tracking_uri(), *key)
+    key = (current_source().key, *key)
     if key not in _SNAPSHOT:
         _SNAPSHOT[key] = compute()
     return _SNAPSHOT[key]
@@ -193,7 +192,7 @@ def _steps(frame: pd.DataFrame, game: str) -> pd.Series:
 
 
 def _train_runs(game: str, sweep: str | None, ablation: str | None = None) -> pd.DataFrame:
-    frame = tracking.runs_frame(game, run_type="train", status="FINISHED")
+    frame = current_source().finished_runs(game, "train")
     columns = [
         "run_id",
         "model",
@@ -302,7 +301,7 @@ def histories(runs: pd.DataFrame, keys: Iterable[str]) -> dict[tuple[str, str], 
 def _history(run_id: str, key: str) -> tuple[np.ndarray, np.ndarray] | None:
     """(episode counts, values) of one metric of one run, one value per episode count (the
     last logged wins), ascending; None when the run never logged it."""
-    long = tracking.metric_history([run_id], [key])
+    long = current_source().metric_history([run_id], [key])
     if long.empty:
         return None
     long = long.drop_duplicates("step", keep="last").sort_values("step")
@@ -610,7 +609,7 @@ def _eval_traces(game: str) -> tuple[pd.DataFrame, list[str]]:
         return pd.DataFrame(columns=columns), [missing_model(game, "som")]
     sources = pd.concat(groups)
     seed_of = dict(zip(sources["run_id"], sources["seed"], strict=True))
-    evals = tracking.runs_frame(game, run_type="eval", status="FINISHED")
+    evals = current_source().finished_runs(game, "eval")
     pairs: list[tuple[str, str]] = []
     if not evals.empty:
         source = _column(evals, "tags.somlab.source_run")
@@ -618,10 +617,7 @@ def _eval_traces(game: str) -> tuple[pd.DataFrame, list[str]]:
         pairs = list(zip(evals["run_id"][keep], source[keep], strict=True))
     parts = []
     for eval_run, source_run in pairs:
-        try:
-            table = tracking.load_table(eval_run, "eval_trace.json")
-        except (LookupError, OSError, ValueError, MlflowException):
-            continue  # a run without the table counts as missing
+        table = current_source().eval_trace(eval_run)  # None: the run has no table
         if table is None or table.empty or not {"model", "inferred", "t_inf"} <= set(table):
             continue
         som = table[(table["model"] == "som") & table["inferred"].notna()]

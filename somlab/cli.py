@@ -242,8 +242,33 @@ def cmd_study(args: argparse.Namespace) -> int:
 
 def cmd_figures(args: argparse.Namespace) -> int:
     import analysis
+    from analysis.source import ExportError, ExportSource
+    from somlab.tracking import StoreError
 
-    analysis.draw_all(args.out)
+    try:
+        runs = ExportSource(args.runs) if args.runs else None
+        analysis.draw_all(args.out, runs=runs)
+    except (ExportError, StoreError) as err:
+        _fail(str(err))
+    return 0
+
+
+def cmd_export(args: argparse.Namespace) -> int:
+    from analysis.source import ExportError, export_runs
+    from somlab.tracking import StoreError
+
+    try:
+        manifest = export_runs(args.out)
+    except (ExportError, StoreError) as err:
+        _fail(str(err))
+    counts = manifest["counts"]
+    runs = sum(n for by_type in counts["runs"].values() for n in by_type.values())
+    size = sum(f["bytes"] for f in manifest["files"].values())
+    print(
+        f"exported {runs} runs ({counts['metric_points']} metric points, "
+        f"{counts['eval_traces']} eval traces) from {manifest['tracking_uri']} to "
+        f"{args.out} ({size / 1e6:.2f} MB)"
+    )
     return 0
 
 
@@ -436,11 +461,33 @@ def parser() -> argparse.ArgumentParser:
     f = sub.add_parser(
         "figures",
         help="redraw the paper's figures from the logged runs",
-        description="Redraw every figure from whatever runs MLflow has, write "
-        "REPORT.md, and say which figure lacks which runs.",
+        description="Redraw every figure from whatever runs MLflow has (or an export of "
+        "them, --runs), write REPORT.md, and say which figure lacks which runs.",
     )
     f.add_argument("--out", default="figures", help="output folder (default figures/)")
+    f.add_argument(
+        "--runs",
+        metavar="DIR",
+        help="read the runs from this export (made by `somlab export`) instead of MLflow: "
+        "no store is opened or created and no report run is logged",
+    )
     f.set_defaults(func=cmd_figures)
+
+    x = sub.add_parser(
+        "export",
+        help="write the runs the figures read as a compact export (to commit)",
+        description="Write what the figures and REPORT.md read from the MLflow store "
+        "(MLFLOW_TRACKING_URI, else $SOMLAB_HOME/mlflow.db) into DIR, small enough to "
+        "commit, so that `somlab figures --runs DIR` redraws them with no store: the "
+        "FINISHED train and eval runs of coin, recipe and door without Optuna trials "
+        "(runs.csv.gz: params, tags, last metrics), every logged point of their metrics "
+        "(metrics.csv.gz), the eval runs' trace tables (eval_traces.csv.gz) and "
+        "manifest.json (date, git commit, store, counts, sizes, SHA-256). Floats round-trip "
+        "exactly. DIR must be new, empty or an earlier export (replaced); it is written "
+        "beside and renamed into place, so a failure leaves it as it was.",
+    )
+    x.add_argument("--out", required=True, metavar="DIR", help="the export folder to write")
+    x.set_defaults(func=cmd_export)
     return p
 
 
