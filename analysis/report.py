@@ -65,6 +65,7 @@ from analysis.common import (
     result_missing,
     result_paths,
     runs_of,
+    snapshot,
     som_runs,
     train_runs,
 )
@@ -285,29 +286,48 @@ RATE_KEY = "perf/episodes_per_s"
 ACC_KEY = "som/inference_acc"
 
 
+class PerGame(dict):
+    """``{game: value}`` read on first use (a claim group reads only the games it needs)."""
+
+    def __init__(self, load: Callable[[str], Any]) -> None:
+        super().__init__()
+        self._load = load
+
+    def __missing__(self, game: str) -> Any:
+        self[game] = self._load(game)
+        return self[game]
+
+
+HISTORY_KEYS = {
+    "coin": ["train/reward", "coin/self", "coin/other", "coin/neither", PRED_KEY],
+    "recipe": ["recipe/win", "recipe/win_opponent", *PRETRAIN_KEYS],
+    "door": ["door/success"],
+}
+RUN_COLUMNS = ["run_id", "model", "opponent", "seed", "num_steps", "episodes", "frozen"]
+
+
 class Measurements:
-    """Everything the claims need, read once from MLflow: the main runs, or (``ablation``)
-    the runs tagged ``somlab.ablation`` = ``ablation`` (no eval traces, no sweep)."""
+    """Everything the claims need, read once from MLflow (each game on first use): the main
+    runs, or (``ablation``) the Coin runs tagged ``somlab.ablation`` = ``ablation`` (no eval
+    traces, no sweep; the ablation trains Coin only)."""
 
     def __init__(self, ablation: str | None = None) -> None:
         self.ablation = ablation
-        self.runs = {game: train_runs(game, ablation=ablation) for game in GAMES}
-        keys = {
-            "coin": ["train/reward", "coin/self", "coin/other", "coin/neither", PRED_KEY],
-            "recipe": ["recipe/win", "recipe/win_opponent", *PRETRAIN_KEYS],
-            "door": ["door/success"],
-        }
-        self.cache = {
-            game: histories(self.runs[game], [*keys[game], ACC_KEY, RATE_KEY]) for game in GAMES
-        }
+        self.runs: dict[str, pd.DataFrame] = PerGame(self._runs)
+        self.cache: dict[str, dict[tuple[str, str], RunCurve]] = PerGame(
+            lambda game: histories(self.runs[game], [*HISTORY_KEYS[game], ACC_KEY, RATE_KEY])
+        )
         if ablation is None:
-            self.traces = {game: eval_traces(game) for game in GAMES}
-            self.sweeps = {game: inference_steps.sweep(game) for game in GAMES}
+            self.traces = PerGame(eval_traces)
+            self.sweeps = PerGame(inference_steps.sweep)
         else:  # the protocol neither evaluates nor sweeps the ablation's runs
-            self.traces = {
-                g: (pd.DataFrame(), [f"{g}: ablation runs have no eval traces"]) for g in GAMES
-            }
-            self.sweeps = {g: ({}, [f"{g}: ablation runs have no sweep"]) for g in GAMES}
+            self.traces = PerGame(lambda g: (pd.DataFrame(), [f"{g}: ablation: no eval traces"]))
+            self.sweeps = PerGame(lambda g: ({}, [f"{g}: ablation: no sweep"]))
+
+    def _runs(self, game: str) -> pd.DataFrame:
+        if self.ablation is not None and game != "coin":
+            return pd.DataFrame(columns=RUN_COLUMNS)
+        return train_runs(game, ablation=self.ablation)
 
     def final(self, game: str, model: str, key: str) -> tuple[Final | None, list[str]]:
         """Final ``key`` of ``model`` playing itself, or the reason it is missing."""
@@ -728,10 +748,10 @@ def door_claims(m: Measurements) -> list[Claim]:
         for b in BASELINES:
             if b in success:
                 c.checks[f"SOM > {LABEL[b]}"] = success["som"].mean > success[b].mean
-    return [c, _door_margin_claim(m, success, lacking)]
+    return [c, _door_margin_claim(m)]
 
 
-def _door_margin_claim(m: Measurements, success: dict[str, Final], lacking: list[str]) -> Claim:
+def _door_margin_claim(m: Measurements) -> Claim:
     d = Claim(
         "door-smaller-margin",
         "Door: SOM's margin over IPP and SPP is smaller than its margins in Coin and Recipe, "
@@ -745,10 +765,10 @@ def _door_margin_claim(m: Measurements, success: dict[str, Final], lacking: list
         quote="§4.4: “the gap between the performance of our model and that of IPP or SPP "
         "(…) is smaller than in the previous tasks.” §4.5: “This explains in part why the "
         "SOM agent only slightly outperforms the SPP baseline.”",
-        missing=list(lacking),
     )
+    success, lacking = _finals_of(m, "door", ("som", "ipp", "spp"), "door/success")
     reward, coin_missing = _finals_of(m, "coin", ("som", "ipp", "spp"), "train/reward")
-    d.missing += coin_missing
+    d.missing += lacking + coin_missing
     scores: dict[str, dict[str, tuple[Final, Final]]] = {"coin": {}, "recipe": {}, "door": {}}
     for b in ("ipp", "spp"):
         if "som" in reward and b in reward:
@@ -1197,9 +1217,10 @@ def attach_ablation(claims: list[Claim], m: Measurements, ablation: Measurements
 
 def measure_claims() -> list[Claim]:
     """Every SPEC §6 claim, measured from the runs in MLflow now (with the ablation's notes)."""
-    m = Measurements()
-    claims = [claim for group in CLAIMS for claim in group(m)]
-    attach_ablation(claims, m, Measurements(ablation=ABLATION))
+    with snapshot():  # one read of each query (draw_all's snapshot, if any, is reused)
+        m = Measurements()
+        claims = [claim for group in CLAIMS for claim in group(m)]
+        attach_ablation(claims, m, Measurements(ablation=ABLATION))
     return claims
 
 
@@ -1248,10 +1269,9 @@ def _value_rows(c: Claim) -> list[str]:
     ]
     for name, value in c.values.items():
         unit = c.units.get(name, "")
-        rows.append(
-            f"| {name} | {c.paper.get(name, '—')} | {_measured(value, unit)} | "
-            f"{_seeds(value)} | {_episodes(value)} |"
-        )
+        cells = (name, c.paper.get(name, "—"), _measured(value, unit))
+        name, paper, measured = (cell.replace("|", "\\|") for cell in cells)
+        rows.append(f"| {name} | {paper} | {measured} | {_seeds(value)} | {_episodes(value)} |")
     return rows
 
 
