@@ -312,9 +312,9 @@ def test_inference_steps_gain_the_papers_six_point_nine_and_under_point_45_perce
     assert c.checks == {"Coin: gain 1→5 ≈ 6.9%": True, "Coin: gain 10→20 < 0.45%": False}
     assert c.verdict == "does not hold"
 
-
-def test_a_gain_of_the_right_sign_but_not_the_papers_size_fails(runs):
-    sweep_store(runs, {1: 10.0, 5: 12.0, 10: 12.0, 20: 12.04}, all_games=False)  # +20%
+    # 10→20 as before; +20% from 1 to 5: the right sign, not the paper's size
+    runs.log("coin", "som", num_steps=20, tags=NINF, train__reward=12.04, som__inference_acc=0.8)
+    runs.log("coin", "som", num_steps=5, tags=NINF, train__reward=12.0, som__inference_acc=0.7)
     c = claims_of(report.ninf_claims)["ninf-threshold"]
     assert c.checks == {"Coin: gain 1→5 ≈ 6.9%": False, "Coin: gain 10→20 < 0.45%": True}
     assert c.verdict == "does not hold"
