@@ -703,7 +703,8 @@ def _pretrain_claim(m: Measurements) -> Claim:
         "For each model playing itself, the final crafting fraction of pre-training "
         f"({' and '.join(PRETRAIN_KEYS)}, per logged point the mean of both slots; "
         f"{FINAL_TEXT}). SOM pre-trains as NOM (it starts from a pre-trained NOM network). "
-        f"Check each in [{0.90 - RANGE_SLACK:.0%}, {0.90 + RANGE_SLACK:.0%}].",
+        f"Check each ≥ {0.90 - RANGE_SLACK:.0%}: the paper's point is that every model "
+        "learns the simpler task, so crafting more often than ∼90% does not contradict it.",
         quote="§4.3: “All of the models learn to craft their assigned recipes ∼90% of the time "
         "on this simpler task.”",
     )
@@ -724,7 +725,7 @@ def _pretrain_claim(m: Measurements) -> Claim:
             c.missing.append(missing_metric("recipe", f"pair {model}-vs-{model}", a))
             continue
         c.add(f"{model}-vs-{model}/pre-training crafting", found, "∼90%", "%")
-        c.checks[f"{LABEL[model]} ≈ 90%"] = in_range(found.mean, 0.90, 0.90)
+        c.checks[f"{LABEL[model]} ≥ {0.90 - RANGE_SLACK:.0%}"] = found.mean >= 0.90 - RANGE_SLACK
     return c
 
 

@@ -160,16 +160,21 @@ def test_accuracy_levels_when_other_coins_part_from_neither(runs):
 # --------------------------------------------------------------------------- Recipe
 
 
-def test_pretraining_crafts_about_ninety_percent(runs):
+def test_pretraining_crafts_at_least_about_ninety_percent(runs):
     for model in report.MODELS:
         runs.log("recipe", model, pretrain__recipe__win=0.92, pretrain__recipe__win_opponent=0.88)
     c = claims_of(report.recipe_claims)["recipe-pretrain-crafting"]
     assert c.verdict == "holds"
     assert c.values["nom-vs-nom/pre-training crafting"].mean == pytest.approx(0.90)
 
+    # crafting more often than the paper's agents is learning the simpler task too
+    runs.log("recipe", "tog", pretrain__recipe__win=0.99, pretrain__recipe__win_opponent=0.98)
+    c = claims_of(report.recipe_claims)["recipe-pretrain-crafting"]
+    assert c.checks["TOG ≥ 85%"] is True and c.verdict == "holds"
+
     runs.log("recipe", "ipp", pretrain__recipe__win=0.5, pretrain__recipe__win_opponent=0.6)
     c = claims_of(report.recipe_claims)["recipe-pretrain-crafting"]
-    assert c.checks["IPP ≈ 90%"] is False and c.checks["NOM ≈ 90%"] is True
+    assert c.checks["IPP ≥ 85%"] is False and c.checks["NOM ≥ 85%"] is True
     assert c.verdict == "does not hold"
 
 
