@@ -38,6 +38,7 @@ from pathlib import Path
 from typing import Any, Protocol
 from urllib.parse import urlparse
 
+import numpy as np
 import pandas as pd
 from mlflow.exceptions import MlflowException
 
@@ -50,7 +51,8 @@ RUNS_FILE = "runs.csv.gz"
 METRICS_FILE = "metrics.csv.gz"
 TRACES_FILE = "eval_traces.csv.gz"
 MANIFEST_FILE = "manifest.json"
-EXPORT_FILES = (RUNS_FILE, METRICS_FILE, TRACES_FILE, MANIFEST_FILE)
+DATA_FILES = (RUNS_FILE, METRICS_FILE, TRACES_FILE)
+EXPORT_FILES = (*DATA_FILES, MANIFEST_FILE)
 TRACE_TABLE = "eval_trace.json"
 RUN_TYPES = ("train", "eval")
 STUDY_TAG = "tags.somlab.study"
@@ -124,17 +126,17 @@ class ExportSource:
                 **_STRINGS,
                 **_EXACT_FLOATS,
             )
-            traces = pd.read_csv(self.folder / TRACES_FILE, **_STRINGS, **_EXACT_FLOATS)
+            traces = pd.read_csv(
+                self.folder / TRACES_FILE, dtype={"run_id": str}, **_STRINGS, **_EXACT_FLOATS
+            )
         except (OSError, ValueError, KeyError) as err:  # gzip, CSV and dtype errors
             raise ExportError(
                 f"{self.folder} is not a readable somlab export ({tracking.first_line(err)})"
             ) from None
         if list(metrics.columns) != METRIC_COLUMNS:
             raise ExportError(f"{self.folder / METRICS_FILE} lacks the columns {METRIC_COLUMNS}")
-        self._points = {
-            pair: rows.reset_index(drop=True)
-            for pair, rows in metrics.groupby(["run_id", "key"], sort=False)
-        }
+        self._metrics = metrics
+        self._rows_of = metrics.groupby(["run_id", "key"], sort=False).indices
         self._traces = _split_traces(traces, self.manifest.get("eval_traces", {}))
 
     @property
@@ -158,10 +160,10 @@ class ExportSource:
         return rows
 
     def metric_history(self, run_ids: list[str], keys: list[str]) -> pd.DataFrame:
-        parts = [self._points[(r, k)] for r in run_ids for k in keys if (r, k) in self._points]
-        if not parts:
+        rows = [self._rows_of[(r, k)] for r in run_ids for k in keys if (r, k) in self._rows_of]
+        if not rows:
             return pd.DataFrame(columns=METRIC_COLUMNS)
-        return pd.concat(parts, ignore_index=True)
+        return self._metrics.iloc[np.concatenate(rows)].reset_index(drop=True)
 
     def eval_trace(self, run_id: str) -> pd.DataFrame | None:
         table = self._traces.get(run_id)
@@ -193,7 +195,7 @@ def use_source(source: RunSource) -> Iterator[RunSource]:
 # ----------------------------------------------------------------------------- writing
 
 
-def export_runs(out_dir: Path | str, source: MlflowSource | None = None) -> dict[str, Any]:
+def export_runs(out_dir: Path | str) -> dict[str, Any]:
     """Writes the export of the current MLflow store (see the module docstring) to
     ``out_dir`` and returns its manifest.
 
@@ -205,7 +207,7 @@ def export_runs(out_dir: Path | str, source: MlflowSource | None = None) -> dict
     be opened."""
     out = Path(out_dir).absolute()
     _check_target(out)
-    source = source or MlflowSource()
+    source = MlflowSource()
     uri = tracking.tracking_uri()
     _check_store_exists(uri)
     runs = _collect_runs(source)
@@ -216,7 +218,6 @@ def export_runs(out_dir: Path | str, source: MlflowSource | None = None) -> dict
         )
     metrics = _collect_metrics(source, runs)
     traces, columns = _collect_traces(source, runs)
-    run_type = runs["tags.somlab.type"]
     json_columns = sorted(c for c in traces.columns if _holds_lists(traces[c]))
     for column in json_columns:
         traces[column] = traces[column].map(_to_json)
@@ -224,46 +225,54 @@ def export_runs(out_dir: Path | str, source: MlflowSource | None = None) -> dict
     tmp = out.with_name(f".{out.name}.{uuid.uuid4().hex[:8]}.tmp")
     try:
         tmp.mkdir()
-    except OSError as err:
-        raise ExportError(f"cannot write in {out.parent} ({tracking.first_line(err)})") from None
-    try:
-        runs.to_csv(tmp / RUNS_FILE, index=False, compression=_GZIP, lineterminator="\n")
-        metrics.to_csv(tmp / METRICS_FILE, index=False, compression=_GZIP, lineterminator="\n")
-        traces.to_csv(tmp / TRACES_FILE, index=False, compression=_GZIP, lineterminator="\n")
-        manifest = {
-            "format": FORMAT,
-            "version": FORMAT_VERSION,
-            "exported_at": dt.datetime.now(dt.UTC).isoformat(timespec="seconds"),
-            "git_commit": tracking.git_commit(),
-            "tracking_uri": _public_uri(uri),
-            "selection": SELECTION,
-            "counts": {
-                "runs": {
-                    game: {
-                        t: int(((runs.experiment == game) & (run_type == t)).sum())
-                        for t in RUN_TYPES
-                    }
-                    for game in GAME_NAMES
-                },
-                "metric_series": int(metrics[["run_id", "key"]].drop_duplicates().shape[0]),
-                "metric_points": len(metrics),
-                "eval_traces": len(columns),
-                "eval_trace_rows": len(traces),
-            },
-            "files": {name: _file_entry(tmp / name) for name in EXPORT_FILES[:3]},
-            "eval_traces": {"json_columns": json_columns, "columns": columns},
-        }
+        for frame, name in ((runs, RUNS_FILE), (metrics, METRICS_FILE), (traces, TRACES_FILE)):
+            frame.to_csv(tmp / name, index=False, compression=_GZIP, lineterminator="\n")
+        manifest = _manifest(tmp, uri, runs, metrics, traces)
+        manifest["eval_traces"] = {"json_columns": json_columns, "columns": columns}
         (tmp / MANIFEST_FILE).write_text(json.dumps(manifest, indent=2) + "\n")
         _replace(tmp, out)
+    except OSError as err:  # a full disk, a folder that refuses new entries
+        shutil.rmtree(tmp, ignore_errors=True)
+        raise ExportError(
+            f"cannot write the export in {out.parent} ({tracking.first_line(err)})"
+        ) from None
     except BaseException:
         shutil.rmtree(tmp, ignore_errors=True)
         raise
     return manifest
 
 
+def _manifest(
+    folder: Path, uri: str, runs: pd.DataFrame, metrics: pd.DataFrame, traces: pd.DataFrame
+) -> dict[str, Any]:
+    run_type = runs["tags.somlab.type"]
+    return {
+        "format": FORMAT,
+        "version": FORMAT_VERSION,
+        "exported_at": dt.datetime.now(dt.UTC).isoformat(timespec="seconds"),
+        "git_commit": tracking.git_commit(),
+        "tracking_uri": _public_uri(uri),
+        "selection": SELECTION,
+        "counts": {
+            "runs": {
+                game: {
+                    t: int(((runs["experiment"] == game) & (run_type == t)).sum())
+                    for t in RUN_TYPES
+                }
+                for game in GAME_NAMES
+            },
+            "metric_series": len(metrics[["run_id", "key"]].drop_duplicates()),
+            "metric_points": len(metrics),
+            "eval_traces": traces["run_id"].nunique(),
+            "eval_trace_rows": len(traces),
+        },
+        "files": {name: _file_entry(folder / name) for name in DATA_FILES},
+    }
+
+
 def _check_target(out: Path) -> None:
     if not out.parent.is_dir():
-        raise ExportError(f"--out {out}: the folder {out.parent} does not exist; create it first")
+        raise ExportError(f"--out {out}: {out.parent} is not an existing folder; create it first")
     if not os.access(out.parent, os.W_OK):
         raise ExportError(f"--out {out}: cannot write in {out.parent}")
     if out.exists() and not out.is_dir():
@@ -384,7 +393,11 @@ def _replace(tmp: Path, out: Path) -> None:
         return
     old = out.with_name(f".{out.name}.{uuid.uuid4().hex[:8]}.old")
     os.rename(out, old)
-    os.rename(tmp, out)
+    try:
+        os.rename(tmp, out)
+    except BaseException:
+        os.rename(old, out)
+        raise
     shutil.rmtree(old, ignore_errors=True)
 
 
@@ -411,7 +424,7 @@ def _read_manifest(folder: Path) -> dict[str, Any]:
             f"{folder} is a somlab export of version {manifest.get('version')!r}; this code "
             f"reads version {FORMAT_VERSION} (export the store again)"
         )
-    for name in EXPORT_FILES[:3]:
+    for name in DATA_FILES:
         expected = manifest.get("files", {}).get(name, {}).get("sha256")
         if not (folder / name).is_file():
             raise ExportError(f"{folder} lacks {name}; export the store again")

@@ -22,12 +22,14 @@ from mlflow.tracking import MlflowClient
 from analysis import FIGURES, Missing, common, draw_all
 from analysis.__main__ import main as analysis_main
 from analysis.source import (
+    DATA_FILES,
     EXPORT_FILES,
     MANIFEST_FILE,
     METRICS_FILE,
     RUNS_FILE,
     ExportSource,
     MlflowSource,
+    _public_uri,
     use_source,
 )
 from somlab import tracking
@@ -236,18 +238,28 @@ def test_figures_and_report_from_the_export_equal_those_from_the_store(stores):
 # --------------------------------------------------------------------------- bad input
 
 
+def test_the_manifest_names_a_tracking_server_without_its_credentials():
+    assert (
+        _public_uri("https://ann:secret@mlflow.example:5000/x") == "https://mlflow.example:5000/x"
+    )
+    assert (
+        _public_uri("sqlite:////data/mlflow.db?timeout=60")
+        == "sqlite:////data/mlflow.db?timeout=60"
+    )
+
+
 def test_export_refuses_a_folder_it_cannot_write_or_must_not_replace(at_home, capsys):
     (at_home / "notes").mkdir()
     (at_home / "notes" / "keep.txt").write_text("mine")
     (at_home / "a_file").write_text("x")
     bad = {
-        at_home / "missing" / "export": "does not exist",
-        at_home / "a_file" / "export": "does not exist",
+        at_home / "missing" / "export": "is not an existing folder",
+        at_home / "a_file" / "export": "is not an existing folder",
         at_home / "a_file": "is a file",
         at_home / "notes": "not a somlab export",
     }
     if Path("/proc/self").is_dir():  # a folder that refuses new entries, even to root
-        bad[Path("/proc/somlab-export")] = "cannot write in /proc"
+        bad[Path("/proc/somlab-export")] = "cannot write the export in /proc"
     before = sorted(p.name for p in at_home.iterdir())
     for out, message in bad.items():
         err = one_line_error(capsys, lambda o=out: somlab_main(["export", "--out", str(o)]))
@@ -280,9 +292,9 @@ def test_a_new_export_replaces_an_earlier_one_with_the_same_data(store, capsys):
     out = store / "runs"
     assert somlab_main(["export", "--out", str(out)]) == 0
     assert "exported 2 runs (3 metric points, 1 eval traces)" in capsys.readouterr().out
-    first = {name: (out / name).read_bytes() for name in EXPORT_FILES[:3]}
+    first = {name: (out / name).read_bytes() for name in DATA_FILES}
     assert somlab_main(["export", "--out", str(out)]) == 0
-    assert {name: (out / name).read_bytes() for name in EXPORT_FILES[:3]} == first
+    assert {name: (out / name).read_bytes() for name in DATA_FILES} == first
     assert sorted(p.name for p in store.iterdir() if p.name.startswith(".")) == []
     evals = ExportSource(out).finished_runs("coin", "eval")
     assert list(evals["tags.somlab.source_run"]) == [source]
