@@ -21,6 +21,7 @@ from mlflow.tracking import MlflowClient
 
 from analysis import FIGURES, Missing, common, draw_all
 from analysis.__main__ import main as analysis_main
+from analysis.report import ABLATION
 from analysis.source import (
     DATA_FILES,
     EXPORT_FILES,
@@ -67,8 +68,13 @@ def strings(values: pd.Series) -> pd.Series:
 
 
 def log_extras(logged: Logged) -> dict[str, str]:
-    """Runs the export must leave out (an Optuna trial, a KILLED run) and one it must keep
-    whose floats are hard to write as text and which logs one step twice."""
+    """Runs the export must leave out (an Optuna trial, a KILLED run), the ablation's runs
+    that the report measures, and a run whose floats are hard to write as text and which
+    logs one step twice (under an ablation tag nothing reads)."""
+    for model, reward in (("som", 11.0), ("nom", 9.0)):
+        curves = {"train/reward": [reward * k / 3 for k in (1, 2, 3)]}
+        tags = {"somlab.ablation": ABLATION}
+        log_run(logged, f"ablation/{model}", "coin", model, 0, curves, tags=tags)
     trial = log_run(
         logged, "trial", "coin", "spp", 3, {"train/reward": [30.0] * 3}, tags={"somlab.study": "s"}
     )
@@ -76,7 +82,7 @@ def log_extras(logged: Logged) -> dict[str, str]:
     killed.log_metrics({"train/reward": 1.0}, STEP)
     killed.end(status="KILLED")
     tricky = tracking.TrainingRun(
-        RunConfig(game="coin", model="som", seed=7), extra_tags={"somlab.ablation": "frame"}
+        RunConfig(game="coin", model="som", seed=7), extra_tags={"somlab.ablation": "export-floats"}
     )
     now = int(time.time() * 1000)
     points = [Metric("train/reward", v, now + k, (k + 1) * STEP) for k, v in enumerate(TRICKY)]
@@ -131,7 +137,7 @@ def one_line_error(capsys, call) -> str:
 # --------------------------------------------------------------------------- the export
 
 
-def test_export_holds_the_finished_train_and_eval_runs_but_no_trials(at_home, stores, capsys):
+def test_export_holds_the_finished_train_and_eval_runs_but_no_trials(at_home, stores):
     export = at_home / "export"
     assert sorted(p.name for p in export.iterdir()) == sorted(EXPORT_FILES)
     manifest = json.loads((export / MANIFEST_FILE).read_text())
@@ -233,6 +239,7 @@ def test_figures_and_report_from_the_export_equal_those_from_the_store(stores):
     report = json.loads((export_out / "report.json").read_text())
     assert report == json.loads((store_out / "report.json").read_text())
     assert {c["verdict"] for c in report["claims"]} == {"holds"}
+    assert any("ablation" in c for c in report["claims"])  # the ablation's runs were read
 
 
 # --------------------------------------------------------------------------- bad input
