@@ -1,13 +1,13 @@
 """Batched training throughput: the per-batch work of :class:`somlab.train.Trainer`.
 
 :class:`TrainerBench` builds what ``Trainer`` builds for the default :class:`RunConfig` of a
-game and model (game, learners, Adam optimisers, inference settings, generator) and
-:meth:`TrainerBench.batch` does what one iteration of ``Trainer._run_phase`` does with
-``learn=True``: :func:`~somlab.train.play_training_batch` (the trainer's own: draw the
-agents of each episode, play one batch — acting and SOM's online inference — and compute
-its metrics), then :func:`update_learners` (one vectorised update
-of each group of same-kind learners, as ``Trainer._learn``). Logging and checkpoints are
-left out (``Trainer`` writes them every 10 000 episodes, not every batch).
+game and model (game, agents, the backend ``train.backend`` names with its optimisers,
+inference settings, generator) and :meth:`TrainerBench.batch` does what one iteration of
+``Trainer._run_phase`` does with ``learn=True``: :func:`~somlab.train.play_training_batch`
+(the trainer's own: draw the agents of each episode, play one batch — acting and SOM's
+online inference — and compute its metrics), then the backend's ``learn`` (as
+``Trainer._learn``). Logging and checkpoints are left out (``Trainer`` writes them every
+10 000 episodes, not every batch).
 
 Recipe is measured in its adversarial phase (overlapping recipes) with a same-type pair,
 from fresh networks: the per-batch work does not depend on the weights having been
@@ -29,11 +29,10 @@ from somlab.rollout import InferenceSettings
 from somlab.train import (
     build_agents,
     build_game,
-    build_learners,
     learner_kinds,
+    make_backend,
     make_generator,
     play_training_batch,
-    update_learners,
 )
 
 _deadline = float("inf")
@@ -133,7 +132,7 @@ class TrainerBench:
         self.inference = InferenceSettings.from_config(config)
         self.game = build_game(config, self.generator, overlap=True)
         self.agents = build_agents(config, self.game, self.kinds)
-        self.learners = build_learners(self.agents, config)
+        self.backend = make_backend(self.agents, config)
 
     @property
     def batch_size(self) -> int:
@@ -144,12 +143,12 @@ class TrainerBench:
         cfg, game = self.config, self.game
         t0 = time.perf_counter()
         with torch.profiler.record_function("bench/act"):
-            ro, _ = play_training_batch(cfg, game, self.agents, self.generator, self.inference)
+            ro, _ = play_training_batch(cfg, game, self.backend, self.generator, self.inference)
         t1 = time.perf_counter()
         with torch.profiler.record_function("bench/update"):
             for a in self.agents:
                 a.train()
-            update_learners(self.agents, self.learners, ro, game.num_goals, cfg, self.generator)
+            self.backend.learn(ro, game.num_goals, self.generator)
         t2 = time.perf_counter()
         return BatchTiming(t1 - t0, t2 - t1, int(ro.step_valid.sum()), game.batch_size)
 

@@ -137,6 +137,10 @@ class TrainConfig:
     docs/DECISIONS.md gives the measurements.
     """
 
+    backend: str = "pooled"
+    """How batches are played and learned from: "pooled" (the agents of one kind on stacked
+    weights, the fast path) or "reference" (Algorithm 1 per agent, :mod:`somlab.reference`;
+    the same numbers, slower). ``sparse_observations`` and ``compile`` apply to "pooled"."""
     algorithm: str = "ppo"
     """"ppo" (clipped objective, several epochs per batch) or "a2c" (one gradient step)."""
     batch_size: int = 0
@@ -191,6 +195,10 @@ class TrainConfig:
     """Recipe: adversarial episodes played without learning first (paper's figure: 100k)."""
 
     def validate(self) -> None:
+        if self.backend not in ("pooled", "reference"):
+            raise ConfigError(
+                f"train.backend must be 'pooled' or 'reference', got {self.backend!r}"
+            )
         if self.algorithm not in ("ppo", "a2c"):
             raise ConfigError(f"train.algorithm must be 'ppo' or 'a2c', got {self.algorithm!r}")
         if self.batch_size < 0:

@@ -9,9 +9,11 @@ Shapes: per-step buffers are ``[T, B, ...]`` (T = game.max_steps, the acting row
 episode); :func:`slot_sequences` regroups them per slot into ``[K, B, ...]`` own-turn
 sequences (K = ceil(T / 2)), turn ``k`` of slot ``s`` being step ``2k + (first_mover != s)``.
 
-The agents of one kind act and infer together (:mod:`somlab.models.pool`): their weights are
-stacked once per batch, each step's rows are grouped per agent and every layer is one
-batched matrix product, so Door's pool of 5 costs one pass per step, not five.
+:func:`play_batch` is the pooled backend's rollout: the agents of one kind act and infer
+together (:mod:`somlab.models.pool`), their weights stacked once per batch, each step's rows
+grouped per agent and every layer one batched matrix product, so Door's pool of 5 costs one
+pass per step, not five. :func:`somlab.reference.play_batch` is its per-agent twin (the
+same signature and :class:`Rollout`).
 """
 
 from __future__ import annotations
@@ -133,6 +135,20 @@ class _Groups:
                     continue
             out.append((stack, rows, group_rows(self.member_of[ids[rows]], stack.net.size)))
         return out
+
+
+def prediction_accuracy(ro: Rollout, pred_next: torch.Tensor) -> torch.Tensor:
+    """``[T, B]``: 1 where the prediction made at step t (IPP, SPP; ``pred_next`` ``[T, B]``,
+    -1 where none) is the other's action at step t+1, 0 where it is not, NaN where either
+    is missing (no prediction, or the episode over)."""
+    valid_next = torch.zeros_like(ro.step_valid)
+    valid_next[:-1] = ro.step_valid[1:]
+    target = torch.full_like(pred_next, -1)
+    target[:-1] = ro.actions[1:]
+    target = torch.where(valid_next, target, torch.full_like(target, -1))
+    nan = torch.full_like(ro.logp, float("nan"))
+    correct = torch.where(target >= 0, (pred_next == target).float(), nan)
+    return torch.where(pred_next >= 0, correct, nan)
 
 
 @torch.no_grad()
@@ -274,19 +290,7 @@ def play_batch(
     if z_other_in is not None:
         ro.z_other_in = {s: z_other_in[s] for s in z_other_slots}
 
-    # Prediction accuracy of the other's next action (IPP, SPP): made at step t, the
-    # other's action is at step t+1.
-    valid_next = torch.zeros_like(ro.step_valid)
-    valid_next[:-1] = ro.step_valid[1:]
-    target = torch.full_like(pred_next, -1)
-    target[:-1] = ro.actions[1:]
-    target = torch.where(valid_next, target, torch.full_like(target, -1))
-    ro.pred_correct = torch.where(
-        target >= 0, (pred_next == target).float(), torch.full_like(ro.logp, float("nan"))
-    )
-    ro.pred_correct = torch.where(
-        pred_next >= 0, ro.pred_correct, torch.full_like(ro.logp, float("nan"))
-    )
+    ro.pred_correct = prediction_accuracy(ro, pred_next)
     if sparse_obs:
         ro.obs_rows = stack_rows(obs_rows)
     ro.stats = game.episode_stats()
@@ -334,4 +338,26 @@ def slot_sequences(ro: Rollout, slot: int, num_goals: int, sparse: bool = False)
         rewards=rewards,
         valid=valid,
         pred_target=pred_target,
+    )
+
+
+def _index(seq: Sequences, cols: torch.Tensor) -> Sequences:
+    return Sequences(*[x[:, cols] if x is not None else None for x in seq])
+
+
+def learner_sequences(ro: Rollout, learner: int, num_goals: int) -> Sequences | None:
+    """The own-turn sequences of the episodes ``learner`` (an index into ``ro.agent_ids``)
+    played, over both slots: slot 0's episodes first, then slot 1's; None if it played
+    none."""
+    parts = []
+    for slot in (0, 1):
+        cols = (ro.agent_ids[:, slot] == learner).nonzero().squeeze(1)
+        if cols.numel():
+            parts.append(_index(slot_sequences(ro, slot, num_goals), cols))
+    if not parts:
+        return None
+    if len(parts) == 1:
+        return parts[0]
+    return Sequences(
+        *[torch.cat(xs, dim=1) if xs[0] is not None else None for xs in zip(*parts, strict=True)]
     )

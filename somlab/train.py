@@ -1,13 +1,15 @@
 """Batched synchronous actor-critic training of the five models (SPEC §1).
 
-``act`` (:func:`somlab.rollout.play_batch`) fills the buffers, :func:`update_pool` takes
-the optimisation steps of one batch for all learners of one kind at once (Door's pool of 5,
-Coin's pair) and returns their stats, :class:`Trainer` orchestrates phases, logging and
-checkpoints. :func:`update_agent` is the same update written for one learner with its own
-``torch.optim.Adam``; tests/models/test_pool.py checks that the two agree. The loss terms
-are the paper's (policy gradient, value 0.5, entropy 0.01, plus IPP/SPP's action-prediction
-cross-entropy); ``train.algorithm`` chooses one gradient step per batch ("a2c") or the
-clipped PPO objective over several epochs ("ppo"); both are applied to every model alike.
+:class:`Trainer` orchestrates phases, logging and checkpoints, and plays and learns through
+a :class:`Backend` chosen once from ``train.backend``: the reference backend
+(:mod:`somlab.reference`, Algorithm 1 per agent with one ``torch.optim.Adam`` each) or the
+pooled one here (:class:`PooledBackend`, the default): :func:`somlab.rollout.play_batch`
+fills the buffers, :func:`update_pool` takes the optimisation steps of one batch for all
+learners of one kind at once (Door's pool of 5, Coin's pair) on their stacked parameters,
+with :class:`StackedAdam`. The two give the same numbers (tests/test_backends.py). The loss
+terms are the paper's (:mod:`somlab.losses`); ``train.algorithm`` chooses one gradient step
+per batch ("a2c") or the clipped PPO objective over several epochs ("ppo"); both are applied
+to every model alike.
 """
 
 from __future__ import annotations
@@ -18,19 +20,18 @@ from collections import defaultdict
 from collections.abc import Callable
 from dataclasses import dataclass
 from functools import partial
-from typing import Any, NamedTuple
+from typing import Any, NamedTuple, Protocol
 
 import torch
-import torch.nn.functional as F
 from torch.nn.utils.rnn import pad_sequence
 from torch.optim.adam import adam
 
 from somlab.config import RunConfig
 from somlab.games import make
 from somlab.games.base import TurnBasedGame
+from somlab.losses import actor_critic_loss, advantages, draw_minibatches, model_outputs
 from somlab.metrics import batch_metrics
 from somlab.models.agents import Agent
-from somlab.models.network import NetOutput
 from somlab.models.pool import (
     StackedAgent,
     group_by_kind,
@@ -42,223 +43,8 @@ from somlab.models.pool import (
     write_back,
 )
 from somlab.models.sparse import SparseRows, cat_rows, sparse_rows
+from somlab.reference import ReferenceBackend, make_optimizer
 from somlab.rollout import InferenceSettings, Rollout, Sequences, play_batch, slot_sequences
-
-# ----------------------------------------------------------------------------- losses
-
-
-def gae(
-    rewards: torch.Tensor, values: torch.Tensor, valid: torch.Tensor, gamma: float, lam: float
-) -> tuple[torch.Tensor, torch.Tensor]:
-    """Generalised advantage estimates and returns, ``[K, N]`` each, over own turns.
-
-    Sequences end with the episode (no bootstrap after the last valid turn); invalid turns
-    (after an early end) have zero advantage.
-    """
-    K = rewards.shape[0]
-    adv = torch.zeros_like(rewards)
-    next_adv = torch.zeros_like(rewards[0])
-    next_value = torch.zeros_like(rewards[0])
-    v = valid.float()
-    for k in reversed(range(K)):
-        delta = rewards[k] + gamma * next_value - values[k]
-        next_adv = (delta + gamma * lam * next_adv) * v[k]
-        adv[k] = next_adv
-        next_value = values[k] * v[k]
-    return adv, adv + values
-
-
-def masked_mean(
-    x: torch.Tensor,
-    mask: torch.Tensor,
-    dim: tuple[int, ...] | None = None,
-    keepdim: bool = False,
-) -> torch.Tensor:
-    """Mean of ``x`` where ``mask``; over everything, or over ``dim`` (a pool's sequences
-    ``[K, P, N]`` with ``dim=(0, 2)`` give one mean per agent, ``[P]``)."""
-    m = mask.to(x.dtype)
-    if dim is None:
-        return (x * m).sum() / m.sum().clamp_min(1.0)
-    return (x * m).sum(dim, keepdim) / m.sum(dim, keepdim).clamp_min(1.0)
-
-
-def policy_loss(
-    logp: torch.Tensor,
-    logp_old: torch.Tensor,
-    adv: torch.Tensor,
-    valid: torch.Tensor,
-    clip: float | None,
-    dim: tuple[int, ...] | None = None,
-) -> torch.Tensor:
-    """``-A log π`` (A2C) or the clipped surrogate (PPO, Schulman et al. 2017)."""
-    if clip is None:
-        return -masked_mean(adv * logp, valid, dim)
-    ratio = torch.exp(logp - logp_old)
-    surrogate = torch.min(ratio * adv, ratio.clamp(1 - clip, 1 + clip) * adv)
-    return -masked_mean(surrogate, valid, dim)
-
-
-def value_loss(
-    values: torch.Tensor,
-    returns: torch.Tensor,
-    valid: torch.Tensor,
-    dim: tuple[int, ...] | None = None,
-) -> torch.Tensor:
-    return masked_mean((values - returns) ** 2, valid, dim)
-
-
-def entropy(
-    logits: torch.Tensor, valid: torch.Tensor, dim: tuple[int, ...] | None = None
-) -> torch.Tensor:
-    logp = F.log_softmax(logits, -1)
-    return masked_mean(-(logp.exp() * logp).sum(-1), valid, dim)
-
-
-def action_prediction_loss(
-    logits: torch.Tensor, target: torch.Tensor, dim: tuple[int, ...] | None = None
-) -> tuple[torch.Tensor, torch.Tensor]:
-    """Cross-entropy of the predicted other's next action; targets ``-1`` are ignored."""
-    mask = target >= 0
-    ce = F.cross_entropy(
-        logits.reshape(-1, logits.shape[-1]), target.clamp_min(0).reshape(-1), reduction="none"
-    )
-    acc = (logits.argmax(-1) == target).to(logits.dtype)
-    return masked_mean(ce.view(target.shape), mask, dim), masked_mean(acc, mask, dim)
-
-
-def advantages(
-    seq: Sequences, config: RunConfig, dim: tuple[int, ...] | None = None
-) -> tuple[torch.Tensor, torch.Tensor]:
-    """GAE advantages (normalised over each learner's valid turns if configured) and returns."""
-    tc = config.train
-    adv, returns = gae(
-        seq.rewards * tc.reward_scale, seq.values, seq.valid, tc.gamma, tc.gae_lambda
-    )
-    if tc.normalize_advantages:
-        m = seq.valid
-        mean = masked_mean(adv, m, dim, keepdim=True)
-        std = masked_mean((adv - mean) ** 2, m, dim, keepdim=True).sqrt()
-        adv = torch.where(m, (adv - mean) / (std + 1e-8), torch.zeros_like(adv))
-    return adv, returns
-
-
-def actor_critic_loss(
-    out: NetOutput,
-    aux_logits: torch.Tensor | None,
-    mb: Sequences,
-    adv: torch.Tensor,
-    returns: torch.Tensor,
-    config: RunConfig,
-    dim: tuple[int, ...] | None = None,
-) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
-    """The paper's loss on a minibatch: policy (A2C or clipped PPO) + value_coef · value −
-    entropy_coef · entropy (+ action_pred_coef · cross-entropy for IPP/SPP).
-
-    Returns the loss and its terms: scalars for one learner (``[K, N]`` sequences), or one
-    per agent ``[P]`` for a pool (``[K, P, N]`` sequences, ``dim=(0, 2)``).
-    """
-    tc = config.train
-    clip = tc.ppo_clip if tc.algorithm == "ppo" else None
-    logp = F.log_softmax(out.logits, -1).gather(-1, mb.actions[..., None]).squeeze(-1)
-    pl = policy_loss(logp, mb.logp, adv, mb.valid, clip, dim)
-    vl = value_loss(out.value, returns, mb.valid, dim)
-    ent = entropy(out.logits, mb.valid, dim)
-    loss = pl + tc.value_coef * vl - tc.entropy_coef * ent
-    terms = {"losses/policy": pl, "losses/value": vl, "losses/entropy": ent}
-    if aux_logits is not None:
-        al, _ = action_prediction_loss(aux_logits, mb.pred_target, dim)
-        loss = loss + config.net.action_pred_coef * al
-        terms["losses/action_pred"] = al
-    return loss, terms
-
-
-# ----------------------------------------------------------------------------- update
-
-
-def model_outputs(
-    kind: str,
-    unroll_net: Callable,
-    unroll_opponent: Callable | None,
-    seq: Sequences,
-    detach_opponent: bool = True,
-):
-    """The policy outputs and (IPP, SPP) the other's-action logits of one model kind over
-    own-turn sequences, given how to unroll its policy and opponent networks."""
-    aux_logits = None
-    if kind == "spp":
-        opp_out, h_opp = unroll_opponent(seq.obs, seq.z_self, None)
-        aux_logits = opp_out.logits
-        z_b = h_opp.detach() if detach_opponent else h_opp
-    elif kind in ("som", "tog"):
-        z_b = seq.z_other
-    else:
-        z_b = None
-    out, _ = unroll_net(seq.obs, seq.z_self, z_b)
-    if kind == "ipp":
-        aux_logits = out.pred_logits
-    return out, aux_logits
-
-
-def agent_outputs(agent: Agent, seq: Sequences, detach_opponent: bool = True):
-    """Re-runs the agent's networks over its own-turn sequences (with gradients)."""
-    opponent = agent.opponent_net.unroll if agent.opponent_net is not None else None
-    return model_outputs(agent.kind, agent.net.unroll, opponent, seq, detach_opponent)
-
-
-def _index(seq: Sequences, cols: torch.Tensor) -> Sequences:
-    return Sequences(*[x[:, cols] if x is not None else None for x in seq])
-
-
-def draw_minibatches(
-    num_sequences: int, config: RunConfig, generator: torch.Generator, device: torch.device
-) -> list[list[torch.Tensor]]:
-    """Per epoch, the minibatches (column indices) of one learner's ``num_sequences``
-    sequences: a fresh ``randperm`` per epoch cut into ``min(ppo_minibatches, N)`` chunks
-    (PPO), or the whole permuted batch once (A2C)."""
-    tc = config.train
-    ppo = tc.algorithm == "ppo"
-    epochs = tc.ppo_epochs if ppo else 1
-    n_mb = min(tc.ppo_minibatches, num_sequences) if ppo else 1
-    return [
-        list(torch.randperm(num_sequences, generator=generator, device=device).chunk(n_mb))
-        for _ in range(epochs)
-    ]
-
-
-def update_agent(
-    agent: Agent,
-    optimizer: torch.optim.Optimizer,
-    seq: Sequences,
-    config: RunConfig,
-    generator: torch.Generator,
-) -> dict[str, float]:
-    """The optimisation steps for one batch of one ``agent``'s sequences; returns loss stats.
-
-    The per-agent formulation of :func:`update_pool` (which the trainer uses): the tests
-    check that the two agree.
-    """
-    tc = config.train
-    adv, returns = advantages(seq, config)
-    stats: dict[str, list[float]] = defaultdict(list)
-    params = [p for p in agent.parameters() if p.requires_grad]
-    for epoch in draw_minibatches(seq.actions.shape[1], config, generator, seq.actions.device):
-        for cols in epoch:
-            mb = _index(seq, cols)
-            out, aux_logits = agent_outputs(agent, mb, config.net.spp_detach_opponent)
-            loss, terms = actor_critic_loss(
-                out, aux_logits, mb, adv[:, cols], returns[:, cols], config
-            )
-            if not math.isfinite(loss.item()):  # stop before a bad step reaches θ
-                raise FloatingPointError(f"non-finite loss {loss.item()} for {agent.kind}")
-            optimizer.zero_grad(set_to_none=True)
-            loss.backward()
-            if tc.max_grad_norm > 0:
-                torch.nn.utils.clip_grad_norm_(params, tc.max_grad_norm)
-            optimizer.step()
-            for k, v in terms.items():
-                stats[k].append(v.item())
-    return {k: sum(v) / len(v) for k, v in stats.items()}
-
 
 # ----------------------------------------------------------------------------- pooled update
 
@@ -296,7 +82,7 @@ def pool_sequences(
     """The own-turn sequences of the agents ``members`` (their indices in ``ro.agent_ids``),
     padded: every field ``[K, P, N, ...]`` (N = most sequences of any member; padding columns
     invalid), and the number of sequences of each member ``[P]``. Member p's columns are
-    those of :func:`learner_sequences` for it, in the same order."""
+    those of :func:`~somlab.rollout.learner_sequences` for it, in the same order."""
     per_slot = [slot_sequences(ro, slot, num_goals, sparse=True) for slot in (0, 1)]
     fields = []
     for a, b in zip(*per_slot, strict=True):
@@ -476,8 +262,8 @@ def update_pool(
     minibatches: list[Minibatch],
     config: RunConfig,
 ) -> dict[str, torch.Tensor]:
-    """:func:`update_agent` for P agents of one kind at once, on their pooled ``[K, P, N]``
-    sequences (:func:`pool_sequences`): one loss whose term p is agent p's loss
+    """:func:`somlab.reference.update_agent` for P agents of one kind at once, on their
+    pooled ``[K, P, N]`` sequences (:func:`pool_sequences`): one loss whose term p is agent p's loss
     (masked means per agent), one backward, gradient-norm clipping per agent, one
     :class:`StackedAdam` step. The agents' parameters are stacked, updated and written back.
     Returns each loss term's mean over each agent's steps, ``[P]`` (NaN: no step).
@@ -563,12 +349,12 @@ def update_learners(
     generator: torch.Generator,
 ) -> dict[str, float]:
     """One update of every learner on the episodes it played; loss stats averaged over the
-    learners (as one :func:`update_agent` per learner would give them).
+    learners (as one :func:`~somlab.reference.update_agent` per learner gives them).
 
     Each group of same-kind learners (Door: the whole pool) is updated at once by
     :func:`update_pool`. Minibatches are drawn learner by learner, in learner order, exactly
-    as :func:`update_agent` draws them; learners without episodes draw nothing and do not
-    step.
+    as :func:`~somlab.reference.update_agent` draws them; learners without episodes draw
+    nothing and do not step.
     """
     stats: dict[str, float] = defaultdict(float)
     device = ro.actions.device
@@ -588,20 +374,79 @@ def update_learners(
     return dict(stats)
 
 
-def learner_sequences(ro: Rollout, learner: int, num_goals: int) -> Sequences | None:
-    """Concatenates, over both slots, the sequences of the episodes ``learner`` played."""
-    parts = []
-    for slot in (0, 1):
-        cols = (ro.agent_ids[:, slot] == learner).nonzero().squeeze(1)
-        if cols.numel():
-            parts.append(_index(slot_sequences(ro, slot, num_goals), cols))
-    if not parts:
-        return None
-    if len(parts) == 1:
-        return parts[0]
-    return Sequences(
-        *[torch.cat(xs, dim=1) if xs[0] is not None else None for xs in zip(*parts, strict=True)]
-    )
+# ----------------------------------------------------------------------------- backends
+
+
+class Backend(Protocol):
+    """What the trainer asks of a backend (``train.backend``). A backend is built for the
+    trainer's ``agents`` and their optimiser states (one ``torch.optim.Adam`` state dict per
+    agent, None: fresh, the checkpoint format of every backend) as
+    ``backend(agents, config, optimizer_states)``, and rebuilt when the agents change."""
+
+    agents: list[Agent]
+
+    def play(
+        self,
+        game: TurnBasedGame,
+        agent_ids: torch.Tensor,
+        generator: torch.Generator,
+        inference: InferenceSettings,
+    ) -> Rollout:
+        """One batch of ``game`` (reset here); ``agent_ids`` ``[B, 2]`` each slot's agent."""
+        ...
+
+    def learn(self, ro: Rollout, num_goals: int, generator: torch.Generator) -> dict[str, float]:
+        """One update of every learner on the episodes it played; mean loss terms."""
+        ...
+
+    def optimizer_state_dicts(self) -> list[dict[str, Any]]:
+        """Each agent's optimiser state as a ``torch.optim.Adam`` state dict."""
+        ...
+
+
+class PooledBackend:
+    """``train.backend = "pooled"``: the agents of one kind act, infer and learn together on
+    stacked weights (:func:`somlab.rollout.play_batch`, :func:`update_learners`)."""
+
+    def __init__(
+        self,
+        agents: list[Agent],
+        config: RunConfig,
+        optimizer_states: list[dict[str, Any] | None] | None = None,
+    ) -> None:
+        self.agents, self.config = agents, config
+        self.learners = build_learners(agents, config, optimizer_states)
+
+    def play(
+        self,
+        game: TurnBasedGame,
+        agent_ids: torch.Tensor,
+        generator: torch.Generator,
+        inference: InferenceSettings,
+    ) -> Rollout:
+        sparse = self.config.train.sparse_observations
+        return play_batch(game, self.agents, agent_ids, generator, inference, sparse_obs=sparse)
+
+    def learn(self, ro: Rollout, num_goals: int, generator: torch.Generator) -> dict[str, float]:
+        return update_learners(self.agents, self.learners, ro, num_goals, self.config, generator)
+
+    def optimizer_state_dicts(self) -> list[dict[str, Any]]:
+        return optimizer_state_dicts(self.agents, self.learners)
+
+
+BACKENDS: dict[str, Callable[..., Backend]] = {
+    "pooled": PooledBackend,
+    "reference": ReferenceBackend,
+}
+
+
+def make_backend(
+    agents: list[Agent],
+    config: RunConfig,
+    optimizer_states: list[dict[str, Any] | None] | None = None,
+) -> Backend:
+    """The backend ``train.backend`` names, for ``agents``."""
+    return BACKENDS[config.train.backend](agents, config, optimizer_states)
 
 
 # ----------------------------------------------------------------------------- building
@@ -649,17 +494,6 @@ def learner_kinds(config: RunConfig) -> list[str]:
     return [config.model, config.model]
 
 
-def make_optimizer(agent: Agent, config: RunConfig) -> torch.optim.Optimizer:
-    tc = config.train
-    return torch.optim.Adam(
-        agent.parameters(),
-        lr=tc.lr,
-        betas=(tc.adam_beta1, tc.adam_beta2),
-        eps=tc.adam_eps,
-        weight_decay=tc.weight_decay,
-    )
-
-
 def draw_agent_ids(
     config: RunConfig, batch: int, generator: torch.Generator, device: torch.device
 ) -> torch.Tensor:
@@ -675,19 +509,17 @@ def draw_agent_ids(
 def play_training_batch(
     config: RunConfig,
     game: TurnBasedGame,
-    agents: list[Agent],
+    backend: Backend,
     generator: torch.Generator,
     inference: InferenceSettings,
 ) -> tuple[Rollout, dict[str, float]]:
     """One batch as the trainer plays it (before any update): each episode's agents drawn,
-    the agents in eval mode, the batch played, its metrics."""
+    the agents in eval mode, the batch played by ``backend``, its metrics."""
     ids = draw_agent_ids(config, game.batch_size, generator, game.device)
-    for a in agents:
+    for a in backend.agents:
         a.eval()
-    ro = play_batch(
-        game, agents, ids, generator, inference, sparse_obs=config.train.sparse_observations
-    )
-    return ro, batch_metrics(config.game, ro, [a.kind for a in agents])
+    ro = backend.play(game, ids, generator, inference)
+    return ro, batch_metrics(config.game, ro, [a.kind for a in backend.agents])
 
 
 def make_generator(config: RunConfig) -> torch.Generator:
@@ -756,7 +588,7 @@ class Trainer:
             else self.kinds
         )
         self.agents = build_agents(config, game, start)
-        self.learners = self._build_learners()
+        self.backend = make_backend(self.agents, config)
         self.episodes_done: dict[str, int] = defaultdict(int)
         self.window: dict[str, list[float]] = defaultdict(list)
         self.started = time.perf_counter()
@@ -790,7 +622,7 @@ class Trainer:
                 som.load_from_nom(self.agents[i])
                 self.agents[i] = som
                 optimizer_states[i] = None  # a fresh Adam; the other learners keep theirs
-        self.learners = self._build_learners(optimizer_states)
+        self.backend = make_backend(self.agents, self.config, optimizer_states)
 
     def run(self) -> dict[str, float]:
         """Runs every phase; returns the last logged metrics. After :func:`request_stop` it
@@ -854,7 +686,7 @@ class Trainer:
                 self.stopped_early = True
                 break
             ro, metrics = play_training_batch(
-                self.config, game, self.agents, self.generator, self.inference
+                self.config, game, self.backend, self.generator, self.inference
             )
             if learn:
                 metrics.update(self._learn(ro, game.num_goals))
@@ -884,22 +716,15 @@ class Trainer:
             if self.save is not None and learn:
                 self.save(self.state_dict())
 
-    def _build_learners(
-        self, optimizer_states: list[dict[str, Any] | None] | None = None
-    ) -> list[PoolLearner]:
-        return build_learners(self.agents, self.config, optimizer_states)
-
     def optimizer_state_dicts(self) -> list[dict[str, Any]]:
         """Each agent's Adam state as a ``torch.optim.Adam`` state dict (checkpoint format)."""
-        return optimizer_state_dicts(self.agents, self.learners)
+        return self.backend.optimizer_state_dicts()
 
     def _learn(self, ro: Rollout, num_goals: int) -> dict[str, float]:
         """One update of every learner on the episodes it played; mean loss stats."""
         for a in self.agents:
             a.train()
-        return update_learners(
-            self.agents, self.learners, ro, num_goals, self.config, self.generator
-        )
+        return self.backend.learn(ro, num_goals, self.generator)
 
     def state_dict(self) -> dict[str, Any]:
         """Everything needed to rebuild the agents and continue: weights, optimisers, RNGs."""
@@ -918,7 +743,7 @@ class Trainer:
         """Continues from a checkpoint: agents (of the kinds saved, e.g. a Recipe SOM still
         pre-training as NOM), optimisers, every RNG, episode counts, the open interval."""
         self.agents = load_agents(state, self.config)
-        self.learners = self._build_learners(list(state["optimizers"]))
+        self.backend = make_backend(self.agents, self.config, list(state["optimizers"]))
         self.generator.set_state(state["generator_state"])
         torch.set_rng_state(state["torch_rng_state"])
         self.episodes_done = defaultdict(int, state["episodes_done"])

@@ -1,4 +1,4 @@
-"""The loss terms of somlab.train against NumPy references and hand-computed values."""
+"""The loss terms of somlab.losses against NumPy references and hand-computed values."""
 
 from __future__ import annotations
 
@@ -9,7 +9,7 @@ import pytest
 import torch
 import torch.nn.functional as F
 
-from somlab.train import (
+from somlab.losses import (
     action_prediction_loss,
     entropy,
     gae,

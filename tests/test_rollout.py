@@ -11,8 +11,8 @@ from somlab.games import DoorGame, make
 from somlab.metrics import inference_outcome
 from somlab.models.agents import MODEL_KINDS, Agent
 from somlab.models.inference import advance_other_state, infer_other_goal
-from somlab.rollout import InferenceSettings, Rollout, play_batch, slot_sequences
-from somlab.train import draw_agent_ids, learner_sequences
+from somlab.rollout import InferenceSettings, Rollout, learner_sequences, play_batch, slot_sequences
+from somlab.train import draw_agent_ids
 from tests.models import single_thread  # noqa: F401 (autouse fixture)
 from tests.models.test_inference import goal_driven_net
 
@@ -185,9 +185,10 @@ def test_play_batch_som_inference_equals_manual_replay():
             rows = (acting == 1).nonzero().squeeze(1)  # SOM (slot 0) observes
             if rows.numel():
                 saved = type(self_state[0])(other_h[rows], other_c[rows])
+                noise = torch.rand((steps, rows.numel(), G), generator=g)
                 z_new = infer_other_goal(
                     som.net, obs[rows], goal[rows, 0], z[rows], saved, actions[rows],
-                    steps, lr, 1.0, g, live=live[rows].float(),
+                    noise, lr, 1.0, live=live[rows].float(),
                 )  # fmt: skip
                 z[rows] = z_new
                 adv = advance_other_state(som.net, obs[rows], goal[rows, 0], z_new, saved)

@@ -2,7 +2,7 @@
 
 SOM's goal inference runs, after every observed action, ``num_steps`` iterations of a forward
 and a backward pass through the policy network with respect to the estimate alone (paper
-§3, Algorithm 1 lines 13–18; :func:`somlab.models.inference.sgd_on_estimate`). Here one
+§3, Algorithm 1 lines 13–18; :func:`somlab.models.inference.infer_other_goal`). Here one
 such iteration is written out by hand, forward and gradient, as one pure function of
 tensors: :func:`inference_iteration`. It computes the same quantity as
 ``autograd.grad(cross_entropy(f(s, gumbel_softmax(z̃), z_self), a).sum(), z̃)`` and takes the

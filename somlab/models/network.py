@@ -5,9 +5,8 @@ softmax policy head and a linear value head (all non-output layers shared); opti
 linear head predicting the other agent's next action (IPP) — an extra output layer, so the
 trunk is still shared. Weights are (semi-)orthogonal, biases zero.
 
-The LSTM's input projection is kept as one matrix over ``[s, z_a, z_b]`` but exposed in
-column blocks, so that goal inference can reuse the parts that do not change between
-inference iterations (:mod:`somlab.models.inference`). Gate order is PyTorch's (i, f, g, o).
+The LSTM's input projection is one matrix over ``[s, z_a, z_b]``. Gate order is PyTorch's
+(i, f, g, o).
 :mod:`somlab.models.pool` runs the same network for several agents at once (stacked weights).
 """
 
@@ -73,13 +72,6 @@ class PolicyNetwork(nn.Module):
         self.predict = _init(nn.Linear(hidden, num_actions)) if predict_other else None
 
     # -- pieces ------------------------------------------------------------------
-    def input_blocks(self) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-        """Column blocks of the LSTM input weight for ``s``, ``z_a`` and ``z_b``."""
-        w = self.w_in.weight
-        a = self.obs_dim
-        b = a + self.goal_dim
-        return w[:, :a], w[:, a:b], w[:, b:]
-
     def input_gates(
         self, obs: torch.Tensor, z_a: torch.Tensor, z_b: torch.Tensor | None
     ) -> torch.Tensor:

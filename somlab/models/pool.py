@@ -12,9 +12,9 @@ The method is unchanged: each function is the stacked twin of a per-agent one â€
 :func:`step` / :func:`unroll` of ``PolicyNetwork.step`` / ``unroll``, and
 :func:`infer_and_advance` of :func:`~somlab.models.inference.infer_other_goal` followed by
 :func:`~somlab.models.inference.advance_other_state` (the same SGD iterations on ``zÌƒ_other``
-only, the same saved recurrent state for every iteration, the same once-per-step
-precomputation of the observation, own-goal and recurrent parts of the gates; each
-iteration's gradient written out by hand, :func:`~somlab.models.kernels.inference_iteration`,
+only, the same saved recurrent state for every iteration; the observation, own-goal and
+recurrent parts of the gates computed once per step; each iteration's gradient written out
+by hand, :func:`~somlab.models.kernels.inference_iteration`,
 and the unroll's backpropagation through time too, :class:`_Recurrence`);
 tests/models/test_pool.py and tests/models/test_kernels.py check each against its twin and
 against autograd. The ``Agent`` modules stay the owners of the weights (checkpoints,
@@ -467,8 +467,9 @@ def infer_and_advance(
     The inputs are those of :func:`~somlab.models.inference.infer_other_goal`, ``[N, ...]``
     in row order; row n uses the weights of agent ``groups`` puts it with. The loss is a sum
     over rows and the padding rows feed no loss, so each row's estimate receives exactly its
-    own gradient; the Gumbel noise is one ``[N, K]`` draw per iteration in row order, as
-    for one agent. Each iteration is :func:`~somlab.models.kernels.inference_iteration`
+    own gradient. The Gumbel noise is one ``[num_steps, N, K]`` uniform draw from
+    ``generator`` in row order (on the CPU the same numbers as one ``[N, K]`` draw per
+    iteration). Each iteration is :func:`~somlab.models.kernels.inference_iteration`
     (the gradient written out by hand), as a ``torch.compile`` kernel with ``compiled``.
     """
     w_obs, w_goal_a, w_goal_b = (w.detach() for w in net.input_blocks())

@@ -1,9 +1,9 @@
 """SOM's online goal inference (SPEC §1, paper Algorithm 1 lines 13–18).
 
-The reference below is Algorithm 1 written out for one episode with explicit uniform noise:
-``g = softmax((z + Gumbel(u)) / τ)``, ``π̃ = f(s_other, g, z_self)`` from the saved state,
-``z -= lr · ∂CE(π̃, a)/∂z``. The library draws its noise as ``torch.rand([N, K])`` from the
-given generator once per iteration, so the same noise is reproduced here from the same seed.
+``infer_other_goal`` takes each iteration's uniform noise ``[num_steps, N, K]``: the tests
+draw it and check the iterations against Algorithm 1's definition (``g = softmax((z +
+Gumbel(u)) / τ)``, ``π̃ = f(s_other, g, z_self)`` from the saved state, ``z -= lr ·
+∂CE(π̃, a)/∂z``) and against goals a hand-built network makes recoverable.
 """
 
 from __future__ import annotations
@@ -12,12 +12,7 @@ import pytest
 import torch
 import torch.nn.functional as F
 
-from somlab.models.inference import (
-    advance_other_state,
-    gumbel_softmax,
-    infer_other_goal,
-    infer_other_goal_plain,
-)
+from somlab.models.inference import advance_other_state, gumbel_softmax, infer_other_goal
 from somlab.models.network import LSTMState, PolicyNetwork
 from tests.models import single_thread  # noqa: F401 (autouse fixture)
 
@@ -51,22 +46,9 @@ def problem(N: int = 4, seed: int = 0):
     return obs, z_self, z, saved, actions
 
 
-def draw_noise(seed: int, num_steps: int, N: int) -> list[torch.Tensor]:
-    gen = torch.Generator().manual_seed(seed)
-    return [torch.rand((N, K), generator=gen) for _ in range(num_steps)]
-
-
-def reference_inference(net, obs, z_self, z, saved, actions, noise, lr=0.1, temperature=1.0):
-    """Algorithm 1 for the rows given, full network every iteration, per-row CE summed."""
-    z = z.detach().clone()
-    for u in noise:
-        zz = z.clone().requires_grad_(True)
-        g = F.softmax((zz - torch.log(-torch.log(u))) / temperature, dim=-1)
-        out, _ = net.step(obs, g, z_self, saved)
-        loss = F.cross_entropy(out.logits, actions, reduction="sum")
-        (grad,) = torch.autograd.grad(loss, zz)
-        z = (z - lr * grad).detach()
-    return z
+def draw_noise(seed: int, num_steps: int, N: int) -> torch.Tensor:
+    """Uniform noise ``[num_steps, N, K]``, one ``[N, K]`` slice per iteration."""
+    return torch.rand((num_steps, N, K), generator=torch.Generator().manual_seed(seed))
 
 
 def gen(seed: int) -> torch.Generator:
@@ -105,10 +87,11 @@ def test_gumbel_softmax_matches_formula_and_is_a_distribution():
     logits = torch.randn(6, K, generator=gen(1))
     u = torch.rand((6, K), generator=gen(2))
     expected = F.softmax((logits - torch.log(-torch.log(u))) / 0.5, dim=-1)
-    got = gumbel_softmax(logits, 0.5, gen(2))
+    got = gumbel_softmax(logits, u, 0.5)
     assert torch.isfinite(got).all()
     torch.testing.assert_close(got, expected)
     torch.testing.assert_close(got.sum(-1), torch.ones(6))
+    assert torch.isfinite(gumbel_softmax(logits, torch.zeros(6, K), 0.5)).all()  # u = 0
 
 
 # --------------------------------------------------------------------------- (1) recovery
@@ -130,7 +113,8 @@ def test_inference_recovers_the_goal_of_a_goal_driven_actor(num_goals: int, num_
     for _ in range(3):
         out, actor_state = net.step(obs, z_actor, z_observer, actor_state)
         actions = torch.multinomial(F.softmax(out.logits, -1), 1, generator=g).squeeze(1)
-        z = infer_other_goal(net, obs, z_observer, z, other_state, actions, 10, 0.1, 1.0, g)
+        noise = torch.rand((10, N, num_goals), generator=g)
+        z = infer_other_goal(net, obs, z_observer, z, other_state, actions, noise, 0.1, 1.0)
         other_state = advance_other_state(net, obs, z_observer, z, other_state)
     assert z.argmax(-1).tolist() == true_goal.tolist()
 
@@ -138,13 +122,12 @@ def test_inference_recovers_the_goal_of_a_goal_driven_actor(num_goals: int, num_
 # --------------------------------------------------------------------------- (2) θ untouched
 
 
-@pytest.mark.parametrize("fn", [infer_other_goal, infer_other_goal_plain])
-def test_no_gradient_reaches_network_parameters(fn):
+def test_no_gradient_reaches_network_parameters():
     net = random_net()
     before = {n: p.detach().clone() for n, p in net.named_parameters()}
     assert all(p.requires_grad for p in net.parameters())
     obs, z_self, z, saved, actions = problem()
-    out = fn(net, obs, z_self, z, saved, actions, num_steps=5, generator=gen(0))
+    out = infer_other_goal(net, obs, z_self, z, saved, actions, draw_noise(0, 5, 4))
     assert all(p.grad is None for p in net.parameters())
     for n, p in net.named_parameters():
         assert torch.equal(p, before[n]), n
@@ -152,14 +135,14 @@ def test_no_gradient_reaches_network_parameters(fn):
     assert out.shape == (4, K)
 
 
-@pytest.mark.parametrize("fn", [infer_other_goal, infer_other_goal_plain])
-def test_inference_under_no_grad_gives_the_same_estimate(fn):
+def test_inference_under_no_grad_gives_the_same_estimate():
     """play_batch runs under torch.no_grad(); inference must still differentiate w.r.t. z."""
     net = random_net()
     obs, z_self, z, saved, actions = problem()
-    free = fn(net, obs, z_self, z, saved, actions, num_steps=3, generator=gen(0))
+    noise = draw_noise(0, 3, 4)
+    free = infer_other_goal(net, obs, z_self, z, saved, actions, noise)
     with torch.no_grad():
-        ng = fn(net, obs, z_self, z, saved, actions, num_steps=3, generator=gen(0))
+        ng = infer_other_goal(net, obs, z_self, z, saved, actions, noise)
     assert torch.isfinite(free).all()
     assert not torch.allclose(free, z)
     torch.testing.assert_close(ng, free)
@@ -168,107 +151,72 @@ def test_inference_under_no_grad_gives_the_same_estimate(fn):
 # --------------------------------------------------------------------------- (3) batching
 
 
-@pytest.mark.parametrize("fn", [infer_other_goal, infer_other_goal_plain])
-def test_batched_inference_equals_per_episode_inference(fn):
+def test_batched_inference_equals_per_episode_inference():
     net = random_net(1)
     N, steps, seed = 5, 4, 7
     obs, z_self, z, saved, actions = problem(N, seed=1)
-    batched = fn(net, obs, z_self, z, saved, actions, num_steps=steps, generator=gen(seed))
     noise = draw_noise(seed, steps, N)
+    batched = infer_other_goal(net, obs, z_self, z, saved, actions, noise)
     for i in range(N):
         row = slice(i, i + 1)
-        ref = reference_inference(
-            net,
-            obs[row],
-            z_self[row],
-            z[row],
-            LSTMState(saved.h[row], saved.c[row]),
-            actions[row],
-            [u[row] for u in noise],
-        )
-        torch.testing.assert_close(batched[row], ref, atol=1e-5, rtol=1e-5)
+        state = LSTMState(saved.h[row], saved.c[row])
+        args = obs[row], z_self[row], z[row], state, actions[row], noise[:, row]
+        torch.testing.assert_close(batched[row], infer_other_goal(net, *args))
 
 
 def test_rows_are_independent():
     """Changing another episode's inputs leaves a row's estimate unchanged."""
     net = random_net(2)
     obs, z_self, z, saved, actions = problem(4, seed=2)
-    first = infer_other_goal(net, obs, z_self, z, saved, actions, 5, generator=gen(3))
+    noise = draw_noise(3, 5, 4)
+    first = infer_other_goal(net, obs, z_self, z, saved, actions, noise)
     obs2, z2, actions2 = obs.clone(), z.clone(), actions.clone()
     obs2[1:] = 1.0 - obs2[1:]
     z2[1:] += 3.0
     actions2[1:] = (actions2[1:] + 1) % A
-    second = infer_other_goal(net, obs2, z_self, z2, saved, actions2, 5, generator=gen(3))
+    second = infer_other_goal(net, obs2, z_self, z2, saved, actions2, noise)
     torch.testing.assert_close(second[0], first[0])
     assert not torch.allclose(second[1:], first[1:])
 
 
-# --------------------------------------------------------------------------- (4) fast == plain
+# --------------------------------------------------------------------------- (4) saved state
 
 
-def test_fast_path_equals_plain_path_estimates_and_gradients():
-    net = random_net(3)
-    obs, z_self, z, saved, actions = problem(6, seed=3)
-    lr = 0.1
-    fast = [z]
-    plain = [z]
-    for k in range(1, 11):
-        fast.append(infer_other_goal(net, obs, z_self, z, saved, actions, k, lr, 1.0, gen(11)))
-        plain.append(
-            infer_other_goal_plain(net, obs, z_self, z, saved, actions, k, lr, 1.0, gen(11))
-        )
-    for k in (1, 5, 10):
-        torch.testing.assert_close(fast[k], plain[k], atol=1e-5, rtol=1e-5)
-    # iteration i's gradient is (z_{i-1} - z_i) / lr (the first i-1 draws are shared)
-    for i in range(1, 11):
-        g_fast = (fast[i - 1] - fast[i]) / lr
-        g_plain = (plain[i - 1] - plain[i]) / lr
-        assert g_plain.abs().max() > 1e-3  # a real gradient
-        torch.testing.assert_close(g_fast, g_plain, atol=1e-4, rtol=1e-4)
-    ref = reference_inference(net, obs, z_self, z, saved, actions, draw_noise(11, 10, 6), lr)
-    torch.testing.assert_close(fast[10], ref, atol=1e-5, rtol=1e-5)
-
-
-# --------------------------------------------------------------------------- (5) saved state
-
-
-@pytest.mark.parametrize("fn", [infer_other_goal, infer_other_goal_plain])
-def test_every_iteration_restarts_from_the_saved_state(fn):
+def test_every_iteration_restarts_from_the_saved_state():
     net = random_net(4)
     obs, z_self, z, saved, actions = problem(4, seed=4)
     k = 6
-    together = fn(net, obs, z_self, z, saved, actions, k, 0.1, 1.0, gen(5))
-    # k single iterations, each from the same saved state, sharing one noise stream
-    g = gen(5)
+    noise = draw_noise(5, k, 4)
+    together = infer_other_goal(net, obs, z_self, z, saved, actions, noise)
+    # k single iterations, each from the same saved state, with the same noise
     restored = z
-    for _ in range(k):
-        restored = fn(net, obs, z_self, restored, saved, actions, 1, 0.1, 1.0, g)
+    for u in noise:
+        restored = infer_other_goal(net, obs, z_self, restored, saved, actions, u[None])
     torch.testing.assert_close(together, restored, atol=1e-6, rtol=1e-6)
     # counter-example: an implementation that advances the recurrent state every iteration
-    g = gen(5)
     advancing, state = z, saved
-    for _ in range(k):
-        advancing = fn(net, obs, z_self, advancing, state, actions, 1, 0.1, 1.0, g)
+    for u in noise:
+        advancing = infer_other_goal(net, obs, z_self, advancing, state, actions, u[None])
         state = advance_other_state(net, obs, z_self, advancing, state)
     assert (together - advancing).abs().max() > 1e-3
 
 
-# --------------------------------------------------------------------------- (6) live mask
+# --------------------------------------------------------------------------- (5) live mask
 
 
-@pytest.mark.parametrize("fn", [infer_other_goal, infer_other_goal_plain])
-def test_live_mask_freezes_rows(fn):
+def test_live_mask_freezes_rows():
     net = random_net(5)
     obs, z_self, z, saved, actions = problem(4, seed=5)
     live = torch.tensor([1.0, 0.0, 1.0, 0.0])
-    masked = fn(net, obs, z_self, z, saved, actions, 5, generator=gen(6), live=live)
-    unmasked = fn(net, obs, z_self, z, saved, actions, 5, generator=gen(6))
+    noise = draw_noise(6, 5, 4)
+    masked = infer_other_goal(net, obs, z_self, z, saved, actions, noise, live=live)
+    unmasked = infer_other_goal(net, obs, z_self, z, saved, actions, noise)
     assert torch.equal(masked[1], z[1]) and torch.equal(masked[3], z[3])
     torch.testing.assert_close(masked[[0, 2]], unmasked[[0, 2]])
     assert not torch.allclose(unmasked[[1, 3]], z[[1, 3]])
 
 
-# --------------------------------------------------------------------------- (7) advance
+# --------------------------------------------------------------------------- (6) advance
 
 
 def test_advance_other_state_feeds_the_one_hot_of_the_argmax():
@@ -293,30 +241,38 @@ def test_advance_other_state_feeds_the_one_hot_of_the_argmax():
     assert (raw.h - got.h).abs().max() > 1e-3
 
 
-# --------------------------------------------------------------------------- (8) one SGD step
+# --------------------------------------------------------------------------- (7) SGD steps
 
 
-@pytest.mark.parametrize("fn", [infer_other_goal, infer_other_goal_plain])
-def test_one_iteration_from_uniform_start_is_exactly_minus_lr_grad(fn):
+@pytest.mark.parametrize("temperature", [1.0, 0.5])
+def test_each_iteration_is_exactly_minus_lr_grad(temperature: float):
+    """From the paper's uniform start, each iteration moves z by -lr times the gradient of
+    the summed cross-entropy, taken here by hand through the network's own layers."""
     net = random_net(7)
     obs, z_self, _, saved, actions = problem(4, seed=7)
-    z0 = torch.full((4, K), 1.0 / K)  # the paper's initial estimate
-    # the gradient by hand: autograd through the plain formulation with the same noise
-    u = draw_noise(8, 1, 4)[0]
-    zz = z0.clone().requires_grad_(True)
-    g = F.softmax(zz - torch.log(-torch.log(u)), dim=-1)
-    out, _ = net.step(obs, g, z_self, saved)
-    F.cross_entropy(out.logits, actions, reduction="sum").backward()
-    grad = zz.grad
-    assert grad.abs().max() > 1e-3
+    z = torch.full((4, K), 1.0 / K)  # the paper's initial estimate
+    noise = draw_noise(8, 3, 4)
     for lr in (0.1, 0.35):
-        z1 = fn(net, obs, z_self, z0, saved, actions, 1, lr, 1.0, gen(8))
-        torch.testing.assert_close(z1, z0 - lr * grad, atol=1e-6, rtol=1e-5)
-    net.zero_grad(set_to_none=True)
+        z_lib = infer_other_goal(net, obs, z_self, z, saved, actions, noise, lr, temperature)
+        z_ref = z
+        for u in noise:
+            zz = z_ref.clone().requires_grad_(True)
+            g = F.softmax((zz - torch.log(-torch.log(u))) / temperature, dim=-1)
+            gates = torch.cat([obs, g, z_self], -1) @ net.w_in.weight.T + net.w_in.bias
+            gates = gates + saved.h @ net.w_hh.weight.T + net.w_hh.bias
+            i, f, c_in, o = gates.chunk(4, -1)
+            c = torch.sigmoid(f) * saved.c + torch.sigmoid(i) * torch.tanh(c_in)
+            x = F.elu(net.fc2(F.elu(net.fc1(torch.sigmoid(o) * torch.tanh(c)))))
+            loss = F.cross_entropy(net.policy(x), actions, reduction="sum")
+            (grad,) = torch.autograd.grad(loss, zz)
+            assert grad.abs().max() > 1e-3  # a real gradient
+            z_ref = (z_ref - lr * grad).detach()
+        torch.testing.assert_close(z_lib, z_ref, atol=1e-6, rtol=1e-5)
+    assert all(p.grad is None for p in net.parameters())
 
 
 def test_zero_iterations_return_the_estimate_unchanged():
     net = random_net(8)
     obs, z_self, z, saved, actions = problem(3, seed=8)
-    out = infer_other_goal(net, obs, z_self, z, saved, actions, 0, generator=gen(0))
+    out = infer_other_goal(net, obs, z_self, z, saved, actions, draw_noise(0, 0, 3))
     assert torch.equal(out, z)

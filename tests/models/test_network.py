@@ -7,10 +7,11 @@ import torch
 import torch.nn.functional as F
 
 from somlab.games import make
+from somlab.losses import action_prediction_loss
 from somlab.models.agents import MODEL_KINDS, Agent
 from somlab.models.network import LSTMState, PolicyNetwork
+from somlab.reference import agent_outputs
 from somlab.rollout import Sequences
-from somlab.train import action_prediction_loss, agent_outputs
 from tests.models import single_thread  # noqa: F401 (autouse fixture)
 
 GAMES = ("coin", "recipe", "door")
@@ -116,16 +117,6 @@ def test_semi_orthogonal_weights_and_zero_biases(kind: str):
         gram = p @ p.T if rows <= cols else p.T @ p  # the smaller side is orthonormal
         torch.testing.assert_close(gram, torch.eye(min(rows, cols)), atol=1e-5, rtol=0, msg=name)
     assert "net.w_in.weight" in names and "net.w_hh.weight" in names
-
-
-def test_w_in_blocks_cover_the_input_projection():
-    net = PolicyNetwork(7, 3, 2, 5, H)
-    perturb(net)
-    w_obs, w_a, w_b = net.input_blocks()
-    assert (w_obs.shape, w_a.shape, w_b.shape) == ((4 * H, 7), (4 * H, 3), (4 * H, 2))
-    obs, za, zb = torch.randn(4, 7), torch.randn(4, 3), torch.randn(4, 2)
-    expected = obs @ w_obs.T + za @ w_a.T + zb @ w_b.T + net.w_in.bias
-    torch.testing.assert_close(net.input_gates(obs, za, zb), expected)
 
 
 def test_cell_is_pytorch_lstm_cell():

@@ -1,18 +1,16 @@
-"""The stacked pool (somlab.models.pool) against the per-agent formulation it replaces.
+"""The stacked pool (somlab.models.pool) piece by piece against the per-agent modules.
 
-Every vectorised piece is checked against the per-agent modules, on Door's pool of 5 agents
-of each kind and on Coin's pair: one network step and unroll (acting logits, values,
-predictions, recurrent states), SOM's inference (estimates, the gradient each row's estimate
-receives, f_other's next state), whole batches played by ``play_batch`` against the per-agent
-loop it used to be, and the learner's update (gradients of the loss, a full update with
-Adam, clipping, PPO epochs and minibatches) against ``update_agent`` with one
-``torch.optim.Adam`` per agent.
+On Door's pool of 5 agents of each kind and on Coin's pair: one network step and unroll
+(acting logits, values, predictions, recurrent states), SOM's inference (estimates, the
+gradient each row's estimate receives, f_other's next state) against
+``infer_other_goal``, the pooled loss and its gradient against each agent's own, and
+``StackedAdam`` against ``torch.optim.Adam``. Whole batches and updates of the two backends
+are compared through their interface in tests/test_backends.py.
 """
 
 from __future__ import annotations
 
 import copy
-import dataclasses
 
 import pytest
 import torch
@@ -20,32 +18,17 @@ import torch.nn.functional as F
 
 from somlab.config import GameConfig, RunConfig, apply_overrides
 from somlab.games import make
+from somlab.losses import actor_critic_loss, advantages
 from somlab.models import pool
 from somlab.models.agents import MODEL_KINDS, Agent
 from somlab.models.inference import advance_other_state, infer_other_goal
 from somlab.models.network import LSTMState
 from somlab.models.pool import group_by_kind, group_rows, stack_agents, stack_parameters
 from somlab.models.sparse import sparse_rows
-from somlab.rollout import InferenceSettings, Rollout, play_batch
-from somlab.train import (
-    StackedAdam,
-    Trainer,
-    actor_critic_loss,
-    advantages,
-    agent_outputs,
-    build_game,
-    draw_agent_ids,
-    draw_minibatches,
-    learner_sequences,
-    make_optimizer,
-    pool_minibatches,
-    pool_outputs,
-    pool_sequences,
-    update_agent,
-    update_pool,
-)
+from somlab.reference import agent_outputs, make_optimizer
+from somlab.rollout import InferenceSettings, Rollout, learner_sequences, play_batch
+from somlab.train import StackedAdam, draw_agent_ids, pool_outputs, pool_sequences
 from tests.models import single_thread  # noqa: F401 (autouse fixture)
-from tests.models.test_inference import reference_inference
 from tests.test_rollout import DoorAtTheDoor
 
 H = 16  # small hidden size (Door's is 128; the arithmetic does not depend on it)
@@ -282,15 +265,14 @@ def test_pool_inference_equals_algorithm_1_per_agent(
         gen(8),
         compiled=compiled,
     )
-    g = gen(8)
-    noise = [torch.rand((N, dims[1]), generator=g) for _ in range(steps)]
+    noise = torch.rand((steps, N, dims[1]), generator=gen(8))
     for i, agent in enumerate(agents):
         rows = member == i
         if not rows.any():
             continue
         st = LSTMState(saved.h[rows], saved.c[rows])
-        args = obs[rows], z_self[rows], z[rows], st, actions[rows]
-        ref = reference_inference(agent.net, *args, [u[rows] for u in noise], lr)
+        args = obs[rows], z_self[rows], z[rows], st, actions[rows], noise[:, rows], lr
+        ref = infer_other_goal(agent.net, *args)
         close(z_new[rows], ref)
         adv = advance_other_state(agent.net, obs[rows], z_self[rows], z_new[rows], st)
         close(advanced.h[rows], adv.h)
@@ -336,8 +318,8 @@ def test_pool_inference_gradient_per_row(game: str, P: int, sparse: bool):
     assert all(p.grad is None for a in agents for p in a.parameters())
 
 
-def test_pool_of_one_equals_the_library_fast_path():
-    """P = 1 draws the same noise as infer_other_goal: the same estimate and next state."""
+def test_pool_of_one_equals_the_readable_inference():
+    """P = 1, with the noise the pool draws: the estimate and next state of infer_other_goal."""
     dims = game_dims("door")
     N = 9
     agents, _, obs, z_self, z, saved, actions = inference_problem(1, N, dims, seed=11)
@@ -347,150 +329,11 @@ def test_pool_of_one_equals_the_library_fast_path():
         stack_agents(agents).net, rg, obs, z_self, z, saved, actions, 5, 0.1, 1.0, gen(12), live
     )
     net = agents[0].net
-    z_ref = infer_other_goal(net, obs, z_self, z, saved, actions, 5, 0.1, 1.0, gen(12), live)
+    noise = torch.rand((5, N, dims[1]), generator=gen(12))
+    z_ref = infer_other_goal(net, obs, z_self, z, saved, actions, noise, 0.1, 1.0, live)
     adv_ref = advance_other_state(net, obs, z_self, z_ref, saved)
     close(z_pool, z_ref, atol=1e-6, rtol=1e-6)
     close(adv_pool.h, adv_ref.h, atol=1e-6, rtol=1e-6)
-
-
-# --------------------------------------------------------------------------- play_batch
-
-
-@torch.no_grad()
-def play_batch_per_agent(game, agents, agent_ids, generator, inference) -> Rollout:
-    """The per-agent loop formulation of ``play_batch``: each agent acts on its rows with its
-    own ``PolicyNetwork.step``, each SOM observer runs Algorithm 1 on its rows with its own
-    network. Random numbers as ``play_batch`` draws them: one multinomial over the batch per
-    step, one ``[N, K]`` Gumbel draw per inference iteration over the inferring rows."""
-    game.reset()
-    B, T, K = game.batch_size, game.max_steps, game.num_goals
-    ar = torch.arange(B)
-    zeros = torch.zeros(B, 2, H)
-    self_h, self_c, other_h, other_c, opp_h, opp_c = (zeros.clone() for _ in range(6))
-    z_est = torch.full((B, 2, K), 1.0 / K)
-    goal = F.one_hot(game.goals, K).float()
-    out_ro = {k: [] for k in ("obs", "actions", "logp", "values", "estimate", "pred")}
-    z_other_in = torch.zeros(2, T, B, K)
-    for _ in range(T):
-        acting = game.acting_agent()
-        observer = 1 - acting
-        live = ~game.done
-        obs = game.observe(acting)
-        logits, values = torch.zeros(B, game.num_actions), torch.zeros(B)
-        pred = torch.full((B,), -1, dtype=torch.long)
-        for index, agent in enumerate(agents):
-            rows = (agent_ids[ar, acting] == index).nonzero().squeeze(1)
-            if rows.numel() == 0:
-                continue
-            slot = acting[rows]
-            z_b = None
-            if agent.kind == "som":
-                z_b = F.one_hot(z_est[rows, slot].argmax(-1), K).float()
-            elif agent.kind == "tog":
-                z_b = goal[rows, 1 - slot]
-            elif agent.kind == "spp":
-                o, st = agent.opponent_net.step(
-                    obs[rows],
-                    goal[rows, slot],
-                    None,
-                    LSTMState(opp_h[rows, slot], opp_c[rows, slot]),
-                )
-                opp_h[rows, slot], opp_c[rows, slot] = st.h, st.c
-                z_b = st.h
-                pred[rows] = o.logits.argmax(-1)
-            o, st = agent.net.step(
-                obs[rows], goal[rows, slot], z_b, LSTMState(self_h[rows, slot], self_c[rows, slot])
-            )
-            self_h[rows, slot], self_c[rows, slot] = st.h, st.c
-            logits[rows], values[rows] = o.logits, o.value
-            if o.pred_logits is not None:
-                pred[rows] = o.pred_logits.argmax(-1)
-            if agent.kind in ("som", "tog"):
-                z_other_in[slot, len(out_ro["obs"]), rows] = z_b
-        actions = torch.multinomial(F.softmax(logits, -1), 1, generator=generator).squeeze(1)
-        estimate = torch.full((B,), -1, dtype=torch.long)
-        observer_ids = agent_ids[ar, observer]
-        inferring = torch.tensor([agents[int(i)].kind == "som" for i in observer_ids])
-        rows_all = inferring.nonzero().squeeze(1)
-        if rows_all.numel():
-            noise = [
-                torch.rand((rows_all.numel(), K), generator=generator)
-                for _ in range(inference.num_steps)
-            ]
-            for index, agent in enumerate(agents):
-                mine = observer_ids[rows_all] == index
-                rows = rows_all[mine]
-                if agent.kind != "som" or rows.numel() == 0:
-                    continue
-                slot = observer[rows]
-                saved = LSTMState(other_h[rows, slot], other_c[rows, slot])
-                args = obs[rows], goal[rows, slot], z_est[rows, slot], saved, actions[rows]
-                with torch.enable_grad():
-                    z_new = reference_inference(
-                        agent.net, *args, [u[mine] for u in noise], inference.lr
-                    )
-                keep = live[rows, None]
-                z_new = torch.where(keep, z_new, z_est[rows, slot])
-                z_est[rows, slot] = z_new
-                adv = advance_other_state(agent.net, obs[rows], goal[rows, slot], z_new, saved)
-                other_h[rows, slot] = torch.where(keep, adv.h, saved.h)
-                other_c[rows, slot] = torch.where(keep, adv.c, saved.c)
-                estimate[rows] = z_new.argmax(-1)
-        out_ro["obs"].append(obs)
-        out_ro["actions"].append(actions)
-        out_ro["logp"].append(F.log_softmax(logits, -1).gather(1, actions[:, None]).squeeze(1))
-        out_ro["values"].append(values)
-        out_ro["estimate"].append(estimate)
-        out_ro["pred"].append(pred)
-        game.step(actions)
-    result = {k: torch.stack(v) for k, v in out_ro.items()}
-    result["z_other_in"] = z_other_in
-    return result
-
-
-CASES = [("door", [k] * 5) for k in MODEL_KINDS] + [
-    ("coin", ["som", "som"]),
-    ("coin", ["spp", "spp"]),
-    ("recipe", ["som", "nom"]),  # two kinds: one group each
-    ("recipe", ["ipp", "som"]),
-]
-
-
-@pytest.mark.parametrize("game_name,kinds", CASES, ids=[f"{g}-{k[0]}-{k[-1]}" for g, k in CASES])
-def test_play_batch_equals_the_per_agent_loop(game_name: str, kinds: list[str]):
-    B = 16
-    settings = InferenceSettings(num_steps=3, lr=0.5, temperature=1.0)
-    agents = make_agents(kinds, game_dims(game_name), seed=13)
-
-    def fresh_game():
-        if game_name == "door":
-            return DoorAtTheDoor(B, seed=14)
-        return make(game_name, batch_size=B, seed=14)
-
-    if game_name == "door":
-        config = RunConfig(game="door", game_options=GameConfig(door_pool_size=5))
-        ids = draw_agent_ids(config, B, gen(15), torch.device("cpu"))
-    else:
-        ids = torch.tensor([0, 1]).expand(B, 2).contiguous()
-    ro = play_batch(fresh_game(), agents, ids, gen(16), settings)
-    ref = play_batch_per_agent(fresh_game(), agents, ids, gen(16), settings)
-    if game_name == "door":
-        assert not ro.step_valid.all()  # early ends: frozen estimates are exercised
-    assert torch.equal(ro.dense_obs(), ref["obs"])
-    assert torch.equal(ro.actions, ref["actions"])
-    close(ro.logp, ref["logp"])
-    close(ro.values, ref["values"])
-    if "som" in kinds:
-        assert torch.equal(ro.estimate, ref["estimate"])
-        assert len(set(ro.estimate[ro.estimate >= 0].tolist())) > 1
-    for s, z in ro.z_other_in.items():
-        assert torch.equal(z, ref["z_other_in"][s])
-    target = torch.full_like(ro.actions, -1)
-    target[:-1] = torch.where(ro.step_valid[1:], ro.actions[1:], -1)
-    scored = (target >= 0) & (ref["pred"] >= 0)
-    expected = torch.where(scored, (ref["pred"] == target).float(), float("nan"))
-    torch.testing.assert_close(ro.pred_correct, expected, equal_nan=True, rtol=0, atol=0)
-    assert scored.any() == any(k in ("ipp", "spp") for k in kinds)
 
 
 # --------------------------------------------------------------------------- update
@@ -519,17 +362,6 @@ def rollout_for(game_name: str, agents: list[Agent], B: int, seed: int) -> Rollo
     else:
         ids = torch.tensor([0, 1]).expand(B, 2).contiguous()
     return play_batch(game, agents, ids, gen(seed + 1), InferenceSettings(num_steps=2))
-
-
-def as_double(ro: Rollout) -> Rollout:
-    out = copy.copy(ro)
-    for name in ("obs", "logp", "values", "rewards"):
-        if getattr(ro, name) is not None:
-            setattr(out, name, getattr(ro, name).double())
-    out.z_other_in = {s: z.double() for s, z in ro.z_other_in.items()}
-    if ro.obs_rows is not None:
-        out.obs_rows = dataclasses.replace(ro.obs_rows, val=ro.obs_rows.val.double())
-    return out
 
 
 @pytest.mark.parametrize("game,P", [("door", 5), ("coin", 2)])
@@ -564,79 +396,6 @@ def test_pool_loss_gradient_equals_each_agents_own(kind: str, game: str, P: int)
                 assert params[name].grad is None or not params[name].grad[i].any(), name
                 continue
             close(pool.unstack(params[name].grad, i), p.grad, msg=name)
-
-
-def loop_update(agents, optimizers, ro, config, generator):
-    """The trainer's update before pooling: update_agent per learner, in learner order."""
-    stats: dict[str, float] = {}
-    for i, (agent, opt) in enumerate(zip(agents, optimizers, strict=True)):
-        seq = learner_sequences(ro, i, agents[0].num_goals)
-        if seq is None:
-            continue
-        for k, v in update_agent(agent, opt, seq, config, generator).items():
-            stats[k] = stats.get(k, 0.0) + v / len(agents)
-    return stats
-
-
-def pooled_update(agents, optimizer, ro, config, generator):
-    """Trainer._learn's pooled update for one group (all agents of one kind)."""
-    counts = torch.bincount(ro.agent_ids.flatten(), minlength=len(agents)).tolist()
-    plans = [
-        draw_minibatches(n, config, generator, torch.device("cpu")) if n else [] for n in counts
-    ]
-    seq, _ = pool_sequences(ro, list(range(len(agents))), agents[0].num_goals)
-    terms = update_pool(agents, optimizer, seq, pool_minibatches(plans), config)
-    played = torch.tensor([n > 0 for n in counts])
-    return {k: v[played].sum().item() / len(agents) for k, v in terms.items()}, counts
-
-
-UPDATE_CASES = [("door", k, 5, 12) for k in MODEL_KINDS] + [
-    ("door", "som", 5, 3),  # agents without episodes, and with fewer minibatches than others
-    ("door", "spp", 5, 3),
-    ("coin", "som", 2, 8),
-    ("coin", "ipp", 2, 8),
-]
-
-
-@pytest.mark.parametrize("algorithm", ["ppo", "a2c"])
-@pytest.mark.parametrize(
-    "game,kind,P,B", UPDATE_CASES, ids=[f"{g}-{k}-B{b}" for g, k, _, b in UPDATE_CASES]
-)
-def test_full_update_equals_update_agent_with_one_adam_each(game, kind, P, B, algorithm):
-    """Two batches' updates (PPO epochs and minibatches, per-agent clipping, Adam) in float64:
-    parameters, Adam states, loss stats and the generator's state agree with the per-agent
-    loop; the minibatches are the very same draws."""
-    config = tiny_config(
-        game,
-        kind,
-        **{"train.algorithm": algorithm, "train.max_grad_norm": 0.05, "train.weight_decay": 1e-3},
-    )
-    agents = make_agents([kind] * P, game_dims(game), seed=19)
-    rollouts = [as_double(rollout_for(game, agents, B, seed=s)) for s in (20, 21)]
-    loop_agents = [copy.deepcopy(a).double() for a in agents]
-    pool_agents = [copy.deepcopy(a).double() for a in agents]
-    optimizers = [make_optimizer(a, config) for a in loop_agents]
-    stacked_adam = StackedAdam(P, config)
-    g_loop, g_pool = gen(22), gen(22)
-    for ro in rollouts:
-        stats_loop = loop_update(loop_agents, optimizers, ro, config, g_loop)
-        stats_pool, counts = pooled_update(pool_agents, stacked_adam, ro, config, g_pool)
-        assert set(stats_pool) == set(stats_loop)
-        for k in stats_loop:
-            assert stats_pool[k] == pytest.approx(stats_loop[k], rel=1e-9, abs=1e-12), k
-    if B == 3:
-        assert 0 in counts and len(set(counts)) > 2  # the uneven case is exercised
-    assert torch.equal(g_loop.get_state(), g_pool.get_state())
-    for i, (mine, ref) in enumerate(zip(pool_agents, loop_agents, strict=True)):
-        for (name, p), (_, q) in zip(mine.named_parameters(), ref.named_parameters(), strict=True):
-            close(p, q, atol=1e-10, rtol=1e-9, msg=f"agent {i} {name}")
-        ours, theirs = stacked_adam.agent_state_dict(i, mine), optimizers[i].state_dict()
-        assert ours["param_groups"] == theirs["param_groups"]
-        assert set(ours["state"]) == set(theirs["state"])
-        for j, st in theirs["state"].items():
-            assert ours["state"][j]["step"] == st["step"]
-            for key in ("exp_avg", "exp_avg_sq"):
-                close(ours["state"][j][key], st[key], atol=1e-12, rtol=1e-9)
 
 
 # --------------------------------------------------------------------------- Adam
@@ -685,65 +444,6 @@ def test_stacked_adam_is_torch_adam_per_agent_with_skips():
     for n in adam.exp_avg:
         assert torch.equal(loaded.exp_avg[n], adam.exp_avg[n])
         assert torch.equal(loaded.exp_avg_sq[n], adam.exp_avg_sq[n])
-
-
-# --------------------------------------------------------------------------- trainer
-
-
-TRAINER_CASES = [
-    ("door", "som", "off"),
-    ("door", "spp", "off"),
-    ("coin", "ipp", "off"),
-    ("recipe", "som", "off"),
-    ("door", "som", "on"),
-]
-
-
-@pytest.mark.parametrize("game,kind,compile", TRAINER_CASES)
-def test_trainer_learn_equals_the_per_agent_loop(game: str, kind: str, compile: str):
-    """Trainer._learn (pooled) against the loop it replaced, on the trainer's own agents,
-    config (defaults but small) and generator, float32; its kernels eager and compiled
-    (``train.compile``). Recipe: SOM against NOM, two kinds, so two pools of one."""
-    over = {
-        "train.batch_size": 16,
-        "train.ppo_minibatches": 4,
-        "inference.num_steps": 2,
-        "train.compile": compile,
-    }
-    if game == "recipe":
-        over |= {"opponent": "nom", "train.recipe_pretrain_episodes": 0}
-    config = tiny_config(game, kind, **over)
-    trainer = Trainer(config)
-    assert len(trainer.learners) == (2 if game == "recipe" else 1)
-    played = build_game(config, gen(25))  # the trainer's game (egocentric frame)
-    ids = draw_agent_ids(config, played.batch_size, gen(26), torch.device("cpu"))
-    ro = play_batch(played, trainer.agents, ids, gen(27), trainer.inference)
-    loop_agents = copy.deepcopy(trainer.agents)
-    optimizers = [make_optimizer(a, config) for a in loop_agents]
-    generator = torch.Generator()
-    generator.set_state(trainer.generator.get_state())
-    stats_loop = loop_update(loop_agents, optimizers, ro, config, generator)
-    stats_pool = trainer._learn(ro, played.num_goals)
-    assert set(stats_pool) == set(stats_loop)
-    for k in stats_loop:
-        assert stats_pool[k] == pytest.approx(stats_loop[k], rel=1e-4, abs=1e-6), k
-    assert torch.equal(generator.get_state(), trainer.generator.get_state())
-    for mine, ref in zip(trainer.agents, loop_agents, strict=True):
-        for (n, p), (_, q) in zip(mine.named_parameters(), ref.named_parameters(), strict=True):
-            if n.endswith("w_in.weight"):
-                # The observation's weights see the base rows' sums minus the residual's
-                # (the loop: the dense product); where a feature's gradient nearly cancels,
-                # Adam's normalised step turns float32 rounding into a visible difference:
-                # allow it for a few elements in 10^4 (float64: tested to 1e-9 above).
-                close(p, q, msg=n, atol=1e-4)
-                assert ((p - q).abs() > ATOL + RTOL * q.abs()).float().mean() < 1e-4, n
-            else:
-                close(p, q, msg=n)
-    # the checkpoint keeps torch.optim.Adam's per-agent format
-    for ours, opt in zip(trainer.state_dict()["optimizers"], optimizers, strict=True):
-        theirs = opt.state_dict()
-        assert ours["param_groups"] == theirs["param_groups"]
-        assert set(ours["state"]) == set(theirs["state"])
 
 
 @pytest.mark.parametrize("used", [(True, True, True), (True, False, True), (False, True, False)])
