@@ -12,6 +12,7 @@ everything as artifacts of an MLflow run (tag ``somlab.type`` = report, experime
 
 from __future__ import annotations
 
+from dataclasses import dataclass
 from pathlib import Path
 from types import ModuleType
 from typing import Any
@@ -52,15 +53,29 @@ FIGURES: dict[str, ModuleType] = {
 
 REPORT_EXPERIMENT = "report"
 
-__all__ = ["FIGURES", "Missing", "draw_all", "write_report"]
+__all__ = ["FIGURES", "Missing", "Reproduction", "draw_all", "write_report"]
+
+
+@dataclass(frozen=True)
+class Reproduction:
+    """The reproduction a report belongs to: its profile, its plan (logged as params) and
+    the ids of its training and evaluation runs (tagged with the report run's id)."""
+
+    profile: str
+    plan: dict[str, Any]
+    run_ids: list[str]
 
 
 def draw_all(
-    out_dir: Path | str = DEFAULT_OUT, log_to_mlflow: bool = True, runs: RunSource | None = None
+    out_dir: Path | str = DEFAULT_OUT,
+    log_to_mlflow: bool = True,
+    runs: RunSource | None = None,
+    reproduction: Reproduction | None = None,
 ) -> dict[str, Any]:
     """Draws every figure into ``out_dir``, writes the report beside them, prints which
     figure lacks which runs, and (``log_to_mlflow``) logs figures and report as artifacts of
-    a new run in the experiment "report".
+    a run in the experiment "report": the run of ``reproduction``'s profile, made once and
+    updated by every later report of that profile, else a run named "report".
 
     ``runs``: where the runs are read, by default the MLflow store (:class:`MlflowSource`).
     From an export (:class:`analysis.source.ExportSource`) nothing is logged whatever
@@ -79,7 +94,7 @@ def draw_all(
     report_json = out / "report.json"
     run_id = None
     if log_to_mlflow and isinstance(source, MlflowSource):
-        run_id = _log_report(results, report, report_json, claims)
+        run_id = _log_report(results, report, report_json, claims, reproduction)
     return {
         "figures": results,
         "claims": claims,
@@ -103,29 +118,82 @@ def _draw_figures(out: Path) -> dict[str, DrawResult]:
 
 
 def _log_report(
-    results: dict[str, DrawResult], report: Path, report_json: Path, claims: list
+    results: dict[str, DrawResult],
+    report: Path,
+    report_json: Path,
+    claims: list,
+    reproduction: Reproduction | None = None,
 ) -> str:
-    """A FINISHED run in the experiment "report" holding the figures and the report."""
+    """The FINISHED run in the experiment "report" holding the figures, REPORT.md,
+    report.json and the claims as an MLflow table. A reproduction's report run is named and
+    tagged after its profile, holds the plan as params, and is found and updated again when
+    the profile is re-run; each of its runs is tagged ``somlab.report_run`` with its id."""
+    import pandas as pd
     from mlflow.tracking import MlflowClient
 
-    from somlab.tracking import experiment_id, git_commit, setup
+    from somlab.tracking import NOTE_TAG, experiment_id, git_commit, setup
 
     client = MlflowClient(setup())
+    exp = experiment_id(REPORT_EXPERIMENT)
+    name = f"report-{reproduction.profile}" if reproduction else "report"
     tags = {"somlab.type": "report", "git_commit": git_commit()}
-    run = client.create_run(experiment_id(REPORT_EXPERIMENT), run_name="report", tags=tags)
-    run_id = run.info.run_id
+    run_id = None
+    if reproduction is not None:
+        tags["somlab.profile"] = reproduction.profile
+        tags[NOTE_TAG] = (
+            f"The figures and REPORT.md of the {reproduction.profile} profile of somlab "
+            f"reproduce, from {len(reproduction.run_ids)} runs; filter the runs with "
+            f"tags.somlab.profile = '{reproduction.profile}'."
+        )
+        found = client.search_runs(
+            [exp],
+            f"tags.`somlab.type` = 'report' and tags.`somlab.profile` = '{reproduction.profile}'",
+            order_by=["attributes.start_time ASC"],
+            max_results=1,
+        )
+        run_id = found[0].info.run_id if found else None
+    if run_id is None:
+        run_id = client.create_run(exp, run_name=name, tags=tags).info.run_id
+        if reproduction is not None:
+            for key, value in reproduction.plan.items():
+                client.log_param(run_id, f"plan.{key}", value)
+    else:
+        client.update_run(run_id, status="RUNNING")
+        for key, value in tags.items():
+            client.set_tag(run_id, key, value)
     try:
         for result in results.values():
             for path in result_paths(result):
                 client.log_artifact(run_id, str(path), artifact_path="figures")
         client.log_artifact(run_id, str(report))
         client.log_artifact(run_id, str(report_json))
+        if reproduction is not None:
+            client.log_dict(run_id, reproduction.plan, "plan.json")
+        rows = [
+            {
+                "id": c.id,
+                "verdict": c.verdict,
+                "claim": c.claim,
+                "checks_passed": sum(bool(v) for v in c.checks.values()),
+                "checks": len(c.checks),
+                "missing": len(c.missing),
+            }
+            for c in claims
+        ]
+        client.log_table(run_id, pd.DataFrame(rows), artifact_file="claims.json")
+        step = len(client.get_metric_history(run_id, "report/claims_hold"))
         verdicts = [c.verdict for c in claims]
-        client.log_metric(run_id, "report/claims_hold", sum(v == "holds" for v in verdicts))
-        client.log_metric(run_id, "report/claims_fail", sum(v == "does not hold" for v in verdicts))
-        client.log_metric(
-            run_id, "report/figures_missing", sum(bool(result_missing(r)) for r in results.values())
-        )
+        metrics = {
+            "report/claims_hold": sum(v == "holds" for v in verdicts),
+            "report/claims_fail": sum(v == "does not hold" for v in verdicts),
+            "report/figures_missing": sum(bool(result_missing(r)) for r in results.values()),
+        }
+        for key, value in metrics.items():
+            client.log_metric(run_id, key, value, step=step)
+        if reproduction is not None:
+            for source in reproduction.run_ids:
+                client.set_tag(source, "somlab.profile", reproduction.profile)
+                client.set_tag(source, "somlab.report_run", run_id)
     except Exception:
         client.set_terminated(run_id, status="FAILED")
         raise

@@ -714,7 +714,20 @@ def reproduce(
         )
     import analysis
 
-    results = analysis.draw_all(figures_dir)
+    prof = PROFILES[profile]
+    plan_params = {
+        "profile": profile,
+        "runs": len(jobs),
+        "episodes": sum(job_episodes(j) for j in jobs if j.kind == "train"),
+        "eval_episodes": prof.eval_episodes,
+        "yardstick_episodes": prof.yardstick_episodes,
+        **{f"seeds.{g}": prof.seeds_of(g) for g in ("coin", "recipe", "door")},
+        **{f"episodes.{g}": n for g, n in prof.episodes.items()},
+        **{f"ninf_seeds.{g}": prof.ninf_seeds_of(g) for g in ("coin", "recipe", "door")},
+        "ablation_seeds": prof.ablation_seeds,
+    }
+    reproduction = analysis.Reproduction(profile, plan_params, list(done.values()))
+    results = analysis.draw_all(figures_dir, reproduction=reproduction)
     return {"jobs": len(jobs), "runs": done, "figures": results, "figures_dir": figures_dir}
 
 

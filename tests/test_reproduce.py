@@ -80,6 +80,27 @@ def test_smoke_profile_end_to_end(tmp_path):
     runs_after = client.search_runs(exps, "tags.`somlab.type` = 'train'", max_results=10_000)
     assert len(runs_after) == len(runs)
 
+    # the report run is the profile's, found again and updated by the re-run, and tied to
+    # every run of the profile
+    reports = client.search_runs(exps, "tags.`somlab.type` = 'report'")
+    assert len(reports) == 1
+    report_run = reports[0]
+    assert report_run.info.run_name == "report-smoke"
+    assert report_run.data.tags["somlab.profile"] == "smoke"
+    assert report_run.data.params["plan.profile"] == "smoke"
+    assert int(report_run.data.params["plan.runs"]) == len(plan("smoke"))
+    assert report_run.data.params["plan.seeds.coin"] == "1"
+    assert report_run.info.status == "FINISHED"
+    assert len(client.get_metric_history(report_run.info.run_id, "report/claims_hold")) == 2
+    listed = {a.path for a in client.list_artifacts(report_run.info.run_id)}
+    assert {"REPORT.md", "report.json", "claims.json", "plan.json", "figures"} <= listed
+    tied = client.search_runs(
+        exps, f"tags.`somlab.report_run` = '{report_run.info.run_id}'", max_results=10_000
+    )
+    assert len(tied) == len(plan("smoke"))  # every training and evaluation run
+    assert all(r.data.tags["somlab.profile"] == "smoke" for r in tied)
+    assert all(r.data.tags.get("mlflow.note.content") for r in tied)
+
 
 def test_the_inference_steps_sweep_runs_each_game_around_its_own_default():
     # the main SOM runs are the sweep's points at the game's default (Recipe 5, else 10)
