@@ -26,12 +26,12 @@ $(STAMP): pyproject.toml
 	touch $(STAMP)
 
 lint: $(STAMP)
-	$(BIN)/ruff check somlab tests studies analysis benchmarks experiments
-	$(BIN)/ruff format --check somlab tests studies analysis benchmarks experiments
+	$(BIN)/ruff check somlab tests studies analysis benchmarks experiments tools
+	$(BIN)/ruff format --check somlab tests studies analysis benchmarks experiments tools
 
 format: $(STAMP)
-	$(BIN)/ruff format somlab tests studies analysis benchmarks experiments
-	$(BIN)/ruff check --fix somlab tests studies analysis benchmarks experiments
+	$(BIN)/ruff format somlab tests studies analysis benchmarks experiments tools
+	$(BIN)/ruff check --fix somlab tests studies analysis benchmarks experiments tools
 
 test: lint
 	$(BIN)/python -m pytest
