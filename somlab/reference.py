@@ -23,7 +23,8 @@ from __future__ import annotations
 
 import math
 from collections import defaultdict
-from typing import Any
+from collections.abc import Callable
+from typing import Any, NamedTuple
 
 import torch
 import torch.nn.functional as F
@@ -45,6 +46,21 @@ from somlab.rollout import (
 # ----------------------------------------------------------------------------- rollout
 
 
+class StepRecord(NamedTuple):
+    """What one step of :func:`play_batch` knew, for an optional recorder (the episode
+    replays of :mod:`somlab.replay`); all shapes ``[B, ...]``, read after the move."""
+
+    t: int
+    game: TurnBasedGame  # the state after the move of step t
+    acting: torch.Tensor  # [B] the slot that moved
+    actions: torch.Tensor  # [B] its action
+    live: torch.Tensor  # [B] bool: the episode was running at this step
+    policy: torch.Tensor  # [B, A] the mover's action distribution
+    predicted: torch.Tensor  # [B, A] IPP/SPP: the mover's predicted distribution of the
+    # other's next action; NaN in rows of other kinds
+    estimate_logits: torch.Tensor  # [B, 2, K] each slot's z̃_other after this step's inference
+
+
 @torch.no_grad()
 def play_batch(
     game: TurnBasedGame,
@@ -53,10 +69,13 @@ def play_batch(
     generator: torch.Generator,
     inference: InferenceSettings,
     greedy: bool = False,
+    recorder: Callable[[StepRecord], None] | None = None,
 ) -> Rollout:
     """Plays B episodes of ``game`` (reset here) with ``agents``; ``agent_ids`` ``[B, 2]``
     maps each episode's slots to agents. The same signature and :class:`Rollout` as
-    :func:`somlab.rollout.play_batch` (observations recorded dense, ``ro.obs``)."""
+    :func:`somlab.rollout.play_batch` (observations recorded dense, ``ro.obs``).
+    ``recorder``, if given, sees a :class:`StepRecord` after every step (it draws no
+    random numbers and changes nothing of the rollout)."""
     game.reset()
     B, T, K, dev = game.batch_size, game.max_steps, game.num_goals, game.device
     everyone = torch.arange(B, device=dev)
@@ -90,6 +109,7 @@ def play_batch(
         obs = game.observe(acting)  # [B, D] the mover's view
         logits = torch.zeros(B, game.num_actions, device=dev)
         values = torch.zeros(B, device=dev)
+        pred_logits = torch.full((B, game.num_actions), float("nan"), device=dev)
         # Acting: each agent on the rows where it moves, with its own networks.
         for i, agent in enumerate(agents):
             rows = (agent_ids[everyone, acting] == i).nonzero().squeeze(1)
@@ -108,12 +128,14 @@ def play_batch(
                 opp_h[rows, slot], opp_c[rows, slot] = state
                 z_b = state.h
                 pred_next[t, rows] = opp_out.logits.argmax(-1)
+                pred_logits[rows] = opp_out.logits
             state = LSTMState(self_h[rows, slot], self_c[rows, slot])
             out, state = agent.net.step(obs[rows], z_self, z_b, state)
             self_h[rows, slot], self_c[rows, slot] = state
             logits[rows], values[rows] = out.logits, out.value
             if out.pred_logits is not None:  # IPP's prediction head
                 pred_next[t, rows] = out.pred_logits.argmax(-1)
+                pred_logits[rows] = out.pred_logits
             if agent.kind in ("som", "tog"):
                 z_other_in[slot, t, rows] = z_b
         if greedy:
@@ -164,6 +186,9 @@ def play_batch(
         ro.actions[t] = actions
         ro.step_valid[t] = live
         ro.rewards[t] = game.step(actions).rewards
+        if recorder is not None:
+            policy, predicted = F.softmax(logits, -1), F.softmax(pred_logits, -1)
+            recorder(StepRecord(t, game, acting, actions, live, policy, predicted, z_est.clone()))
 
     ro.z_other_in = {s: z_other_in[s] for s in z_other_slots}
     ro.pred_correct = prediction_accuracy(ro, pred_next)
