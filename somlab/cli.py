@@ -1,4 +1,4 @@
-"""``somlab`` command line: train, eval (studies and figures build on these).
+"""``somlab`` command line: train, eval, replay (studies and figures build on these).
 
 Bad input — an unknown game, model or field, a value out of range, a run id that does not
 exist or cannot be resumed or evaluated, a corrupt checkpoint, a tracking store or Optuna
@@ -175,6 +175,8 @@ def cmd_eval(args: argparse.Namespace) -> int:
 
     if args.episodes < 1:
         _fail(f"--episodes must be >= 1, got {args.episodes}")
+    if not 0 <= args.replays <= args.episodes:
+        _fail(f"--replays must be in [0, --episodes={args.episodes}], got {args.replays}")
     try:
         with _Progress(f"eval {args.run_id[:8]}") as bar:
             run_id, metrics = eval_run(args.run_id, args.episodes, args.seed, progress=bar)
@@ -182,7 +184,44 @@ def cmd_eval(args: argparse.Namespace) -> int:
         _fail(str(err))  # raised before the eval run is created
     for k, v in metrics.items():
         print(f"{k}: {v:.4f}")
+    if args.replays:
+        from somlab.replay import write_replays
+
+        loaded = tracking.load_run(args.run_id)
+        width = min(loaded.config.batch_size, args.episodes)  # the eval's first batch
+        out, files = write_replays(
+            loaded, args.replays, args.seed, log_to=run_id, batch_width=width
+        )
+        print(
+            f"{len(files)} replay files of {args.replays} episodes in {out}/, logged to run "
+            f"{run_id} under replays/"
+        )
     print(f"run id: {run_id}")
+    return 0
+
+
+def cmd_replay(args: argparse.Namespace) -> int:
+    from somlab import tracking
+    from somlab.evaluate import eval_config
+
+    if args.episodes < 1:
+        _fail(f"--episodes must be >= 1, got {args.episodes}")
+    out = Path(args.out) if args.out else None
+    if out is not None and out.exists() and not out.is_dir():
+        _fail(f"--out {args.out!r} is a file; give a folder (new or existing)")
+    try:
+        loaded = tracking.load_run(args.run_id)
+        if args.seed is not None:
+            eval_config(loaded.config, args.seed)
+    except (tracking.RunNotFound, tracking.StoreError, ConfigError) as err:
+        _fail(str(err))  # nothing is written before this point
+    from somlab.replay import write_replays
+
+    formats = ("gif", "html") if args.format == "both" else (args.format,)
+    out, files = write_replays(loaded, args.episodes, args.seed, formats, out)
+    for path in files:
+        print(path)
+    print(f"logged to run {args.run_id} under replays/")
     return 0
 
 
@@ -379,7 +418,38 @@ def parser() -> argparse.ArgumentParser:
     e.add_argument(
         "--seed", type=int, default=None, help="evaluation seed (default: the run's seed + 10000)"
     )
+    e.add_argument(
+        "--replays",
+        type=int,
+        default=0,
+        metavar="N",
+        help="also log the first N episodes as replays (GIF and HTML, see somlab replay) to "
+        "the eval run under replays/ (default 0)",
+    )
     e.set_defaults(func=cmd_eval)
+
+    rp = sub.add_parser(
+        "replay",
+        help="draw a trained run's evaluation episodes as GIF and HTML replays",
+        description="Play N evaluation episodes with a trained run's networks (no learning; "
+        "the first N that `somlab eval --episodes N --seed S` plays) and draw each step: the "
+        "grid, the agent that moved, and each agent's belief about the other (SOM: softmax of "
+        "its estimate with the inferred goal and t_inf; TOG: the true goal; IPP/SPP: the "
+        "predicted next action; NOM: none). Writes an animated GIF and a self-contained HTML "
+        "page with a step slider per episode, and logs them to the run under replays/.",
+    )
+    rp.add_argument("run_id", help="MLflow run id of a training run")
+    rp.add_argument("--episodes", type=int, default=1, help="episodes to replay (default 1)")
+    rp.add_argument(
+        "--seed", type=int, default=None, help="evaluation seed (default: the run's seed + 10000)"
+    )
+    rp.add_argument(
+        "--format", choices=("gif", "html", "both"), default="both", help="default both"
+    )
+    rp.add_argument(
+        "--out", default="", help="local folder (default $SOMLAB_HOME/replays/<run_id>/)"
+    )
+    rp.set_defaults(func=cmd_replay)
 
     r = sub.add_parser(
         "reproduce",
