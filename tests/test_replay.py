@@ -19,7 +19,7 @@ from somlab.config import RunConfig, apply_overrides
 from somlab.evaluate import eval_config
 from somlab.metrics import inference_outcome
 from somlab.models import pool
-from somlab.replay import record_episodes
+from somlab.replay import record_episodes, write_episode
 from somlab.train import build_game, draw_agent_ids, make_generator
 
 TINY = [
@@ -189,6 +189,35 @@ def test_door_replay_names_the_pool_pair(project):
         pos = step.state["pos"]
         on = {int(r) for r, c in pos if c == 8}
         assert {k for k in range(5) if step.state["open"][k]} == on
+
+
+def test_episodes_beyond_one_batch_are_evaluations_episodes_in_order(project):
+    """5 episodes with batch_size 4: two batches, as ``somlab eval --episodes 5`` plays."""
+    loaded, ro = direct_rollout(project["coin"], width=4)
+    episodes = record_episodes(loaded.config, loaded.agents, 5, SEED)
+    assert [e.index for e in episodes] == [0, 1, 2, 3, 4]
+    for b, episode in enumerate(episodes[:4]):
+        assert episode.goals == tuple(int(g) for g in ro.goals[b])
+        assert [st.action for st in episode.steps] == ro.actions[:, b].tolist()
+
+
+@pytest.mark.parametrize("formats", [("gif",), ("html",)])
+def test_tog_and_nom_panels_and_one_format(project, tmp_path, formats):
+    """TOG's panel (the given goal) and NOM's (none) draw, and one format writes one file."""
+    loaded = tracking.load_run(project["coin"])
+    (episode,) = record_episodes(loaded.config, loaded.agents, 1, SEED)
+    episode.kinds = ("tog", "nom")
+    episode.steps = episode.steps[:3]
+    for step in episode.steps:
+        step.beliefs = [torch.eye(3)[episode.goals[1]].numpy(), None]
+    written = write_episode(episode, tmp_path, formats)
+    assert [p.name for p in written] == [f"coin-episode-000.{formats[0]}"]
+    assert sorted(p.name for p in tmp_path.iterdir()) == [p.name for p in written]
+    if formats == ("gif",):
+        with Image.open(written[0]) as gif:
+            assert gif.n_frames == 3
+    else:
+        assert written[0].read_text().count('"data:image/png;base64,') == 3
 
 
 # --------------------------------------------------------------------------- eval --replays
