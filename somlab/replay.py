@@ -387,15 +387,19 @@ def _draw_belief(ax, ep: Episode, step: Step, s: int) -> None:
                 final = f"t_inf = step {t_inf}" + (" (settled)" if t_inf <= step.t + 1 else "")
             else:
                 final = "final estimate wrong: no t_inf"
-            head = f"{title}: belief on agent {other}'s goal\nargmax {names[guess]} {mark}; "
-            settled = final
-            ax.set_title(head + settled, fontsize=8, fontweight=bold)
+            head = f"{title}: belief on agent {other}'s goal\n"
+            if float(values.max() - values.min()) == 0.0:  # the paper's 1/K start
+                head += "uniform: no move of the other seen yet; "
+            else:
+                head += f"argmax {names[guess]} {mark}; "
+            ax.set_title(head + final, fontsize=8, fontweight=bold)
         else:
             guess = true
             ax.set_title(f"{title}: given agent {other}'s true goal", fontsize=8)
         bars = ax.bar(range(len(names)), values, color=colours)
-        bars[guess].set_edgecolor("black")
-        bars[guess].set_linewidth(2.0)
+        if float(values.max() - values.min()) > 0.0:  # the argmax, once there is one
+            bars[guess].set_edgecolor("black")
+            bars[guess].set_linewidth(2.0)
         ax.set_xticks(range(len(names)), names, rotation=20 if ep.game == "recipe" else 0)
         ax.text(true, min(float(values[true]) + 0.03, 0.95), "true", ha="center", fontsize=7)
         return
