@@ -544,14 +544,6 @@ def default_folder(run_id: str) -> Path:
     return tracking.project_root() / ARTIFACT_DIR / run_id
 
 
-def log_artifacts(run_id: str, folder: Path) -> None:
-    """Logs the files of ``folder`` to the MLflow run ``run_id`` under ``replays/``; the run
-    may have finished (MLflow's client writes artifacts to a run of any status)."""
-    from mlflow.tracking import MlflowClient
-
-    MlflowClient(tracking.setup()).log_artifacts(run_id, str(folder), ARTIFACT_DIR)
-
-
 def write_replays(
     loaded: tracking.LoadedRun,
     episodes: int,
@@ -573,7 +565,7 @@ def write_replays(
     recorded = record_episodes(config, loaded.agents, episodes, seed, batch_width)
     with tempfile.TemporaryDirectory() as tmp:
         names = [p.name for ep in recorded for p in write_episode(ep, Path(tmp), formats)]
-        log_artifacts(log_to, Path(tmp))
+        tracking.log_artifacts(log_to, Path(tmp), ARTIFACT_DIR)
         out.mkdir(parents=True, exist_ok=True)
         for name in names:
             shutil.copyfile(Path(tmp) / name, out / name)

@@ -191,6 +191,12 @@ def experiment_id(name: str) -> str:
         return exp.experiment_id
 
 
+def log_artifacts(run_id: str, folder: Path, artifact_path: str) -> None:
+    """Logs the files of ``folder`` to the run ``run_id`` under ``artifact_path``; the run
+    may have finished (MLflow's client writes artifacts to a run of any status)."""
+    MlflowClient(setup()).log_artifacts(run_id, str(folder), artifact_path)
+
+
 def run_note(config: RunConfig, run_type: str, tags: dict[str, str]) -> str:
     """What a run is, for the MLflow UI's description: game, model(s), seed, episodes,
     phase, and the profile, job, study, sweep or ablation it belongs to."""
