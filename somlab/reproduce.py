@@ -507,10 +507,13 @@ def makespan(seconds: list[float], workers: int) -> float:
     return max(free)
 
 
-def workers_for(seconds: list[float], hours: float) -> int:
-    """The fewest workers that drain the queue within ``hours`` (at least the longest job)."""
+def workers_for(seconds: list[float], hours: float) -> int | None:
+    """The fewest workers that drain the queue within ``hours``; None when its longest job
+    alone takes longer (no number of workers splits one run)."""
+    if max(seconds, default=0.0) > hours * 3600:
+        return None
     n = 1
-    while makespan(seconds, n) > hours * 3600 and n < len(seconds):
+    while makespan(seconds, n) > hours * 3600:
         n += 1
     return n
 
@@ -667,9 +670,16 @@ def reproduce(
     eta = makespan(left_s, workers)
     print(
         f"ETA on this machine: {eta / 3600:.1f} h with {workers} worker(s) of {threads} "
-        f"thread(s) ({sum(left_s) / 3600:.1f} worker-hours); "
-        f"to finish in 24 h: {workers_for(left_s, 24)} such workers"
+        f"thread(s) ({sum(left_s) / 3600:.1f} worker-hours)"
     )
+    needed = workers_for(left_s, 24)
+    if needed is None:
+        print(
+            f"  to finish in 24 h: not with workers like these; its longest run alone takes "
+            f"{max(left_s) / 3600:.1f} h (a faster worker, e.g. more threads or a GPU, is needed)"
+        )
+    else:
+        print(f"  to finish in 24 h: {needed} such workers")
     if not measured.rates:
         print("  (no throughput measured: assuming 100 episodes/s)")
     else:

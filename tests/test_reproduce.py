@@ -171,7 +171,8 @@ def test_makespan_plays_the_queue_in_order_on_the_workers():
     assert makespan([], 3) == 0
     assert workers_for([3600.0] * 48, 24) == 2
     assert workers_for([3600.0] * 49, 24) == 3
-    assert workers_for([30 * 3600.0], 24) == 1  # no number of workers splits one job
+    assert workers_for([30 * 3600.0, 60.0], 24) is None  # no number of workers splits one job
+    assert workers_for([], 24) == 1
 
 
 def test_the_dry_run_says_the_eta_where_to_watch_and_where_the_figures_go(tmp_path):
