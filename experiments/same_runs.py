@@ -40,7 +40,7 @@ def histories(client: MlflowClient, run_id: str) -> dict[str, list[tuple[int, fl
 def tensors(client: MlflowClient, run_id: str) -> dict[str, torch.Tensor]:
     with tempfile.TemporaryDirectory() as tmp:
         path = client.download_artifacts(run_id, "checkpoints/latest.pt", tmp)
-        state = torch.load(path, weights_only=False, map_location="cpu")
+        state = torch.load(path, weights_only=True, map_location="cpu")
     return {
         f"agent{i}/{name}": value
         for i, agent in enumerate(state["agents"])
