@@ -84,10 +84,10 @@ PROFILES: dict[str, Profile] = {
     # learning curves of docs/DECISIONS.md ("Budgets of the overnight profile").
     "overnight": Profile(
         seeds={"coin": 3, "recipe": 2, "door": 2},
-        episodes={"coin": 700_000, "recipe": 150_000, "door": 500_000},
+        episodes={"coin": 700_000, "recipe": 100_000, "door": 500_000},
         eval_episodes=1000,
         ninf_seeds={"coin": 2, "recipe": 1, "door": 1},
-        ablation_seeds=2,
+        ablation_seeds=1,
         overrides={"train.log_every": 10_240, "train.checkpoint_every": 51_200},
     ),
     # About an hour with --workers 2: Coin's TOG passes half of greedy-both at ~170k episodes
