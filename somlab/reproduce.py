@@ -16,15 +16,12 @@ behind them.
 from __future__ import annotations
 
 import os
-import socket
 import time
-from collections.abc import Callable
 from dataclasses import dataclass, field
 from functools import partial
 from typing import Any
 
-from optuna.storages import JournalStorage, RDBStorage
-
+from somlab import queue
 from somlab.config import NUM_STEPS_DEFAULT, RunConfig, apply_overrides
 
 MODELS = ("som", "tog", "nom", "ipp", "spp")
@@ -230,70 +227,13 @@ def plan(profile_name: str) -> list[Job]:
 
 # ----------------------------------------------------------------------------- the queue
 
-
-def default_storage() -> str:
-    from somlab.tracking import project_root
-
-    return str(project_root() / "optuna.journal")
+JOB = "job"
+"""User attribute of every queued trial of the protocol: the key of its job."""
 
 
-class NoQueuedTrial(LookupError):
-    """``study.ask()`` on a queue-only storage found no waiting (enqueued) trial."""
-
-
-def _refuse_fresh_trial(template_trial) -> None:
-    # ``study.ask()`` creates a trial without a template when no enqueued one is waiting;
-    # ``enqueue_trial``, ``add_trial`` and Optuna's retries always pass one.
-    if template_trial is None:
-        raise NoQueuedTrial("no queued trial is waiting (another worker took the last one)")
-
-
-class _QueueOnlyRDBStorage(RDBStorage):
-    """An RDB storage on which ``study.ask()`` only pops enqueued trials. Optuna's cache in
-    front of an RDB storage creates trials through ``_create_new_trial``."""
-
-    def _create_new_trial(self, study_id: int, template_trial=None):
-        _refuse_fresh_trial(template_trial)
-        return super()._create_new_trial(study_id, template_trial)
-
-
-class _QueueOnlyJournalStorage(JournalStorage):
-    """A journal storage on which ``study.ask()`` only pops enqueued trials."""
-
-    def create_new_trial(self, study_id: int, template_trial=None) -> int:
-        _refuse_fresh_trial(template_trial)
-        return super().create_new_trial(study_id, template_trial)
-
-
-def open_storage(
-    url: str,
-    heartbeat_interval: int = 60,
-    grace_period: int = 180,
-    on_stale: Callable[[Any, Any], None] | None = None,
-    queue_only: bool = False,
-):
-    """An Optuna storage: a journal file path (default, safe for several local processes)
-    or a database URL (PostgreSQL for several machines).
-
-    On a database, trials run by ``study.optimize`` send a heartbeat every
-    ``heartbeat_interval`` seconds; a RUNNING trial silent for ``grace_period`` seconds is
-    failed by the next worker that looks, and handed to ``on_stale(study, trial)``.
-    ``queue_only``: ``study.ask()`` takes enqueued trials only and raises
-    :class:`NoQueuedTrial` instead of creating one, so workers racing for the last queued
-    trial never add a trial of their own.
-    """
-    from optuna.storages.journal import JournalFileBackend
-
-    if "://" in url:
-        rdb = _QueueOnlyRDBStorage if queue_only else RDBStorage
-        return rdb(
-            url,
-            heartbeat_interval=heartbeat_interval,
-            grace_period=grace_period,
-            heartbeat_stale_trial_callback=on_stale,
-        )
-    journal = _QueueOnlyJournalStorage if queue_only else JournalStorage
-    return journal(JournalFileBackend(url))
+class HandBack(Exception):
+    """An evaluation whose training run is still queued: its ticket goes back to the end of
+    the queue and the worker takes the next one."""
 
 
 def _job_study(storage, profile: str):
@@ -306,20 +246,6 @@ def _job_study(storage, profile: str):
         load_if_exists=True,
         direction="minimize",
     )
-
-
-def worker_alive(trial) -> bool:
-    """False only for a trial whose recorded worker is a dead process of this host."""
-    host, pid = trial.user_attrs.get("host"), trial.user_attrs.get("pid")
-    if host != socket.gethostname() or pid is None:
-        return True  # another machine's worker (or not started yet): trust it
-    try:
-        os.kill(int(pid), 0)
-    except ProcessLookupError:
-        return False
-    except PermissionError:  # alive, another user's process
-        return True
-    return True
 
 
 def sync_queue(study, jobs: list[Job]) -> dict[str, str]:
@@ -338,11 +264,11 @@ def sync_queue(study, jobs: list[Job]) -> dict[str, str]:
     started: set[str] = set()
     waiting = []
     for t in study.get_trials(deepcopy=False):
-        key = t.user_attrs.get("job")
+        key = t.user_attrs.get(JOB)
         if key is None:
             continue
-        if t.state == TrialState.RUNNING and not worker_alive(t):
-            study._storage.set_trial_state_values(t._trial_id, TrialState.FAIL)
+        if t.state == TrialState.RUNNING and not queue.worker_alive(t):
+            queue.set_state(study, t, TrialState.FAIL)
             started.add(key)
             continue
         if t.state == TrialState.FAIL:
@@ -355,12 +281,12 @@ def sync_queue(study, jobs: list[Job]) -> dict[str, str]:
     resumed = [j for j in jobs if j.key in started and j.key not in state]
     if resumed and waiting:
         for t in waiting:
-            study._storage.set_trial_state_values(t._trial_id, TrialState.FAIL)
-            del state[t.user_attrs["job"]]
+            queue.set_state(study, t, TrialState.FAIL)
+            del state[t.user_attrs[JOB]]
     order = resumed + [j for j in jobs if j not in resumed]
     for job in order:
         if job.key not in state:
-            study.enqueue_trial({"job": job.key}, user_attrs={"job": job.key})
+            study.enqueue_trial({JOB: job.key}, user_attrs={JOB: job.key})
             state[job.key] = "WAITING"
     return state
 
@@ -411,7 +337,7 @@ def _in_progress(study, key: str) -> bool:
     from optuna.trial import TrialState
 
     return any(
-        t.user_attrs.get("job") == key and worker_alive(t)
+        t.user_attrs.get(JOB) == key and queue.worker_alive(t)
         for t in study.get_trials(deepcopy=False, states=(TrialState.RUNNING,))
     )
 
@@ -420,65 +346,68 @@ def finished_run_ids(study) -> dict[str, str]:
     from optuna.trial import TrialState
 
     return {
-        t.user_attrs["job"]: t.user_attrs["run_id"]
+        t.user_attrs[JOB]: t.user_attrs["run_id"]
         for t in study.get_trials(deepcopy=False, states=(TrialState.COMPLETE,))
-        if "run_id" in t.user_attrs and "job" in t.user_attrs
+        if "run_id" in t.user_attrs and JOB in t.user_attrs
     }
 
 
-def work(profile: str, storage_url: str, threads: int = 0, show_progress: bool = True) -> int:
-    """One worker: takes waiting jobs until none is left; returns how many it ran."""
+def work(
+    profile: str,
+    storage_url: str,
+    threads: int = 0,
+    show_progress: bool = True,
+    heartbeat_interval: int = 60,
+    grace_period: int = 180,
+) -> int:
+    """One worker (:func:`somlab.queue.drain`): runs the profile's queued jobs until none is
+    waiting or running; returns how many it ran. An evaluation whose training run another
+    worker has waits for it; one whose training run is still queued goes back to the end of
+    the queue. Any number of workers, on any machines sharing the storage, may run."""
     import torch
-    from optuna.distributions import CategoricalDistribution
-    from optuna.trial import TrialState
 
     if threads:
         torch.set_num_threads(threads)
     jobs = {j.key: j for j in plan(profile)}
-    study = _job_study(open_storage(storage_url), profile)
-    ran = 0
+    storage = queue.open_storage(
+        storage_url,
+        heartbeat_interval,
+        grace_period,
+        on_stale=partial(queue.retry, ticket_attr=JOB),
+        queue_only=True,
+    )
+    study = _job_study(storage, profile)
     bar = None
     if show_progress:
         from tqdm.auto import tqdm
 
         bar = tqdm(total=0, unit="ep", unit_scale=True, dynamic_ncols=True, leave=False)
+
+    def objective(trial) -> float:
+        key = trial.user_attrs[JOB]
+        if key not in jobs:
+            raise RuntimeError(f"queued job {key!r} is not in the {profile!r} profile's plan")
+        trial.suggest_categorical(JOB, sorted(jobs))  # the enqueued key, shown as a param
+        queue.mark_worker(trial)
+        job = jobs[key]
+        if job.kind == "eval":  # wait for its training run if another worker has it
+            while job.source not in finished_run_ids(study) and _in_progress(study, job.source):
+                time.sleep(5)
+            if job.source not in finished_run_ids(study):
+                # Its training run is still queued (e.g. re-queued after its worker died,
+                # behind this eval): waiting here could deadlock every worker.
+                study.enqueue_trial({JOB: key}, user_attrs={JOB: key})
+                raise HandBack(key)
+        if bar is not None:
+            bar.set_description(job.key)
+        trial.set_user_attr("run_id", run_job(job, finished_run_ids(study), bar, profile))
+        return 0.0
+
     try:
-        while True:
-            waiting = study.get_trials(deepcopy=False, states=(TrialState.WAITING,))
-            if not waiting:
-                break
-            trial = study.ask({"job": CategoricalDistribution(sorted(jobs))})
-            key = trial.params["job"]
-            if trial.user_attrs.get("job") != key:  # raced for the last one: not an enqueued job
-                study.tell(trial, state=TrialState.FAIL)
-                break
-            trial.set_user_attr("host", socket.gethostname())
-            trial.set_user_attr("pid", os.getpid())
-            job = jobs[key]
-            if job.kind == "eval":  # wait for its training run if another worker has it
-                while job.source not in finished_run_ids(study) and _in_progress(study, job.source):
-                    time.sleep(5)
-                if job.source not in finished_run_ids(study):
-                    # Its training run is still queued (e.g. re-queued after its worker died,
-                    # behind this eval): hand the ticket back, to the end of the queue, and
-                    # take the next one — waiting here could deadlock every worker.
-                    study.tell(trial, state=TrialState.FAIL)
-                    study.enqueue_trial({"job": key}, user_attrs={"job": key})
-                    continue
-            if bar is not None:
-                bar.set_description(job.key)
-            try:
-                run_id = run_job(job, finished_run_ids(study), bar, profile)
-            except Exception:
-                study.tell(trial, state=TrialState.FAIL)
-                raise
-            trial.set_user_attr("run_id", run_id)
-            study.tell(trial, 0.0)
-            ran += 1
+        return queue.drain(study, objective, JOB, "://" in storage_url, catch=(HandBack,))
     finally:
         if bar is not None:
             bar.close()
-    return ran
 
 
 def job_episodes(job: Job) -> int:
@@ -653,10 +582,10 @@ def reproduce(
     from somlab.cpu import BUSY_LIMIT
 
     tracking.setup()
-    storage_url = storage_url or default_storage()
+    storage_url = storage_url or queue.default_storage()
     figures_dir = figures_dir or figures_home(profile)
     jobs = plan(profile)
-    study = _job_study(open_storage(storage_url), profile)
+    study = _job_study(queue.open_storage(storage_url), profile)
     state = sync_queue(study, jobs)
     cpus = len(os.sched_getaffinity(0))
     threads = max(1, cpus // max(1, workers))

@@ -22,24 +22,20 @@ PostgreSQL URL lets workers on many machines share a study. Pruning on intermedi
 
 from __future__ import annotations
 
-import copy
 import importlib
 import itertools
 import os
-import socket
-import time
 import uuid
 import warnings
 from dataclasses import asdict, dataclass, field
 from typing import Any
 
+from somlab import queue
 from somlab.config import RunConfig, apply_overrides
-from somlab.reproduce import NoQueuedTrial, default_storage, open_storage, worker_alive
+from somlab.queue import default_storage, open_storage
 
 TICKET = "somlab.ticket"
 """User attribute of every queued trial: the ticket's id and the trial's settings."""
-POLL_S = 1.0
-"""Longest wait between two looks at the queue while only other workers' trials run."""
 
 
 @dataclass(frozen=True)
@@ -113,7 +109,7 @@ def _parent_run(study_name: str, game: str) -> str:
 
 def _tickets(study, states) -> list:
     """The study's queued trials (those with a ticket) in ``states``."""
-    return [t for t in study.get_trials(deepcopy=False, states=states) if TICKET in t.user_attrs]
+    return queue.tickets(study, states, TICKET)
 
 
 def _grid_points(study, grid: dict[str, list], n: int) -> list[tuple[dict[str, Any], int]]:
@@ -155,45 +151,12 @@ def queue_trials(study, module, settings: TrialSettings, trials: int) -> None:
 
 
 def retry_stale(study, trial) -> None:
-    """Queues a retry of a queued trial whose worker died (Optuna's heartbeat-stale
-    callback, also called for dead local workers and interrupted trials): same parameters,
-    ticket and run id, the lineage in its system attributes, the intermediate values kept
-    for the pruner."""
-    from optuna.storages import RetryHeartbeatStaleTrialCallback
-
-    if TICKET not in trial.user_attrs:
-        return
-    trial = copy.deepcopy(trial)
-    for key in ("host", "pid"):  # the retry's worker records its own
-        trial.user_attrs.pop(key, None)
-    RetryHeartbeatStaleTrialCallback(inherit_intermediate_values=True)(study, trial)
-
-
-def _fail_stale(study, heartbeat: bool) -> None:
-    """Fails the running trials whose worker is gone and queues their retries: by heartbeat
-    on a database, by process id (this host's workers) on a journal file."""
-    import optuna
-    from optuna.trial import TrialState
-
-    if heartbeat:
-        optuna.storages.fail_stale_trials(study)
-        return
-    for t in _tickets(study, (TrialState.RUNNING,)):
-        if worker_alive(t):
-            continue
-        try:
-            if study._storage.set_trial_state_values(t._trial_id, TrialState.FAIL):
-                retry_stale(study, study._storage.get_trial(t._trial_id))
-        except optuna.exceptions.UpdateFinishedTrialError:
-            pass  # another worker failed it first and queued the retry
+    """Queues a retry of a ticket whose worker died or was interrupted
+    (:func:`somlab.queue.retry`); the storage's ``on_stale`` callback."""
+    queue.retry(study, trial, TICKET)
 
 
 # ----------------------------------------------------------------------------- the worker
-
-
-def _frozen(study, trial):
-    """The stored state of a running trial (system attributes included)."""
-    return study._storage.get_trial(trial._trial_id)
 
 
 def _resume_point(study, frozen) -> tuple[RunConfig, tuple[str, dict[str, Any]]] | None:
@@ -227,9 +190,8 @@ def _objective(study, module, parent: str):
     from somlab.runs import train_run
 
     def objective(trial: optuna.Trial) -> float:
-        frozen = _frozen(study, trial)
-        trial.set_user_attr("host", socket.gethostname())
-        trial.set_user_attr("pid", os.getpid())
+        frozen = queue.stored(study, trial)
+        queue.mark_worker(trial)
         settings = TrialSettings.from_ticket(frozen.user_attrs[TICKET])
         sampled = module.space(trial)
         resume = _resume_point(study, frozen)
@@ -257,7 +219,7 @@ def _objective(study, module, parent: str):
                 on_start=on_start,
             )
         except KeyboardInterrupt:  # checkpointed by train_run: a re-run continues it
-            retry_stale(study, _frozen(study, trial))
+            retry_stale(study, queue.stored(study, trial))
             raise
         return _value(module, run_id, metrics)
 
@@ -325,20 +287,7 @@ def work(
         study_name=study_name, storage=storage, sampler=_sampler(), pruner=_pruner()
     )
     objective = _objective(study, module, attrs["mlflow_parent_run"])
-    heartbeat = "://" in storage_url
-    finished = 0
-    while True:
-        _fail_stale(study, heartbeat)
-        if _tickets(study, (optuna.trial.TrialState.WAITING,)):
-            try:
-                study.optimize(objective, n_trials=1)
-                finished += 1
-            except NoQueuedTrial:
-                pass  # another worker took it
-        elif _tickets(study, (optuna.trial.TrialState.RUNNING,)):
-            time.sleep(min(POLL_S, heartbeat_interval))
-        else:
-            return finished
+    return queue.drain(study, objective, TICKET, heartbeat="://" in storage_url)
 
 
 def run_study(

@@ -11,7 +11,7 @@ import threading
 import pytest
 from optuna.distributions import CategoricalDistribution
 
-from somlab import reproduce
+from somlab import queue, reproduce
 
 
 def test_an_eval_queued_ahead_of_its_training_does_not_block_the_worker(somlab_home, monkeypatch):
@@ -25,7 +25,7 @@ def test_an_eval_queued_ahead_of_its_training_does_not_block_the_worker(somlab_h
     train = next(j for j in jobs if j.key == ev.source)
     monkeypatch.setattr(reproduce, "plan", lambda profile: [train, ev])
     url = str(somlab_home / "optuna.journal")
-    study = reproduce._job_study(reproduce.open_storage(url), "smoke")
+    study = reproduce._job_study(queue.open_storage(url), "smoke")
     study.enqueue_trial({"job": ev.key}, user_attrs={"job": ev.key})  # the eval first
     reproduce.sync_queue(study, [train, ev])  # then its training, behind it
 
@@ -47,7 +47,7 @@ def test_an_eval_queued_ahead_of_its_training_does_not_block_the_worker(somlab_h
 @pytest.mark.parametrize("state", ["live worker", "dead worker"])
 def test_in_progress_only_for_a_live_worker(somlab_home, state):
     url = str(somlab_home / "optuna.journal")
-    study = reproduce._job_study(reproduce.open_storage(url), "unit")
+    study = reproduce._job_study(queue.open_storage(url), "unit")
     study.enqueue_trial({"job": "a"}, user_attrs={"job": "a"})
     assert not reproduce._in_progress(study, "a")  # waiting in the queue
     trial = study.ask({"job": CategoricalDistribution(["a"])})
@@ -64,7 +64,7 @@ def test_a_restart_puts_the_interrupted_jobs_at_the_front_of_the_queue(somlab_ho
 
     jobs = [reproduce.Job(key, "train", "coin", "nom") for key in ("a", "b", "c", "d")]
     url = str(somlab_home / "optuna.journal")
-    study = reproduce._job_study(reproduce.open_storage(url), "unit")
+    study = reproduce._job_study(queue.open_storage(url), "unit")
     reproduce.sync_queue(study, jobs)
     pick = {"job": CategoricalDistribution(sorted(j.key for j in jobs))}
     first = study.ask(pick)  # "a": stopped with the sitting, its worker marked it FAILED
@@ -85,7 +85,7 @@ def test_a_restart_puts_the_interrupted_jobs_at_the_front_of_the_queue(somlab_ho
 def test_a_restart_without_interrupted_jobs_keeps_the_queue(somlab_home):
     jobs = [reproduce.Job(key, "train", "coin", "nom") for key in ("a", "b")]
     url = str(somlab_home / "optuna.journal")
-    study = reproduce._job_study(reproduce.open_storage(url), "unit")
+    study = reproduce._job_study(queue.open_storage(url), "unit")
     reproduce.sync_queue(study, jobs)
     before = [t.number for t in study.get_trials(deepcopy=False)]
     reproduce.sync_queue(study, jobs)

@@ -20,7 +20,7 @@ import pytest
 from mlflow.tracking import MlflowClient
 from optuna.trial import TrialState
 
-from somlab.reproduce import NoQueuedTrial, open_storage
+from somlab.queue import NoQueuedTrial, open_storage
 from somlab.study import TICKET, run_study, work
 
 PG_URL = os.environ.get("SOMLAB_TEST_POSTGRES_URL", "")

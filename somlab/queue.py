@@ -1,0 +1,218 @@
+"""The work queue that the Optuna studies (:mod:`somlab.study`) and the reproduction's
+protocol (:mod:`somlab.reproduce`) share: an Optuna study whose enqueued trials are the
+tickets, held by a storage that every worker can reach.
+
+- **Storages.** A journal file (the default, safe for several processes on one machine) or a
+  database URL (PostgreSQL, for workers on many machines). Workers open it *queue-only*:
+  ``study.ask()`` pops an enqueued trial and never creates one of its own, so however many
+  workers race for the last ticket, each ticket runs once and nothing else runs.
+- **Tickets.** A queued trial carries its ticket in one user attribute (``ticket_attr``):
+  ``"somlab.ticket"`` for a study's trials, ``"job"`` for the protocol's jobs.
+- **Dead workers.** A worker records its host and pid on the trial it runs. On a database,
+  Optuna's heartbeat fails a trial whose worker has been silent for the grace period; on a
+  journal file, a worker fails the trials of dead processes of its own host. Either way the
+  ticket is queued again with the same parameters (:func:`retry`), and its retry continues
+  the dead attempt's MLflow run from its last checkpoint.
+- **One worker loop** (:func:`drain`): take a waiting ticket and run it; while only other
+  workers' tickets run, wait (they may die and come back as retries); stop when none is left.
+
+The few calls into Optuna's private API (reading and setting a stored trial's state by id)
+are wrapped here, in :func:`stored` and :func:`set_state`: Optuna's public API gives no way
+to fail another process's RUNNING trial, which a queue shared by processes needs.
+"""
+
+from __future__ import annotations
+
+import copy
+import os
+import socket
+import time
+from collections.abc import Callable, Sequence
+from typing import Any
+
+from optuna.storages import JournalStorage, RDBStorage
+
+POLL_S = 1.0
+"""Longest wait between two looks at the queue while only other workers' tickets run."""
+
+
+def default_storage() -> str:
+    """``$SOMLAB_HOME/optuna.journal`` (the project folder without one)."""
+    from somlab.tracking import project_root
+
+    return str(project_root() / "optuna.journal")
+
+
+class NoQueuedTrial(LookupError):
+    """``study.ask()`` on a queue-only storage found no waiting (enqueued) trial."""
+
+
+def _refuse_fresh_trial(template_trial) -> None:
+    # ``study.ask()`` creates a trial without a template when no enqueued one is waiting;
+    # ``enqueue_trial``, ``add_trial`` and Optuna's retries always pass one.
+    if template_trial is None:
+        raise NoQueuedTrial("no queued trial is waiting (another worker took the last one)")
+
+
+class _QueueOnlyRDBStorage(RDBStorage):
+    """An RDB storage on which ``study.ask()`` only pops enqueued trials. Optuna's cache in
+    front of an RDB storage creates trials through ``_create_new_trial``."""
+
+    def _create_new_trial(self, study_id: int, template_trial=None):
+        _refuse_fresh_trial(template_trial)
+        return super()._create_new_trial(study_id, template_trial)
+
+
+class _QueueOnlyJournalStorage(JournalStorage):
+    """A journal storage on which ``study.ask()`` only pops enqueued trials."""
+
+    def create_new_trial(self, study_id: int, template_trial=None) -> int:
+        _refuse_fresh_trial(template_trial)
+        return super().create_new_trial(study_id, template_trial)
+
+
+def open_storage(
+    url: str,
+    heartbeat_interval: int = 60,
+    grace_period: int = 180,
+    on_stale: Callable[[Any, Any], None] | None = None,
+    queue_only: bool = False,
+):
+    """An Optuna storage: a journal file path or a database URL.
+
+    On a database, trials run by ``study.optimize`` send a heartbeat every
+    ``heartbeat_interval`` seconds; a RUNNING trial silent for ``grace_period`` seconds is
+    failed by the next worker that looks, and handed to ``on_stale(study, trial)``.
+    ``queue_only``: ``study.ask()`` takes enqueued trials only and raises
+    :class:`NoQueuedTrial` instead of creating one.
+    """
+    from optuna.storages.journal import JournalFileBackend
+
+    if "://" in url:
+        rdb = _QueueOnlyRDBStorage if queue_only else RDBStorage
+        return rdb(
+            url,
+            heartbeat_interval=heartbeat_interval,
+            grace_period=grace_period,
+            heartbeat_stale_trial_callback=on_stale,
+        )
+    journal = _QueueOnlyJournalStorage if queue_only else JournalStorage
+    return journal(JournalFileBackend(url))
+
+
+# ----------------------------------------------------------------------------- tickets
+
+
+def stored(study, trial):
+    """The stored state of ``trial`` (a live ``Trial`` or a ``FrozenTrial``), with its
+    system attributes (Optuna's private storage API: see the module docstring)."""
+    return study._storage.get_trial(trial._trial_id)
+
+
+def set_state(study, trial, state) -> bool:
+    """Sets the state of a trial that another process may hold (private API, as above);
+    False when the storage refused (the trial had finished)."""
+    return study._storage.set_trial_state_values(trial._trial_id, state)
+
+
+def tickets(study, states: Sequence, ticket_attr: str) -> list:
+    """The study's queued trials (those carrying ``ticket_attr``) in ``states``."""
+    return [
+        t
+        for t in study.get_trials(deepcopy=False, states=tuple(states))
+        if ticket_attr in t.user_attrs
+    ]
+
+
+def mark_worker(trial) -> None:
+    """Records this process as ``trial``'s worker (what :func:`worker_alive` reads)."""
+    trial.set_user_attr("host", socket.gethostname())
+    trial.set_user_attr("pid", os.getpid())
+
+
+def worker_alive(trial) -> bool:
+    """False only for a trial whose recorded worker is a dead process of this host."""
+    host, pid = trial.user_attrs.get("host"), trial.user_attrs.get("pid")
+    if host != socket.gethostname() or pid is None:
+        return True  # another machine's worker (or not started yet): trust it
+    try:
+        os.kill(int(pid), 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:  # alive, another user's process
+        return True
+    return True
+
+
+def retry(study, trial, ticket_attr: str) -> None:
+    """Queues a retry of a ticket whose worker died or was interrupted: the same parameters
+    and ticket, the lineage in its system attributes (Optuna's
+    ``RetryHeartbeatStaleTrialCallback``), the intermediate values kept for the pruner."""
+    from optuna.storages import RetryHeartbeatStaleTrialCallback
+
+    if ticket_attr not in trial.user_attrs:
+        return
+    trial = copy.deepcopy(trial)
+    for key in ("host", "pid"):  # the retry's worker records its own
+        trial.user_attrs.pop(key, None)
+    RetryHeartbeatStaleTrialCallback(inherit_intermediate_values=True)(study, trial)
+
+
+def fail_dead(study, ticket_attr: str, heartbeat: bool) -> None:
+    """Fails the running tickets whose worker is gone and queues their retries: by heartbeat
+    on a database (Optuna calls the storage's ``on_stale``), by process id (this host's
+    workers) on a journal file."""
+    import optuna
+    from optuna.trial import TrialState
+
+    if heartbeat:
+        optuna.storages.fail_stale_trials(study)
+        return
+    for t in tickets(study, (TrialState.RUNNING,), ticket_attr):
+        if worker_alive(t):
+            continue
+        try:
+            if set_state(study, t, TrialState.FAIL):
+                retry(study, stored(study, t), ticket_attr)
+        except optuna.exceptions.UpdateFinishedTrialError:
+            pass  # another worker failed it first and queued the retry
+
+
+def drain(
+    study,
+    objective: Callable[[Any], float],
+    ticket_attr: str,
+    heartbeat: bool,
+    catch: tuple[type[Exception], ...] = (),
+    poll_s: float = POLL_S,
+) -> int:
+    """The worker loop: runs ``objective`` on waiting tickets (one ``study.optimize`` trial
+    each, so a database storage gets its heartbeat) until none is waiting or running, and
+    returns how many it ran to their end. While only other workers' tickets run, it waits:
+    they may die and be queued again. Exceptions in ``catch`` fail the trial and go on."""
+    from optuna.exceptions import TrialPruned
+    from optuna.trial import TrialState
+
+    finished = 0
+
+    def counted(trial) -> float:
+        nonlocal finished
+        try:
+            value = objective(trial)
+        except TrialPruned:
+            finished += 1
+            raise
+        finished += 1
+        return value
+
+    while True:
+        fail_dead(study, ticket_attr, heartbeat)
+        if tickets(study, (TrialState.WAITING,), ticket_attr):
+            try:
+                study.optimize(counted, n_trials=1, catch=catch)
+            except NoQueuedTrial:
+                pass  # another worker took it
+        elif tickets(study, (TrialState.RUNNING,), ticket_attr):
+            time.sleep(poll_s)
+        else:
+            return finished
