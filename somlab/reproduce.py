@@ -575,9 +575,10 @@ def reproduce(
     dry_run: bool = False,
     figures_dir: str | None = None,
 ) -> dict[str, Any]:
-    """Prints the plan and ETA, drains the queue with ``workers`` processes, then draws the
-    figures and writes the report into ``figures_dir`` (default :func:`figures_home`).
-    Re-running continues where it stopped."""
+    """Prints the plan and ETA, drains the queue with ``workers`` processes (0: only queues
+    the jobs, for ``somlab worker`` processes started elsewhere), then draws the figures
+    and writes the report into ``figures_dir`` (default :func:`figures_home`). Re-running
+    continues where it stopped."""
     from somlab import tracking
     from somlab.cpu import BUSY_LIMIT
 
@@ -598,7 +599,7 @@ def reproduce(
     print(table)
     eta = makespan(left_s, workers)
     print(
-        f"ETA on this machine: {eta / 3600:.1f} h with {workers} worker(s) of {threads} "
+        f"ETA on this machine: {eta / 3600:.1f} h with {max(1, workers)} worker(s) of {threads} "
         f"thread(s) ({sum(left_s) / 3600:.1f} worker-hours)"
     )
     needed = workers_for(left_s, 24)
@@ -628,7 +629,13 @@ def reproduce(
     print(f"figures and REPORT.md: {figures_dir}")
     if dry_run:
         return {"jobs": len(jobs), "left": len(left_s), "eta_s": eta, "busy": measured.busy}
-    if workers <= 1:
+    if workers == 0:
+        print(
+            f"queued; start workers with: somlab worker --profile {profile} --storage "
+            f"{storage_url} (then run this command again for the figures)"
+        )
+        return {"jobs": len(jobs), "left": len(left_s), "eta_s": eta, "queued": True}
+    if workers == 1:
         work(profile, storage_url)
     else:
         import multiprocessing as mp

@@ -255,9 +255,13 @@ def _sampler():
     return optuna.samplers.TPESampler()
 
 
-def _pruner():
+def _pruner(prune: bool = True):
+    """The median pruner; none for a study queued with ``prune=False`` (every trial then
+    runs its whole budget)."""
     import optuna
 
+    if not prune:
+        return optuna.pruners.NopPruner()
     return optuna.pruners.MedianPruner(n_startup_trials=4, n_warmup_steps=1)
 
 
@@ -284,10 +288,24 @@ def work(
     attrs = optuna.load_study(study_name=study_name, storage=storage).user_attrs
     module = load_module(attrs["module"])
     study = optuna.load_study(
-        study_name=study_name, storage=storage, sampler=_sampler(), pruner=_pruner()
+        study_name=study_name,
+        storage=storage,
+        sampler=_sampler(),
+        pruner=_pruner(attrs.get("prune", True)),
     )
-    objective = _objective(study, module, attrs["mlflow_parent_run"])
-    return queue.drain(study, objective, TICKET, heartbeat="://" in storage_url)
+    parent = attrs["mlflow_parent_run"]
+    finished = queue.drain(study, _objective(study, module, parent), TICKET, "://" in storage_url)
+    _finish_parent(parent)  # the queue is empty: whichever worker sees it first closes it
+    return finished
+
+
+def _finish_parent(parent: str) -> None:
+    from mlflow.tracking import MlflowClient
+
+    from somlab import tracking
+
+    tracking.setup()
+    MlflowClient().set_terminated(parent, "FINISHED")
 
 
 def run_study(
@@ -302,13 +320,17 @@ def run_study(
     overrides: dict[str, Any] | list[str] | None = None,
     heartbeat_interval: int = 60,
     grace_period: int = 180,
+    prune: bool = True,
 ) -> Any:
     """Runs study ``name`` until ``trials`` more trials have finished than had before
-    (creating the study if new), with ``workers`` processes; returns the study.
+    (creating the study if new), with ``workers`` processes; returns the study. With
+    ``workers=0`` it only queues the trials, for workers started elsewhere (``somlab
+    worker``).
 
     ``episodes`` and ``overrides`` set every trial's budget and config; on a database
     storage a trial whose worker is silent for ``grace_period`` seconds (heartbeat every
-    ``heartbeat_interval`` s) is failed and retried.
+    ``heartbeat_interval`` s) is failed and retried. ``prune=False`` runs every trial to
+    its end (the study remembers it).
     """
     import optuna
     from mlflow.tracking import MlflowClient
@@ -336,11 +358,14 @@ def run_study(
     parent = _parent_run(study_name, game or module.GAME)
     study.set_user_attr("module", name)
     study.set_user_attr("mlflow_parent_run", parent)
+    study.set_user_attr("prune", prune)
     queue_trials(study, module, settings, trials)
     MlflowClient().update_run(parent, status="RUNNING")
     args = (study_name, storage_url)
     beat = (heartbeat_interval, grace_period)
-    if workers <= 1:
+    if workers == 0:
+        return study
+    if workers == 1:
         work(*args, 0, *beat)
     else:
         import multiprocessing as mp
