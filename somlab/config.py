@@ -107,10 +107,21 @@ class ModelConfig:
             )
 
 
+INFERENCE_METHODS = ("sgd", "exact")
+
+
 @dataclass
 class InferenceConfig:
     """SOM goal inference (paper §3, §4 "Training Details")."""
 
+    method: str = "sgd"
+    """How a SOM agent infers the other's goal: "sgd" (the paper's Algorithm 1: SGD on
+    z̃_other through its own network) or "exact" (the posterior over the K goals under its
+    own network, uniform prior: one f_other state per candidate goal, each advanced with
+    that goal, and the log-likelihood of the other's actions summed for each;
+    :func:`somlab.models.inference.goal_log_likelihoods`). Either way the policy is fed
+    ``onehot(argmax)`` of the estimate. ``num_steps``, ``lr`` and ``temperature`` apply to
+    "sgd" only."""
     num_steps: int = 0
     """SGD iterations on z̃_other after each observed action; 0 = the paper's per-game
     value, :data:`NUM_STEPS_DEFAULT` (10; Recipe 5)."""
@@ -120,6 +131,8 @@ class InferenceConfig:
     """Gumbel-softmax temperature (paper silent; 1.0)."""
 
     def validate(self) -> None:
+        if self.method not in INFERENCE_METHODS:
+            raise ConfigError(f"inference.method must be 'sgd' or 'exact', got {self.method!r}")
         if not 0 <= self.num_steps <= 1000:
             raise ConfigError(f"inference.num_steps must be in [0, 1000], got {self.num_steps}")
         if not (self.lr > 0 and math.isfinite(self.lr)):

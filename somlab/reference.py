@@ -4,8 +4,10 @@ One batch of B episodes is played step by step. At each step the acting agent of
 episode acts with its own network, on the rows (episodes) it plays; then every SOM agent
 observing that move infers the mover's goal with its own network (paper §3, Algorithm 1,
 lines 13–18; :func:`~somlab.models.inference.infer_other_goal`: the whole network each
-iteration, autograd, SGD on the estimate alone) and advances its ``f_other`` state. After
-the batch, each learner takes its update on its own turns with its own
+iteration, autograd, SGD on the estimate alone) and advances its ``f_other`` state (with
+``inference.method = "exact"`` it updates instead the posterior over the goals, one
+``f_other`` state per candidate goal: :func:`~somlab.models.inference.goal_log_likelihoods`).
+After the batch, each learner takes its update on its own turns with its own
 ``torch.optim.Adam`` (:func:`update_agent`; the losses of :mod:`somlab.losses`).
 
 This is the method as the paper writes it, and the place to change it. The default
@@ -16,7 +18,8 @@ the two against each other through the interface both offer (:class:`ReferenceBa
 Random numbers are drawn as the pooled backend draws them, so that one seed gives one run
 on either: per step, one ``multinomial`` over the batch for the actions, then one
 ``[num_steps, N, K]`` uniform draw over the N rows whose observer is a SOM agent (each
-observer takes its rows); per update, each learner's minibatches, learner by learner.
+observer takes its rows; none for exact inference); per update, each learner's
+minibatches, learner by learner.
 """
 
 from __future__ import annotations
@@ -33,12 +36,18 @@ from somlab.config import RunConfig
 from somlab.games.base import TurnBasedGame
 from somlab.losses import actor_critic_loss, advantages, draw_minibatches, model_outputs
 from somlab.models.agents import Agent
-from somlab.models.inference import advance_other_state, infer_other_goal
+from somlab.models.inference import (
+    advance_other_state,
+    goal_log_likelihoods,
+    infer_other_goal,
+    update_log_posterior,
+)
 from somlab.models.network import LSTMState
 from somlab.rollout import (
     InferenceSettings,
     Rollout,
     Sequences,
+    initial_estimate,
     learner_sequences,
     prediction_accuracy,
 )
@@ -59,6 +68,7 @@ class StepRecord(NamedTuple):
     predicted: torch.Tensor  # [B, A] IPP/SPP: the mover's predicted distribution of the
     # other's next action; NaN in rows of other kinds
     estimate_logits: torch.Tensor  # [B, 2, K] each slot's z̃_other after this step's inference
+    # (exact inference: the log-posterior; softmax of either is the belief shown)
 
 
 @torch.no_grad()
@@ -79,9 +89,13 @@ def play_batch(
     game.reset()
     B, T, K, dev = game.batch_size, game.max_steps, game.num_goals, game.device
     everyone = torch.arange(B, device=dev)
-    zeros = torch.zeros(B, 2, agents[0].net.hidden, device=dev)  # [episode, slot, H]
-    self_h, self_c, other_h, other_c, opp_h, opp_c = (zeros.clone() for _ in range(6))
-    z_est = torch.full((B, 2, K), 1.0 / K, device=dev)  # each slot's estimate; paper: 1/K
+    hidden = agents[0].net.hidden
+    zeros = torch.zeros(B, 2, hidden, device=dev)  # [episode, slot, H]
+    self_h, self_c, opp_h, opp_c = (zeros.clone() for _ in range(4))
+    # f_other's state: exact inference keeps one per candidate goal, [episode, slot, K, H]
+    other = torch.zeros(B, 2, K, hidden, device=dev) if inference.exact else zeros
+    other_h, other_c = other.clone(), other.clone()
+    z_est = initial_estimate(B, K, inference, dev)  # each slot's estimate; paper: 1/K
     goal = F.one_hot(game.goals, K).float()  # [B, 2, K]
     kinds = [agent.kind for agent in agents]
     played = [kinds[i] for i in agent_ids.unique().tolist()]
@@ -151,9 +165,10 @@ def play_batch(
         )
         som_rows = inferring.nonzero().squeeze(1)
         if som_rows.numel():
-            uniforms = torch.rand(
-                (inference.num_steps, som_rows.numel(), K), generator=generator, device=dev
-            )
+            if not inference.exact:  # the Gumbel noise of every SGD iteration, in one draw
+                uniforms = torch.rand(
+                    (inference.num_steps, som_rows.numel(), K), generator=generator, device=dev
+                )
             observer_ids = agent_ids[som_rows, observer[som_rows]]
             for i, agent in enumerate(agents):
                 mine = observer_ids == i
@@ -163,23 +178,33 @@ def play_batch(
                 slot = observer[rows]
                 saved = LSTMState(other_h[rows, slot], other_c[rows, slot])
                 z_old = z_est[rows, slot]
-                z_new = infer_other_goal(
-                    agent.net,
-                    obs[rows],
-                    goal[rows, slot],
-                    z_old,
-                    saved,
-                    actions[rows],
-                    uniforms[:, mine],
-                    inference.lr,
-                    inference.temperature,
-                    live=live[rows].float(),
-                )
-                advanced = advance_other_state(agent.net, obs[rows], goal[rows, slot], z_new, saved)
+                if inference.exact:
+                    # the posterior over the K goals: f_other once per candidate goal
+                    log_lik, advanced = goal_log_likelihoods(
+                        agent.net, obs[rows], goal[rows, slot], saved, actions[rows]
+                    )
+                    z_new = update_log_posterior(z_old, log_lik)
+                else:
+                    z_new = infer_other_goal(
+                        agent.net,
+                        obs[rows],
+                        goal[rows, slot],
+                        z_old,
+                        saved,
+                        actions[rows],
+                        uniforms[:, mine],
+                        inference.lr,
+                        inference.temperature,
+                        live=live[rows].float(),
+                    )
+                    advanced = advance_other_state(
+                        agent.net, obs[rows], goal[rows, slot], z_new, saved
+                    )
                 keep = live[rows, None]  # a finished episode's estimate and state stay
+                keep_state = keep[..., None] if inference.exact else keep
                 z_est[rows, slot] = torch.where(keep, z_new, z_old)
-                other_h[rows, slot] = torch.where(keep, advanced.h, saved.h)
-                other_c[rows, slot] = torch.where(keep, advanced.c, saved.c)
+                other_h[rows, slot] = torch.where(keep_state, advanced.h, saved.h)
+                other_c[rows, slot] = torch.where(keep_state, advanced.c, saved.c)
                 ro.estimate[t, rows] = z_est[rows, slot].argmax(-1)
         ro.acting[t] = acting
         ro.obs[t] = obs

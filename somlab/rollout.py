@@ -2,8 +2,10 @@
 
 Turn structure: at game step ``t`` the acting slot ``a`` acts with ``f_self`` from its own
 view; the observing slot ``o = 1 - a`` then (SOM) runs goal inference on ``a``'s action
-from ``a``'s view, and advances its ``f_other`` state. ``f_self`` advances only on a slot's
-own turns, so each slot's own-turn sequence is what its learner trains on.
+from ``a``'s view, and advances its ``f_other`` state (exact inference: one state per
+candidate goal, and the posterior over the goals; :mod:`somlab.models.inference`).
+``f_self`` advances only on a slot's own turns, so each slot's own-turn sequence is what
+its learner trains on.
 
 Shapes: per-step buffers are ``[T, B, ...]`` (T = game.max_steps, the acting row of each
 episode); :func:`slot_sequences` regroups them per slot into ``[K, B, ...]`` own-turn
@@ -18,6 +20,7 @@ same signature and :class:`Rollout`).
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, field
 from typing import NamedTuple
 
@@ -28,6 +31,7 @@ from somlab.config import RunConfig
 from somlab.games.base import TurnBasedGame
 from somlab.models import pool
 from somlab.models.agents import Agent
+from somlab.models.inference import update_log_posterior
 from somlab.models.network import LSTMState
 from somlab.models.pool import RowGroups, StackedAgent, group_by_kind, group_rows, stack_agents
 from somlab.models.sparse import SparseRows, rows_from_entries, stack_rows
@@ -35,19 +39,42 @@ from somlab.models.sparse import SparseRows, rows_from_entries, stack_rows
 
 @dataclass
 class InferenceSettings:
-    """SOM's inference iterations (:class:`~somlab.config.InferenceConfig`) and whether each
-    runs as a compiled kernel (``train.compile``; :mod:`somlab.models.kernels`)."""
+    """SOM's inference (:class:`~somlab.config.InferenceConfig`): the method ("sgd", the
+    paper's iterations, or "exact", the posterior over the goals), the SGD iterations'
+    settings and whether each iteration runs as a compiled kernel (``train.compile``;
+    :mod:`somlab.models.kernels`)."""
 
     num_steps: int = 10
     lr: float = 0.1
     temperature: float = 1.0
     compiled: bool = False
+    method: str = "sgd"
+
+    @property
+    def exact(self) -> bool:
+        return self.method == "exact"
 
     @classmethod
     def from_config(cls, config: RunConfig, episodes: int | None = None) -> InferenceSettings:
         """The settings of ``config`` for a job of ``episodes`` (default: the whole run)."""
         inf = config.inference
-        return cls(config.num_inference_steps, inf.lr, inf.temperature, config.compiles(episodes))
+        return cls(
+            config.num_inference_steps,
+            inf.lr,
+            inf.temperature,
+            config.compiles(episodes),
+            inf.method,
+        )
+
+
+def initial_estimate(
+    batch: int, num_goals: int, inference: InferenceSettings, device: torch.device | str
+) -> torch.Tensor:
+    """Each slot's estimate before any move of the other ``[B, 2, K]``: the paper's ``1/K``
+    in every entry (SGD's logits), or the log of the uniform prior (exact). Both are flat:
+    softmax gives 1/K and argmax the first goal."""
+    value = -math.log(num_goals) if inference.exact else 1.0 / num_goals
+    return torch.full((batch, 2, num_goals), value, device=device)
 
 
 class Sequences(NamedTuple):
@@ -167,7 +194,8 @@ def play_batch(
     The agents of one kind act (and infer) together on stacked weights
     (:mod:`somlab.models.pool`). Random numbers per step: one ``multinomial`` over the B
     episodes for the actions (unless ``greedy``), then per inference iteration one
-    ``[N, K]`` Gumbel draw over the N episodes whose observer is a SOM agent. With
+    ``[N, K]`` Gumbel draw over the N episodes whose observer is a SOM agent (exact
+    inference, ``inference.method = "exact"``, draws none). With
     ``sparse_obs`` the networks read each step's observation as the viewer's empty-board
     row and the non-zero features beyond it (:mod:`somlab.models.sparse`; the same sums),
     built without the dense rows, and the rollout keeps only those (``obs_rows``;
@@ -180,9 +208,11 @@ def play_batch(
     hidden = agents[0].net.hidden
     zeros = torch.zeros(B, 2, hidden, device=dev)
     self_h, self_c = zeros.clone(), zeros.clone()
-    other_h, other_c = zeros.clone(), zeros.clone()
+    # f_other's state; exact inference keeps one per candidate goal, [B, 2, K, H]
+    other = torch.zeros(B, 2, K_goals, hidden, device=dev) if inference.exact else zeros
+    other_h, other_c = other.clone(), other.clone()
     opp_h, opp_c = zeros.clone(), zeros.clone()
-    z_est = torch.full((B, 2, K_goals), 1.0 / K_goals, device=dev)  # paper: 1/K
+    z_est = initial_estimate(B, K_goals, inference, dev)
     goal_onehot = F.one_hot(game.goals, K_goals).float()  # [B, 2, G]
     logits = torch.zeros(B, game.num_actions, device=dev)  # the acting rows' policy logits
     values = torch.zeros(B, device=dev)
@@ -252,7 +282,8 @@ def play_batch(
         actions = logits.argmax(-1) if greedy else _sample(logits, generator)
         ro.logp[t] = F.log_softmax(logits, -1).gather(1, actions[:, None]).squeeze(1)
         ro.values[t] = values
-        # SOM observers infer the acting agent's goal from its action (Algorithm 1, l.13-18).
+        # SOM observers infer the acting agent's goal from its action (Algorithm 1, l.13-18;
+        # or exactly, the posterior over the goals: inference.method).
         if has_som:
             for stack, rows, rg in groups.rows(agent_ids[ar, observer]):
                 if stack.kind != "som":
@@ -260,26 +291,33 @@ def play_batch(
                 slot = observer[rows]
                 saved = LSTMState(other_h[rows, slot], other_c[rows, slot])
                 z_old = z_est[rows, slot]
-                z_new, advanced = pool.infer_and_advance(
-                    stack.net,
-                    rg,
-                    obs_in[rows],
-                    goal_onehot[rows, slot],
-                    z_old,
-                    saved,
-                    actions[rows],
-                    inference.num_steps,
-                    inference.lr,
-                    inference.temperature,
-                    generator,
-                    live=live[rows].float(),
-                    compiled=inference.compiled,
-                )
+                if inference.exact:
+                    log_lik, advanced = pool.goal_log_likelihoods(
+                        stack.net, rg, obs_in[rows], goal_onehot[rows, slot], saved, actions[rows]
+                    )
+                    z_new = update_log_posterior(z_old, log_lik)
+                else:
+                    z_new, advanced = pool.infer_and_advance(
+                        stack.net,
+                        rg,
+                        obs_in[rows],
+                        goal_onehot[rows, slot],
+                        z_old,
+                        saved,
+                        actions[rows],
+                        inference.num_steps,
+                        inference.lr,
+                        inference.temperature,
+                        generator,
+                        live=live[rows].float(),
+                        compiled=inference.compiled,
+                    )
                 keep = live[rows, None]
+                keep_state = keep[..., None] if inference.exact else keep  # [N, K, H] states
                 z_new = torch.where(keep, z_new, z_old)
                 z_est[rows, slot] = z_new
-                other_h[rows, slot] = torch.where(keep, advanced.h, saved.h)
-                other_c[rows, slot] = torch.where(keep, advanced.c, saved.c)
+                other_h[rows, slot] = torch.where(keep_state, advanced.h, saved.h)
+                other_c[rows, slot] = torch.where(keep_state, advanced.c, saved.c)
                 ro.estimate[t, rows] = z_new.argmax(-1)
         ro.acting[t] = acting
         if not sparse_obs:

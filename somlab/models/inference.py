@@ -20,6 +20,19 @@ check the two against each other.
 
 The Gumbel noise is given, not drawn: ``uniforms`` ``[num_steps, N, K]``, one ``[N, K]``
 slice per iteration, so that a caller can hand each agent its rows of one draw.
+
+**Exact inference** (``inference.method = "exact"``, not the paper's): with K goals (3 to
+5) the question SGD approximates can be answered exactly. Agent j keeps one ``f_other``
+recurrent state per candidate goal k, advanced with ``onehot(k)``, and the sum over the
+other's actions so far of
+
+    log π̃_k(a_i) = log f(s_other, onehot(k), z_self; θ_j)[a_i]    (from candidate k's state)
+
+so that ``log_softmax`` of the sums is the posterior over the other's goal under "the
+other acts as I would with goal k", uniform prior (:func:`goal_log_likelihoods`,
+:func:`update_log_posterior`). The estimate kept is that log-posterior; the policy is fed
+``onehot(argmax)`` of it, as SOM's, and the metrics read its argmax, as SOM's. It draws no
+random numbers. The pooled twin is :func:`somlab.models.pool.goal_log_likelihoods`.
 """
 
 from __future__ import annotations
@@ -83,3 +96,42 @@ def advance_other_state(
     with torch.no_grad():
         onehot = F.one_hot(z_logits.argmax(-1), z_logits.shape[-1]).float()
         return net.cell(net.input_gates(obs_other_view, onehot, z_self), state)
+
+
+def goal_log_likelihoods(
+    net: PolicyNetwork,
+    obs_other_view: torch.Tensor,
+    z_self: torch.Tensor,
+    states: LSTMState,
+    actions: torch.Tensor,
+) -> tuple[torch.Tensor, LSTMState]:
+    """Exact inference's step: per candidate goal k, ``log π̃_k(a)`` ``[N, K]`` and candidate
+    k's ``f_other`` state one step on.
+
+    obs_other_view ``[N, D]`` and actions ``[N]`` as for :func:`infer_other_goal`; z_self
+    ``[N, K]`` the inferring agent's own goal (second goal slot); states ``[N, K, H]``:
+    row n's ``f_other`` state for each candidate, each advanced with ``onehot(k)`` only.
+    One network step per candidate, without gradients.
+    """
+    N, K = z_self.shape
+    log_liks, hs, cs = [], [], []
+    with torch.no_grad():
+        for k in range(K):
+            candidate = torch.zeros_like(z_self)
+            candidate[:, k] = 1.0
+            state = LSTMState(states.h[:, k], states.c[:, k])
+            out, new = net.step(obs_other_view, candidate, z_self, state)
+            log_pi = F.log_softmax(out.logits, dim=-1)
+            log_liks.append(log_pi.gather(1, actions[:, None]).squeeze(1))
+            hs.append(new.h)
+            cs.append(new.c)
+    return torch.stack(log_liks, 1), LSTMState(torch.stack(hs, 1), torch.stack(cs, 1))
+
+
+def update_log_posterior(
+    log_posterior: torch.Tensor, log_likelihoods: torch.Tensor
+) -> torch.Tensor:
+    """Bayes' rule in logs: the log-posterior ``[N, K]`` after one more observed action
+    (``log_likelihoods`` ``[N, K]``, :func:`goal_log_likelihoods`), normalised so that the
+    sums stay bounded over an episode (its argmax and softmax are those of the plain sum)."""
+    return F.log_softmax(log_posterior + log_likelihoods, dim=-1)

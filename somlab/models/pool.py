@@ -17,7 +17,10 @@ recurrent parts of the gates computed once per step; each iteration's gradient w
 by hand, :func:`~somlab.models.kernels.inference_iteration`,
 and the unroll's backpropagation through time too, :class:`_Recurrence`);
 tests/models/test_pool.py and tests/models/test_kernels.py check each against its twin and
-against autograd. The ``Agent`` modules stay the owners of the weights (checkpoints,
+against autograd. Exact inference (``inference.method = "exact"``) is
+:func:`goal_log_likelihoods`, the twin of
+:func:`~somlab.models.inference.goal_log_likelihoods`: every (episode, candidate goal) pair
+as a row of one :func:`step` (tests/models/test_exact_inference.py). The ``Agent`` modules stay the owners of the weights (checkpoints,
 ``load_run``, evaluation): a pool is a stacked copy (:func:`stack_parameters`, and
 :func:`write_back` after an update).
 
@@ -61,6 +64,17 @@ class RowGroups(NamedTuple):
     def scatter(self, y: torch.Tensor) -> torch.Tensor:
         """``[P, M, ...]`` -> ``[N, ...]`` (padding dropped)."""
         return y.flatten(0, 1)[self.flat]
+
+    def repeat(self, k: int) -> RowGroups:
+        """The grouping of ``N * k`` rows, row ``n * k + j`` the j-th copy of row n, each
+        copy in its row's group and right after the one before (``[P, M * k]``; no host
+        sync): exact inference's rows, an episode once per candidate goal."""
+        copies = torch.arange(k, device=self.index.device)
+        return RowGroups(
+            (self.index[..., None] * k + copies).flatten(1),
+            self.mask[..., None].expand(-1, -1, k).flatten(1),
+            (self.flat[:, None] * k + copies).flatten(),
+        )
 
 
 def group_rows(member: torch.Tensor, size: int) -> RowGroups:
@@ -444,6 +458,41 @@ def unroll(
 
 
 # ----------------------------------------------------------------------------- inference
+
+
+def goal_log_likelihoods(
+    net: StackedPolicy,
+    groups: RowGroups,
+    obs_other_view: torch.Tensor | SparseRows,
+    z_self: torch.Tensor,
+    states: LSTMState,
+    actions: torch.Tensor,
+) -> tuple[torch.Tensor, LSTMState]:
+    """Exact inference's step for ``N`` rows of P agents (``groups``):
+    :func:`~somlab.models.inference.goal_log_likelihoods` with every row and candidate goal
+    in one :func:`step`, the ``N * K`` (row, candidate) pairs grouped by
+    :meth:`RowGroups.repeat`.
+
+    obs_other_view ``[N, D]`` (dense or :class:`~somlab.models.sparse.SparseRows`),
+    z_self ``[N, K]``, actions ``[N]`` in row order; states ``[N, K, H]`` each row's
+    ``f_other`` state per candidate. Returns ``log π̃_k(a)`` ``[N, K]`` and the states one
+    step on, ``[N, K, H]``.
+    """
+    n, k = z_self.shape
+    pairs = groups.repeat(k)
+    episode, candidate = pairs.index // k, pairs.index % k  # [P, M * K] each
+    with torch.no_grad():
+        state = LSTMState(
+            pairs.gather(states.h.flatten(0, 1)), pairs.gather(states.c.flatten(0, 1))
+        )
+        goal = F.one_hot(candidate, k).to(z_self.dtype)
+        out, new = step(net, obs_other_view[episode], goal, z_self[episode], state)
+        log_pi = F.log_softmax(out.logits, dim=-1)
+        log_lik = log_pi.gather(-1, actions[episode][..., None]).squeeze(-1)
+    shape = states.h.shape
+    return pairs.scatter(log_lik).view(n, k), LSTMState(
+        pairs.scatter(new.h).view(shape), pairs.scatter(new.c).view(shape)
+    )
 
 
 def infer_and_advance(

@@ -1,0 +1,401 @@
+"""Exact goal inference (``inference.method = "exact"``) against a plain loop, and its two backends.
+
+The posterior over the other's K goals that both backends keep is checked against a plain
+per-episode loop that runs the agent's own policy network once per candidate goal over
+the other's moves and sums the log-probabilities of its actions (float64, to 1e-10): the
+pooled step (:func:`somlab.models.pool.goal_log_likelihoods`, every episode and candidate
+of several agents in one batched step; dense and sparse observations) and the readable one
+(:func:`somlab.models.inference.goal_log_likelihoods`, per agent, per candidate). Whole
+batches then go through both backends (the same actions, estimates and policy inputs, and
+the posterior the reference records after every step equals the plain loop's over the
+played batch), and short Trainer runs on Coin, Recipe and Door agree. The default
+(``"sgd"``) is left as it was: tests/test_backends.py pins its runs to digests.
+"""
+
+from __future__ import annotations
+
+import copy
+import dataclasses
+import math
+
+import pytest
+import torch
+import torch.nn.functional as F
+
+from somlab.config import ConfigError, GameConfig, RunConfig, apply_overrides
+from somlab.games import make
+from somlab.games.door import DoorGame
+from somlab.models import pool
+from somlab.models.agents import Agent
+from somlab.models.inference import goal_log_likelihoods, update_log_posterior
+from somlab.models.network import LSTMState
+from somlab.models.pool import group_rows, stack_agents
+from somlab.models.sparse import sparse_rows
+from somlab.reference import ReferenceBackend, StepRecord
+from somlab.reference import play_batch as reference_play_batch
+from somlab.rollout import InferenceSettings, Rollout, initial_estimate
+from somlab.train import PooledBackend, Trainer, draw_agent_ids
+from tests.models import single_thread  # noqa: F401 (autouse fixture)
+
+H = 16
+EXACT = InferenceSettings(method="exact")
+
+
+def gen(seed: int) -> torch.Generator:
+    return torch.Generator().manual_seed(seed)
+
+
+def game_dims(name: str) -> tuple[int, int, int]:
+    g = make(name, batch_size=1)
+    return g.obs_dim, g.num_goals, g.num_actions
+
+
+def make_agents(kinds: list[str], dims: tuple[int, int, int], seed: int = 0) -> list[Agent]:
+    """Agents with noise on every parameter, and the goal inputs and policy scaled up so
+    that the candidate goal changes the action distribution (a posterior far from flat)."""
+    torch.manual_seed(seed)
+    D, G, A = dims
+    agents = [Agent(k, D, G, A, H) for k in kinds]
+    noise = gen(seed + 1)
+    with torch.no_grad():
+        for agent in agents:
+            for p in agent.parameters():
+                p.add_(0.3 * torch.randn(p.shape, generator=noise))
+            agent.net.w_in.weight.mul_(2.0)
+            agent.net.policy.weight.mul_(3.0)
+    return agents
+
+
+class DoorAtTheDoor(DoorGame):
+    """Door with slot 0 in its own open door cell: its "left" ends the episode, so random
+    play ends many episodes early (finished episodes must keep their posterior)."""
+
+    def _reset(self) -> None:
+        super()._reset()
+        self.pos[:, 0, 0] = self.goals[:, 0]
+        self.pos[:, 0, 1] = 1
+        self.pos[:, 1, 0] = self.goals[:, 0]
+        self.pos[:, 1, 1] = self.width - 1
+
+
+# --------------------------------------------------------------------------- the plain loop
+
+
+def plain_posterior(
+    net, obs: torch.Tensor, z_self: torch.Tensor, actions: torch.Tensor, K: int
+) -> torch.Tensor:
+    """One episode's posterior over the other's goal after each of its ``T`` observed moves
+    ``[T, K]``: for each candidate goal k, the own network run alone over the moves (from a
+    zero state, fed ``onehot(k)`` and the own goal ``z_self`` ``[K]``), the log-probability
+    of each observed action summed; uniform prior. ``obs`` ``[T, D]`` is the other's view,
+    ``actions`` ``[T]``."""
+    log_lik = torch.zeros(len(actions), K, dtype=obs.dtype)
+    for k in range(K):
+        goal = F.one_hot(torch.tensor([k]), K).to(obs.dtype)
+        state = net.initial_state(1)
+        total = torch.zeros((), dtype=obs.dtype)
+        for t in range(len(actions)):
+            out, state = net.step(obs[t : t + 1], goal, z_self[None], state)
+            total = total + F.log_softmax(out.logits[0], -1)[actions[t]]
+            log_lik[t, k] = total
+    return F.softmax(log_lik, dim=-1)
+
+
+# --------------------------------------------------------------------------- one step, batched
+
+
+def sequence_problem(P: int, N: int, T: int, dims: tuple[int, int, int], seed: int):
+    """P agents (float64), N episodes spread over them (in a pool of more than 2, agent 1
+    plays none), T observed moves each: few-hot views, own goals, actions."""
+    D, G, A = dims
+    agents = [a.double() for a in make_agents(["som"] * P, dims, seed)]
+    g = gen(seed + 10)
+    member = torch.randint(P, (N,), generator=g)
+    if P > 2:
+        member = torch.where(member == 1, torch.zeros_like(member), member)
+    obs = (torch.rand(T, N, D, generator=g) < 0.05).double()
+    z_self = F.one_hot(torch.randint(G, (N,), generator=g), G).double()
+    actions = torch.randint(A, (T, N), generator=g)
+    return agents, member, obs, z_self, actions
+
+
+def batched_posteriors(backend: str, agents, member, obs, z_self, actions, sparse: bool):
+    """``[T, N, K]`` posteriors after each move, through one backend's inference step."""
+    T, N = actions.shape
+    K = z_self.shape[1]
+    log_post = initial_estimate(N, K, EXACT, "cpu")[:, 0].double()
+    states = LSTMState(torch.zeros(N, K, H).double(), torch.zeros(N, K, H).double())
+    out = []
+    if backend == "pooled":
+        stack = stack_agents(agents).net
+        rg = group_rows(member, len(agents))
+    for t in range(T):
+        if backend == "pooled":
+            view = sparse_rows(obs[t]) if sparse else obs[t]
+            log_lik, states = pool.goal_log_likelihoods(stack, rg, view, z_self, states, actions[t])
+        else:  # per agent, on its rows
+            log_lik = torch.zeros(N, K, dtype=torch.float64)
+            h, c = states.h.clone(), states.c.clone()
+            for i, agent in enumerate(agents):
+                rows = member == i
+                st = LSTMState(states.h[rows], states.c[rows])
+                ll, new = goal_log_likelihoods(
+                    agent.net, obs[t, rows], z_self[rows], st, actions[t, rows]
+                )
+                log_lik[rows], h[rows], c[rows] = ll, new.h, new.c
+            states = LSTMState(h, c)
+        log_post = update_log_posterior(log_post, log_lik)
+        out.append(log_post.exp())
+    return torch.stack(out)
+
+
+@pytest.mark.parametrize(
+    "backend,game,P,sparse",
+    [
+        ("pooled", "door", 5, False),
+        ("pooled", "door", 5, True),
+        ("pooled", "coin", 2, True),
+        ("pooled", "recipe", 1, False),
+        ("reference", "door", 5, False),
+        ("reference", "coin", 2, False),
+    ],
+)
+def test_the_posterior_is_the_plain_loops(backend: str, game: str, P: int, sparse: bool):
+    dims = game_dims(game)
+    K = dims[1]
+    agents, member, obs, z_self, actions = sequence_problem(P, N=11, T=6, dims=dims, seed=3)
+    got = batched_posteriors(backend, agents, member, obs, z_self, actions, sparse)
+    for n in range(len(member)):
+        net = agents[int(member[n])].net
+        want = plain_posterior(net, obs[:, n], z_self[n], actions[:, n], K)
+        torch.testing.assert_close(got[:, n], want, atol=1e-10, rtol=1e-10)
+    assert got[-1].max(-1).values.mean() > 2 / K  # far from flat: the goal matters
+    assert len(set(got[-1].argmax(-1).tolist())) > 1
+
+
+def test_row_groups_repeat_pairs_each_row_with_its_copies():
+    member = torch.tensor([2, 0, 2, 3])
+    rg = group_rows(member, 4)
+    pairs = rg.repeat(3)
+    assert pairs.index.shape == (4, 6)
+    x = torch.arange(12.0)[:, None]  # row n * 3 + j: copy j of row n
+    assert pairs.gather(x)[2, :, 0].tolist() == [0, 1, 2, 6, 7, 8]
+    assert pairs.mask.sum() == 12 and not pairs.mask[1].any()
+    assert torch.equal(pairs.scatter(pairs.gather(x)), x)
+    assert torch.equal(pairs.index[pairs.mask] // 3, rg.index[rg.mask].repeat_interleave(3))
+
+
+# --------------------------------------------------------------------------- whole batches
+
+PLAY_CASES = [
+    ("door", ["som"] * 5),
+    ("coin", ["som", "som"]),
+    ("recipe", ["som", "nom"]),  # two kinds: two pools of one
+    ("recipe", ["ipp", "som"]),
+]
+
+
+def fresh_game(name: str, B: int, seed: int = 14):
+    return DoorAtTheDoor(B, seed=seed) if name == "door" else make(name, batch_size=B, seed=seed)
+
+
+def both(agents, config: RunConfig):
+    copies = [[copy.deepcopy(a) for a in agents] for _ in range(2)]
+    return PooledBackend(copies[0], config), ReferenceBackend(copies[1], config)
+
+
+@pytest.mark.parametrize(
+    "game_name,kinds", PLAY_CASES, ids=[f"{g}-{k[0]}-{k[-1]}" for g, k in PLAY_CASES]
+)
+def test_both_backends_play_the_same_exact_batch(game_name: str, kinds: list[str]):
+    B = 16
+    agents = make_agents(kinds, game_dims(game_name), seed=13)
+    config = RunConfig(game=game_name, game_options=GameConfig(door_pool_size=5))
+    ids = draw_agent_ids(config, B, gen(15), torch.device("cpu"))
+    pooled, reference = both(agents, config)
+    ro = pooled.play(fresh_game(game_name, B), ids, gen(16), EXACT)
+    ref = reference.play(fresh_game(game_name, B), ids, gen(16), EXACT)
+    if game_name == "door":
+        assert not ro.step_valid.all()  # early ends: frozen posteriors are exercised
+    for name in ("acting", "actions", "rewards", "step_valid", "goals", "estimate"):
+        assert torch.equal(getattr(ro, name), getattr(ref, name)), name
+    torch.testing.assert_close(ro.logp, ref.logp, atol=1e-5, rtol=1e-5)
+    assert len(set(ro.estimate[ro.estimate >= 0].tolist())) > 1  # estimates that vary
+    assert ro.z_other_in.keys() == ref.z_other_in.keys()
+    for s, z in ro.z_other_in.items():
+        assert torch.equal(z, ref.z_other_in[s])
+    # the method switched: SGD's estimates from the same seed are not these
+    sgd = pooled.play(fresh_game(game_name, B), ids, gen(16), InferenceSettings(num_steps=3))
+    assert not torch.equal(sgd.estimate, ro.estimate)
+
+
+@pytest.mark.parametrize("game_name,kinds", [("door", ["som"] * 5), ("coin", ["som", "som"])])
+def test_the_recorded_posterior_is_the_plain_loops_over_the_batch(game_name, kinds):
+    """The reference's estimate after every step of a played batch (float32), against
+    :func:`plain_posterior` on that episode's record: the other's views and actions on the
+    other's live turns; unchanged on the observer's own turns and after the episode ends."""
+    B = 12
+    agents = make_agents(kinds, game_dims(game_name), seed=21)
+    K = game_dims(game_name)[1]
+    config = RunConfig(game=game_name, game_options=GameConfig(door_pool_size=5))
+    ids = draw_agent_ids(config, B, gen(22), torch.device("cpu"))
+    records: list[torch.Tensor] = []
+
+    def recorder(rec: StepRecord) -> None:
+        records.append(F.softmax(rec.estimate_logits, -1))
+
+    game = fresh_game(game_name, B, seed=23)
+    ro = reference_play_batch(game, agents, ids, gen(24), EXACT, recorder=recorder)
+    posterior = torch.stack(records)  # [T, B, 2, K]
+    checked = 0
+    for b in range(B):
+        for o in (0, 1):
+            seen = ((ro.acting[:, b] != o) & ro.step_valid[:, b]).nonzero().squeeze(1)
+            want = torch.full((len(ro.acting), K), 1.0 / K)
+            if len(seen):
+                net = agents[int(ids[b, o])].net
+                z_self = F.one_hot(ro.goals[b, o], K).float()
+                after = plain_posterior(net, ro.obs[seen, b], z_self, ro.actions[seen, b], K)
+                for j, t in enumerate(seen.tolist()):
+                    want[t:] = after[j]
+            torch.testing.assert_close(posterior[:, b, o], want, atol=2e-5, rtol=2e-5)
+            checked += len(seen)
+    assert checked > B
+
+
+def test_initial_estimate_is_flat_and_picks_the_first_goal():
+    for settings in (InferenceSettings(), EXACT):
+        z = initial_estimate(3, 4, settings, "cpu")
+        assert z.shape == (3, 2, 4)
+        torch.testing.assert_close(F.softmax(z, -1), torch.full((3, 2, 4), 0.25))
+        assert (z.argmax(-1) == 0).all()
+    assert initial_estimate(1, 4, EXACT, "cpu")[0, 0, 0] == pytest.approx(-math.log(4))
+
+
+def as_double(ro: Rollout) -> Rollout:
+    out = copy.copy(ro)
+    for name in ("logp", "values", "rewards"):
+        setattr(out, name, getattr(ro, name).double())
+    out.z_other_in = {s: z.double() for s, z in ro.z_other_in.items()}
+    out.obs_rows = dataclasses.replace(ro.obs_rows, val=ro.obs_rows.val.double())
+    return out
+
+
+def test_both_backends_learn_the_same_from_exact_batches():
+    """Two updates on Door's pool of 5 from batches played with exact inference (float64):
+    the same loss terms, parameters and Adam moments."""
+    config = apply_overrides(
+        RunConfig(game="door", model="som"),
+        {
+            "train.batch_size": 12,
+            "train.ppo_minibatches": 3,
+            "train.ppo_epochs": 2,
+            "net.hidden_size": H,
+            "inference.method": "exact",
+            "train.compile": "off",
+        },
+    )
+    agents = make_agents(["som"] * 5, game_dims("door"), seed=19)
+    player = PooledBackend([copy.deepcopy(a) for a in agents], config)
+    ids = draw_agent_ids(config, 12, gen(20), torch.device("cpu"))
+    rollouts = [
+        as_double(player.play(fresh_game("door", 12, seed), ids, gen(seed), EXACT))
+        for seed in (21, 22)
+    ]
+    copies = [[copy.deepcopy(a).double() for a in agents] for _ in range(2)]
+    pooled, reference = PooledBackend(copies[0], config), ReferenceBackend(copies[1], config)
+    g_pooled, g_reference = gen(23), gen(23)
+    for ro in rollouts:
+        ours = pooled.learn(ro, game_dims("door")[1], g_pooled)
+        theirs = reference.learn(ro, game_dims("door")[1], g_reference)
+        assert set(ours) == set(theirs)
+        for k, v in theirs.items():
+            assert ours[k] == pytest.approx(v, rel=1e-9, abs=1e-12), k
+    for mine, ref in zip(pooled.agents, reference.agents, strict=True):
+        for (n, p), (_, q) in zip(mine.named_parameters(), ref.named_parameters(), strict=True):
+            torch.testing.assert_close(p, q, atol=1e-10, rtol=1e-9, msg=n)
+    for ours, theirs in zip(
+        pooled.optimizer_state_dicts(), reference.optimizer_state_dicts(), strict=True
+    ):
+        for j, st in theirs["state"].items():
+            for key in ("exp_avg", "exp_avg_sq"):
+                torch.testing.assert_close(ours["state"][j][key], st[key], atol=1e-12, rtol=1e-9)
+
+
+# --------------------------------------------------------------------------- trainer
+
+
+def short_run(game: str, backend: str, **over) -> RunConfig:
+    base = {
+        "episodes": 48,
+        "train.backend": backend,
+        "train.batch_size": 16,
+        "train.log_every": 16,
+        "train.ppo_minibatches": 2,
+        "net.hidden_size": 16,
+        "inference.method": "exact",
+    }
+    base.update(over)
+    return apply_overrides(RunConfig(game=game, model="som"), base)
+
+
+def train(config: RunConfig) -> tuple[Trainer, list[tuple[int, dict[str, float]]]]:
+    history: list[tuple[int, dict[str, float]]] = []
+
+    def log(metrics: dict[str, float], step: int) -> None:
+        history.append((step, {k: v for k, v in metrics.items() if "perf/" not in k}))
+
+    trainer = Trainer(config, log=log)
+    trainer.run()
+    return trainer, history
+
+
+@pytest.mark.parametrize(
+    "game,over",
+    [("coin", {}), ("recipe", {"train.recipe_pretrain_episodes": 32}), ("door", {})],
+    ids=["coin", "recipe", "door"],
+)
+def test_trainers_give_the_same_exact_run(game: str, over: dict):
+    """Two batches of SOM with exact inference on each backend (float32): the same logged
+    points, SOM's inference metrics among them, and the same parameters.
+
+    Two, not three as in tests/test_backends.py: the estimate is the argmax of a sum of
+    log-likelihoods, and once two updates' float32 rounding has moved the weights apart
+    (~1e-4 in the log-probabilities) a near tie between two goals can go either way on one
+    backend and the other (it does in Door's third batch here: one episode of 16); the
+    float64 tests above are where the two are checked to be the same computation."""
+    over = {"episodes": 32, **over}
+    pooled, h_pooled = train(short_run(game, "pooled", **over))
+    reference, h_reference = train(short_run(game, "reference", **over))
+    assert pooled.inference.exact and reference.inference.exact
+    assert [s for s, _ in h_pooled] == [s for s, _ in h_reference]
+    som_points = [m for _, m in h_pooled if "som/inference_acc" in m]
+    assert len(som_points) >= 2
+    assert all(0 <= m["som/inference_acc"] <= 1 for m in som_points)
+    for (step, ours), (_, theirs) in zip(h_pooled, h_reference, strict=True):
+        assert set(ours) == set(theirs), step
+        for k, v in theirs.items():
+            assert ours[k] == pytest.approx(v, rel=1e-4, abs=1e-5, nan_ok=True), (step, k)
+    for mine, ref in zip(pooled.agents, reference.agents, strict=True):
+        for (n, p), (_, q) in zip(mine.named_parameters(), ref.named_parameters(), strict=True):
+            # as in tests/test_backends.py: float32 rounding through Adam's normalised step
+            far = (p - q).abs() > 1e-4 + 1e-4 * q.abs()
+            assert far.float().mean() < 1e-3, n
+            torch.testing.assert_close(p, q, atol=5e-3, rtol=0, msg=n)
+
+
+# --------------------------------------------------------------------------- config
+
+
+def test_the_method_is_a_validated_config_field():
+    assert RunConfig().inference.method == "sgd"
+    config = apply_overrides(RunConfig(), ["inference.method=exact"])
+    assert config.inference.method == "exact"
+    assert config.flat()["inference.method"] == "exact"
+    assert InferenceSettings.from_config(config).exact
+    assert not InferenceSettings.from_config(RunConfig()).exact
+    assert RunConfig.from_dict(config.to_dict()).inference.method == "exact"
+    with pytest.raises(ConfigError, match="inference.method must be 'sgd' or 'exact', got 'bayes'"):
+        apply_overrides(RunConfig(), ["inference.method=bayes"])
+    with pytest.raises(ConfigError, match="inference.method"):
+        apply_overrides(RunConfig(), {"inference.method": 1})
