@@ -7,6 +7,10 @@ inference, the learners' updates (:mod:`benchmarks.throughput`) — one warm-up 
 ``repeats`` repeats of a few batches; every figure is the median over the repeats. An env
 step is one agent move in one episode (Coin: 20 per episode; Door: the steps played).
 
+SOM is timed a second time on each game with exact goal inference
+(``inference.method=exact``, rows labelled "exact inference"; ``--no-exact`` skips them),
+with its cost per env step relative to SOM's SGD inference.
+
 It also runs a per-episode reference of SOM on Coin (:mod:`benchmarks.reference`: batch
 1, plain inference loop, one A2C update per episode, as one A3C worker), and prints the
 batched/reference ratio, SOM's cost per env step relative to NOM's on each game and the
@@ -50,6 +54,8 @@ MODELS = ("som", "tog", "nom", "ipp", "spp")
 # Timed batches per repeat: a Door batch (5 learners) costs ~5x a Coin batch of the same
 # size, and Coin's batch (1024) is twice the others'.
 BATCHES = {"coin": 2, "recipe": 3, "door": 2}
+# SOM's rows with exact goal inference (inference.method), timed after the main table.
+EXACT = ["inference.method=exact"]
 # Coin variants of the default timed after the main table (label, model, overrides).
 VARIANTS = (
     ("som dense projection", "som", ["train.sparse_observations=false"]),
@@ -160,6 +166,28 @@ def run_bench(args: argparse.Namespace) -> None:
     )
     say()
 
+    # ---- SOM with exact goal inference (the posterior over the K goals, one f_other
+    # state per candidate) beside SOM's SGD inference, per game
+    exact_cost: dict[str, float] = {}
+    if "som" in args.models and not args.no_exact:
+        for game in args.games:
+            waited += wait_until_quiet(args.max_wait)
+            bench = TrainerBench(game, "som", EXACT)
+            batches = args.batches or BATCHES[game]
+            m = measure(bench, args.warmup, args.repeats, batches, args.retries)
+            results[game, "som-exact"] = m
+            say(table_row(game, "som", bench.batch_size, m, "exact inference"))
+            del bench
+        for game in args.games:
+            if (game, "som") in results:
+                ratio = (
+                    results[game, "som"].median_steps_per_s()
+                    / results[game, "som-exact"].median_steps_per_s()
+                )
+                exact_cost[game] = ratio
+                say(f"SOM cost per env step with exact inference vs SGD on {game}: {ratio:.2f}x")
+        say()
+
     # ---- variants of the default, side by side: the exact saving of the sparse input
     # projection, TOG's throughput at other batch sizes (for time-to-target), and SOM with
     # one update pass per batch (the reference's update work; the default makes four)
@@ -217,6 +245,8 @@ def run_bench(args: argparse.Namespace) -> None:
         metrics[f"steps_per_batch/{game}/{model}"] = m.steps_per_batch()
         metrics[f"other_cpu_share/{game}/{model}"] = max(m.busy)
     metrics["reference/som_coin/other_cpu_share"] = max(ref.busy)
+    for game, ratio in exact_cost.items():
+        metrics[f"exact_vs_sgd_cost_per_step/{game}"] = ratio
     for label, m in variants.items():
         metrics[f"variant/{label.replace(' ', '_').replace('=', '')}/steps_per_s"] = (
             m.median_steps_per_s()
@@ -379,6 +409,11 @@ def parse(argv: list[str] | None = None) -> argparse.Namespace:
         "--no-variants",
         action="store_true",
         help="skip the Coin variants (dense projection; TOG at batch 256 and 512; SOM with a2c)",
+    )
+    p.add_argument(
+        "--no-exact",
+        action="store_true",
+        help="skip SOM's rows with exact goal inference (inference.method=exact)",
     )
     p.add_argument(
         "--retries", type=int, default=1, help="retries of a repeat disturbed by other processes"
