@@ -23,10 +23,10 @@ import torch.nn.functional as F
 
 from benchmarks.throughput import Measurement, TrainerBench, measure
 from somlab.config import RunConfig
+from somlab.factories import build_agents, build_game, make_generator
 from somlab.models.inference import infer_other_goal
 from somlab.models.network import LSTMState
 from somlab.models.pool import group_rows, infer_and_advance, stack_agents
-from somlab.train import build_agents, build_game, make_generator
 
 OVERRIDES = [
     "train.backend=reference",

@@ -15,6 +15,7 @@ from pathlib import Path
 from typing import Any, NoReturn
 
 from somlab.config import ConfigError, RunConfig, apply_overrides
+from somlab.stop import StopRequest
 
 EXIT_USAGE = 2
 DEFAULT_EPISODES = 100_000
@@ -125,7 +126,7 @@ def cmd_train(args: argparse.Namespace) -> int:
     try:
         with _Progress(config.run_name) as bar:
             run_id, metrics = train_run(
-                config, progress=bar, resume=resume, on_start=started.append
+                config, progress=bar, resume=resume, on_start=started.append, stop=args.stop
             )
     except ConfigError as err:  # found before the run was created or resumed
         _fail(str(err))
@@ -561,32 +562,34 @@ def parser() -> argparse.ArgumentParser:
     return p
 
 
-def _stop(signum: int, frame: Any) -> None:
-    """SIGINT/SIGTERM: a training run stops after its current batch (so its resume is
-    exact); anything else, or a second signal, stops at once."""
-    train = sys.modules.get("somlab.train")  # not (fully) imported: no training is running
-    request = getattr(train, "request_stop", None)
-    if request is None or getattr(train, "_stop_requested", True) or not request():
-        raise KeyboardInterrupt(f"signal {signum}")
-    print("somlab: stopping after this batch (again to stop now)", file=sys.stderr)
+def _stop_handler(stop: StopRequest):
+    """The SIGINT/SIGTERM handler: a training run stops after its current batch (so its
+    resume is exact); anything else, or a second signal, stops at once."""
+
+    def handle(signum: int, frame: Any) -> None:
+        if not stop.request():
+            raise KeyboardInterrupt(f"signal {signum}")
+        print("somlab: stopping after this batch (again to stop now)", file=sys.stderr)
+
+    return handle
 
 
 def main(argv: list[str] | None = None) -> int:
     import signal
 
     args: Any = parser().parse_args(argv)
+    args.stop = StopRequest()  # the command's trainers watch it; the handler sets it
     # a stopped run is checkpointed and marked KILLED; the caller's handlers come back after
-    previous = {s: signal.signal(s, _stop) for s in (signal.SIGTERM, signal.SIGINT)}
+    handler = _stop_handler(args.stop)
+    previous = {s: signal.signal(s, handler) for s in (signal.SIGTERM, signal.SIGINT)}
     try:
         return args.func(args)
     except KeyboardInterrupt:
         print("somlab: interrupted; the run was checkpointed and marked KILLED", file=sys.stderr)
         return 130
     finally:
-        for sig, handler in previous.items():
-            signal.signal(sig, handler)
-        if "somlab.train" in sys.modules:
-            sys.modules["somlab.train"].clear_stop()
+        for sig, old in previous.items():
+            signal.signal(sig, old)
 
 
 if __name__ == "__main__":

@@ -9,10 +9,10 @@ from typing import Any
 import torch
 
 from somlab.config import ConfigError, RunConfig
+from somlab.factories import build_game, draw_agent_ids, make_generator
 from somlab.metrics import batch_metrics, inference_outcome, som_slots
 from somlab.models.agents import Agent
 from somlab.rollout import InferenceSettings, Rollout, play_batch
-from somlab.train import build_game, draw_agent_ids, make_generator
 
 
 def episode_trace(

@@ -35,11 +35,11 @@ import torch
 from somlab import tracking
 from somlab.config import RunConfig
 from somlab.evaluate import eval_config
+from somlab.factories import build_game, draw_agent_ids, make_generator
 from somlab.metrics import inference_outcome
 from somlab.models.agents import Agent
 from somlab.reference import StepRecord, play_batch
 from somlab.rollout import InferenceSettings
-from somlab.train import build_game, draw_agent_ids, make_generator
 
 FORMATS = ("gif", "html")
 ARTIFACT_DIR = "replays"

@@ -15,6 +15,7 @@ from somlab import tracking
 from somlab.config import ConfigError, RunConfig
 
 if TYPE_CHECKING:
+    from somlab.stop import StopRequest
     from somlab.train import Trainer
 
 
@@ -26,6 +27,7 @@ def train_run(
     run_name: str | None = None,
     resume: tuple[str, dict[str, Any]] | None = None,
     on_start: Callable[[str], None] | None = None,
+    stop: StopRequest | None = None,
 ) -> tuple[str, dict[str, float]]:
     """Trains ``config`` (or plays its scripted player) in a new MLflow run.
 
@@ -34,11 +36,11 @@ def train_run(
     ``resume=(run_id, checkpoint)`` continues that MLflow run from its checkpoint.
     ``on_start(run_id)`` is called once the MLflow run exists, before training (a study
     records the run id on its trial there, so a retried trial can resume the run).
+    ``stop`` (the CLI's, set by its signal handler) stops training after the current
+    batch: the run is checkpointed there, ends KILLED, and KeyboardInterrupt propagates.
     A NaN/inf loss ends the run FAILED, tagged ``somlab.failure``, with its last good
     checkpoint kept, and raises FloatingPointError. Returns ``(run_id, last metrics)``.
     """
-    from somlab.train import run_scripted
-
     run: tracking.TrainingRun | None = None  # created once the trainer is built
     logged_until: dict[str, int] = {}
 
@@ -53,7 +55,7 @@ def train_run(
 
     trainer = None
     if not config.is_scripted:
-        trainer = build_trainer(config, resume, log, checkpoint, progress)
+        trainer = build_trainer(config, resume, log, checkpoint, progress, stop)
     run = tracking.TrainingRun(
         config,
         extra_tags=extra_tags,
@@ -70,7 +72,7 @@ def train_run(
             on_start(run.run_id)
         if progress is not None:
             progress.reset(total=config.episodes if trainer is None else trainer.total_episodes())
-        metrics = run_scripted(config, log, progress) if trainer is None else trainer.run()
+        metrics = _run_scripted(config, log, progress) if trainer is None else trainer.run()
         status = "FINISHED"
     except KeyboardInterrupt:  # SIGINT, or SIGTERM through the CLI's handler
         status = "KILLED"
@@ -97,6 +99,7 @@ def build_trainer(
     log: Callable[[dict[str, float], int], None],
     checkpoint: Callable[[dict[str, Any]], None],
     progress: Any = None,
+    stop: StopRequest | None = None,
 ) -> Trainer:
     """The :class:`~somlab.train.Trainer` of ``config``, continued from ``resume``'s
     checkpoint if given. Raises ConfigError (one line) when torch refuses the config (an
@@ -105,7 +108,7 @@ def build_trainer(
     from somlab.train import Trainer
 
     try:
-        trainer = Trainer(config, log=log, checkpoint=checkpoint, progress=progress)
+        trainer = Trainer(config, log=log, checkpoint=checkpoint, progress=progress, stop=stop)
         if resume is not None:
             trainer.load_state_dict(resume[1])
     except (ValueError, RuntimeError, KeyError, TypeError, IndexError) as err:
@@ -114,6 +117,19 @@ def build_trainer(
             f"cannot train {config.run_name} from {source}: {tracking.first_line(err)}"
         ) from err
     return trainer
+
+
+def _run_scripted(
+    config: RunConfig, log: Callable[[dict[str, float], int], None], progress: Any
+) -> dict[str, float]:
+    """A scripted player's run: :func:`somlab.games.scripted.run_scripted` on the config's
+    game, batches of at most ``config.episodes``."""
+    from somlab.factories import build_game, make_generator
+    from somlab.games.scripted import run_scripted
+
+    generator = make_generator(config)
+    game = build_game(config, generator, batch_size=min(config.batch_size, config.episodes))
+    return run_scripted(config, game, generator, log, progress)
 
 
 def eval_run(

@@ -502,7 +502,7 @@ def _unpickle_checkpoint(data: bytes, run_id: str, device: str) -> dict[str, Any
 
 def load_run(run_id: str, device: str = "cpu") -> LoadedRun:
     """The config and trained networks of ``run_id``."""
-    from somlab.train import load_agents
+    from somlab.factories import load_agents
 
     config, state = load_checkpoint(run_id, device)
     return LoadedRun(run_id, config, load_agents(state, config), get_run(run_id).info)

@@ -20,11 +20,13 @@ import pytest
 import torch
 
 from somlab.config import ConfigError, GameConfig, RunConfig, apply_overrides
+from somlab.factories import draw_agent_ids
 from somlab.games import make
+from somlab.learner import PooledBackend
 from somlab.models.agents import MODEL_KINDS
 from somlab.reference import ReferenceBackend
 from somlab.rollout import InferenceSettings, Rollout
-from somlab.train import PooledBackend, Trainer, draw_agent_ids
+from somlab.train import Trainer
 from tests.models import single_thread  # noqa: F401 (autouse fixture)
 from tests.models.test_pool import close, game_dims, gen, make_agents, rollout_for, tiny_config
 from tests.test_rollout import DoorAtTheDoor

@@ -17,10 +17,10 @@ from PIL import Image
 from somlab import cli, rollout, tracking
 from somlab.config import RunConfig, apply_overrides
 from somlab.evaluate import eval_config
+from somlab.factories import build_game, draw_agent_ids, make_generator
 from somlab.metrics import inference_outcome
 from somlab.models import pool
 from somlab.replay import record_episodes, write_episode
-from somlab.train import build_game, draw_agent_ids, make_generator
 
 TINY = [
     "train.batch_size=4",

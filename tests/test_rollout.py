@@ -7,12 +7,12 @@ import torch
 import torch.nn.functional as F
 
 from somlab.config import GameConfig, RunConfig
+from somlab.factories import draw_agent_ids
 from somlab.games import DoorGame, make
 from somlab.metrics import inference_outcome
 from somlab.models.agents import MODEL_KINDS, Agent
 from somlab.models.inference import advance_other_state, infer_other_goal
 from somlab.rollout import InferenceSettings, Rollout, learner_sequences, play_batch, slot_sequences
-from somlab.train import draw_agent_ids
 from tests.models import single_thread  # noqa: F401 (autouse fixture)
 from tests.models.test_inference import goal_driven_net
 

@@ -12,7 +12,8 @@ import torch
 
 from somlab import tracking
 from somlab.config import RunConfig, apply_overrides
-from somlab.train import Trainer, load_agents
+from somlab.factories import load_agents
+from somlab.train import Trainer
 
 
 # --------------------------------------------------------------------------- store location

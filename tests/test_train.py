@@ -9,7 +9,8 @@ import pytest
 import torch
 
 from somlab.config import RunConfig, apply_overrides
-from somlab.train import Trainer, load_agents
+from somlab.factories import load_agents
+from somlab.train import Trainer
 
 DEVICES = ["cpu"] + (["cuda"] if torch.cuda.is_available() else [])
 

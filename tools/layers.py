@@ -5,12 +5,13 @@
 
 Imports run one way, from a layer to the layers below it (docs/ARCHITECTURE.md):
 
-    config, cpu
+    config, cpu, stop
     games, models                     the rules and the networks
-    rollout, losses, metrics, reference   playing a batch, the losses, the two backends' parts
+    rollout, losses, metrics, reference, learner, optim, factories
+                                      playing a batch, the losses, the two backends, building
     train, evaluate                   the backends' interface, the trainer, evaluation
     tracking, runs                    MLflow, one run as an MLflow run
-    reproduce, study, studies         the queues: the paper's protocol and the Optuna studies
+    reproduce, study, queue, studies  the queues: the paper's protocol and the Optuna studies
     cli, somlab                       the command line and the package's public names
 
 ``analysis`` reads runs only: it may import ``somlab`` (the package), ``somlab.config`` and
@@ -29,12 +30,20 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parent.parent
 PACKAGES = ("somlab", "analysis", "studies")
 LAYERS: list[tuple[str, ...]] = [
-    ("somlab.config", "somlab.cpu"),
+    ("somlab.config", "somlab.cpu", "somlab.stop"),
     ("somlab.games", "somlab.models"),
-    ("somlab.rollout", "somlab.losses", "somlab.metrics", "somlab.reference"),
+    (
+        "somlab.rollout",
+        "somlab.losses",
+        "somlab.metrics",
+        "somlab.reference",
+        "somlab.learner",
+        "somlab.optim",
+        "somlab.factories",
+    ),
     ("somlab.train", "somlab.evaluate"),
     ("somlab.tracking", "somlab.runs"),
-    ("somlab.reproduce", "somlab.study", "studies"),
+    ("somlab.reproduce", "somlab.study", "somlab.queue", "studies"),
     ("somlab.cli", "somlab"),
 ]
 ANALYSIS_MAY_IMPORT = ("somlab", "somlab.config", "somlab.tracking")

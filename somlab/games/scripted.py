@@ -24,16 +24,21 @@ Players (``SCRIPTED[game][name]``):
   are fixed from the positions of that call. Door paths assume the default layout without
   block cells (moves in columns ≥ 2 are always valid there).
 
-``play_scripted`` plays a whole batch of episodes with one player per slot.
+``play_scripted`` plays a whole batch of episodes with one player per slot, and
+``run_scripted`` a scripted run's episodes batch by batch, logging the metrics training runs
+log.
 """
 
 from __future__ import annotations
 
 import weakref
+from collections import defaultdict
 from collections.abc import Callable
+from typing import Any
 
 import torch
 
+from somlab.config import RunConfig
 from somlab.games.base import TurnBasedGame
 from somlab.games.door import DOOR_COL
 from somlab.games.recipe import RECIPE_NEEDS
@@ -248,3 +253,51 @@ def play_scripted(
             actions = torch.where(game.acting_agent() == 0, a0, a1)
         total += game.step(actions).rewards
     return {**game.episode_stats(), "return": total}
+
+
+def run_scripted(
+    config: RunConfig,
+    game: TurnBasedGame,
+    generator: torch.Generator,
+    log: Callable[[dict[str, float], int], None],
+    progress: Any = None,
+) -> dict[str, float]:
+    """Plays ``config.episodes`` on ``game`` (built for the config) with the scripted players
+    ``config.model`` and ``config.opponent_model`` (SPEC §4 yardsticks), batch after batch,
+    and logs the same metrics as training runs every ``train.log_every`` episodes. Returns
+    the last logged metrics."""
+    done = 0
+    window: dict[str, list[float]] = defaultdict(list)
+    next_log = config.train.log_every
+    last: dict[str, float] = {}
+    while done < config.episodes:
+        stats = play_scripted(game, (config.model, config.opponent_model), generator)
+        ret = stats.pop("return")
+        metrics = _stats_metrics(config.game, stats, ret)
+        for k, v in metrics.items():
+            window[k].append(v)
+        done += game.batch_size
+        if progress is not None:
+            progress.update(game.batch_size)
+        if done >= next_log or done >= config.episodes:
+            last = {k: sum(v) / len(v) for k, v in window.items()}
+            log(last, done)
+            window.clear()
+            next_log += config.train.log_every
+    return last
+
+
+def _stats_metrics(
+    game: str, stats: dict[str, torch.Tensor], returns: torch.Tensor
+) -> dict[str, float]:
+    if game == "coin":
+        out = {"train/reward": stats["reward"].mean().item()}
+        out.update({f"coin/{k}": stats[k].mean().item() for k in ("self", "other", "neither")})
+        return out
+    if game == "recipe":
+        return {
+            "train/reward": returns[:, 0].mean().item(),
+            "recipe/win": stats["crafted"][:, 0].mean().item(),
+            "recipe/win_opponent": stats["crafted"][:, 1].mean().item(),
+        }
+    return {"train/reward": returns.mean().item(), "door/success": stats["success"].mean().item()}
