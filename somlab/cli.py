@@ -10,6 +10,7 @@ exits with status 1 (its last good checkpoint is kept, ``--resume`` continues it
 from __future__ import annotations
 
 import argparse
+import os
 import sys
 from pathlib import Path
 from typing import Any, NoReturn
@@ -231,13 +232,13 @@ def cmd_reproduce(args: argparse.Namespace) -> int:
 
     if args.profile not in reproduce.PROFILES:
         _fail(f"unknown profile {args.profile!r}; choose one of {', '.join(reproduce.PROFILES)}")
-    if args.workers < 1:
-        _fail(f"--workers must be >= 1, got {args.workers}")
+    if args.workers < 0:
+        _fail(f"--workers must be >= 0, got {args.workers}")
     _check_storage(args.storage)
     out = reproduce.reproduce(
         args.profile, args.storage, args.workers, args.dry_run, args.figures_dir
     )
-    if not args.dry_run:
+    if not args.dry_run and not out.get("queued"):
         print(f"{len(out['runs'])} runs finished; figures and REPORT.md in {out['figures_dir']}/")
     return 0
 
@@ -247,8 +248,8 @@ def cmd_study(args: argparse.Namespace) -> int:
 
     if args.name not in NAMES:
         _fail(f"unknown study {args.name!r}; choose one of {', '.join(NAMES)}")
-    if args.trials < 1 or args.workers < 1:
-        _fail("--trials and --workers must be >= 1")
+    if args.trials < 1 or args.workers < 0:
+        _fail("--trials must be >= 1 and --workers >= 0")
     if args.episodes is not None and args.episodes < 1:
         _fail(f"--episodes must be >= 1, got {args.episodes}")
     if args.heartbeat < 1 or args.grace <= args.heartbeat:
@@ -277,6 +278,42 @@ def cmd_study(args: argparse.Namespace) -> int:
     if finished:
         best = study.best_trial
         print(f"best trial {best.number}: {best.value:.4f} with {best.params}")
+    return 0
+
+
+def cmd_worker(args: argparse.Namespace) -> int:
+    if (args.study is None) == (args.profile is None):
+        _fail("give one queue to work on: --study NAME or --profile NAME")
+    if args.heartbeat < 1 or args.grace <= args.heartbeat:
+        _fail(f"need 1 <= --heartbeat < --grace, got {args.heartbeat} and {args.grace}")
+    if args.threads < 0:
+        _fail(f"--threads must be >= 0, got {args.threads}")
+    from somlab import reproduce
+
+    if args.profile is not None and args.profile not in reproduce.PROFILES:
+        _fail(f"unknown profile {args.profile!r}; choose one of {', '.join(reproduce.PROFILES)}")
+    _check_storage(args.storage)
+    from somlab.queue import default_storage
+
+    storage = args.storage or default_storage()
+    if "://" not in storage and not os.path.exists(storage):
+        _fail(f"no queue at {storage}: queue runs first (somlab study/reproduce --workers 0)")
+    beat = {"heartbeat_interval": args.heartbeat, "grace_period": args.grace}
+    if args.profile is not None:
+        ran = reproduce.work(args.profile, storage, args.threads, **beat)
+        print(f"worker: {ran} jobs of profile {args.profile} run; its queue is empty")
+        return 0
+    import optuna
+
+    from somlab.queue import open_storage
+    from somlab.study import work
+
+    try:
+        optuna.load_study(study_name=args.study, storage=open_storage(storage))
+    except KeyError:
+        _fail(f"no study named {args.study!r} in {storage} (queue it with somlab study)")
+    ran = work(args.study, storage, args.threads, **beat)
+    print(f"worker: {ran} trials of study {args.study} run; its queue is empty")
     return 0
 
 
@@ -468,7 +505,12 @@ def parser() -> argparse.ArgumentParser:
         help="overnight (default: ~12 h on 2 cores with --workers 2), paper (the paper's "
         "scale: 5 seeds, cluster-sized), quick (~1 h) or smoke (minutes, for tests)",
     )
-    r.add_argument("--workers", type=int, default=1, help="worker processes on this machine")
+    r.add_argument(
+        "--workers",
+        type=int,
+        default=1,
+        help="worker processes on this machine (0: only queue the jobs, for somlab worker)",
+    )
     r.add_argument(
         "--storage",
         default=None,
@@ -495,7 +537,12 @@ def parser() -> argparse.ArgumentParser:
     )
     st.add_argument("name", help="inference, ninf or a2c")
     st.add_argument("--trials", type=int, default=8, help="trials to add (default 8)")
-    st.add_argument("--workers", type=int, default=1, help="worker processes")
+    st.add_argument(
+        "--workers",
+        type=int,
+        default=1,
+        help="worker processes (0: only queue the trials, for somlab worker)",
+    )
     st.add_argument(
         "--storage",
         default=None,
@@ -528,6 +575,43 @@ def parser() -> argparse.ArgumentParser:
         "continuing its MLflow run (default 180)",
     )
     st.set_defaults(func=cmd_study)
+
+    w = sub.add_parser(
+        "worker",
+        help="drain a queue (a study or a reproduce profile), then exit",
+        description="Take queued runs from a study (somlab study NAME --workers 0) or a "
+        "reproduce profile (somlab reproduce --workers 0) and run them until the queue is "
+        "empty; exits 0. Run any number of workers, on any machines that reach the storage "
+        "and the MLflow tracking server (MLFLOW_TRACKING_URI=http://HOST:PORT); a run whose "
+        "worker died is retried by another from its last checkpoint.",
+    )
+    queue_of = w.add_mutually_exclusive_group()
+    queue_of.add_argument("--study", default=None, metavar="NAME", help="a study's name")
+    queue_of.add_argument("--profile", default=None, metavar="NAME", help="a reproduce profile")
+    w.add_argument(
+        "--storage",
+        default=None,
+        help="the queue's Optuna storage: journal file (default ./optuna.journal) or a "
+        "postgresql:// URL",
+    )
+    w.add_argument(
+        "--threads", type=int, default=0, help="torch threads (default 0: torch's own choice)"
+    )
+    w.add_argument(
+        "--heartbeat",
+        type=int,
+        default=60,
+        metavar="S",
+        help="database storage: seconds between a running run's heartbeats (default 60)",
+    )
+    w.add_argument(
+        "--grace",
+        type=int,
+        default=180,
+        metavar="S",
+        help="database storage: a run silent this long is failed and retried (default 180)",
+    )
+    w.set_defaults(func=cmd_worker)
 
     f = sub.add_parser(
         "figures",

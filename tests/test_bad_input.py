@@ -260,7 +260,12 @@ NAMES = [
     pytest.param(["study", "ninf", "--episodes", "0"], "--episodes", id="study-episodes"),
     pytest.param(["study", "ninf", "--game", "chess"], "chess", id="study-game"),
     pytest.param(["reproduce", "--profile", "nope"], "nope", id="profile"),
-    pytest.param(["reproduce", "--workers", "0"], "--workers", id="workers"),
+    pytest.param(["reproduce", "--workers", "-1"], "--workers", id="workers"),
+    pytest.param(["study", "ninf", "--workers", "-1"], "--workers", id="study-workers"),
+    pytest.param(["worker"], "--study", id="worker-no-queue"),
+    pytest.param(["worker", "--profile", "nope"], "nope", id="worker-profile"),
+    pytest.param(["worker", "--study", "ninf", "--heartbeat", "0"], "--heartbeat", id="beat"),
+    pytest.param(["worker", "--study", "ninf"], "no study named", id="worker-no-study"),
 ]
 
 

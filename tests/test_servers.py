@@ -1,0 +1,298 @@
+"""Workers that share nothing but two servers: a real ``mlflow server`` (PostgreSQL backend
+store, artifacts served by the server) and an Optuna study on the same PostgreSQL, as on a
+cluster. Each worker process has its own ``SOMLAB_HOME`` and no shared files; checkpoints
+travel through the server's artifact store.
+
+Needs the throwaway PostgreSQL of ``.ci/postgres.sh`` (``SOMLAB_TEST_POSTGRES_URL``, as
+``.ci/run`` sets it); skipped without it. The server starts once for the module, on
+127.0.0.1 and a free port, with a database of its own, and is stopped at the end."""
+
+from __future__ import annotations
+
+import os
+import signal
+import socket
+import subprocess
+import sys
+import time
+import urllib.request
+import uuid
+from pathlib import Path
+
+import optuna
+import pytest
+from mlflow.tracking import MlflowClient
+from optuna.trial import TrialState
+
+from somlab.queue import open_storage
+from somlab.study import TICKET, run_study
+
+PG_URL = os.environ.get("SOMLAB_TEST_POSTGRES_URL", "")
+pytestmark = [
+    pytest.mark.slow,
+    pytest.mark.skipif(
+        not PG_URL,
+        reason="SOMLAB_TEST_POSTGRES_URL is unset; `bash .ci/postgres.sh CMD` runs CMD beside "
+        "a throwaway PostgreSQL server (as .ci/run does)",
+    ),
+]
+TINY = {
+    "train.batch_size": 8,
+    "net.hidden_size": 8,
+    "train.log_every": 8,
+    "train.ppo_epochs": 1,
+    "train.ppo_minibatches": 1,
+    "train.threads": 1,
+}
+SERVER_START_S = 300  # PostgreSQL schema migrations; ~90 s on a busy 2-core machine
+WORKER_S = 600
+
+
+def new_database(prefix: str) -> str:
+    """A fresh database in the test server; its SQLAlchemy URL."""
+    import psycopg
+    from sqlalchemy.engine import make_url
+
+    url = make_url(PG_URL)
+    name = f"{prefix}_{uuid.uuid4().hex[:10]}"
+    host = url.query.get("host")
+    with psycopg.connect(
+        dbname=url.database, user=url.username, host=host, autocommit=True
+    ) as conn:
+        conn.execute(f'CREATE DATABASE "{name}"')
+    return url.set(database=name).render_as_string(hide_password=False)
+
+
+def free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+class TrackingServer:
+    """``mlflow server`` on its own database with ``--serve-artifacts``; it can be stopped
+    and started again on the same store and port, as after a crash."""
+
+    def __init__(self, folder: Path) -> None:
+        self.folder = folder
+        self.port = free_port()
+        self.uri = f"http://127.0.0.1:{self.port}"
+        self.store = new_database("mlflow")
+        self.proc: subprocess.Popen | None = None
+
+    def start(self) -> None:
+        log = open(self.folder / "server.log", "a")
+        self.proc = subprocess.Popen(
+            [
+                str(Path(sys.executable).with_name("mlflow")),
+                "server",
+                "--backend-store-uri",
+                self.store,
+                "--artifacts-destination",
+                str(self.folder / "artifacts"),
+                "--serve-artifacts",
+                "--host",
+                "127.0.0.1",
+                "--port",
+                str(self.port),
+                "--workers",
+                "1",
+            ],
+            stdout=log,
+            stderr=subprocess.STDOUT,
+            start_new_session=True,
+        )
+        log.close()
+        deadline = time.time() + SERVER_START_S
+        while not self.answers():
+            assert self.proc.poll() is None, (self.folder / "server.log").read_text()[-3000:]
+            assert time.time() < deadline, "the MLflow server did not come up"
+            time.sleep(0.5)
+
+    def answers(self) -> bool:
+        try:
+            with urllib.request.urlopen(f"{self.uri}/health", timeout=5) as answer:
+                return answer.status == 200
+        except OSError:
+            return False
+
+    def kill(self) -> None:
+        """SIGKILL, as a crash: no clean shutdown."""
+        if self.proc is not None and self.proc.poll() is None:
+            os.killpg(self.proc.pid, signal.SIGKILL)
+            self.proc.wait()
+
+
+@pytest.fixture(scope="module")
+def servers(tmp_path_factory):
+    """``(tracking server, Optuna storage URL)``: the server, and a database for the
+    studies."""
+    server = TrackingServer(tmp_path_factory.mktemp("servers"))
+    server.start()
+    try:
+        yield server, new_database("optuna")
+    finally:
+        server.kill()
+
+
+@pytest.fixture
+def on_servers(servers, tmp_path, monkeypatch):
+    """This test process as one more machine: the servers, and a home of its own."""
+    server, storage = servers
+    uri = server.uri
+    monkeypatch.setenv("MLFLOW_TRACKING_URI", uri)
+    monkeypatch.setenv("SOMLAB_HOME", str(tmp_path / "here"))
+    monkeypatch.chdir(tmp_path)
+    yield uri, storage
+    import mlflow
+
+    mlflow.set_tracking_uri(None)
+
+
+def start_worker(home: Path, uri: str, storage: str, study: str, *beat: str):
+    """``somlab worker`` in a process of its own, with its own home."""
+    home.mkdir(parents=True)
+    env = dict(os.environ, SOMLAB_HOME=str(home), MLFLOW_TRACKING_URI=uri, OMP_NUM_THREADS="1")
+    cmd = [sys.executable, "-m", "somlab.cli", "worker", "--storage", storage, "--study", study]
+    return subprocess.Popen(
+        [*cmd, *beat],
+        env=env,
+        cwd=home,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.STDOUT,
+        text=True,
+    )
+
+
+def finish(proc) -> None:
+    out, _ = proc.communicate(timeout=WORKER_S)
+    assert proc.returncode == 0, out[-3000:]
+
+
+def study_runs(client, name: str) -> dict:
+    exps = [e.experiment_id for e in client.search_experiments()]
+    found = client.search_runs(exps, f"tags.`somlab.study` = '{name}'", max_results=1000)
+    return {r.info.run_id: r for r in found}
+
+
+def steps(client, run_id: str, metric: str = "train/reward") -> list[int]:
+    history = sorted(client.get_metric_history(run_id, metric), key=lambda m: m.timestamp)
+    return [m.step for m in history]
+
+
+def test_four_workers_with_their_own_homes_drain_a_queue_of_twelve_runs(on_servers, tmp_path):
+    uri, storage = on_servers
+    name = f"t-{uuid.uuid4().hex[:12]}"
+    run_study("inference", 12, 0, storage, name, episodes=16, overrides=TINY, prune=False)
+    homes = [tmp_path / f"worker{i}" for i in range(4)]
+    procs = [start_worker(h, uri, storage, name) for h in homes]
+    for proc in procs:
+        finish(proc)
+
+    study = optuna.load_study(study_name=name, storage=open_storage(storage))
+    trials = study.get_trials()
+    assert len(trials) == 12 and all(TICKET in t.user_attrs for t in trials)
+    assert {t.state for t in trials} == {TrialState.COMPLETE}
+    assert len({t.user_attrs[TICKET]["id"] for t in trials}) == 12
+    assert len({t.user_attrs["pid"] for t in trials}) > 1, "one worker ran every trial"
+    client = MlflowClient(uri)
+    runs = study_runs(client, name)
+    assert runs.pop(study.user_attrs["mlflow_parent_run"]).info.status == "FINISHED"
+    assert sorted(t.user_attrs["run_id"] for t in trials) == sorted(runs)  # 12, none twice
+    for run_id, run in runs.items():
+        assert run.info.status == "FINISHED"
+        assert steps(client, run_id) == [8, 16], "a metric point is missing or repeated"
+        assert run.info.artifact_uri.startswith("mlflow-artifacts:")
+    for home in homes:  # no store of its own: the worker wrote to the servers only
+        assert not (home / "mlflow.db").exists() and not (home / "mlartifacts").exists()
+
+
+def test_a_killed_workers_run_is_continued_by_another_from_the_servers_checkpoint(
+    on_servers, tmp_path
+):
+    """Worker A is SIGKILLed after a checkpoint; worker B (another home, no shared files)
+    finds the trial stale by its heartbeat, downloads the checkpoint from the server and
+    continues the same MLflow run. The run ends equal to an uninterrupted run of the same
+    config: parameters and every metric's history."""
+    from somlab import tracking
+    from somlab.config import RunConfig
+    from somlab.runs import train_run
+
+    uri, storage = on_servers
+    name = f"t-{uuid.uuid4().hex[:12]}"
+    over = dict(TINY, **{"train.checkpoint_every": 16})
+    run_study(
+        "inference",
+        1,
+        0,
+        storage,
+        name,
+        episodes=64,
+        overrides=over,
+        prune=False,
+        heartbeat_interval=1,
+        grace_period=3,
+    )
+    beat = ("--heartbeat", "1", "--grace", "3")
+    a = start_worker(tmp_path / "a", uri, storage, name, *beat)
+    client = MlflowClient(uri)
+    deadline = time.time() + WORKER_S
+    run_id = None
+    while time.time() < deadline:
+        assert a.poll() is None, f"worker A ended before its kill:\n{a.stdout.read()}"
+        study = optuna.load_study(study_name=name, storage=open_storage(storage))
+        running = study.get_trials(states=(TrialState.RUNNING,))
+        run_id = running[0].user_attrs.get("run_id") if running else None
+        if run_id and any(
+            f.path.endswith("latest.pt") for f in client.list_artifacts(run_id, "checkpoints")
+        ):
+            break
+        time.sleep(0.2)
+    else:
+        raise AssertionError("worker A wrote no checkpoint in time")
+    a.send_signal(signal.SIGKILL)
+    a.wait()
+    killed_at = steps(client, run_id)
+    assert client.get_run(run_id).info.status == "RUNNING"
+
+    finish(start_worker(tmp_path / "b", uri, storage, name, *beat))
+
+    study = optuna.load_study(study_name=name, storage=open_storage(storage))
+    first, retry = study.get_trials()
+    assert (first.state, retry.state) == (TrialState.FAIL, TrialState.COMPLETE)
+    assert retry.system_attrs.get("failed_trial") == first.number
+    assert retry.user_attrs["run_id"] == run_id  # the same MLflow run, continued
+    run = client.get_run(run_id)
+    assert run.info.status == "FINISHED"
+    assert max(killed_at) < steps(client, run_id)[-1] == 64
+    assert steps(client, run_id) == sorted(set(steps(client, run_id)))
+
+    config = RunConfig.from_dict(retry.user_attrs["config"])
+    fresh, _ = train_run(config)  # the same config, never interrupted
+    for metric in run.data.metrics:
+        resumed = {m.step: m.value for m in client.get_metric_history(run_id, metric)}
+        whole = {m.step: m.value for m in client.get_metric_history(fresh, metric)}
+        if metric.startswith("perf/"):
+            assert resumed.keys() == whole.keys(), metric  # timings differ, their steps not
+        else:
+            assert resumed == whole, metric
+    _, resumed_state = tracking.load_checkpoint(run_id)
+    _, fresh_state = tracking.load_checkpoint(fresh)
+    assert_same_tensors(resumed_state["agents"], fresh_state["agents"])
+
+
+def assert_same_tensors(a, b, path: str = "") -> None:
+    import torch
+
+    if isinstance(a, torch.Tensor):
+        assert torch.equal(a, b), path
+    elif isinstance(a, dict):
+        assert a.keys() == b.keys(), path
+        for key in a:
+            assert_same_tensors(a[key], b[key], f"{path}/{key}")
+    elif isinstance(a, list | tuple):
+        assert len(a) == len(b), path
+        for i, (x, y) in enumerate(zip(a, b, strict=True)):
+            assert_same_tensors(x, y, f"{path}/{i}")
+    else:
+        assert a == b, path
