@@ -5,7 +5,7 @@ from __future__ import annotations
 
 from pathlib import Path
 
-from analysis.common import DEFAULT_OUT, DrawResult, draw_model_curves
+from analysis.plotting import DEFAULT_OUT, DrawResult, draw_model_curves
 
 NAME = "coin_reward"
 TITLE = "Figure 1 — Coin: reward vs training episodes"

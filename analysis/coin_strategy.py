@@ -5,25 +5,27 @@ from __future__ import annotations
 
 from pathlib import Path
 
-from analysis.common import (
+from analysis.plotting import (
     DEFAULT_OUT,
-    LABEL,
     DrawResult,
     Missing,
-    band,
-    curves_of,
     draw_band,
     episode_axis,
     finish,
+    new_figure,
+    no_data,
+    save,
+)
+from analysis.runs import (
+    LABEL,
+    curves_of,
     histories,
     missing_metric,
     missing_model,
-    new_figure,
-    no_data,
     runs_of,
-    save,
     train_runs,
 )
+from analysis.stats import band
 
 NAME = "coin_strategy"
 TITLE = "Figure 2 — Coin strategy: Self / Other / Neither coins vs training episodes"

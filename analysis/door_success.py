@@ -5,7 +5,7 @@ from __future__ import annotations
 
 from pathlib import Path
 
-from analysis.common import DEFAULT_OUT, DrawResult, draw_model_curves
+from analysis.plotting import DEFAULT_OUT, DrawResult, draw_model_curves
 
 NAME = "door_success"
 TITLE = "Figure 4 — Door: success fraction vs training episodes"

@@ -6,29 +6,31 @@ from __future__ import annotations
 
 from pathlib import Path
 
-from analysis.common import (
+from analysis.plotting import (
     COLOR,
     DEFAULT_OUT,
     GAME_TITLE,
-    GAMES,
     X_LABEL,
     X_LABEL_RECIPE,
     DrawResult,
     Missing,
-    band,
-    curves_of,
     draw_band,
     episode_axis,
     finish,
-    histories,
-    missing_metric,
-    missing_model,
     new_figure,
     no_data,
     save,
+)
+from analysis.runs import (
+    GAMES,
+    curves_of,
+    histories,
+    missing_metric,
+    missing_model,
     som_runs,
     train_runs,
 )
+from analysis.stats import band
 
 NAME = "inference_accuracy"
 TITLE = "Figure 5 — SOM inference accuracy vs training episodes"

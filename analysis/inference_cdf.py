@@ -10,18 +10,17 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 
-from analysis.common import (
+from analysis.plotting import (
     DEFAULT_OUT,
     GAME_COLOR,
     GAME_TITLE,
-    GAMES,
     DrawResult,
     Missing,
-    eval_traces,
     finish,
     new_figure,
     save,
 )
+from analysis.runs import GAMES, eval_traces
 
 NAME = "inference_cdf"
 TITLE = "Figure 6 — Inference step distribution (CDF of t_inf)"

@@ -8,29 +8,30 @@ from __future__ import annotations
 
 from pathlib import Path
 
-from analysis.common import (
+from analysis.plotting import (
     DEFAULT_OUT,
     GAME_TITLE,
+    SCORE_LABEL,
+    DrawResult,
+    Missing,
+    finish,
+    new_figure,
+    no_data,
+    save,
+)
+from analysis.runs import (
     GAMES,
     NINF_STEPS,
     NINF_SWEEP,
     SCORE_KEY,
-    SCORE_LABEL,
-    DrawResult,
-    Final,
-    Missing,
     curves_of,
-    finals,
-    finish,
     game_keys,
     histories,
-    new_figure,
-    no_data,
-    save,
     som_runs,
     som_slot_curves,
     train_runs,
 )
+from analysis.stats import Final, finals
 
 NAME = "inference_steps"
 TITLE = "Figure 7 — Score and inference accuracy vs number of inference steps"
@@ -44,7 +45,7 @@ Point = tuple[Final | None, Final | None]
 
 def sweep(game: str) -> tuple[dict[str, dict[int, Point]], list[str]]:
     """``({label: {num_steps: (score, accuracy)}}, missing)`` for the SOM runs of the sweep;
-    labels as :func:`analysis.common.som_runs` (one per Recipe pairing)."""
+    labels as :func:`analysis.runs.som_runs` (one per Recipe pairing)."""
     runs = train_runs(game, sweep=NINF_SWEEP)
     groups = som_runs(runs, game)
     if not groups:

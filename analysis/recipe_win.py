@@ -12,29 +12,31 @@ from pathlib import Path
 
 import pandas as pd
 
-from analysis.common import (
+from analysis.plotting import (
     COLOR,
     DEFAULT_OUT,
-    LABEL,
-    MODELS,
     X_LABEL_RECIPE,
     DrawResult,
     Missing,
-    band,
     draw_band,
     draw_yardsticks,
     episode_axis,
     finish,
-    histories,
-    missing_pair,
     new_figure,
     no_data,
+    save,
+)
+from analysis.runs import (
+    LABEL,
+    MODELS,
+    histories,
+    missing_pair,
     pair_curves,
     runs_of,
-    save,
     train_runs,
     yardsticks,
 )
+from analysis.stats import band
 
 NAME = "recipe_win"
 TITLE = "Figure 3 — Recipe: win fraction vs training episodes"

@@ -4,8 +4,8 @@
 Every claim quotes the paper's sentence and gives, for each quantity, the paper's value, the
 measured value ± the std over seeds, the seeds and the episodes. Quantities are
 
-- *measured* (:class:`~analysis.common.Final`): a run's final value
-  (:func:`analysis.common.final_value`: the mean of its last 10% of logged points of the
+- *measured* (:class:`~analysis.stats.Final`): a run's final value
+  (:func:`analysis.stats.final_value`: the mean of its last 10% of logged points of the
   metric); over seeds, the mean and the sample std;
 - *derived* (:class:`Derived`): computed from measured ones (a difference, a relative
   margin, a gain, an episode count, a fraction of evaluation episodes). Its value is computed
@@ -40,35 +40,34 @@ import numpy as np
 import pandas as pd
 
 from analysis import inference_cdf, inference_steps
-from analysis.common import (
-    FINAL_FRACTION,
-    GAME_TITLE,
+from analysis.plotting import GAME_TITLE, DrawResult, result_missing, result_paths
+from analysis.runs import (
     GAMES,
     LABEL,
     MAIN_NUM_STEPS,
     MODELS,
     NINF_STEPS,
     SCORE_KEY,
-    DrawResult,
-    Final,
-    RunCurve,
-    band,
     curves_of,
     eval_traces,
-    final_value,
-    finals,
     histories,
-    mean_of_curves,
     missing_metric,
     missing_model,
     missing_pair,
     pair_curves,
-    result_missing,
-    result_paths,
     runs_of,
     snapshot,
     som_runs,
     train_runs,
+)
+from analysis.stats import (
+    FINAL_FRACTION,
+    Final,
+    RunCurve,
+    band,
+    final_value,
+    finals,
+    mean_of_curves,
 )
 
 ABOUT_EQUAL = 0.15
@@ -308,9 +307,9 @@ RUN_COLUMNS = ["run_id", "model", "opponent", "seed", "num_steps", "episodes", "
 
 
 class Measurements:
-    """Everything the claims need, read once from MLflow (each game on first use): the main
-    runs, or (``ablation``) the Coin runs tagged ``somlab.ablation`` = ``ablation`` (no eval
-    traces, no sweep; the ablation trains Coin only)."""
+    """Everything the claims need, read once from the run source (each game on first use):
+    the main runs, or (``ablation``) the Coin runs tagged ``somlab.ablation`` = ``ablation``
+    (no eval traces, no sweep; the ablation trains Coin only)."""
 
     def __init__(self, ablation: str | None = None) -> None:
         self.ablation = ablation
@@ -1218,7 +1217,7 @@ def attach_ablation(claims: list[Claim], m: Measurements, ablation: Measurements
 
 
 def measure_claims() -> list[Claim]:
-    """Every SPEC §6 claim, measured from the runs in MLflow now (with the ablation's notes)."""
+    """Every SPEC §6 claim, measured from the current run source (with the ablation's notes)."""
     with snapshot():  # one read of each query (draw_all's snapshot, if any, is reused)
         m = Measurements()
         claims = [claim for group in CLAIMS for claim in group(m)]
@@ -1351,7 +1350,7 @@ def write_report(
     """Writes ``REPORT.md`` and ``report.json`` into ``out_dir``; returns the REPORT.md path.
 
     ``results`` maps figure names to what their ``draw`` returned; ``claims`` defaults to
-    :func:`measure_claims` (read from MLflow now)."""
+    :func:`measure_claims` (read from the current run source)."""
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     claims = measure_claims() if claims is None else claims

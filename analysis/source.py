@@ -77,7 +77,7 @@ class RunSource(Protocol):
 
     @property
     def key(self) -> str:
-        """Names the data this source reads, for :func:`analysis.common.snapshot`'s cache."""
+        """Names the data this source reads, for :func:`analysis.runs.snapshot`'s cache."""
 
     def finished_runs(self, game: str, run_type: str) -> pd.DataFrame:
         """FINISHED runs of ``game`` with tag ``somlab.type`` = ``run_type``, as

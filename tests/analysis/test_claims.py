@@ -15,8 +15,8 @@ import numpy as np
 import pytest
 
 from analysis import report
-from analysis.common import MAIN_NUM_STEPS, snapshot
 from analysis.report import ABLATION, Claim, Derived, Measurements, measure_claims, write_report
+from analysis.runs import MAIN_NUM_STEPS, snapshot
 from tests.analysis.test_figures import (  # noqa: F401  (template_db is a fixture)
     STEP,
     Logged,

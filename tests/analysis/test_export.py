@@ -19,9 +19,10 @@ import pytest
 from mlflow.entities import Metric
 from mlflow.tracking import MlflowClient
 
-from analysis import FIGURES, Missing, common, draw_all
+from analysis import FIGURES, Missing, draw_all
 from analysis.__main__ import main as analysis_main
 from analysis.report import ABLATION
+from analysis.runs import eval_traces, train_runs
 from analysis.source import (
     DATA_FILES,
     EXPORT_FILES,
@@ -200,10 +201,10 @@ def test_the_export_answers_every_read_exactly_as_the_store(at_home, stores):
     assert bits(tricky["value"]) == bits([*TRICKY, 42.0])
     assert list(tricky["step"])[-1] == STEP  # the step logged twice keeps its order
     with use_source(export):
-        from_export = {g: (common.train_runs(g), common.eval_traces(g)) for g in GAMES}
+        from_export = {g: (train_runs(g), eval_traces(g)) for g in GAMES}
     for game, (runs, (traces, missing)) in from_export.items():
-        pd.testing.assert_frame_equal(runs, common.train_runs(game))
-        want_traces, want_missing = common.eval_traces(game)
+        pd.testing.assert_frame_equal(runs, train_runs(game))
+        want_traces, want_missing = eval_traces(game)
         pd.testing.assert_frame_equal(traces, want_traces)
         assert missing == want_missing == []
 

@@ -5,11 +5,11 @@ Runs are logged the way training and evaluation log them (``TrainingRun`` with a
 values of the full store make every SPEC §6 claim hold, and the tests recompute the report's
 numbers from what they logged; small stores in ``tmp_path`` lack runs or flip the data.
 
-Speed (the suite must stay well under 40 s on a busy 2-core machine): MLflow's migrations
-make a fresh SQLite store cost seconds, so one migrated database is made per session and
-copied into each store; the full store (about fifty runs, shared read-only by the module's
-tests) lives in tmpfs where there is one and logs each run's history in one ``log_batch``,
-since SQLite waits for the disk at every commit.
+The stores are made cheaply: MLflow's migrations make a fresh SQLite store slow to create,
+so one migrated database is made per session and copied into each store; the full store
+(about fifty runs, shared read-only by the module's tests) lives in tmpfs where there is one
+and logs each run's history in one ``log_batch``, since SQLite waits for the disk at every
+commit.
 """
 
 from __future__ import annotations
@@ -29,9 +29,11 @@ import pytest
 from mlflow.entities import Metric
 from mlflow.tracking import MlflowClient
 
-from analysis import FIGURES, common, draw_all
-from analysis.common import MAIN_NUM_STEPS, Missing, band, final_value
+import analysis
+from analysis import FIGURES, draw_all
+from analysis.plotting import Missing
 from analysis.report import measure_claims
+from analysis.runs import MAIN_NUM_STEPS
 from somlab import tracking
 from somlab.config import InferenceConfig, RunConfig
 
@@ -56,7 +58,7 @@ def _fast_tmp(tmp_path_factory: pytest.TempPathFactory, name: str) -> Path:
 
 @pytest.fixture(scope="session")
 def template_db(tmp_path_factory: pytest.TempPathFactory) -> Path:
-    """An empty, migrated MLflow database to copy (migrating takes seconds)."""
+    """An empty, migrated MLflow database to copy (migrating is slow)."""
     root = _fast_tmp(tmp_path_factory, "template")
     with pytest.MonkeyPatch.context() as mp:
         _point_at(mp, root)
@@ -108,7 +110,7 @@ class Logged:
     batched: bool = False
     """Log each run's history with one ``MlflowClient.log_batch`` instead of one
     ``TrainingRun.log_metrics`` per episode count (the same rows in the store, fewer
-    commits: the full store's fixture would otherwise take most of the time budget)."""
+    commits, each of which waits for the disk)."""
 
 
 def log_run(
@@ -301,8 +303,8 @@ def log_everything(logged: Logged) -> dict[str, str]:
 def full(tmp_path_factory: pytest.TempPathFactory, template_db: Path):
     """A store holding every run the figures and claims need, and draw_all's result.
 
-    Shared by the module's tests (read only), in memory where possible: some fifty runs
-    would otherwise spend most of the time budget waiting for SQLite's disk syncs."""
+    Shared by the module's tests (read only), in memory where possible: SQLite waits for
+    the disk at every commit, and some fifty runs make many commits."""
     home = _fast_tmp(tmp_path_factory, "full")
     logged = Logged(batched=True)
     try:
@@ -564,33 +566,13 @@ def test_draw_all_without_runs_reports_every_figure_missing(store, capsys):
     assert data["figures"]["coin_reward"]["paths"] == []
 
 
-# --------------------------------------------------------------------------- pure parts
-
-
-def test_final_value_is_the_mean_of_the_last_tenth_of_points():
-    assert final_value([1.0, 2.0, 3.0]) == 3.0
-    assert final_value(list(range(20))) == pytest.approx(18.5)
-    assert final_value(list(range(11))) == pytest.approx(9.5)  # ceil(1.1) = 2 points
-    assert math.isnan(final_value([]))
-
-
-def test_band_aligns_seeds_on_the_episodes_all_of_them_cover():
-    a = common.RunCurve("a", 0, np.array([0.0, 10, 20, 30]), np.array([0.0, 1, 2, 3]))
-    b = common.RunCurve("b", 1, np.array([5.0, 15, 25]), np.array([2.0, 4, 6]))
-    got = band([a, b])
-    assert got.grid.tolist() == [5, 10, 15, 20, 25]
-    a_on_grid = np.array([0.5, 1, 1.5, 2, 2.5])
-    b_on_grid = np.array([2, 3, 4, 5, 6])
-    assert got.mean == pytest.approx((a_on_grid + b_on_grid) / 2)
-    assert got.std == pytest.approx(np.std([a_on_grid, b_on_grid], axis=0, ddof=1))
-    single = band([a])
-    assert single.std.tolist() == [0, 0, 0, 0] and single.seeds == [0]
+# --------------------------------------------------------------------------- imports
 
 
 def test_analysis_never_imports_the_trainer_or_the_games():
     banned = ("somlab.train", "somlab.rollout", "somlab.evaluate", "somlab.models")
     banned += ("somlab.games", "somlab.metrics")
-    root = Path(common.__file__).parent
+    root = Path(analysis.__file__).parent
     for path in root.glob("*.py"):
         for node in ast.walk(ast.parse(path.read_text())):
             names = []

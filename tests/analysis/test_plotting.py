@@ -1,4 +1,4 @@
-"""Yardstick lines of the figures (analysis/common.py)."""
+"""Yardstick lines of the figures (analysis/plotting.py)."""
 
 from __future__ import annotations
 
@@ -7,7 +7,7 @@ import matplotlib
 matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 
-from analysis.common import draw_yardsticks  # noqa: E402
+from analysis.plotting import draw_yardsticks  # noqa: E402
 
 
 def test_equal_yardsticks_share_one_label():

@@ -1,0 +1,187 @@
+"""Drawing the figures: the paper's colours and labels, panels, bands, yardstick lines, saving
+PNG and PDF, and what a figure's ``draw`` returns (its paths, or :class:`Missing`).
+
+Figures are drawn on matplotlib's Agg canvas without pyplot, so drawing needs no display and
+leaves the caller's matplotlib backend alone.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+from matplotlib.axes import Axes
+from matplotlib.backends.backend_agg import FigureCanvasAgg
+from matplotlib.figure import Figure
+from matplotlib.ticker import FuncFormatter
+
+from analysis.runs import LABEL, MODELS, model_curves, train_runs, yardsticks
+from analysis.stats import Band, band
+
+# the paper's colours (Figures 2 and 4 captions)
+COLOR = {
+    "som": "tab:green",
+    "tog": "tab:blue",
+    "nom": "tab:red",
+    "ipp": "m",
+    "spp": "tab:orange",
+}
+GAME_COLOR = {"coin": "tab:blue", "recipe": "tab:red", "door": "tab:green"}
+GAME_TITLE = {"coin": "Coin", "recipe": "Recipe", "door": "Door"}
+X_LABEL = "training episodes"
+X_LABEL_RECIPE = "training episodes (adversarial game, after pre-training)"
+DEFAULT_OUT = Path("figures")
+SCORE_LABEL = {
+    "coin": "mean reward per episode",
+    "recipe": "win fraction",
+    "door": "success fraction",
+}
+"""The axis label of each game's score (:data:`analysis.runs.SCORE_KEY`)."""
+
+
+# ----------------------------------------------------------------------------- results
+
+
+@dataclass
+class Missing:
+    """A figure (or claim) that lacks runs: ``items`` say which, one line each, e.g.
+    ``"coin: no finished runs of model spp"``. ``paths`` holds what could still be drawn
+    from the runs that do exist (empty when nothing could be drawn)."""
+
+    figure: str
+    items: list[str]
+    paths: list[Path] = field(default_factory=list)
+
+    def __str__(self) -> str:
+        drawn = "partly drawn" if self.paths else "not drawn"
+        return f"{self.figure} ({drawn}): " + "; ".join(self.items)
+
+
+DrawResult = list[Path] | Missing
+
+
+def finish(figure: str, paths: list[Path], missing: list[str]) -> DrawResult:
+    """``paths`` when nothing is missing, else a :class:`Missing` carrying them."""
+    return Missing(figure, missing, paths) if missing else paths
+
+
+def result_paths(result: DrawResult) -> list[Path]:
+    return result.paths if isinstance(result, Missing) else list(result)
+
+
+def result_missing(result: DrawResult) -> list[str]:
+    return result.items if isinstance(result, Missing) else []
+
+
+# ----------------------------------------------------------------------------- drawing
+
+
+def new_figure(
+    panels: int = 1, width: float | None = None, height: float = 3.2, sharey: bool = False
+) -> Figure:
+    """A figure with one row of ``panels`` axes (the paper's layout), drawn by the Agg
+    canvas: no display, no pyplot, and the caller's matplotlib backend left alone."""
+    width = width or (5.5 if panels == 1 else 3.4 * panels)
+    fig = Figure(figsize=(width, height), layout="constrained")
+    FigureCanvasAgg(fig)
+    fig.subplots(1, panels, squeeze=False, sharey=sharey)
+    return fig
+
+
+def draw_band(ax: Axes, b: Band, label: str, color: str, ls: str = "-") -> None:
+    """The mean line and a shaded ± std band; the legend label says how many seeds."""
+    n = len(b.seeds)
+    text = f"{label} ({n} seed{'s' if n != 1 else ''})"
+    ax.plot(b.grid, b.mean, color=color, lw=1.5, ls=ls, label=text)
+    if n > 1:
+        ax.fill_between(b.grid, b.mean - b.std, b.mean + b.std, color=color, alpha=0.2, lw=0)
+
+
+def draw_yardsticks(ax: Axes, values: dict[str, float]) -> None:
+    """Horizontal dashed grey lines, each labelled with its player's name at the right;
+    players at the same value (to two decimals) share one label instead of overprinting."""
+    styles = ("--", "-.", ":", (0, (5, 1)))
+    groups: dict[str, list[str]] = {}
+    for i, (name, value) in enumerate(values.items()):
+        ax.axhline(value, color="0.45", lw=1.0, ls=styles[i % len(styles)], zorder=1)
+        groups.setdefault(f"{value:.2f}", []).append(LABEL.get(name, name))
+    for shown, names in groups.items():
+        ax.annotate(
+            f"{' = '.join(names)} ({shown})",
+            xy=(1.0, float(shown)),
+            xycoords=("axes fraction", "data"),
+            xytext=(-2, 2),
+            textcoords="offset points",
+            ha="right",
+            va="bottom",
+            fontsize=7,
+            color="0.35",
+        )
+
+
+def _episodes(x: float, _pos: Any = None) -> str:
+    for scale, suffix in ((1e6, "M"), (1e3, "k")):
+        if abs(x) >= scale:
+            return f"{x / scale:g}{suffix}"
+    return f"{x:g}"
+
+
+def episode_axis(ax: Axes, label: str = X_LABEL) -> None:
+    """x-axis in real units: training episodes, ticks like 500k, 2M."""
+    ax.set_xlabel(label)
+    ax.xaxis.set_major_formatter(FuncFormatter(_episodes))
+
+
+def no_data(ax: Axes, text: str = "no runs") -> None:
+    """An empty panel that says so (its x-axis keeps its label, loses its ticks)."""
+    ax.text(0.5, 0.5, text, transform=ax.transAxes, ha="center", va="center", color="0.5")
+    ax.set_xticks([])
+
+
+def save(fig: Figure, name: str, out_dir: Path | str = DEFAULT_OUT) -> list[Path]:
+    """Writes ``<out_dir>/<name>.png`` (150 dpi) and ``.pdf``; returns both paths."""
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    paths = [out / f"{name}.png", out / f"{name}.pdf"]
+    fig.savefig(paths[0], dpi=150)
+    # the layout is solved once, for the PNG; the PDF keeps it (same inches, same points)
+    fig.set_layout_engine("none")
+    fig.savefig(paths[1])
+    return paths
+
+
+# ----------------------------------------------------------------------------- by model
+
+
+def draw_model_curves(
+    name: str,
+    game: str,
+    key: str,
+    yardstick_names: Sequence[str],
+    ylabel: str,
+    title: str,
+    out_dir: Path | str,
+    ylim: tuple[float, float] | None = None,
+) -> DrawResult:
+    """One panel: ``key`` vs episodes for the five models (mean ± std over seeds) with the
+    scripted yardsticks as dashed lines (Figures 1 and 4)."""
+    curves, missing = model_curves(train_runs(game), game, key, MODELS)
+    ys, ys_missing = yardsticks(game, key, yardstick_names)
+    missing += ys_missing
+    if not curves and not ys:
+        return Missing(name, missing)
+    fig = new_figure(1, width=6.0, height=4.0)
+    ax = fig.axes[0]
+    for model, runs in curves.items():
+        draw_band(ax, band(runs), LABEL[model], COLOR[model])
+    draw_yardsticks(ax, ys)
+    episode_axis(ax)
+    ax.set_ylabel(ylabel)
+    if ylim is not None:
+        ax.set_ylim(*ylim)
+    ax.set_title(title)
+    if curves:
+        ax.legend(fontsize=8, loc="upper left")
+    return finish(name, save(fig, name, out_dir), missing)

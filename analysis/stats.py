@@ -1,0 +1,129 @@
+"""The numbers the figures and claims take from runs' curves: final values and bands over seeds.
+
+Pure functions of logged histories (:class:`RunCurve`); they read no run and draw nothing.
+
+- **Curves over seeds** (:func:`band`): every seed's curve is linearly interpolated onto one
+  episode grid (the union of the logged episode counts, thinned to at most
+  :data:`MAX_GRID_POINTS`) restricted to the range every seed covers, so a curve ends at the
+  shortest seed's last logged point; the band is the mean ± the sample standard deviation
+  (ddof = 1; 0 for a single seed).
+- **Final value** of a run (:func:`final_value`): the mean of its last :data:`FINAL_FRACTION`
+  (10%) of logged points of that metric (at least one point); over seeds (:func:`finals`), the
+  mean and sample std of the finals.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+
+FINAL_FRACTION = 0.1
+MAX_GRID_POINTS = 400
+
+
+@dataclass
+class RunCurve:
+    """One run's logged history of one quantity (steps = episode counts, ascending)."""
+
+    run_id: str
+    seed: int
+    steps: np.ndarray
+    values: np.ndarray
+
+    @property
+    def last_step(self) -> int:
+        return int(self.steps[-1])
+
+    @property
+    def final(self) -> float:
+        return final_value(self.values)
+
+
+def final_value(values: Sequence[float] | np.ndarray) -> float:
+    """The mean of the last :data:`FINAL_FRACTION` of ``values`` (at least one point)."""
+    values = np.asarray(values, dtype=float)
+    if values.size == 0:
+        return math.nan
+    k = max(1, math.ceil(FINAL_FRACTION * values.size))
+    return float(values[-k:].mean())
+
+
+def mean_of_curves(a: RunCurve, b: RunCurve) -> RunCurve:
+    """The pointwise mean of two quantities of one run (at the episode counts both logged)."""
+    common, ia, ib = np.intersect1d(a.steps, b.steps, return_indices=True)
+    return RunCurve(a.run_id, a.seed, common, (a.values[ia] + b.values[ib]) / 2)
+
+
+@dataclass
+class Band:
+    """Curves of several seeds on one episode grid: mean and sample std over seeds."""
+
+    grid: np.ndarray
+    mean: np.ndarray
+    std: np.ndarray
+    seeds: list[int]
+
+
+def band(curves: Sequence[RunCurve]) -> Band:
+    """Aligns ``curves`` (one per seed) on a common episode grid; see the module docstring."""
+    if not curves:
+        raise ValueError("band() needs at least one curve")
+    lo = max(c.steps[0] for c in curves)
+    hi = min(c.steps[-1] for c in curves)
+    grid = np.unique(np.concatenate([c.steps for c in curves]))
+    grid = grid[(grid >= lo) & (grid <= hi)]
+    if grid.size == 0:  # the seeds share no episode range: fall back to the shortest
+        shortest = min(curves, key=lambda c: c.steps[-1])
+        grid = shortest.steps
+    if grid.size > MAX_GRID_POINTS:
+        grid = grid[np.linspace(0, grid.size - 1, MAX_GRID_POINTS).round().astype(int)]
+    stacked = np.stack([np.interp(grid, c.steps, c.values) for c in curves])
+    std = stacked.std(axis=0, ddof=1) if len(curves) > 1 else np.zeros(grid.size)
+    return Band(grid, stacked.mean(axis=0), std, [c.seed for c in curves])
+
+
+@dataclass
+class Final:
+    """The final values of one quantity, one per run (= per seed; see :func:`final_value`)."""
+
+    values: np.ndarray
+    seeds: list[int]
+    run_ids: list[str]
+    episodes: list[int]
+    """Last logged episode count of each run (its training budget as reached)."""
+
+    @property
+    def mean(self) -> float:
+        return float(self.values.mean())
+
+    @property
+    def std(self) -> float:
+        return float(self.values.std(ddof=1)) if self.values.size > 1 else 0.0
+
+    def to_dict(self) -> dict[str, Any]:
+        return {
+            "mean": self.mean,
+            "std": self.std,
+            "n_seeds": int(self.values.size),
+            "seeds": self.seeds,
+            "per_run": [float(v) for v in self.values],
+            "episodes": [min(self.episodes), max(self.episodes)],
+            "run_ids": self.run_ids,
+        }
+
+
+def finals(curves: Sequence[RunCurve]) -> Final | None:
+    """Final value of each curve; None when there is none."""
+    if not curves:
+        return None
+    ordered = sorted(curves, key=lambda c: c.seed)
+    return Final(
+        np.array([c.final for c in ordered], dtype=float),
+        [c.seed for c in ordered],
+        [c.run_id for c in ordered],
+        [c.last_step for c in ordered],
+    )
