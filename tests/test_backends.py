@@ -1,7 +1,7 @@
 """The two backends (``train.backend``) against each other, through the trainer's interface.
 
 The reference backend (somlab.reference: Algorithm 1 per agent, one ``torch.optim.Adam``
-each) and the pooled one (somlab.train.PooledBackend: agents of one kind stacked) play the
+each) and the pooled one (somlab.learner.PooledBackend: agents of one kind stacked) play the
 same batches from the same seed (actions, estimates, recurrent inputs and predictions equal;
 logits close in float32), take the same updates (float64: parameters, Adam states, loss
 terms, the generator's state) and, inside the Trainer, give the same metric histories and
