@@ -17,7 +17,9 @@ import torch
 import torch.nn.functional as F
 
 from somlab.config import GameConfig, RunConfig, apply_overrides
+from somlab.factories import draw_agent_ids
 from somlab.games import make
+from somlab.learner import pool_outputs, pool_sequences
 from somlab.losses import actor_critic_loss, advantages
 from somlab.models import pool
 from somlab.models.agents import MODEL_KINDS, Agent
@@ -25,9 +27,9 @@ from somlab.models.inference import advance_other_state, infer_other_goal
 from somlab.models.network import LSTMState
 from somlab.models.pool import group_by_kind, group_rows, stack_agents, stack_parameters
 from somlab.models.sparse import sparse_rows
+from somlab.optim import StackedAdam
 from somlab.reference import agent_outputs, make_optimizer
 from somlab.rollout import InferenceSettings, Rollout, learner_sequences, play_batch
-from somlab.train import StackedAdam, draw_agent_ids, pool_outputs, pool_sequences
 from tests.models import single_thread  # noqa: F401 (autouse fixture)
 from tests.test_rollout import DoorAtTheDoor
 

@@ -105,8 +105,9 @@ def test_rollout_records_the_observations_sparse_and_sequences_read_them():
     (tests/test_rollout.py checks them against the game's dense observations); the
     learner's sequences built from them are those built from the dense observations."""
     from somlab.config import RunConfig, apply_overrides
+    from somlab.factories import build_agents, build_game, learner_kinds
+    from somlab.learner import pool_sequences
     from somlab.rollout import InferenceSettings, play_batch
-    from somlab.train import build_agents, build_game, learner_kinds, pool_sequences
 
     config = apply_overrides(RunConfig(), ["game=coin", "model=som", "train.batch_size=6"])
     game = build_game(config, torch.Generator().manual_seed(1))
