@@ -16,6 +16,7 @@ from pathlib import Path
 from typing import Any, NoReturn
 
 from somlab.config import ConfigError, RunConfig, apply_overrides
+from somlab.outbox import ServerAway
 from somlab.stop import StopRequest
 
 EXIT_USAGE = 2
@@ -138,6 +139,9 @@ def cmd_train(args: argparse.Namespace) -> int:
             file=sys.stderr,
         )
         return 1
+    except ServerAway as err:
+        print(f"somlab: {err}", file=sys.stderr)
+        return 1
     summary = ", ".join(f"{k}={v:.3f}" for k, v in metrics.items() if not k.startswith("perf"))
     print(f"final: {summary}")
     print(f"run id: {run_id}")
@@ -239,6 +243,10 @@ def cmd_reproduce(args: argparse.Namespace) -> int:
         args.profile, args.storage, args.workers, args.dry_run, args.figures_dir
     )
     if not args.dry_run and not out.get("queued"):
+        import analysis
+
+        reproduction = analysis.Reproduction(args.profile, out["plan"], list(out["runs"].values()))
+        analysis.draw_all(out["figures_dir"], reproduction=reproduction)
         print(f"{len(out['runs'])} runs finished; figures and REPORT.md in {out['figures_dir']}/")
     return 0
 
@@ -299,6 +307,16 @@ def cmd_worker(args: argparse.Namespace) -> int:
     if "://" not in storage and not os.path.exists(storage):
         _fail(f"no queue at {storage}: queue runs first (somlab study/reproduce --workers 0)")
     beat = {"heartbeat_interval": args.heartbeat, "grace_period": args.grace}
+    try:
+        return _work(args, storage, beat)
+    except ServerAway as err:  # its ticket is queued again, for this worker or another
+        print(f"somlab: {err}", file=sys.stderr)
+        return 1
+
+
+def _work(args: argparse.Namespace, storage: str, beat: dict[str, int]) -> int:
+    from somlab import reproduce
+
     if args.profile is not None:
         ran = reproduce.work(args.profile, storage, args.threads, **beat)
         print(f"worker: {ran} jobs of profile {args.profile} run; its queue is empty")

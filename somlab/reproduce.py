@@ -23,6 +23,7 @@ from typing import Any
 
 from somlab import queue
 from somlab.config import NUM_STEPS_DEFAULT, RunConfig, apply_overrides
+from somlab.outbox import ServerAway
 
 MODELS = ("som", "tog", "nom", "ipp", "spp")
 RECIPE_PAIRS = (("som", "nom"), ("som", "ipp"), ("som", "spp"), ("som", "tog"), ("nom", "spp"))
@@ -400,7 +401,12 @@ def work(
                 raise HandBack(key)
         if bar is not None:
             bar.set_description(job.key)
-        trial.set_user_attr("run_id", run_job(job, finished_run_ids(study), bar, profile))
+        try:
+            run_id = run_job(job, finished_run_ids(study), bar, profile)
+        except ServerAway:  # checkpointed: queued again, a retry continues the run
+            queue.retry(study, queue.stored(study, trial), JOB)
+            raise
+        trial.set_user_attr("run_id", run_id)
         return 0.0
 
     try:
@@ -575,9 +581,10 @@ def reproduce(
     dry_run: bool = False,
     figures_dir: str | None = None,
 ) -> dict[str, Any]:
-    """Prints the plan and ETA, drains the queue with ``workers`` processes (0: only queues
-    the jobs, for ``somlab worker`` processes started elsewhere), then draws the figures
-    and writes the report into ``figures_dir`` (default :func:`figures_home`). Re-running
+    """Prints the plan and ETA and drains the queue with ``workers`` processes (0: only
+    queues the jobs, for ``somlab worker`` processes started elsewhere). Returns the
+    finished runs (``{job key: run id}``), the plan's params and ``figures_dir`` (default
+    :func:`figures_home`), from which the CLI draws the figures and the report. Re-running
     continues where it stopped."""
     from somlab import tracking
     from somlab.cpu import BUSY_LIMIT
@@ -658,10 +665,18 @@ def reproduce(
             f"{len(missing)} jobs did not finish (first: {missing[0]}); "
             "re-run the same command to continue"
         )
-    import analysis
+    return {
+        "jobs": len(jobs),
+        "runs": done,
+        "plan": plan_params(profile, jobs),
+        "figures_dir": figures_dir,
+    }
 
+
+def plan_params(profile: str, jobs: list[Job]) -> dict[str, Any]:
+    """The plan as the report run's params: the profile's seeds, budgets and run count."""
     prof = PROFILES[profile]
-    plan_params = {
+    return {
         "profile": profile,
         "runs": len(jobs),
         "episodes": sum(job_episodes(j) for j in jobs if j.kind == "train"),
@@ -672,9 +687,6 @@ def reproduce(
         **{f"ninf_seeds.{g}": prof.ninf_seeds_of(g) for g in ("coin", "recipe", "door")},
         "ablation_seeds": prof.ablation_seeds,
     }
-    reproduction = analysis.Reproduction(profile, plan_params, list(done.values()))
-    results = analysis.draw_all(figures_dir, reproduction=reproduction)
-    return {"jobs": len(jobs), "runs": done, "figures": results, "figures_dir": figures_dir}
 
 
 def _watch(study, jobs: list[Job], procs, seconds: dict[str, float]) -> None:

@@ -13,6 +13,7 @@ from typing import TYPE_CHECKING, Any
 
 from somlab import tracking
 from somlab.config import ConfigError, RunConfig
+from somlab.outbox import ServerAway
 
 if TYPE_CHECKING:
     from somlab.stop import StopRequest
@@ -39,7 +40,10 @@ def train_run(
     ``stop`` (the CLI's, set by its signal handler) stops training after the current
     batch: the run is checkpointed there, ends KILLED, and KeyboardInterrupt propagates.
     A NaN/inf loss ends the run FAILED, tagged ``somlab.failure``, with its last good
-    checkpoint kept, and raises FloatingPointError. Returns ``(run_id, last metrics)``.
+    checkpoint kept, and raises FloatingPointError. A tracking server away for longer than
+    :func:`~somlab.tracking.outage_limit_s` stops the run at a batch boundary with a local
+    checkpoint, and raises :class:`~somlab.outbox.ServerAway` saying how to resume.
+    Returns ``(run_id, last metrics)``.
     """
     run: tracking.TrainingRun | None = None  # created once the trainer is built
     logged_until: dict[str, int] = {}
@@ -67,6 +71,7 @@ def train_run(
     logged_until.update(tracking.last_steps(resume[0]) if resume else {})
 
     status = "FAILED"
+    away: ServerAway | None = None
     try:
         if on_start is not None:
             on_start(run.run_id)
@@ -79,6 +84,15 @@ def train_run(
         if trainer is not None:
             run.log_checkpoint(trainer.state_dict())
         raise
+    except ServerAway as err:
+        if trainer is not None:
+            tracking.save_atomically(trainer.state_dict(), run.local_checkpoint)
+        away = ServerAway(
+            f"{err}; run {run.run_id} stopped, its latest checkpoint kept at "
+            f"{run.local_checkpoint}. Once the server is back, `somlab train --resume "
+            f"{run.run_id}` continues it from the last checkpoint the server holds"
+        )
+        raise away from None
     except FloatingPointError as err:  # NaN/inf loss: the last good checkpoint stays
         status = "FAILED"
         import mlflow
@@ -89,8 +103,25 @@ def train_run(
         status = "KILLED" if type(err).__name__ == "TrialPruned" else "FAILED"
         raise
     finally:
-        run.end(status)
+        if away is None:
+            _end(run, status)
+        else:
+            run.abandon()
     return run.run_id, metrics
+
+
+def _end(run: tracking.TrainingRun, status: str) -> None:
+    """Ends ``run``; a server that stays away while the last points wait leaves it to a
+    resume, which recomputes them from the last checkpoint the server holds."""
+    try:
+        run.end(status)
+    except ServerAway as err:
+        run.abandon()
+        raise ServerAway(
+            f"{err}; run {run.run_id} ended {status} here, its latest checkpoint kept at "
+            f"{run.local_checkpoint}. Once the server is back, `somlab train --resume "
+            f"{run.run_id}` delivers what is missing from the last checkpoint the server holds"
+        ) from None
 
 
 def build_trainer(

@@ -32,6 +32,7 @@ from typing import Any
 
 from somlab import queue
 from somlab.config import RunConfig, apply_overrides
+from somlab.outbox import ServerAway
 from somlab.queue import default_storage, open_storage
 
 TICKET = "somlab.ticket"
@@ -218,7 +219,7 @@ def _objective(study, module, parent: str):
                 resume=resume[1] if resume else None,
                 on_start=on_start,
             )
-        except KeyboardInterrupt:  # checkpointed by train_run: a re-run continues it
+        except (KeyboardInterrupt, ServerAway):  # checkpointed: a retry continues it
             retry_stale(study, queue.stored(study, trial))
             raise
         return _value(module, run_id, metrics)

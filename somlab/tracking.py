@@ -30,6 +30,7 @@ from mlflow.entities import Metric, RunTag
 from mlflow.tracking import MlflowClient
 
 from somlab.config import SCRIPTED_MODELS, RunConfig
+from somlab.outbox import Outbox
 
 CHECKPOINT_PATH = "checkpoints/latest.pt"
 SCRIPTED_NAMES = {name for names in SCRIPTED_MODELS.values() for name in names}
@@ -48,6 +49,49 @@ HEARTBEAT_TAG = "somlab.heartbeat"
 STALE_AFTER_S = 3600.0
 """A RUNNING run owned by another host (whose process cannot be asked) counts as stale once
 its heartbeat, renewed at every logged point, is older than this."""
+
+
+OUTAGE_ENV = "SOMLAB_SERVER_OUTAGE_S"
+OUTAGE_DEFAULT_S = 900.0
+"""How long a training run keeps training while its tracking server is away (unreachable or
+answering 5xx) before it stops: ``$SOMLAB_SERVER_OUTAGE_S`` seconds, else this."""
+
+
+def outage_limit_s() -> float:
+    value = os.environ.get(OUTAGE_ENV, "")
+    try:
+        limit = float(value) if value else OUTAGE_DEFAULT_S
+    except ValueError:
+        limit = -1.0
+    if not limit > 0:
+        raise StoreError(f"{OUTAGE_ENV} must be a number of seconds > 0, got {value!r}")
+    return limit
+
+
+class _FailFast:
+    """MLflow's client retries a failed request for minutes; while it does, training waits.
+    The outbox retries instead, so its deliveries fail at once and training goes on."""
+
+    SETTINGS = {"MLFLOW_HTTP_REQUEST_MAX_RETRIES": "0", "MLFLOW_HTTP_REQUEST_TIMEOUT": "30"}
+
+    def __enter__(self) -> None:
+        self.before = {k: os.environ.get(k) for k in self.SETTINGS}
+        os.environ.update(self.SETTINGS)
+
+    def __exit__(self, *exc: object) -> None:
+        for key, value in self.before.items():
+            if value is None:
+                os.environ.pop(key, None)
+            else:
+                os.environ[key] = value
+
+
+def _fail_fast(call, *args, **kwargs):
+    def deliver() -> None:
+        with _FailFast():
+            call(*args, **kwargs)
+
+    return deliver
 
 
 class RunNotFound(LookupError):
@@ -346,6 +390,12 @@ class TrainingRun:
     The run is tagged with its owner (:func:`owner_tags`) when it starts or resumes, and
     every logged point renews the heartbeat, so :func:`run_liveness` can tell a live run
     from one left RUNNING by a dead process.
+
+    On a tracking server, points, checkpoints and the run's end go through an
+    :class:`~somlab.outbox.Outbox`: while the server is away the run keeps training, and
+    they arrive in order once it is back. A checkpoint is first saved under
+    ``$SOMLAB_HOME/outbox/<run id>/``, then uploaded. An outage longer than
+    :func:`outage_limit_s` raises :class:`~somlab.outbox.ServerAway`.
     """
 
     def __init__(
@@ -358,7 +408,10 @@ class TrainingRun:
         resume_run_id: str | None = None,
     ) -> None:
         self.config = config
-        self.client = MlflowClient(setup())
+        uri = setup()
+        self.client = MlflowClient(uri)
+        remote = uri.startswith(("http://", "https://"))
+        self.outbox = Outbox(outage_limit_s()) if remote else None
         if resume_run_id is not None:  # continue the same run: params and config are there
             self.run = mlflow.start_run(run_id=resume_run_id)
             self.run_id = resume_run_id
@@ -390,28 +443,43 @@ class TrainingRun:
             Metric(k, float(v), int(now * 1000), int(step)) for k, v in metrics.items() if v == v
         ]
         heartbeat = RunTag(HEARTBEAT_TAG, f"{now:.3f}")
-        self.client.log_batch(self.run_id, metrics=points, tags=[heartbeat])
+        self._send(self.client.log_batch, self.run_id, metrics=points, tags=[heartbeat])
+
+    def _send(self, call, *args, key: str | None = None, **kwargs) -> None:
+        if self.outbox is None:
+            call(*args, **kwargs)
+        else:
+            self.outbox.send(_fail_fast(call, *args, **kwargs), key=key)
+
+    @property
+    def local_checkpoint(self) -> Path:
+        """Where a checkpoint for a tracking server is saved before its upload."""
+        return project_root() / "outbox" / self.run_id / Path(CHECKPOINT_PATH).name
 
     def log_checkpoint(self, state: dict[str, Any]) -> None:
         """Saves ``state`` (with this run's id) as ``checkpoints/latest.pt``.
 
         On a local artifact store (the embedded default) the file is replaced atomically
         (:func:`save_atomically`): a crash or a full disk leaves the previous checkpoint.
-        A remote store (S3, an MLflow server) gets it through ``mlflow.log_artifact``, which
-        uploads a finished local file; how a failed upload leaves the old object is up to
-        that store.
+        A remote store (S3, an MLflow server) gets a finished local file
+        (:attr:`local_checkpoint`, saved atomically) uploaded; on a tracking server the
+        upload waits behind the points logged before it, and a newer checkpoint replaces
+        one still waiting. How a failed upload leaves the old object is up to that store.
         """
         state = dict(state, run_id=self.run_id)
         folder = local_artifact_dir(self.run.info.artifact_uri)
         if folder is not None:
             save_atomically(state, folder / CHECKPOINT_PATH)
             return
-        import torch
-
-        with tempfile.TemporaryDirectory() as tmp:
-            path = Path(tmp) / Path(CHECKPOINT_PATH).name
-            torch.save(state, path)
-            mlflow.log_artifact(str(path), artifact_path=str(Path(CHECKPOINT_PATH).parent))
+        save_atomically(state, self.local_checkpoint)
+        parent = str(Path(CHECKPOINT_PATH).parent)
+        self._send(
+            self.client.log_artifact,
+            self.run_id,
+            str(self.local_checkpoint),
+            parent,
+            key="checkpoint",
+        )
 
     def log_table(self, rows: list[dict[str, Any]], name: str) -> None:
         import pandas as pd
@@ -422,7 +490,23 @@ class TrainingRun:
         mlflow.log_dict(data, name)
 
     def end(self, status: str = "FINISHED") -> None:
+        """Ends the run with ``status`` once everything waiting has been delivered (on a
+        tracking server that is away: up to :func:`outage_limit_s`, then
+        :class:`~somlab.outbox.ServerAway`)."""
+        if self.outbox is not None:
+            self._send(self.client.set_terminated, self.run_id, status)
+            self.outbox.drain()
+            self.local_checkpoint.unlink(missing_ok=True)
         mlflow.end_run(status=status)
+
+    def abandon(self) -> None:
+        """Leaves the run as the server has it (RUNNING, its heartbeat growing stale) and
+        this process free to start another: after :class:`~somlab.outbox.ServerAway`."""
+        try:
+            with _FailFast():
+                mlflow.end_run(status="KILLED")
+        except Exception:  # the server is away; the active-run stack is cleared all the same
+            pass
 
 
 @dataclass

@@ -13,10 +13,7 @@ _spec = importlib.util.spec_from_file_location(
 layers = importlib.util.module_from_spec(_spec)
 _spec.loader.exec_module(layers)
 
-KNOWN = {
-    # issue #17 item 4: the CLI, not the protocol's queue, draws the figures
-    ("somlab.reproduce", "analysis"),
-}
+KNOWN: set[tuple[str, str]] = set()
 """Violations still to be removed. A new one fails the test, and so does one that is gone
 (take it off this list)."""
 
@@ -39,7 +36,7 @@ def test_every_module_has_a_layer():
         ({"somlab.models.network": {"somlab.train"}}, "layer 1 imports layer 3"),
         ({"somlab.games.coin": {"somlab.tracking"}}, "layer 1 imports layer 4"),
         ({"somlab.runs": {"analysis"}}, "only the CLI draws figures"),
-        ({"analysis.common": {"somlab.train"}}, "analysis reads runs only"),
+        ({"analysis.runs": {"somlab.train"}}, "analysis reads runs only"),
         ({"studies.ninf": {"somlab.train"}}, "a study's definition imports only the config"),
     ],
 )

@@ -296,3 +296,40 @@ def assert_same_tensors(a, b, path: str = "") -> None:
             assert_same_tensors(x, y, f"{path}/{i}")
     else:
         assert a == b, path
+
+
+def test_runs_train_through_a_tracking_server_outage(servers, on_servers, tmp_path):
+    """The server is SIGKILLed for ~20 s while two workers train, then started again on the
+    same store. Both runs keep training (points made during the outage arrive late, with
+    the time they were made), and end FINISHED with every point once, in order."""
+    server, _ = servers
+    uri, storage = on_servers
+    name = f"t-{uuid.uuid4().hex[:12]}"
+    episodes, every = 16384, 256
+    over = dict(TINY, **{"train.log_every": every, "train.checkpoint_every": 2048})
+    run_study("inference", 2, 0, storage, name, episodes=episodes, overrides=over, prune=False)
+    procs = [start_worker(tmp_path / f"w{i}", uri, storage, name) for i in range(2)]
+    client = MlflowClient(uri)
+    deadline = time.time() + WORKER_S
+    while True:  # both runs have logged a point
+        for proc in procs:
+            assert proc.poll() is None, proc.stdout.read()
+        study = optuna.load_study(study_name=name, storage=open_storage(storage))
+        ids = [t.user_attrs.get("run_id") for t in study.get_trials(states=(TrialState.RUNNING,))]
+        if len(ids) == 2 and all(ids) and all(steps(client, i) for i in ids):
+            break
+        assert time.time() < deadline, "the runs did not start"
+        time.sleep(0.2)
+    server.kill()
+    away = (time.time(), time.time() + 20)
+    time.sleep(20)
+    server.start()
+    for proc in procs:
+        finish(proc)
+
+    for run_id in ids:
+        run = client.get_run(run_id)
+        assert run.info.status == "FINISHED"
+        assert steps(client, run_id) == list(range(every, episodes + 1, every))
+        made = [m.timestamp / 1000 for m in client.get_metric_history(run_id, "train/reward")]
+        assert any(away[0] <= t <= away[1] for t in made), "no point was made during the outage"

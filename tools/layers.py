@@ -10,8 +10,9 @@ Imports run one way, from a layer to the layers below it (docs/ARCHITECTURE.md):
     rollout, losses, metrics, reference, learner, optim, factories
                                       playing a batch, the losses, the two backends, building
     train, evaluate                   the backends' interface, the trainer, evaluation
-    tracking, runs                    MLflow, one run as an MLflow run
-    reproduce, study, queue, studies  the queues: the paper's protocol and the Optuna studies
+    outbox, tracking, runs            MLflow, one run as an MLflow run
+    queue                             the queue that studies and the protocol share
+    reproduce, study, studies         the paper's protocol and the Optuna studies on it
     cli, somlab                       the command line and the package's public names
 
 ``analysis`` reads runs only: it may import ``somlab`` (the package), ``somlab.config`` and
@@ -42,8 +43,9 @@ LAYERS: list[tuple[str, ...]] = [
         "somlab.factories",
     ),
     ("somlab.train", "somlab.evaluate"),
-    ("somlab.tracking", "somlab.runs"),
-    ("somlab.reproduce", "somlab.study", "somlab.queue", "studies"),
+    ("somlab.outbox", "somlab.tracking", "somlab.runs"),
+    ("somlab.queue",),
+    ("somlab.reproduce", "somlab.study", "studies"),
     ("somlab.cli", "somlab"),
 ]
 ANALYSIS_MAY_IMPORT = ("somlab", "somlab.config", "somlab.tracking")
