@@ -25,12 +25,13 @@ NUM_STEPS_DEFAULT = {"coin": 10, "recipe": 5, "door": 10}
 Details"), and 5 on Recipe, whose figure caption says SOM used 5 updates there."""
 BATCH_DEFAULT = {"coin": 1024, "recipe": 512, "door": 1024}
 """Episodes per batched update when ``train.batch_size`` is 0 (the paper, with A3C, has
-none). Coin: 1024 learns faster per second than 512 or 256 (docs/DECISIONS.md); Recipe and
-Door keep 512, where Door's pool at 1024 would double the peak memory."""
+none): per game, the batch that reached the learning targets soonest in wall-clock time
+(docs/DECISIONS.md, "Training defaults" and "Recipe and Door learn")."""
 COMPILE_MIN_BATCHES = 50
 """``train.compile = "auto"`` compiles the kernels for a job of at least this many batches:
-compiling costs ~10-30 s once per process and saves ~23% of each SOM batch (0.42 s of 1.80 s
-on Coin, docs/PERFORMANCE.md), so it pays after ~25-70 batches; below 50 a run stays eager."""
+compiling costs seconds once per process and makes each SOM batch faster, so it pays only
+after some tens of batches (docs/PERFORMANCE.md has the measurements); a shorter run stays
+eager."""
 
 
 class ConfigError(ValueError):
@@ -188,7 +189,7 @@ class TrainConfig:
     """Run the hot loops (SOM's inference iteration, the LSTM cell of the learner's unroll)
     as ``torch.compile`` kernels (:mod:`somlab.models.kernels`; their gradients are written
     by hand either way, the same arithmetic up to float rounding): "on", "off", or "auto" =
-    on for a run of at least :data:`COMPILE_MIN_BATCHES` batches (compiling costs ~10-30 s
+    on for a run of at least :data:`COMPILE_MIN_BATCHES` batches (compiling costs seconds
     once per process; a short run stays eager). Eager, with a warning, if compiling fails."""
     device: str = "cpu"
     """"cpu" or "cuda" (never required)."""
