@@ -1,0 +1,330 @@
+"""What a person sees: the MLflow UI and optuna-dashboard on a small store, screenshotted in
+headless Chromium (Debian's ``chromium`` package: ``apt-get install -y chromium``).
+
+    .venv/bin/python experiments/screenshots.py                  # build a store, shoot
+    .venv/bin/python experiments/screenshots.py --home /tmp/store  # reuse (or build) a store
+
+Without ``--home`` the store is built in a temporary folder and removed at the end; with
+``--home DIR`` it is built there unless ``DIR/mlflow.db`` exists already. Building it takes
+a few minutes on two cores: ``somlab reproduce --profile smoke --workers 1`` (training runs,
+evaluations and a report run with REPORT.md and the figures), one short ``ninf`` study, and
+a one-episode GIF replay of a SOM run. Then ``make ui`` and ``make dashboard`` serve it on
+free ports (``PORT=``, ``DASHBOARD_PORT=``), Chromium saves one PNG per view into ``--out``
+(default docs/results/screenshots), and the servers are stopped whatever happens.
+docs/results/screenshots/README.md says what each PNG shows.
+
+The MLflow UI is a single-page app with hash routes: ``#/experiments/E`` (the runs),
+``#/experiments/E/runs/R`` (a run's overview and description), ``.../model-metrics`` (its
+metric charts, against the step, which somlab sets to the episode count) and
+``.../artifacts/PATH`` (the artifact view with PATH selected).
+"""
+
+from __future__ import annotations
+
+import argparse
+import contextlib
+import json
+import os
+import shutil
+import signal
+import socket
+import subprocess
+import sys
+import tempfile
+import time
+import urllib.request
+from collections.abc import Iterator
+from pathlib import Path
+
+from mlflow.tracking import MlflowClient
+
+REPO = Path(__file__).resolve().parent.parent
+SOMLAB = REPO / ".venv" / "bin" / "somlab"
+WINDOW = "1600,1000"
+START_TIMEOUT_S = 600  # the MLflow UI starts four workers: minutes on a busy machine
+
+
+def somlab(home: Path, *args: str) -> None:
+    """Runs ``somlab ARGS`` on the store ``home``, its output into ``home/build.log``."""
+    print("  somlab", " ".join(args), flush=True)
+    with open(home / "build.log", "a") as log:
+        subprocess.run(
+            [str(SOMLAB), *args], cwd=home, env=store_env(home), stdout=log, stderr=log, check=True
+        )
+
+
+def store_env(home: Path) -> dict[str, str]:
+    """The environment that points somlab, ``make ui`` and ``make dashboard`` at ``home``."""
+    env = {
+        k: v for k, v in os.environ.items() if k not in ("MLFLOW_TRACKING_URI", "OPTUNA_STORAGE")
+    }
+    env["SOMLAB_HOME"] = str(home)
+    # uvicorn kills a worker that has not answered its health check within 5 s: on a busy
+    # machine the MLflow UI's workers take longer to start, and it then never answers
+    env.setdefault("UVICORN_TIMEOUT_WORKER_HEALTHCHECK", "120")
+    return env
+
+
+def build_store(home: Path) -> None:
+    """A reproduction at the smoke profile, one short study and one replay, in ``home``."""
+    home.mkdir(parents=True, exist_ok=True)
+    somlab(home, "reproduce", "--profile", "smoke", "--workers", "1")
+    somlab(
+        home,
+        "study",
+        "ninf",
+        "--trials",
+        "2",
+        "--episodes",
+        "16",
+        "--set",
+        "train.batch_size=8",
+        "--set",
+        "net.hidden_size=8",
+        "--set",
+        "train.log_every=8",
+    )
+    som = som_run(client_of(home))
+    somlab(home, "replay", som.info.run_id, "--episodes", "1", "--format", "gif")
+
+
+def client_of(home: Path) -> MlflowClient:
+    return MlflowClient(f"sqlite:///{home / 'mlflow.db'}")
+
+
+def experiment(client: MlflowClient, name: str) -> str:
+    exp = client.get_experiment_by_name(name)
+    if exp is None:
+        sys.exit(f"the store has no experiment {name!r}: build it again (no --home)")
+    return exp.experiment_id
+
+
+def som_run(client: MlflowClient):
+    """The Coin SOM training run of the reproduction (a study's trials are SOM runs too)."""
+    runs = client.search_runs(
+        [experiment(client, "coin")],
+        "tags.`somlab.type` = 'train' and params.model = 'som' and tags.`somlab.profile` = 'smoke'",
+        order_by=["attributes.start_time ASC"],
+    )
+    if not runs:
+        sys.exit("the store has no Coin SOM training run of the smoke profile")
+    return runs[0]
+
+
+def free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+class Server:
+    """``make TARGET`` on a free port (``PORT_VAR=port``) serving the store ``home``, in its
+    own process group so that ``make`` and the server stop together."""
+
+    def __init__(self, target: str, port_var: str, home: Path, probe: str) -> None:
+        self.target, self.probe = target, probe
+        port = free_port()
+        self.url = f"http://127.0.0.1:{port}"
+        self.log = home / f"{target}.log"
+        with open(self.log, "w") as log:
+            self.proc = subprocess.Popen(
+                ["make", "--no-print-directory", target, "HOST=127.0.0.1", f"{port_var}={port}"],
+                cwd=REPO,
+                env=store_env(home),
+                stdout=log,
+                stderr=subprocess.STDOUT,
+                start_new_session=True,
+            )
+
+    def wait(self) -> str:
+        """Its URL, once ``probe`` answers 200."""
+        deadline = time.monotonic() + START_TIMEOUT_S
+        while True:
+            if self.proc.poll() is not None:
+                sys.exit(f"make {self.target} exited with {self.proc.returncode}: see {self.log}")
+            with contextlib.suppress(OSError):
+                with urllib.request.urlopen(self.url + self.probe, timeout=5) as reply:
+                    if reply.status == 200:
+                        print(f"  make {self.target}: {self.url}", flush=True)
+                        return self.url
+            if time.monotonic() > deadline:
+                sys.exit(
+                    f"make {self.target} did not answer on {self.url} within "
+                    f"{START_TIMEOUT_S} s: see {self.log}"
+                )
+            time.sleep(1)
+
+    def stop(self) -> None:
+        stop(self.proc.pid)
+        with contextlib.suppress(subprocess.TimeoutExpired):
+            self.proc.wait(timeout=5)
+
+
+@contextlib.contextmanager
+def served(home: Path) -> Iterator[tuple[str, str]]:
+    """``make ui`` and ``make dashboard`` on ``home``, started together (each takes minutes
+    on a busy machine), until both answer: their URLs; both stopped on the way out."""
+    servers = []
+    try:
+        servers.append(Server("ui", "PORT", home, "/health"))
+        servers.append(Server("dashboard", "DASHBOARD_PORT", home, "/api/studies"))
+        yield servers[0].wait(), servers[1].wait()
+    finally:
+        for server in servers:
+            server.stop()
+
+
+def stop(group: int) -> None:
+    """Ends the process group ``group``: SIGTERM, and SIGKILL for what is left after 15 s
+    (the MLflow UI's uvicorn waits on its workers, and ``make`` exits before them)."""
+    with contextlib.suppress(ProcessLookupError):
+        os.killpg(group, signal.SIGTERM)
+    deadline = time.monotonic() + 15
+    while time.monotonic() < deadline and group_alive(group):
+        time.sleep(0.5)
+    with contextlib.suppress(ProcessLookupError):
+        os.killpg(group, signal.SIGKILL)
+
+
+def group_alive(group: int) -> bool:
+    """Whether a process of the group ``group`` is still running (zombies do not count)."""
+    for stat in Path("/proc").glob("[0-9]*/stat"):
+        with contextlib.suppress(OSError):
+            fields = stat.read_text().rsplit(")", 1)[1].split()
+            if fields[0] != "Z" and int(fields[2]) == group:
+                return True
+    return False
+
+
+def chromium() -> str:
+    for name in ("chromium", "chromium-browser", "google-chrome"):
+        if path := shutil.which(name):
+            return path
+    sys.exit("no Chromium: apt-get install -y chromium")
+
+
+def shoot(url: str, png: Path, profile: Path, budget_ms: int = 15000) -> None:
+    """Saves ``url`` as seen by a 1600x1000 headless Chromium after ``budget_ms`` of page
+    time (the single-page apps fetch their data after the first paint)."""
+    subprocess.run(
+        [
+            chromium(),
+            "--headless",
+            "--no-sandbox",
+            "--disable-gpu",
+            "--hide-scrollbars",
+            "--no-first-run",
+            f"--user-data-dir={profile}",
+            f"--window-size={WINDOW}",
+            f"--virtual-time-budget={budget_ms}",
+            f"--screenshot={png}",
+            url,
+        ],
+        check=True,
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.DEVNULL,
+        timeout=600,  # a busy machine takes minutes to run the MLflow UI's scripts
+    )
+    print(f"  {png.name}: {url}", flush=True)
+
+
+def views(client: MlflowClient) -> dict[str, str]:
+    """Each screenshot's file name and the MLflow UI route it shows."""
+    coin = experiment(client, "coin")
+    som = som_run(client)
+    runs = f"#/experiments/{coin}/runs/{som.info.run_id}"
+    replays = [a.path for a in client.list_artifacts(som.info.run_id, "replays")]
+    gif = next((p for p in replays if p.endswith(".gif")), "replays")
+    report_exp = experiment(client, "report")
+    (report,) = client.search_runs([report_exp], max_results=1) or [None]
+    if report is None:
+        sys.exit("the store has no report run: the reproduction did not draw its figures")
+    report_page = f"#/experiments/{report_exp}/runs/{report.info.run_id}"
+    figures = [a.path for a in client.list_artifacts(report.info.run_id)]
+    figure = next((p for p in figures if p.endswith(".png")), "")
+    if not figure:  # the figures may sit in a folder
+        for folder in (a.path for a in client.list_artifacts(report.info.run_id) if a.is_dir):
+            pngs = [a.path for a in client.list_artifacts(report.info.run_id, folder)]
+            figure = next((p for p in pngs if p.endswith(".png")), figure)
+    return {
+        "01-experiments.png": "#/experiments",
+        "02-coin-runs.png": f"#/experiments/{coin}/runs",
+        "03-som-run-overview.png": runs,
+        "04-som-run-metrics.png": f"{runs}/model-metrics",
+        "05-som-run-replay-gif.png": f"{runs}/artifacts/{gif}",
+        "06-report-run-report-md.png": f"{report_page}/artifacts/REPORT.md",
+        "07-report-run-figure.png": f"{report_page}/artifacts/{figure}",
+    }
+
+
+def study_parent(client: MlflowClient) -> tuple[str, str]:
+    """The ninf study's parent run: its experiment and its id."""
+    for name in ("coin", "recipe", "door"):
+        exp = client.get_experiment_by_name(name)
+        if exp is None:
+            continue
+        found = client.search_runs(
+            [exp.experiment_id], "tags.`somlab.type` = 'study'", max_results=1
+        )
+        if found:
+            return exp.experiment_id, found[0].info.run_id
+    sys.exit("the store has no study parent run")
+
+
+def study_id(dashboard: str, name: str) -> int:
+    """The id optuna-dashboard gives the study ``name`` (the journal also holds the
+    reproduction's queue, a study of its own)."""
+    with urllib.request.urlopen(f"{dashboard}/api/studies", timeout=30) as reply:
+        studies = json.load(reply)["study_summaries"]
+    for study in studies:
+        if study["study_name"] == name:
+            return study["study_id"]
+    sys.exit(f"optuna-dashboard lists no study {name!r}")
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument(
+        "--out",
+        type=Path,
+        default=REPO / "docs" / "results" / "screenshots",
+        help="folder for the PNGs (default docs/results/screenshots)",
+    )
+    parser.add_argument(
+        "--home",
+        type=Path,
+        default=None,
+        help="the store (a SOMLAB_HOME) to show; built there when it has no mlflow.db "
+        "(default: built in a temporary folder, removed afterwards)",
+    )
+    args = parser.parse_args()
+    chromium()  # fail before minutes of building
+    with contextlib.ExitStack() as stack:
+        if args.home is None:
+            home = Path(stack.enter_context(tempfile.TemporaryDirectory(prefix="somlab-shots-")))
+        else:
+            home = args.home.resolve()
+        if not (home / "mlflow.db").exists():
+            print(f"building a store in {home}", flush=True)
+            build_store(home)
+        args.out.mkdir(parents=True, exist_ok=True)
+        profile = Path(stack.enter_context(tempfile.TemporaryDirectory(prefix="chromium-")))
+        with served(home) as (ui, dash):
+            client = client_of(home)
+            pages = views(client)
+            study_exp, study_run = study_parent(client)
+            pages["08-study-parent-run.png"] = f"#/experiments/{study_exp}/runs/{study_run}"
+            for png, route in pages.items():
+                # the UI opens in its GenAI mode (traces, "Evaluation runs"); somlab's runs
+                # are the "Model training" mode's, which this query selects
+                budget = 40000 if "metrics" in png else 15000  # the charts load last
+                url = f"{ui}/{route}?workflowType=machine_learning"
+                shoot(url, args.out / png, profile, budget)
+            shoot(f"{dash}/dashboard", args.out / "09-dashboard-studies.png", profile)
+            study = study_id(dash, "ninf")
+            shoot(f"{dash}/dashboard/studies/{study}", args.out / "10-dashboard-study.png", profile)
+    print(f"screenshots in {args.out}")
+
+
+if __name__ == "__main__":
+    main()
