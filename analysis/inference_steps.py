@@ -21,7 +21,6 @@ from analysis.plotting import (
 )
 from analysis.runs import (
     GAMES,
-    NINF_STEPS,
     NINF_SWEEP,
     SCORE_KEY,
     curves_of,
@@ -32,6 +31,7 @@ from analysis.runs import (
     train_runs,
 )
 from analysis.stats import Final, finals
+from somlab.config import NINF_STEPS
 
 NAME = "inference_steps"
 TITLE = "Figure 7 — Score and inference accuracy vs number of inference steps"

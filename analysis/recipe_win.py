@@ -37,10 +37,11 @@ from analysis.runs import (
     yardsticks,
 )
 from analysis.stats import band
+from somlab.config import RECIPE_PAIRS
 
 NAME = "recipe_win"
 TITLE = "Figure 3 — Recipe: win fraction vs training episodes"
-PAIRS = (("som", "nom"), ("som", "ipp"), ("som", "spp"), ("som", "tog"), ("nom", "spp"))
+PAIRS = RECIPE_PAIRS
 SAME_TYPE = MODELS
 KEYS = ("recipe/win", "recipe/win_opponent")
 YARDSTICKS = ("random", "greedy-own")

@@ -46,7 +46,6 @@ from analysis.runs import (
     LABEL,
     MAIN_NUM_STEPS,
     MODELS,
-    NINF_STEPS,
     SCORE_KEY,
     curves_of,
     eval_traces,
@@ -69,6 +68,7 @@ from analysis.stats import (
     finals,
     mean_of_curves,
 )
+from somlab.config import NINF_STEPS
 
 ABOUT_EQUAL = 0.15
 """Two quantities are "about as many" when they differ by less than 15% of the larger; one is

@@ -26,10 +26,10 @@ import pandas as pd
 
 from analysis.source import current_source
 from analysis.stats import RunCurve, mean_of_curves
-from somlab.config import NUM_STEPS_DEFAULT
+from somlab.config import LEARNED_MODELS, NUM_STEPS_DEFAULT
 
 GAMES = ("coin", "recipe", "door")
-MODELS = ("som", "tog", "nom", "ipp", "spp")
+MODELS = LEARNED_MODELS
 LABEL = {
     "som": "SOM",
     "tog": "TOG",
@@ -42,7 +42,6 @@ LABEL = {
     "greedy-all": "greedy-all",
 }
 NINF_SWEEP = "ninf"
-NINF_STEPS = (1, 5, 10, 20)
 MAIN_NUM_STEPS = NUM_STEPS_DEFAULT
 """The number of inference steps of each game's main runs (the config default: the paper's 10,
 and 5 on Recipe)."""

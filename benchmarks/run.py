@@ -48,9 +48,10 @@ from benchmarks.throughput import (  # noqa: E402
     set_deadline,
     wait_until_quiet,
 )
+from somlab.config import GAME_NAMES, LEARNED_MODELS  # noqa: E402
 
-GAMES = ("coin", "recipe", "door")
-MODELS = ("som", "tog", "nom", "ipp", "spp")
+GAMES = GAME_NAMES
+MODELS = LEARNED_MODELS
 # Timed batches per repeat: a Door batch (5 learners) costs ~5x a Coin batch of the same
 # size, and Coin's batch (1024) is twice the others'.
 BATCHES = {"coin": 2, "recipe": 3, "door": 2}

@@ -16,7 +16,7 @@ import argparse
 import sys
 import time
 
-from somlab.config import ConfigError, RunConfig, apply_overrides
+from somlab.config import LEARNED_MODELS, ConfigError, RunConfig, apply_overrides
 from somlab.train import Trainer
 
 KEYS = ("train/reward", "coin/self", "coin/other", "coin/neither", "losses/entropy")
@@ -26,7 +26,7 @@ def main() -> int:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--name", required=True, help="label of this setting")
     p.add_argument("--minutes", type=float, default=8.0, help="wall-clock budget")
-    p.add_argument("--model", default="tog", choices=["som", "tog", "nom", "ipp", "spp"])
+    p.add_argument("--model", default="tog", choices=LEARNED_MODELS)
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--set", action="append", default=[], metavar="FIELD=VALUE")
     p.add_argument("--log", default=None, help="also append the lines to this file")

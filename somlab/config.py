@@ -12,6 +12,8 @@ import math
 from dataclasses import asdict, dataclass, field, fields
 from typing import Any
 
+# The registry of names: games, the learned models, each game's scripted players (its
+# yardsticks), the Recipe pairings and the inference-step sweep. Everything else imports them.
 GAME_NAMES = ("coin", "recipe", "door")
 LEARNED_MODELS = ("som", "tog", "nom", "ipp", "spp")
 SCRIPTED_MODELS = {
@@ -19,6 +21,11 @@ SCRIPTED_MODELS = {
     "recipe": ("random", "greedy-own"),
     "door": ("random", "greedy-own", "greedy-both"),
 }
+RECIPE_PAIRS = (("som", "nom"), ("som", "ipp"), ("som", "spp"), ("som", "tog"), ("nom", "spp"))
+"""The Recipe pairings of the paper's Figure 4 (slot 0 against slot 1), beside every model
+against itself."""
+NINF_STEPS = (1, 5, 10, 20)
+"""SOM's inference-step counts of the paper's Figure 7 (the ``ninf`` sweep)."""
 HIDDEN_DEFAULT = {"coin": 64, "recipe": 64, "door": 128}  # paper §4 "Training Details"
 NUM_STEPS_DEFAULT = {"coin": 10, "recipe": 5, "door": 10}
 """SOM's inference steps when ``inference.num_steps`` is 0: the paper's 10 (§4 "Training

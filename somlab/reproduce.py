@@ -22,17 +22,19 @@ from functools import partial
 from typing import Any
 
 from somlab import queue
-from somlab.config import NUM_STEPS_DEFAULT, RunConfig, apply_overrides
+from somlab.config import (
+    LEARNED_MODELS,
+    NINF_STEPS,
+    NUM_STEPS_DEFAULT,
+    RECIPE_PAIRS,
+    SCRIPTED_MODELS,
+    RunConfig,
+    apply_overrides,
+)
 from somlab.outbox import ServerAway
 
-MODELS = ("som", "tog", "nom", "ipp", "spp")
-RECIPE_PAIRS = (("som", "nom"), ("som", "ipp"), ("som", "spp"), ("som", "tog"), ("nom", "spp"))
-YARDSTICKS = {
-    "coin": ("random", "greedy-own", "greedy-both", "greedy-all"),
-    "recipe": ("random", "greedy-own"),
-    "door": ("random", "greedy-own", "greedy-both"),
-}
-NINF_STEPS = (1, 5, 10, 20)
+MODELS = LEARNED_MODELS
+YARDSTICKS = SCRIPTED_MODELS  # every scripted player of a game is run as a yardstick
 ABLATIONS = {
     # SOM and NOM on Coin under the paper's frame and reward timing, beside the defaults
     "paper-frame-timing": (

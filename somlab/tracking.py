@@ -29,7 +29,7 @@ import mlflow
 from mlflow.entities import Metric, RunTag
 from mlflow.tracking import MlflowClient
 
-from somlab.config import SCRIPTED_MODELS, RunConfig
+from somlab.config import LEARNED_MODELS, SCRIPTED_MODELS, RunConfig
 from somlab.outbox import Outbox
 
 CHECKPOINT_PATH = "checkpoints/latest.pt"
@@ -538,7 +538,7 @@ def load_checkpoint(run_id: str, device: str = "cpu") -> tuple[RunConfig, dict[s
     run_type = run.data.tags.get("somlab.type", "train")
     if run_type != "train":
         raise RunNotFound(f"run {run_id} is not a training run (somlab.type={run_type!r})")
-    if run.data.params.get("model", "") not in ("som", "tog", "nom", "ipp", "spp"):
+    if run.data.params.get("model", "") not in LEARNED_MODELS:
         model = run.data.params.get("model", "?")
         what = "a scripted player's run" if model in SCRIPTED_NAMES else "not a training run"
         raise RunNotFound(f"run {run_id} is {what} (model={model!r}); it has no networks")

@@ -3,13 +3,15 @@
 Each trial runs one grid point, least-run first; a point's repetitions use seeds 0, 1, ...
 (``--trials 8``: every point with two seeds)."""
 
+from somlab.config import NINF_STEPS
+
 GAME = "coin"
 MODEL = "som"
 EPISODES = 20_000
 METRIC = "train/reward"
 DIRECTION = "maximize"
 base_overrides = {"train.log_every": 2_000}
-GRID = {"inference.num_steps": [1, 5, 10, 20]}
+GRID = {"inference.num_steps": list(NINF_STEPS)}
 
 
 def space(trial) -> dict:

@@ -14,9 +14,10 @@ from __future__ import annotations
 
 from torch import nn
 
+from somlab.config import LEARNED_MODELS
 from somlab.models.network import PolicyNetwork
 
-MODEL_KINDS = ("som", "tog", "nom", "ipp", "spp")
+MODEL_KINDS = LEARNED_MODELS
 
 
 class Agent(nn.Module):
