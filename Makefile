@@ -36,7 +36,11 @@ format: $(STAMP)
 test: lint
 	$(BIN)/python -m pytest
 
+# MLflow 3 opens in its GenAI view: workflowType=machine_learning shows the training runs.
+# A busy machine answers uvicorn's 5 s health check late: allow it 120 s.
 ui: $(STAMP)
+	@echo "MLflow UI: http://$(HOST):$(PORT)/#/experiments?workflowType=machine_learning (charts: Step = episodes)"
+	UVICORN_TIMEOUT_WORKER_HEALTHCHECK=$${UVICORN_TIMEOUT_WORKER_HEALTHCHECK:-120} \
 	$(BIN)/mlflow ui --backend-store-uri "$${MLFLOW_TRACKING_URI:-sqlite:///$(HOME_DIR)/mlflow.db}" \
 		--host $(HOST) --port $(PORT)
 

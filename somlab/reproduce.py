@@ -243,12 +243,17 @@ def _job_study(storage, profile: str):
     import optuna
 
     optuna.logging.set_verbosity(optuna.logging.WARNING)
-    return optuna.create_study(
+    study = optuna.create_study(
         study_name=f"reproduce-{profile}",
         storage=storage,
         load_if_exists=True,
         direction="minimize",
     )
+    if "note" not in study.user_attrs:  # what optuna-dashboard shows beside the studies
+        study.set_user_attr(
+            "note", f"the job queue of somlab reproduce --profile {profile}, not an optimisation"
+        )
+    return study
 
 
 def sync_queue(study, jobs: list[Job]) -> dict[str, str]:

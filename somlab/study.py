@@ -100,6 +100,8 @@ def _parent_run(study_name: str, game: str) -> str:
             "somlab.type": "study",
             "somlab.study": study_name,
             "git_commit": tracking.git_commit(),
+            tracking.NOTE_TAG: f"Optuna study {study_name} on {game}: each trial is a "
+            "child run below it; optuna-dashboard (make dashboard) shows the study.",
         },
     )
     return run.info.run_id
@@ -357,6 +359,7 @@ def run_study(
         direction=module.DIRECTION,
     )
     parent = _parent_run(study_name, game or module.GAME)
+    study.set_metric_names([module.METRIC])  # optuna-dashboard's name for the value
     study.set_user_attr("module", name)
     study.set_user_attr("mlflow_parent_run", parent)
     study.set_user_attr("prune", prune)
