@@ -370,16 +370,16 @@ def run_profile(args: argparse.Namespace) -> None:
         "games/base.py:observe_sparse",
         "games/base.py:step",
         "somlab/metrics.py:batch_metrics",
-        "somlab/train.py:update_learners",
-        "somlab/train.py:update_pool",
-        "somlab/train.py:pool_outputs",
+        "somlab/learner.py:update_learners",
+        "somlab/learner.py:update_pool",
+        "somlab/learner.py:pool_outputs",
         "models/pool.py:unroll",
         "models/pool.py:input_gates",
         "models/sparse.py:sparse_matmul",
         "models/pool.py:heads",
         "models/pool.py:forward",
         "models/pool.py:backward",
-        "somlab/train.py:pool_sequences",
+        "somlab/learner.py:pool_sequences",
     ):
         if key in cum:
             print(f"  {key:<42}{cum[key]:>7.3f} s {100 * cum[key] / timing.seconds:>5.1f}%")

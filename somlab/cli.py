@@ -240,7 +240,7 @@ def cmd_reproduce(args: argparse.Namespace) -> int:
         _fail(f"--workers must be >= 0, got {args.workers}")
     _check_storage(args.storage)
     out = reproduce.reproduce(
-        args.profile, args.storage, args.workers, args.dry_run, args.figures_dir
+        args.profile, args.storage, args.workers, args.dry_run, args.figures_dir, args.stop
     )
     if not args.dry_run and not out.get("queued"):
         import analysis
@@ -278,6 +278,7 @@ def cmd_study(args: argparse.Namespace) -> int:
             overrides=args.set,
             heartbeat_interval=args.heartbeat,
             grace_period=args.grace,
+            stop=args.stop,
         )
     except ConfigError as err:
         _fail(str(err))
@@ -306,7 +307,7 @@ def cmd_worker(args: argparse.Namespace) -> int:
     storage = args.storage or default_storage()
     if "://" not in storage and not os.path.exists(storage):
         _fail(f"no queue at {storage}: queue runs first (somlab study/reproduce --workers 0)")
-    beat = {"heartbeat_interval": args.heartbeat, "grace_period": args.grace}
+    beat = {"heartbeat_interval": args.heartbeat, "grace_period": args.grace, "stop": args.stop}
     try:
         return _work(args, storage, beat)
     except ServerAway as err:  # its ticket is queued again, for this worker or another
@@ -314,7 +315,7 @@ def cmd_worker(args: argparse.Namespace) -> int:
         return 1
 
 
-def _work(args: argparse.Namespace, storage: str, beat: dict[str, int]) -> int:
+def _work(args: argparse.Namespace, storage: str, beat: dict[str, Any]) -> int:
     from somlab import reproduce
 
     if args.profile is not None:

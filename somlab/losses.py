@@ -5,7 +5,7 @@ IPP/SPP's action-prediction cross-entropy, over own-turn sequences ``[K, N]``
 (:class:`~somlab.rollout.Sequences`). Every term is a masked mean over the valid turns:
 over all of them for one learner (the reference backend, :mod:`somlab.reference`), or one
 mean per agent with ``dim=(0, 2)`` over a pool's ``[K, P, N]`` sequences (the pooled
-backend, :mod:`somlab.train`). :func:`draw_minibatches` is the update's plan of minibatches,
+backend, :mod:`somlab.learner`). :func:`draw_minibatches` is the update's plan of minibatches,
 drawn the same way by both.
 """
 

@@ -11,7 +11,7 @@ After the batch, each learner takes its update on its own turns with its own
 ``torch.optim.Adam`` (:func:`update_agent`; the losses of :mod:`somlab.losses`).
 
 This is the method as the paper writes it, and the place to change it. The default
-``"pooled"`` backend (:func:`somlab.rollout.play_batch`, :class:`somlab.train.PooledBackend`)
+``"pooled"`` backend (:func:`somlab.rollout.play_batch`, :class:`somlab.learner.PooledBackend`)
 computes the same numbers with the agents of one kind stacked; tests/test_backends.py checks
 the two against each other through the interface both offer (:class:`ReferenceBackend`).
 

@@ -299,7 +299,9 @@ def sync_queue(study, jobs: list[Job]) -> dict[str, str]:
     return state
 
 
-def run_job(job: Job, run_ids: dict[str, str], progress: Any = None, profile: str = "") -> str:
+def run_job(
+    job: Job, run_ids: dict[str, str], progress: Any = None, profile: str = "", stop: Any = None
+) -> str:
     from somlab.runs import eval_run, train_run
 
     tags = dict(job.tags, **{"somlab.job": job.key})
@@ -312,7 +314,11 @@ def run_job(job: Job, run_ids: dict[str, str], progress: Any = None, profile: st
         run_id, _ = eval_run(source, job.episodes, progress=progress, extra_tags=tags)
     else:
         run_id, _ = train_run(
-            job.config(), progress=progress, extra_tags=tags, resume=_unfinished_run(job)
+            job.config(),
+            progress=progress,
+            extra_tags=tags,
+            resume=_unfinished_run(job),
+            stop=stop,
         )
     return run_id
 
@@ -367,6 +373,7 @@ def work(
     show_progress: bool = True,
     heartbeat_interval: int = 60,
     grace_period: int = 180,
+    stop: Any = None,
 ) -> int:
     """One worker (:func:`somlab.queue.drain`): runs the profile's queued jobs until none is
     waiting or running; returns how many it ran. An evaluation whose training run another
@@ -409,7 +416,7 @@ def work(
         if bar is not None:
             bar.set_description(job.key)
         try:
-            run_id = run_job(job, finished_run_ids(study), bar, profile)
+            run_id = run_job(job, finished_run_ids(study), bar, profile, stop)
         except ServerAway:  # checkpointed: queued again, a retry continues the run
             queue.retry(study, queue.stored(study, trial), JOB)
             raise
@@ -534,16 +541,18 @@ def probe_rate(config: RunConfig, threads: int, retries: int = 1) -> tuple[float
     return best, share
 
 
-def measure_throughput(jobs: list[Job], workers: int = 1, threads: int = 1) -> Throughput:
+def measure_throughput(
+    jobs: list[Job], workers: int = 1, threads: int = 1, read_runs: bool = True
+) -> Throughput:
     """The rates of every (game, model) of ``jobs``: the median ``perf/episodes_per_s`` of
-    finished runs where MLflow has them, else a probe (:func:`probe_rate`) on ``threads``
-    threads. With several workers, the heaviest probed run is also timed ``workers`` times at
-    once in as many processes, and the probed rates are scaled by the slowdown this shows
-    (workers share memory bandwidth and caches even with a core each)."""
+    finished runs where MLflow has them (``read_runs``), else a probe (:func:`probe_rate`)
+    on ``threads`` threads. With several workers, the heaviest probed run is also timed
+    ``workers`` times at once in as many processes, and the probed rates are scaled by the
+    slowdown this shows (workers share memory bandwidth and caches even with a core each)."""
     from somlab import tracking
 
     rates: dict[tuple[str, str], float] = {}
-    for game in ("coin", "recipe", "door"):
+    for game in ("coin", "recipe", "door") if read_runs else ():
         frame = tracking.runs_frame(game)
         if len(frame) and "metrics.perf/episodes_per_s" in frame:
             for model, value in frame.groupby("params.model")["metrics.perf/episodes_per_s"]:
@@ -587,6 +596,7 @@ def reproduce(
     workers: int = 1,
     dry_run: bool = False,
     figures_dir: str | None = None,
+    stop: Any = None,
 ) -> dict[str, Any]:
     """Prints the plan and ETA and drains the queue with ``workers`` processes (0: only
     queues the jobs, for ``somlab worker`` processes started elsewhere). Returns the
@@ -596,18 +606,22 @@ def reproduce(
     from somlab import tracking
     from somlab.cpu import BUSY_LIMIT
 
-    tracking.setup()
+    if not dry_run:
+        tracking.setup()
     storage_url = storage_url or queue.default_storage()
     figures_dir = figures_dir or figures_home(profile)
     jobs = plan(profile)
-    study = _job_study(queue.open_storage(storage_url), profile)
-    state = sync_queue(study, jobs)
+    if dry_run:  # reads the queue and the store where they exist; writes nothing
+        study, state = None, _queue_state(storage_url, profile)
+    else:
+        study = _job_study(queue.open_storage(storage_url), profile)
+        state = sync_queue(study, jobs)
     cpus = len(os.sched_getaffinity(0))
     threads = max(1, cpus // max(1, workers))
     if profile == "smoke":
         measured = Throughput({})
     else:
-        measured = measure_throughput(jobs, workers, threads)
+        measured = measure_throughput(jobs, workers, threads, read_runs=_store_exists())
     table, left_s = describe(jobs, state, measured.rates)
     print(f"profile {profile}: {len(jobs)} runs, {len(left_s)} left; queue {storage_url}")
     print(table)
@@ -650,7 +664,7 @@ def reproduce(
         )
         return {"jobs": len(jobs), "left": len(left_s), "eta_s": eta, "queued": True}
     if workers == 1:
-        work(profile, storage_url)
+        work(profile, storage_url, stop=stop)
     else:
         import multiprocessing as mp
 
@@ -678,6 +692,39 @@ def reproduce(
         "plan": plan_params(profile, jobs),
         "figures_dir": figures_dir,
     }
+
+
+def _queue_state(storage_url: str, profile: str) -> dict[str, str]:
+    """``{job key: state}`` of an existing queue, without creating or changing one."""
+    import optuna
+    from optuna.trial import TrialState
+
+    if "://" not in storage_url and not os.path.exists(storage_url):
+        return {}
+    optuna.logging.set_verbosity(optuna.logging.WARNING)
+    try:
+        study = optuna.load_study(
+            study_name=f"reproduce-{profile}", storage=queue.open_storage(storage_url)
+        )
+    except KeyError:
+        return {}
+    state: dict[str, str] = {}
+    for t in study.get_trials(deepcopy=False):
+        key = t.user_attrs.get(JOB)
+        if key is not None and state.get(key) != "COMPLETE" and t.state != TrialState.FAIL:
+            state[key] = t.state.name
+    return state
+
+
+def _store_exists() -> bool:
+    """Whether the MLflow store can be read without creating it (a local SQLite file that
+    is not there yet holds no runs)."""
+    from somlab import tracking
+
+    uri = tracking.tracking_uri()
+    if uri.startswith("sqlite:///"):
+        return os.path.exists(uri.removeprefix("sqlite:///").split("?", 1)[0])
+    return True
 
 
 def plan_params(profile: str, jobs: list[Job]) -> dict[str, Any]:

@@ -186,7 +186,7 @@ def _resume_point(study, frozen) -> tuple[RunConfig, tuple[str, dict[str, Any]]]
     return config, (run_id, state)
 
 
-def _objective(study, module, parent: str):
+def _objective(study, module, parent: str, stop=None):
     import mlflow
     import optuna
 
@@ -220,6 +220,7 @@ def _objective(study, module, parent: str):
                 run_name=f"{config.run_name}-{study.study_name}-t{trial.number}",
                 resume=resume[1] if resume else None,
                 on_start=on_start,
+                stop=stop,
             )
         except (KeyboardInterrupt, ServerAway):  # checkpointed: a retry continues it
             retry_stale(study, queue.stored(study, trial))
@@ -274,10 +275,13 @@ def work(
     threads: int = 0,
     heartbeat_interval: int = 60,
     grace_period: int = 180,
+    stop: Any = None,
 ) -> int:
     """One worker: runs the study's queued trials until none is waiting or running (it
     waits for other workers' trials, which may die and be retried). Returns how many trials
-    it finished. Any number of workers, on any machines sharing the storage, may run."""
+    it finished. Any number of workers, on any machines sharing the storage, may run.
+    ``stop`` (the CLI's :class:`~somlab.stop.StopRequest`) stops a trial's training after its
+    current batch, checkpointed; the trial is queued again."""
     import optuna
     import torch
 
@@ -297,7 +301,8 @@ def work(
         pruner=_pruner(attrs.get("prune", True)),
     )
     parent = attrs["mlflow_parent_run"]
-    finished = queue.drain(study, _objective(study, module, parent), TICKET, "://" in storage_url)
+    objective = _objective(study, module, parent, stop)
+    finished = queue.drain(study, objective, TICKET, "://" in storage_url)
     _finish_parent(parent)  # the queue is empty: whichever worker sees it first closes it
     return finished
 
@@ -324,6 +329,7 @@ def run_study(
     heartbeat_interval: int = 60,
     grace_period: int = 180,
     prune: bool = True,
+    stop: Any = None,
 ) -> Any:
     """Runs study ``name`` until ``trials`` more trials have finished than had before
     (creating the study if new), with ``workers`` processes; returns the study. With
@@ -370,7 +376,7 @@ def run_study(
     if workers == 0:
         return study
     if workers == 1:
-        work(*args, 0, *beat)
+        work(*args, 0, *beat, stop=stop)
     else:
         import multiprocessing as mp
 

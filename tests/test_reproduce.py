@@ -179,6 +179,7 @@ def test_the_dry_run_says_the_eta_where_to_watch_and_where_the_figures_go(tmp_pa
     assert "MLflow UI" in text
     assert f"{tmp_path.resolve() / 'figures' / 'smoke'}" in text
     assert not (tmp_path / "figures").exists()  # a dry run draws nothing
+    assert sorted(p.name for p in tmp_path.iterdir()) == [], "a dry run wrote files"
 
 
 def test_the_throughput_probe_times_every_learned_run_and_workers_side_by_side(

@@ -23,8 +23,10 @@ import torch
 import torch.nn.functional as F
 
 from somlab.config import ConfigError, GameConfig, RunConfig, apply_overrides
+from somlab.factories import draw_agent_ids
 from somlab.games import make
 from somlab.games.door import DoorGame
+from somlab.learner import PooledBackend
 from somlab.models import pool
 from somlab.models.agents import Agent
 from somlab.models.inference import goal_log_likelihoods, update_log_posterior
@@ -34,7 +36,7 @@ from somlab.models.sparse import sparse_rows
 from somlab.reference import ReferenceBackend, StepRecord
 from somlab.reference import play_batch as reference_play_batch
 from somlab.rollout import InferenceSettings, Rollout, initial_estimate
-from somlab.train import PooledBackend, Trainer, draw_agent_ids
+from somlab.train import Trainer
 from tests.models import single_thread  # noqa: F401 (autouse fixture)
 
 H = 16
