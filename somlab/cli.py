@@ -578,21 +578,7 @@ def parser() -> argparse.ArgumentParser:
         metavar="FIELD=VALUE",
         help="override a config field of every trial (repeatable)",
     )
-    st.add_argument(
-        "--heartbeat",
-        type=int,
-        default=60,
-        metavar="S",
-        help="database storage: seconds between a running trial's heartbeats (default 60)",
-    )
-    st.add_argument(
-        "--grace",
-        type=int,
-        default=180,
-        metavar="S",
-        help="database storage: a trial silent this long is failed and retried, "
-        "continuing its MLflow run (default 180)",
-    )
+    _heartbeat_options(st)
     st.set_defaults(func=cmd_study)
 
     w = sub.add_parser(
@@ -616,20 +602,7 @@ def parser() -> argparse.ArgumentParser:
     w.add_argument(
         "--threads", type=int, default=0, help="torch threads (default 0: torch's own choice)"
     )
-    w.add_argument(
-        "--heartbeat",
-        type=int,
-        default=60,
-        metavar="S",
-        help="database storage: seconds between a running run's heartbeats (default 60)",
-    )
-    w.add_argument(
-        "--grace",
-        type=int,
-        default=180,
-        metavar="S",
-        help="database storage: a run silent this long is failed and retried (default 180)",
-    )
+    _heartbeat_options(w)
     w.set_defaults(func=cmd_worker)
 
     f = sub.add_parser(
@@ -663,6 +636,25 @@ def parser() -> argparse.ArgumentParser:
     x.add_argument("--out", required=True, metavar="DIR", help="the export folder to write")
     x.set_defaults(func=cmd_export)
     return p
+
+
+def _heartbeat_options(p: argparse.ArgumentParser) -> None:
+    """``--heartbeat`` and ``--grace``: how a database storage finds a dead worker."""
+    p.add_argument(
+        "--heartbeat",
+        type=int,
+        default=60,
+        metavar="S",
+        help="database storage: seconds between a running trial's heartbeats (default 60)",
+    )
+    p.add_argument(
+        "--grace",
+        type=int,
+        default=180,
+        metavar="S",
+        help="database storage: a trial silent this long is failed and retried, "
+        "continuing its MLflow run (default 180)",
+    )
 
 
 def _stop_handler(stop: StopRequest):

@@ -26,6 +26,7 @@ from optuna.trial import TrialState
 
 from somlab.queue import open_storage
 from somlab.study import TICKET, run_study
+from tests.test_study_workers import TINY
 
 PG_URL = os.environ.get("SOMLAB_TEST_POSTGRES_URL", "")
 pytestmark = [
@@ -36,14 +37,6 @@ pytestmark = [
         "a throwaway PostgreSQL server (as .ci/run does)",
     ),
 ]
-TINY = {
-    "train.batch_size": 8,
-    "net.hidden_size": 8,
-    "train.log_every": 8,
-    "train.ppo_epochs": 1,
-    "train.ppo_minibatches": 1,
-    "train.threads": 1,
-}
 SERVER_START_S = 300  # PostgreSQL schema migrations; ~90 s on a busy 2-core machine
 WORKER_S = 600
 
