@@ -26,7 +26,7 @@ import pytest
 import torch
 from mlflow.tracking import MlflowClient
 
-from somlab import cli, tracking, train
+from somlab import cli, learner, tracking, train
 from somlab.config import RunConfig, apply_overrides
 
 SMALL = [
@@ -225,7 +225,7 @@ def test_a_nan_fails_the_run_and_keeps_the_last_good_checkpoint(project, monkeyp
     loss is; then ``--resume`` (a FAILED run is resumable) finishes the run from episode 8.
     """
     batches = itertools.count(1)
-    real_play = train.play_batch
+    real_play = learner.play_batch
 
     def poisoned(*args, **kwargs):
         rollout = real_play(*args, **kwargs)
@@ -233,7 +233,7 @@ def test_a_nan_fails_the_run_and_keeps_the_last_good_checkpoint(project, monkeyp
             rollout.rewards = torch.full_like(rollout.rewards, math.nan)
         return rollout
 
-    monkeypatch.setattr(train, "play_batch", poisoned)
+    monkeypatch.setattr(learner, "play_batch", poisoned)  # the pooled backend's rollout
     argv = ["train", "--game", "coin", "--model", "nom", "--seed", "5", "--episodes", "32"]
     argv += [a for s in SMALL for a in ("--set", s)]
     capsys.readouterr()
