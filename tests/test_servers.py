@@ -298,8 +298,8 @@ def test_runs_train_through_a_tracking_server_outage(servers, on_servers, tmp_pa
     server, _ = servers
     uri, storage = on_servers
     name = f"t-{uuid.uuid4().hex[:12]}"
-    episodes, every = 16384, 256
-    over = dict(TINY, **{"train.log_every": every, "train.checkpoint_every": 2048})
+    episodes, every = 4096, 128  # a run may end during the outage: it then waits for it
+    over = dict(TINY, **{"train.log_every": every, "train.checkpoint_every": 1024})
     run_study("inference", 2, 0, storage, name, episodes=episodes, overrides=over, prune=False)
     procs = [start_worker(tmp_path / f"w{i}", uri, storage, name) for i in range(2)]
     client = MlflowClient(uri)
