@@ -36,8 +36,10 @@ from somlab.models.sparse import sparse_rows
 from somlab.reference import ReferenceBackend, StepRecord
 from somlab.reference import play_batch as reference_play_batch
 from somlab.rollout import InferenceSettings, Rollout, initial_estimate
-from somlab.train import Trainer
 from tests.models import single_thread  # noqa: F401 (autouse fixture)
+from tests.models.test_pool import make_agents as noisy_agents
+from tests.test_backends import short_run as backend_run
+from tests.test_backends import train
 
 H = 16
 EXACT = InferenceSettings(method="exact")
@@ -53,16 +55,11 @@ def game_dims(name: str) -> tuple[int, int, int]:
 
 
 def make_agents(kinds: list[str], dims: tuple[int, int, int], seed: int = 0) -> list[Agent]:
-    """Agents with noise on every parameter, and the goal inputs and policy scaled up so
-    that the candidate goal changes the action distribution (a posterior far from flat)."""
-    torch.manual_seed(seed)
-    D, G, A = dims
-    agents = [Agent(k, D, G, A, H) for k in kinds]
-    noise = gen(seed + 1)
+    """test_pool's noisy agents, with the goal inputs and policy scaled up so that the
+    candidate goal changes the action distribution (a posterior far from flat)."""
+    agents = noisy_agents(kinds, dims, seed)
     with torch.no_grad():
         for agent in agents:
-            for p in agent.parameters():
-                p.add_(0.3 * torch.randn(p.shape, generator=noise))
             agent.net.w_in.weight.mul_(2.0)
             agent.net.policy.weight.mul_(3.0)
     return agents
@@ -328,28 +325,8 @@ def test_both_backends_learn_the_same_from_exact_batches():
 
 
 def short_run(game: str, backend: str, **over) -> RunConfig:
-    base = {
-        "episodes": 48,
-        "train.backend": backend,
-        "train.batch_size": 16,
-        "train.log_every": 16,
-        "train.ppo_minibatches": 2,
-        "net.hidden_size": 16,
-        "inference.method": "exact",
-    }
-    base.update(over)
-    return apply_overrides(RunConfig(game=game, model="som"), base)
-
-
-def train(config: RunConfig) -> tuple[Trainer, list[tuple[int, dict[str, float]]]]:
-    history: list[tuple[int, dict[str, float]]] = []
-
-    def log(metrics: dict[str, float], step: int) -> None:
-        history.append((step, {k: v for k, v in metrics.items() if "perf/" not in k}))
-
-    trainer = Trainer(config, log=log)
-    trainer.run()
-    return trainer, history
+    """tests/test_backends.py's short SOM run, with exact inference."""
+    return backend_run(game, "som", backend, **{"inference.method": "exact", **over})
 
 
 @pytest.mark.parametrize(
