@@ -491,10 +491,9 @@ class TrainingRun:
 
     def end(self, status: str = "FINISHED") -> None:
         """Ends the run with ``status`` once everything waiting has been delivered (on a
-        tracking server that is away: up to :func:`outage_limit_s`, then
-        :class:`~somlab.outbox.ServerAway`)."""
+        tracking server that is away: waits up to :func:`outage_limit_s`, then
+        :class:`~somlab.outbox.ServerAway`); ``mlflow.end_run`` sets the status."""
         if self.outbox is not None:
-            self._send(self.client.set_terminated, self.run_id, status)
             self.outbox.drain()
             self.local_checkpoint.unlink(missing_ok=True)
         mlflow.end_run(status=status)
