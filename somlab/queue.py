@@ -13,24 +13,34 @@ tickets, held by a storage that every worker can reach.
   journal file, a worker fails the trials of dead processes of its own host. Either way the
   ticket is queued again with the same parameters (:func:`retry`), and its retry continues
   the dead attempt's MLflow run from its last checkpoint.
+- **A database that restarts.** On a database, every storage call that fails because the
+  server cannot be reached is retried (:class:`_Reconnecting`): a worker rides out a
+  PostgreSQL restart and loses no ticket and no result, up to ``SOMLAB_DB_OUTAGE_S``.
 - **One worker loop** (:func:`drain`): take a waiting ticket and run it; while only other
   workers' tickets run, wait (they may die and come back as retries); stop when none is left.
 
 The few calls into Optuna's private API (reading and setting a stored trial's state by id)
 are wrapped here, in :func:`stored` and :func:`set_state`: Optuna's public API gives no way
-to fail another process's RUNNING trial, which a queue shared by processes needs.
+to fail another process's RUNNING trial, which a queue shared by processes needs. The
+database storage's retries wrap the calls that Optuna's cache makes into it, private ones
+included (:data:`_STORAGE_CALLS`).
 """
 
 from __future__ import annotations
 
 import copy
+import functools
 import os
 import socket
+import sys
+import threading
 import time
 from collections.abc import Callable, Sequence
 from typing import Any
 
-from optuna.storages import JournalStorage, RDBStorage
+from optuna.exceptions import StorageInternalError, UpdateFinishedTrialError
+from optuna.storages import BaseStorage, JournalStorage, RDBStorage
+from optuna.storages._heartbeat import BaseHeartbeat
 
 POLL_S = 1.0
 """Longest wait between two looks at the queue while only other workers' tickets run."""
@@ -54,7 +64,102 @@ def _refuse_fresh_trial(template_trial) -> None:
         raise NoQueuedTrial("no queued trial is waiting (another worker took the last one)")
 
 
-class _QueueOnlyRDBStorage(RDBStorage):
+DB_OUTAGE_S = 900.0
+"""How long a worker waits for an unreachable database (``SOMLAB_DB_OUTAGE_S`` overrides)."""
+
+
+def lost_database(err: BaseException) -> bool:
+    """Whether a storage error says the database could not be reached (a restart, the
+    network, no free connection), as opposed to refusing a write (a bug, or a race that
+    Optuna reports itself)."""
+    from sqlalchemy.exc import InterfaceError, OperationalError
+
+    cause = err.__cause__ if isinstance(err, StorageInternalError) else err
+    return isinstance(cause, OperationalError | InterfaceError)
+
+
+_IN_CALL = threading.local()  # only the outermost storage call retries: calls nest
+
+
+def _reconnecting(name: str, call: Callable) -> Callable:
+    @functools.wraps(call)
+    def retried(self, *args, **kwargs):
+        depth = getattr(_IN_CALL, "n", 0)
+        if depth:
+            return call(self, *args, **kwargs)
+        limit = float(os.environ.get("SOMLAB_DB_OUTAGE_S", DB_OUTAGE_S))
+        lost_at, wait, tries = None, 1.0, 0
+        while True:
+            _IN_CALL.n = 1
+            try:
+                result = call(self, *args, **kwargs)
+            except UpdateFinishedTrialError:
+                if name == "set_trial_state_values" and tries:
+                    return True  # the lost answer's write went through
+                raise
+            except Exception as err:
+                if not lost_database(err):
+                    raise
+                now = time.monotonic()
+                if lost_at is None:
+                    lost_at = now
+                    print(
+                        f"somlab: the study's database is unreachable ({name}); retrying for "
+                        f"up to {limit:.0f} s",
+                        file=sys.stderr,
+                        flush=True,
+                    )
+                if now - lost_at + wait > limit:
+                    raise
+                time.sleep(wait)
+                wait, tries = min(2 * wait, 30.0), tries + 1
+                continue
+            finally:
+                _IN_CALL.n = 0
+            if lost_at is not None:
+                print(
+                    f"somlab: the study's database is back after "
+                    f"{time.monotonic() - lost_at:.0f} s",
+                    file=sys.stderr,
+                    flush=True,
+                )
+            return result
+
+    return retried
+
+
+_STORAGE_CALLS = sorted(
+    {
+        name
+        for base in (BaseStorage, BaseHeartbeat)
+        for name, value in vars(base).items()
+        if callable(value) and not name.startswith("__") and name != "remove_session"
+    }
+    # the calls that Optuna's cache in front of a database storage makes past the public ones
+    | {"_create_new_trial", "_set_trial_param", "_get_best_trial_id", "_get_trials"}
+)
+
+
+class _ReconnectingRDBStorage(RDBStorage):
+    """A database storage whose calls ride out an unreachable database: a call that fails
+    with :func:`lost_database` is repeated after a backoff (1 s, doubling to 30 s) until it
+    goes through, for at most ``SOMLAB_DB_OUTAGE_S`` seconds, then raises. The engine pings
+    a connection before using it (Optuna's default), so once the server is back the next
+    try gets a fresh one.
+
+    A write whose answer was lost may have been applied. Setting a trial's final state is
+    then seen to be done (its retry would raise :class:`UpdateFinishedTrialError`); a
+    popped ticket whose answer was lost stays RUNNING without a worker, and the heartbeat
+    queues it again. An outage longer than the grace period does the same to the running
+    tickets: they go to the first worker that looks, and continue from their checkpoints.
+    """
+
+
+for _name in _STORAGE_CALLS:
+    setattr(_ReconnectingRDBStorage, _name, _reconnecting(_name, getattr(RDBStorage, _name)))
+
+
+class _QueueOnlyRDBStorage(_ReconnectingRDBStorage):
     """An RDB storage on which ``study.ask()`` only pops enqueued trials. Optuna's cache in
     front of an RDB storage creates trials through ``_create_new_trial``."""
 
@@ -89,7 +194,7 @@ def open_storage(
     from optuna.storages.journal import JournalFileBackend
 
     if "://" in url:
-        rdb = _QueueOnlyRDBStorage if queue_only else RDBStorage
+        rdb = _QueueOnlyRDBStorage if queue_only else _ReconnectingRDBStorage
         return rdb(
             url,
             heartbeat_interval=heartbeat_interval,

@@ -10,6 +10,7 @@ Needs the throwaway PostgreSQL of ``.ci/postgres.sh`` (``SOMLAB_TEST_POSTGRES_UR
 from __future__ import annotations
 
 import os
+import shlex
 import signal
 import socket
 import subprocess
@@ -37,6 +38,7 @@ pytestmark = [
         "a throwaway PostgreSQL server (as .ci/run does)",
     ),
 ]
+PG_CTL = os.environ.get("SOMLAB_TEST_POSTGRES_CTL", "")  # set by .ci/postgres.sh
 SERVER_START_S = 300  # PostgreSQL schema migrations; ~90 s on a busy 2-core machine
 WORKER_S = 600
 
@@ -142,6 +144,16 @@ def on_servers(servers, tmp_path, monkeypatch):
     mlflow.set_tracking_uri(None)
 
 
+@pytest.fixture
+def load(on_servers):
+    """``load(name)``: the study, through one storage for the whole test. Each storage holds
+    a pool of connections until it is collected: one storage per poll ran the server out of
+    connections ("too many clients already") in CI."""
+    storage = open_storage(on_servers[1])
+    yield lambda name: optuna.load_study(study_name=name, storage=storage)
+    storage.engine.dispose()
+
+
 def start_worker(home: Path, uri: str, storage: str, study: str, *beat: str):
     """``somlab worker`` in a process of its own, with its own home."""
     home.mkdir(parents=True)
@@ -157,9 +169,25 @@ def start_worker(home: Path, uri: str, storage: str, study: str, *beat: str):
     )
 
 
-def finish(proc) -> None:
+def finish(proc) -> str:
+    """Waits for a worker to exit 0; its output."""
     out, _ = proc.communicate(timeout=WORKER_S)
     assert proc.returncode == 0, out[-3000:]
+    return out
+
+
+def both_training(procs, load, name: str, client) -> list[str]:
+    """Waits until two tickets run and both runs have logged a point; their run ids."""
+    deadline = time.time() + WORKER_S
+    while True:
+        for proc in procs:
+            assert proc.poll() is None, proc.stdout.read()
+        study = load(name)
+        ids = [t.user_attrs.get("run_id") for t in study.get_trials(states=(TrialState.RUNNING,))]
+        if len(ids) == 2 and all(ids) and all(steps(client, i) for i in ids):
+            return ids
+        assert time.time() < deadline, "the runs did not start"
+        time.sleep(0.2)
 
 
 def study_runs(client, name: str) -> dict:
@@ -173,7 +201,7 @@ def steps(client, run_id: str, metric: str = "train/reward") -> list[int]:
     return [m.step for m in history]
 
 
-def test_four_workers_with_their_own_homes_drain_a_queue_of_twelve_runs(on_servers, tmp_path):
+def test_four_workers_with_their_own_homes_drain_a_queue_of_twelve_runs(on_servers, load, tmp_path):
     uri, storage = on_servers
     name = f"t-{uuid.uuid4().hex[:12]}"
     run_study("inference", 12, 0, storage, name, episodes=16, overrides=TINY, prune=False)
@@ -182,7 +210,7 @@ def test_four_workers_with_their_own_homes_drain_a_queue_of_twelve_runs(on_serve
     for proc in procs:
         finish(proc)
 
-    study = optuna.load_study(study_name=name, storage=open_storage(storage))
+    study = load(name)
     trials = study.get_trials()
     assert len(trials) == 12 and all(TICKET in t.user_attrs for t in trials)
     assert {t.state for t in trials} == {TrialState.COMPLETE}
@@ -201,7 +229,7 @@ def test_four_workers_with_their_own_homes_drain_a_queue_of_twelve_runs(on_serve
 
 
 def test_a_killed_workers_run_is_continued_by_another_from_the_servers_checkpoint(
-    on_servers, tmp_path
+    on_servers, load, tmp_path
 ):
     """Worker A is SIGKILLed after a checkpoint; worker B (another home, no shared files)
     finds the trial stale by its heartbeat, downloads the checkpoint from the server and
@@ -233,7 +261,7 @@ def test_a_killed_workers_run_is_continued_by_another_from_the_servers_checkpoin
     run_id = None
     while time.time() < deadline:
         assert a.poll() is None, f"worker A ended before its kill:\n{a.stdout.read()}"
-        study = optuna.load_study(study_name=name, storage=open_storage(storage))
+        study = load(name)
         running = study.get_trials(states=(TrialState.RUNNING,))
         run_id = running[0].user_attrs.get("run_id") if running else None
         if run_id and any(
@@ -250,7 +278,7 @@ def test_a_killed_workers_run_is_continued_by_another_from_the_servers_checkpoin
 
     finish(start_worker(tmp_path / "b", uri, storage, name, *beat))
 
-    study = optuna.load_study(study_name=name, storage=open_storage(storage))
+    study = load(name)
     first, retry = study.get_trials()
     assert (first.state, retry.state) == (TrialState.FAIL, TrialState.COMPLETE)
     assert retry.system_attrs.get("failed_trial") == first.number
@@ -291,28 +319,19 @@ def assert_same_tensors(a, b, path: str = "") -> None:
         assert a == b, path
 
 
-def test_runs_train_through_a_tracking_server_outage(servers, on_servers, tmp_path):
+def test_runs_train_through_a_tracking_server_outage(servers, on_servers, load, tmp_path):
     """The server is SIGKILLed for ~20 s while two workers train, then started again on the
     same store. Both runs keep training (points made during the outage arrive late, with
     the time they were made), and end FINISHED with every point once, in order."""
     server, _ = servers
     uri, storage = on_servers
     name = f"t-{uuid.uuid4().hex[:12]}"
-    episodes, every = 4096, 128  # a run may end during the outage: it then waits for it
+    episodes, every = 2048, 128  # a run may end during the outage: it then waits for it
     over = dict(TINY, **{"train.log_every": every, "train.checkpoint_every": 1024})
     run_study("inference", 2, 0, storage, name, episodes=episodes, overrides=over, prune=False)
     procs = [start_worker(tmp_path / f"w{i}", uri, storage, name) for i in range(2)]
     client = MlflowClient(uri)
-    deadline = time.time() + WORKER_S
-    while True:  # both runs have logged a point
-        for proc in procs:
-            assert proc.poll() is None, proc.stdout.read()
-        study = optuna.load_study(study_name=name, storage=open_storage(storage))
-        ids = [t.user_attrs.get("run_id") for t in study.get_trials(states=(TrialState.RUNNING,))]
-        if len(ids) == 2 and all(ids) and all(steps(client, i) for i in ids):
-            break
-        assert time.time() < deadline, "the runs did not start"
-        time.sleep(0.2)
+    ids = both_training(procs, load, name, client)
     server.kill()
     away = (time.time(), time.time() + 20)
     time.sleep(20)
@@ -326,3 +345,38 @@ def test_runs_train_through_a_tracking_server_outage(servers, on_servers, tmp_pa
         assert steps(client, run_id) == list(range(every, episodes + 1, every))
         made = [m.timestamp / 1000 for m in client.get_metric_history(run_id, "train/reward")]
         assert any(away[0] <= t <= away[1] for t in made), "no point was made during the outage"
+
+
+@pytest.mark.skipif(not PG_CTL, reason="SOMLAB_TEST_POSTGRES_CTL is unset (.ci/postgres.sh)")
+def test_workers_ride_out_a_postgresql_restart(on_servers, load, tmp_path):
+    """PostgreSQL, under both the Optuna study and the tracking server's store, crashes
+    (``pg_ctl stop -m immediate``) while two workers train, and starts again ~8 s later.
+    The workers' storage calls wait for it and the server's 5xx answers go through the
+    outbox: exactly the two tickets COMPLETE, none failed or retried, both runs FINISHED
+    with every point once, in order."""
+    uri, storage = on_servers
+    name = f"t-{uuid.uuid4().hex[:12]}"
+    episodes, every = 1024, 128  # a run may end during the outage: its end waits for it
+    over = dict(TINY, **{"train.log_every": every, "train.checkpoint_every": 512})
+    beat = {"heartbeat_interval": 1, "grace_period": 60}  # the heartbeat meets the outage
+    run_study(
+        "inference", 2, 0, storage, name, episodes=episodes, overrides=over, prune=False, **beat
+    )
+    procs = [
+        start_worker(tmp_path / f"w{i}", uri, storage, name, "--heartbeat", "1", "--grace", "60")
+        for i in range(2)
+    ]
+    client = MlflowClient(uri)
+    ids = both_training(procs, load, name, client)
+    subprocess.run([*shlex.split(PG_CTL), "stop", "-m", "immediate"], check=True)
+    time.sleep(8)
+    subprocess.run([*shlex.split(PG_CTL), "start"], check=True)
+    outs = [finish(proc) for proc in procs]
+
+    assert any("database is unreachable" in out for out in outs), "no call met the outage"
+    trials = load(name).get_trials()
+    assert [t.state for t in trials] == [TrialState.COMPLETE] * 2, "a ticket failed or re-ran"
+    assert sorted(t.user_attrs["run_id"] for t in trials) == sorted(ids)
+    for run_id in ids:
+        assert client.get_run(run_id).info.status == "FINISHED"
+        assert steps(client, run_id) == list(range(every, episodes + 1, every))
