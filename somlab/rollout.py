@@ -336,6 +336,58 @@ def play_batch(
     return ro
 
 
+def exact_estimates(
+    ro: Rollout,
+    agents: list[Agent],
+    num_goals: int,
+    basis: torch.Tensor | None = None,
+    distinct_goals: bool = False,
+) -> torch.Tensor:
+    """What exact inference would have estimated on an already played batch: for every SOM
+    observer, the argmax of the posterior over the other's goal after each of the other's
+    actions, ``[T, B]`` as ``ro.estimate`` (−1 where no SOM observer updated). The actions
+    stay those played, whatever inference played them, so SGD's estimates and the exact
+    posterior are scored on the same rollouts (:func:`somlab.metrics.inference_outcome`).
+
+    The recurrences are :func:`play_batch`'s under ``inference.method = "exact"``: one
+    ``f_other`` state per candidate goal, a uniform prior; ``distinct_goals`` gives the
+    observer's own goal prior 0 instead (Coin draws two different goals). ``basis``: the
+    game's observation basis when the batch kept sparse rows (``ro.obs_rows``).
+    """
+    T, B = ro.actions.shape
+    dev = ro.actions.device
+    ar = torch.arange(B, device=dev)
+    hidden = agents[0].net.hidden
+    h = torch.zeros(B, 2, num_goals, hidden, device=dev)
+    c = torch.zeros_like(h)
+    goal_onehot = F.one_hot(ro.goals, num_goals).float()  # [B, 2, K]
+    log_post = torch.full((B, 2, num_goals), -math.log(num_goals), device=dev)
+    if distinct_goals:
+        log_post = F.log_softmax(log_post.masked_fill(goal_onehot.bool(), -math.inf), -1)
+    estimate = torch.full((T, B), -1, dtype=torch.long, device=dev)
+    groups = _Groups(agents, dev, basis if ro.obs_rows is not None else None)
+    with torch.no_grad():
+        for t in range(T):
+            observer = 1 - ro.acting[t]
+            obs = ro.obs_rows[t] if ro.obs_rows is not None else ro.obs[t]
+            for stack, rows, rg in groups.rows(ro.agent_ids[ar, observer]):
+                if stack.kind != "som":
+                    continue
+                slot = observer[rows]
+                saved = LSTMState(h[rows, slot], c[rows, slot])
+                log_lik, advanced = pool.goal_log_likelihoods(
+                    stack.net, rg, obs[rows], goal_onehot[rows, slot], saved, ro.actions[t, rows]
+                )
+                keep = ro.step_valid[t, rows, None]
+                z_old = log_post[rows, slot]
+                z_new = torch.where(keep, update_log_posterior(z_old, log_lik), z_old)
+                log_post[rows, slot] = z_new
+                h[rows, slot] = torch.where(keep[..., None], advanced.h, saved.h)
+                c[rows, slot] = torch.where(keep[..., None], advanced.c, saved.c)
+                estimate[t, rows] = z_new.argmax(-1)
+    return estimate
+
+
 def slot_sequences(ro: Rollout, slot: int, num_goals: int, sparse: bool = False) -> Sequences:
     """Slot ``slot``'s own turns as ``[K, B, ...]`` sequences (see module docstring); with
     ``sparse`` (and ``ro.obs_rows`` recorded) ``obs`` is :class:`SparseRows`."""

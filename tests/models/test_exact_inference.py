@@ -35,7 +35,7 @@ from somlab.models.pool import group_rows, stack_agents
 from somlab.models.sparse import sparse_rows
 from somlab.reference import ReferenceBackend, StepRecord
 from somlab.reference import play_batch as reference_play_batch
-from somlab.rollout import InferenceSettings, Rollout, initial_estimate
+from somlab.rollout import InferenceSettings, Rollout, exact_estimates, initial_estimate
 from tests.models import single_thread  # noqa: F401 (autouse fixture)
 from tests.models.test_pool import make_agents as noisy_agents
 from tests.test_backends import short_run as backend_run
@@ -260,6 +260,52 @@ def test_the_recorded_posterior_is_the_plain_loops_over_the_batch(game_name, kin
             torch.testing.assert_close(posterior[:, b, o], want, atol=2e-5, rtol=2e-5)
             checked += len(seen)
     assert checked > B
+
+
+@pytest.mark.parametrize(
+    "game_name,kinds", PLAY_CASES[:3], ids=[f"{g}-{k[0]}-{k[-1]}" for g, k in PLAY_CASES[:3]]
+)
+def test_exact_estimates_replay_the_exact_method_on_a_played_batch(game_name, kinds):
+    """Scored after the fact, the exact posterior of a batch played by exact inference is
+    the one it played with; on a batch played by SGD, it is the per-episode plain loop's
+    over that batch's views and actions."""
+    B = 12
+    agents = make_agents(kinds, game_dims(game_name), seed=31)
+    K = game_dims(game_name)[1]
+    config = RunConfig(game=game_name, game_options=GameConfig(door_pool_size=5))
+    ids = draw_agent_ids(config, B, gen(32), torch.device("cpu"))
+    pooled = PooledBackend(agents, config)
+    game = fresh_game(game_name, B, seed=33)
+    ro = pooled.play(game, ids, gen(34), EXACT)
+    basis = game.observation_basis()
+    assert torch.equal(exact_estimates(ro, agents, K, basis), ro.estimate)
+
+    sgd = pooled.play(fresh_game(game_name, B, seed=35), ids, gen(36), InferenceSettings())
+    scored = exact_estimates(sgd, agents, K, basis)
+    assert not torch.equal(scored, sgd.estimate)
+    obs = sgd.dense_obs()
+    for b in range(B):
+        for o in (0, 1):
+            seen = ((sgd.acting[:, b] != o) & sgd.step_valid[:, b]).nonzero().squeeze(1)
+            if agents[int(ids[b, o])].kind != "som" or not len(seen):
+                continue
+            z_self = F.one_hot(sgd.goals[b, o], K).float()
+            net = agents[int(ids[b, o])].net
+            after = plain_posterior(net, obs[seen, b], z_self, sgd.actions[seen, b], K)
+            assert scored[seen, b].tolist() == after.argmax(-1).tolist()
+
+
+def test_distinct_goals_never_estimate_the_own_goal():
+    B = 8
+    agents = make_agents(["som", "som"], game_dims("coin"), seed=41)
+    config = RunConfig(game="coin")
+    ids = draw_agent_ids(config, B, gen(42), torch.device("cpu"))
+    game = fresh_game("coin", B, seed=43)
+    ro = PooledBackend(agents, config).play(game, ids, gen(44), InferenceSettings())
+    est = exact_estimates(ro, agents, 3, game.observation_basis(), distinct_goals=True)
+    observer = 1 - ro.acting
+    own = ro.goals.gather(1, observer.T).T  # [T, B] the observer's own goal
+    assert (est >= 0).all() and (est != own).all()
 
 
 def test_initial_estimate_is_flat_and_picks_the_first_goal():
