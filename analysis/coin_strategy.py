@@ -1,5 +1,6 @@
 """Figure 2: Coin strategy — Self / Other / Neither coins per agent and episode vs training
-episodes, one panel per model (TOG, SOM, NOM, IPP, SPP as in the paper)."""
+episodes, one panel per model (TOG, SOM, NOM, IPP, SPP as in the paper, and SOM-exact where
+it ran)."""
 
 from __future__ import annotations
 
@@ -17,6 +18,7 @@ from analysis.plotting import (
     save,
 )
 from analysis.runs import (
+    EXACT,
     LABEL,
     curves_of,
     histories,
@@ -41,10 +43,11 @@ KEYS = [f"coin/{kind}" for kind in KINDS]
 def draw(out_dir: Path | str = DEFAULT_OUT) -> DrawResult:
     runs = train_runs("coin")
     cache = histories(runs, KEYS)
-    fig = new_figure(len(PANELS), height=3.0, sharey=True)
+    panels = PANELS + ((EXACT,) if not runs_of(runs, EXACT).empty else ())
+    fig = new_figure(len(panels), height=3.0, sharey=True)
     missing: list[str] = []
     drawn = 0
-    for ax, model in zip(fig.axes, PANELS, strict=True):
+    for ax, model in zip(fig.axes, panels, strict=True):
         ax.set_title(LABEL[model])
         episode_axis(ax)
         rows = runs_of(runs, model)

@@ -1,6 +1,7 @@
 """Figure 5: SOM's inference accuracy (``som/inference_acc``: the fraction of episodes whose
 estimate of the other's goal is right at the end and stays right from some step on) vs
-training episodes, one panel per game. On Recipe, one line per pairing SOM plays in."""
+training episodes, one panel per game. On Recipe, one line per pairing SOM plays in; on Coin
+and Door, SOM-exact's line beside SOM's where it ran."""
 
 from __future__ import annotations
 
@@ -22,7 +23,9 @@ from analysis.plotting import (
     save,
 )
 from analysis.runs import (
+    EXACT,
     GAMES,
+    LABEL,
     curves_of,
     histories,
     missing_metric,
@@ -38,7 +41,9 @@ KEY = "som/inference_acc"
 
 
 def series_color(label: str) -> str:
-    """SOM's green on Coin and Door; on Recipe the colour of SOM's partner."""
+    """SOM's green on Coin and Door (SOM-exact's own); on Recipe the colour of SOM's partner."""
+    if label == LABEL[EXACT]:
+        return COLOR[EXACT]
     other = label.removeprefix("SOM").removeprefix(" vs ").lower() or "som"
     return COLOR.get(other, COLOR["som"])
 
@@ -50,7 +55,7 @@ def draw(out_dir: Path | str = DEFAULT_OUT) -> DrawResult:
     for ax, game in zip(fig.axes, GAMES, strict=True):
         ax.set_title(GAME_TITLE[game])
         episode_axis(ax, X_LABEL_RECIPE if game == "recipe" else X_LABEL)
-        groups = som_runs(train_runs(game), game)
+        groups = som_runs(train_runs(game), game, exact=True)
         if not groups:
             missing.append(missing_model(game, "som"))
             no_data(ax)

@@ -1,7 +1,7 @@
 """Figure 6: the cumulative distribution of t_inf — the game step (1-based, both agents'
 turns counted) from which SOM's estimate of the other's goal is right until the end — over
 the episodes whose goal was inferred, from the ``eval_trace.json`` tables of evaluation runs
-of trained SOM agents; one line per game."""
+of trained SOM agents; one line per game (dashed: SOM-exact, where it ran)."""
 
 from __future__ import annotations
 
@@ -20,7 +20,7 @@ from analysis.plotting import (
     new_figure,
     save,
 )
-from analysis.runs import GAMES, eval_traces
+from analysis.runs import EXACT, GAMES, eval_traces
 
 NAME = "inference_cdf"
 TITLE = "Figure 6 — Inference step distribution (CDF of t_inf)"
@@ -68,6 +68,12 @@ def draw(out_dir: Path | str = DEFAULT_OUT) -> DrawResult:
         label = f"{GAME_TITLE[game]} ({t.size} inferred of {len(rows)} SOM episode-slots)"
         ax.step(steps, frac, where="post", color=GAME_COLOR[game], lw=1.5, label=label)
         drawn += 1
+        exact, _ = eval_traces(game, EXACT)  # where SOM-exact ran; never reported missing
+        t = exact.loc[exact["inferred"].astype(bool), "t_inf"].to_numpy(dtype=int)
+        if t.size:
+            steps, frac = cdf(t)
+            label = f"{GAME_TITLE[game]} SOM-exact ({t.size} of {len(exact)})"
+            ax.step(steps, frac, where="post", color=GAME_COLOR[game], lw=1.5, ls="--", label=label)
     if not drawn:
         return Missing(NAME, missing)
     ax.axvline(WITHIN, color="0.6", ls=":", lw=1)

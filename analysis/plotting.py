@@ -17,7 +17,7 @@ from matplotlib.backends.backend_agg import FigureCanvasAgg
 from matplotlib.figure import Figure
 from matplotlib.ticker import FuncFormatter
 
-from analysis.runs import LABEL, MODELS, model_curves, train_runs, yardsticks
+from analysis.runs import EXACT, LABEL, MODELS, model_curves, runs_of, train_runs, yardsticks
 from analysis.stats import Band, band
 
 # the paper's colours (Figures 2 and 4 captions)
@@ -27,6 +27,7 @@ COLOR = {
     "nom": "tab:red",
     "ipp": "m",
     "spp": "tab:orange",
+    "som-exact": "darkolivegreen",
 }
 GAME_COLOR = {"coin": "tab:blue", "recipe": "tab:red", "door": "tab:green"}
 GAME_TITLE = {"coin": "Coin", "recipe": "Recipe", "door": "Door"}
@@ -165,9 +166,11 @@ def draw_model_curves(
     out_dir: Path | str,
     ylim: tuple[float, float] | None = None,
 ) -> DrawResult:
-    """One panel: ``key`` vs episodes for the five models (mean ± std over seeds) with the
-    scripted yardsticks as dashed lines (Figures 1 and 4)."""
-    curves, missing = model_curves(train_runs(game), game, key, MODELS)
+    """One panel: ``key`` vs episodes for the five models, and SOM-exact where it ran (mean ±
+    std over seeds), with the scripted yardsticks as dashed lines (Figures 1 and 4)."""
+    runs = train_runs(game)
+    exact = [EXACT] if not runs_of(runs, EXACT).empty else []  # never reported missing
+    curves, missing = model_curves(runs, game, key, [*MODELS, *exact])
     ys, ys_missing = yardsticks(game, key, yardstick_names)
     missing += ys_missing
     if not curves and not ys:

@@ -9,7 +9,8 @@ or an export of it); nothing here trains or plays a game.
   the default number of inference steps (:data:`MAIN_NUM_STEPS`: 10, Recipe 5), which are the
   main SOM runs (the reproduce protocol tags them so). Where several runs share a model (pair),
   seed and number of inference steps, the most recently started one is used, so a rerun
-  replaces the run it repeats.
+  replaces the run it repeats. SOM runs with ``inference.method = "exact"`` are the model
+  ``som-exact`` (:data:`EXACT`), drawn beside SOM where they exist.
 - **Yardsticks** (:func:`yardsticks`): a scripted player's value is the mean over its runs of
   each run's mean over all its logged points (a scripted player does not learn, so every point
   is a sample).
@@ -30,8 +31,12 @@ from somlab.config import LEARNED_MODELS, NUM_STEPS_DEFAULT
 
 GAMES = ("coin", "recipe", "door")
 MODELS = LEARNED_MODELS
+EXACT = "som-exact"
+"""SOM with exact goal inference (``inference.method = "exact"``): a model of its own in
+the figures, not one of the paper's, drawn where its runs exist and never reported missing."""
 LABEL = {
     "som": "SOM",
+    EXACT: "SOM-exact",
     "tog": "TOG",
     "nom": "NOM",
     "ipp": "IPP",
@@ -155,6 +160,9 @@ def _train_runs(game: str, sweep: str | None, ablation: str | None = None) -> pd
         return pd.DataFrame(columns=columns)
     model = _column(frame, "params.model").fillna("").astype(str)
     opponent = _column(frame, "params.opponent").fillna("").astype(str)
+    exact = _column(frame, "params.inference.method").fillna("").astype(str) == "exact"
+    model = model.where(~(exact & (model == "som")), EXACT)
+    opponent = opponent.where(~(exact & (opponent == "som")), EXACT)
     out = pd.DataFrame(
         {
             "run_id": frame["run_id"].astype(str),
@@ -191,14 +199,19 @@ def runs_of(runs: pd.DataFrame, model: str, opponent: str | None = None) -> pd.D
     return runs[(runs["model"] == model) & (runs["opponent"] == opponent)]
 
 
-def som_runs(runs: pd.DataFrame, game: str) -> dict[str, pd.DataFrame]:
+def som_runs(runs: pd.DataFrame, game: str, exact: bool = False) -> dict[str, pd.DataFrame]:
     """The runs in which a SOM agent plays, by label: ``{"SOM": rows}`` on Coin and Door;
-    on Recipe one entry per pairing, ``"SOM vs NOM"`` (either slot order), ``"SOM vs SOM"``."""
+    on Recipe one entry per pairing, ``"SOM vs NOM"`` (either slot order), ``"SOM vs SOM"``.
+    ``exact``: also ``{"SOM-exact": rows}`` where such runs exist (Coin and Door)."""
     if runs.empty:
         return {}
     if game != "recipe":
-        rows = runs_of(runs, "som")
-        return {"SOM": rows} if not rows.empty else {}
+        out = {}
+        for model in ("som", EXACT) if exact else ("som",):
+            rows = runs_of(runs, model)
+            if not rows.empty:
+                out[LABEL[model]] = rows
+        return out
     out = {}
     for other in MODELS:
         rows = pd.concat([runs_of(runs, "som", other), runs_of(runs, other, "som")])
@@ -337,23 +350,28 @@ def yardsticks(game: str, key: str, names: Sequence[str]) -> tuple[dict[str, flo
 # ----------------------------------------------------------------------------- eval traces
 
 
-def eval_traces(game: str) -> tuple[pd.DataFrame, list[str]]:
+def eval_traces(game: str, model: str = "som") -> tuple[pd.DataFrame, list[str]]:
     """The SOM slots' rows of the ``eval_trace.json`` tables of evaluation runs of the
-    game's finished (main, not sweep) training runs in which SOM plays.
+    game's finished (main, not sweep) training runs in which SOM plays (``model`` =
+    :data:`EXACT`: SOM-exact's runs instead).
 
     Returns ``(rows, missing)``; rows have columns episode, slot, inferred (bool), t_inf
     (int, game step, 1-based, -1 if not inferred), eval_run, source_run, seed.
     """
-    rows, missing = _remember(("eval_traces", game), lambda: _eval_traces(game))
+    rows, missing = _remember(("eval_traces", game, model), lambda: _eval_traces(game, model))
     return rows.copy(), list(missing)
 
 
-def _eval_traces(game: str) -> tuple[pd.DataFrame, list[str]]:
+def _eval_traces(game: str, model: str) -> tuple[pd.DataFrame, list[str]]:
     columns = ["episode", "slot", "inferred", "t_inf", "eval_run", "source_run", "seed"]
     runs = train_runs(game)
-    groups = list(som_runs(runs, game).values())
+    if model == EXACT:
+        exact = runs_of(runs, EXACT)
+        groups = [exact] if not exact.empty else []
+    else:
+        groups = list(som_runs(runs, game).values())
     if not groups:
-        return pd.DataFrame(columns=columns), [missing_model(game, "som")]
+        return pd.DataFrame(columns=columns), [missing_model(game, model)]
     sources = pd.concat(groups)
     seed_of = dict(zip(sources["run_id"], sources["seed"], strict=True))
     evals = current_source().finished_runs(game, "eval")

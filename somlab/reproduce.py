@@ -56,6 +56,7 @@ class Profile:
     # seeds of the inference-steps sweep: 0 = the game's seeds; or one count per game
     ninf_seeds: int | dict[str, int] = 0
     ablation_seeds: int = 0  # seeds of SOM and NOM on Coin per entry of ABLATIONS (0 = none)
+    exact_seeds: int = 0  # seeds of SOM-exact on Coin (inference.method = "exact"; 0 = none)
 
     def seeds_of(self, game: str) -> int:
         return self.seeds[game] if isinstance(self.seeds, dict) else self.seeds
@@ -88,6 +89,7 @@ PROFILES: dict[str, Profile] = {
         eval_episodes=1000,
         ninf_seeds={"coin": 2, "recipe": 1, "door": 1},
         ablation_seeds=1,
+        exact_seeds=2,
         overrides={"train.log_every": 10_240, "train.checkpoint_every": 51_200},
     ),
     # About an hour with --workers 2: Coin's TOG passes half of greedy-both at ~170k episodes
@@ -116,6 +118,7 @@ PROFILES: dict[str, Profile] = {
             "net.hidden_size": 8,
             "train.checkpoint_every": 10**6,
         },
+        exact_seeds=1,
     ),
 }
 
@@ -209,10 +212,12 @@ def plan(profile_name: str) -> list[Job]:
         for model in ("som", "nom"):
             for seed in range(prof.ablation_seeds):
                 add_train("coin", model, "", seed, extra, (("somlab.ablation", name),))
+    for seed in range(prof.exact_seeds):  # SOM-exact: the best inference SOM's network allows
+        add_train("coin", "som", "", seed, (("inference.method", "exact"),))
     for job in list(jobs):
         ablation = dict(job.tags).get("somlab.ablation")
         if job.model == "som" and "num_steps" not in job.key and not ablation:
-            # the main runs; not a sweep-only point nor an ablation
+            # the main runs and SOM-exact's; not a sweep-only point nor an ablation
             jobs.append(
                 Job(
                     f"eval/{job.key}",

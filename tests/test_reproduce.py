@@ -130,6 +130,12 @@ def test_overnight_covers_the_seeds_sweep_and_ablation_it_promises():
         if "somlab.sweep" not in dict(j.tags) or "inference.num_steps" not in dict(j.overrides)
     ]
     main = [j for j in main if "somlab.ablation" not in dict(j.tags)]
+    exact = [j for j in main if dict(j.overrides).get("inference.method") == "exact"]
+    assert sorted((j.game, j.model, j.seed, j.episodes) for j in exact) == [
+        ("coin", "som", 0, 700_000),
+        ("coin", "som", 1, 700_000),
+    ]  # SOM-exact beside SOM (issue #19), at SOM's budget
+    main = [j for j in main if j not in exact]
     for game, seeds in (("coin", 3), ("recipe", 2), ("door", 2)):
         assert {j.seed for j in main if j.game == game} == set(range(seeds)), game
         per_setting = 10 if game == "recipe" else 5  # Recipe: 5 pairings + 5 same-type pairs
@@ -149,7 +155,7 @@ def test_overnight_covers_the_seeds_sweep_and_ablation_it_promises():
         assert dict(ABLATIONS["paper-frame-timing"]).items() <= dict(j.overrides).items()
     # the 1000-episode evaluations: every main SOM run, no sweep point, no ablation
     evals = {j.source for j in jobs if j.kind == "eval"}
-    assert evals == {j.key for j in main if j.model == "som"}
+    assert evals == {j.key for j in main + exact if j.model == "som"}
     # the queue's order: Door's main runs first, the seeds of one model side by side
     learned = [j.key for j in jobs if j.kind == "train" and not j.config().is_scripted]
     assert learned[:4] == ["door/som/s0", "door/som/s1", "door/tog/s0", "door/tog/s1"]

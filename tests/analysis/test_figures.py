@@ -31,7 +31,7 @@ from mlflow.tracking import MlflowClient
 
 import analysis
 from analysis import FIGURES, draw_all
-from analysis.plotting import Missing
+from analysis.plotting import Missing, result_missing, result_paths
 from analysis.report import measure_claims
 from analysis.runs import MAIN_NUM_STEPS
 from somlab import tracking
@@ -123,6 +123,7 @@ def log_run(
     opponent: str = "",
     num_steps: int = 0,
     tags: dict[str, str] | None = None,
+    method: str = "sgd",
 ) -> str:
     points = max(len(v) for v in curves.values())
     config = RunConfig(
@@ -131,7 +132,7 @@ def log_run(
         opponent=opponent,
         seed=seed,
         episodes=points * STEP,
-        inference=InferenceConfig(num_steps=num_steps),
+        inference=InferenceConfig(num_steps=num_steps, method=method),
     )
     run = tracking.TrainingRun(config, extra_tags=tags)
     if logged.batched:  # the whole history in one MLflow call (one SQLite commit, not many)
@@ -510,6 +511,43 @@ def test_a_figure_with_missing_runs_says_exactly_what_it_lacks(store):
     steps = FIGURES["inference_steps"].draw(out)
     assert isinstance(steps, Missing)
     assert "coin: no finished SOM runs of the ninf sweep (tag somlab.sweep=ninf)" in steps.items
+
+
+def test_som_exact_runs_are_a_model_of_their_own_beside_som(store):
+    """A SOM run with exact inference is "som-exact": it neither replaces SOM's run of the
+    same seed nor counts as SOM, and it is drawn beside SOM (reward, strategy, accuracy, CDF)
+    without ever being reported missing when absent."""
+    from analysis.runs import EXACT, eval_traces, som_runs, train_runs
+
+    logged = Logged()
+    ids = coin_runs(logged, {"som": 10.0, "tog": 12.0, "nom": 9.0, "ipp": 8.0, "spp": 8.5})
+    out = store / "figures"
+    assert not any("exact" in m for m in result_missing(FIGURES["coin_reward"].draw(out)))
+    curves = {"train/reward": ramp(11.0, 0), "som/inference_acc": ramp(0.8, 0)}
+    curves.update({f"coin/{k}": ramp(1.0, 0) for k in ("self", "other", "neither")})
+    exact = log_run(logged, "exact/0", "coin", "som", 0, curves, method="exact")
+    log_eval(logged, "exact", exact, "coin", [1, 1, 2, -1])
+    log_eval(logged, "sgd", ids["som"], "coin", [3, 4, 5, 6, -1])
+
+    runs = train_runs("coin")
+    assert dict(zip(runs["model"], runs["run_id"], strict=True)) == {
+        **ids,
+        EXACT: exact,
+    }
+    assert list(som_runs(runs, "coin")) == ["SOM"]
+    groups = som_runs(runs, "coin", exact=True)
+    assert {k: list(v["run_id"]) for k, v in groups.items()} == {
+        "SOM": [ids["som"]],
+        "SOM-exact": [exact],
+    }
+    assert sorted(eval_traces("coin")[0]["t_inf"]) == [-1, 3, 4, 5, 6]
+    assert sorted(eval_traces("coin", EXACT)[0]["t_inf"]) == [-1, 1, 1, 2]
+    for name in ("coin_reward", "coin_strategy", "inference_accuracy", "inference_cdf"):
+        drawn = FIGURES[name].draw(out)
+        assert not any("exact" in m for m in result_missing(drawn)), name
+        assert result_paths(drawn) and all(p.exists() for p in result_paths(drawn))
+    claims = {c.id: c for c in measure_claims()}
+    assert claims["coin-som-beats-baselines"].values["reward/som"].seeds == [0]
 
 
 def test_verdicts_follow_the_data(store):
