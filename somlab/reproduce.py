@@ -15,7 +15,9 @@ behind them.
 
 from __future__ import annotations
 
+import itertools
 import os
+import statistics
 import time
 from dataclasses import dataclass, field
 from functools import partial
@@ -505,12 +507,18 @@ class Throughput:
     side_by_side: float = 1.0
 
 
+PROBE_BATCHES = 3
+"""Timed batches per probed run, after one that warms up; the probe keeps their median, so
+that one batch slowed by something else on the machine does not set the rate."""
+
+
 def probe_config(job: Job) -> RunConfig:
-    """Two batches of ``job``'s run (Recipe in its adversarial phase, the slower one)."""
+    """``1 + PROBE_BATCHES`` batches of ``job``'s run (Recipe in its adversarial phase, the
+    slower one), each logged, so that each batch's time can be read from the log calls."""
     config = job.config()
     batch = config.batch_size
     over = {
-        "episodes": 2 * batch,
+        "episodes": (1 + PROBE_BATCHES) * batch,
         "train.recipe_pretrain_episodes": 0,
         "train.recipe_frozen_episodes": 0,
         "train.log_every": batch,
@@ -520,8 +528,9 @@ def probe_config(job: Job) -> RunConfig:
 
 
 def probe_rate(config: RunConfig, threads: int, retries: int = 1) -> tuple[float, float]:
-    """Episodes per second of the second batch of ``config`` (the first warms up) on
-    ``threads`` torch threads, and the CPU share other processes took meanwhile. A probe
+    """Episodes per second of ``config``'s batches after the first (which warms up): the
+    median batch's, on ``threads`` torch threads; and the CPU share other processes took
+    meanwhile. A probe
     during which that share exceeds :data:`~somlab.cpu.BUSY_LIMIT` is repeated up to
     ``retries`` times, keeping the fastest."""
     import torch
@@ -538,7 +547,8 @@ def probe_rate(config: RunConfig, threads: int, retries: int = 1) -> tuple[float
             monitor = CpuMonitor()
             Trainer(config, log=partial(_stamp, stamps)).run()
             share = monitor.other_share()
-            best = max(best, config.batch_size / max(stamps[-1] - stamps[-2], 1e-9))
+            seconds = statistics.median(b - a for a, b in itertools.pairwise(stamps))
+            best = max(best, config.batch_size / max(seconds, 1e-9))
             if share <= BUSY_LIMIT:
                 break
     finally:
