@@ -409,7 +409,8 @@ def work(
         key = trial.user_attrs[JOB]
         if key not in jobs:
             raise RuntimeError(f"queued job {key!r} is not in the {profile!r} profile's plan")
-        trial.suggest_categorical(JOB, sorted(jobs))  # the enqueued key, shown as a param
+        # The key is the ticket's user attribute, not a param: a param's value space (every
+        # key of the plan) could not change, and a later version's plan may add jobs.
         queue.mark_worker(trial)
         job = jobs[key]
         if job.kind == "eval":  # wait for its training run if another worker has it

@@ -44,6 +44,23 @@ def test_an_eval_queued_ahead_of_its_training_does_not_block_the_worker(somlab_h
     assert not study.get_trials(deepcopy=False, states=(TrialState.WAITING,))
 
 
+def test_a_plan_that_grows_after_its_queue_started_runs_the_new_jobs(somlab_home, monkeypatch):
+    """A later version of a profile may add jobs (overnight's SOM-exact runs): its queue,
+    already part drained, takes them (a job key used to be a categorical param whose value
+    space, the plan's keys, Optuna refuses to change)."""
+    from optuna.trial import TrialState
+
+    first, second = [j for j in reproduce.plan("smoke") if j.model == "random"][:2]
+    url = str(somlab_home / "optuna.journal")
+    for jobs in ([first], [first, second]):
+        monkeypatch.setattr(reproduce, "plan", lambda profile, jobs=jobs: jobs)
+        reproduce.sync_queue(reproduce._job_study(queue.open_storage(url), "smoke"), jobs)
+        assert reproduce.work("smoke", url, 1, False) == 1
+    study = reproduce._job_study(queue.open_storage(url), "smoke")
+    complete = study.get_trials(deepcopy=False, states=(TrialState.COMPLETE,))
+    assert sorted(t.user_attrs["job"] for t in complete) == sorted([first.key, second.key])
+
+
 @pytest.mark.parametrize("state", ["live worker", "dead worker"])
 def test_in_progress_only_for_a_live_worker(somlab_home, state):
     url = str(somlab_home / "optuna.journal")
