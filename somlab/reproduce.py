@@ -332,7 +332,11 @@ def run_job(
 
 def _unfinished_run(job: Job) -> tuple[str, dict[str, Any]] | None:
     """The latest run of ``job`` left KILLED or stale RUNNING (its worker died) with
-    a checkpoint, to continue rather than start again; runs still alive are left alone."""
+    a checkpoint, to continue rather than start again; runs still alive are left alone.
+    A stale RUNNING run without a checkpoint (its worker died before the first) is marked
+    KILLED, so that the job's new run is the only one shown as running."""
+    from mlflow.tracking import MlflowClient
+
     from somlab import tracking
 
     if job.config().is_scripted:
@@ -349,6 +353,8 @@ def _unfinished_run(job: Job) -> tuple[str, dict[str, Any]] | None:
         try:
             return run_id, tracking.load_checkpoint(run_id)[1]
         except tracking.RunNotFound:
+            if frame.status[frame.run_id == run_id].item() == "RUNNING":
+                MlflowClient(tracking.setup()).set_terminated(run_id, "KILLED")
             continue
     return None
 

@@ -61,6 +61,23 @@ def test_a_plan_that_grows_after_its_queue_started_runs_the_new_jobs(somlab_home
     assert sorted(t.user_attrs["job"] for t in complete) == sorted([first.key, second.key])
 
 
+def test_a_dead_workers_run_without_a_checkpoint_is_marked_killed_not_continued(somlab_home):
+    """A worker killed before its first checkpoint leaves a RUNNING run with nothing to
+    continue from: the job starts a new run, and the old one is ended KILLED (it used to
+    stay RUNNING beside the new one in the UI)."""
+    from mlflow.tracking import MlflowClient
+
+    from somlab import tracking
+
+    job = next(j for j in reproduce.plan("smoke") if j.model == "nom" and j.game == "coin")
+    run = tracking.TrainingRun(job.config(), extra_tags={"somlab.job": job.key})
+    client = MlflowClient(tracking.setup())
+    client.set_tag(run.run_id, "somlab.pid", str(2**22 + 12345))  # its worker is gone
+    run.abandon()  # this process lets go of it, as a killed worker's did
+    assert reproduce._unfinished_run(job) is None
+    assert client.get_run(run.run_id).info.status == "KILLED"
+
+
 @pytest.mark.parametrize("state", ["live worker", "dead worker"])
 def test_in_progress_only_for_a_live_worker(somlab_home, state):
     url = str(somlab_home / "optuna.journal")
