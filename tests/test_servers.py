@@ -319,25 +319,40 @@ def assert_same_tensors(a, b, path: str = "") -> None:
         assert a == b, path
 
 
-def test_runs_train_through_a_tracking_server_outage(servers, on_servers, load, tmp_path):
-    """The server is SIGKILLed for ~20 s while two workers train, then started again on the
-    same store. Both runs keep training (points made during the outage arrive late, with
-    the time they were made), and end FINISHED with every point once, in order."""
+def test_runs_train_through_a_tracking_server_outage_and_a_postgresql_crash(
+    servers, on_servers, load, tmp_path
+):
+    """While two workers train, the tracking server is SIGKILLed for ~20 s, and meanwhile
+    PostgreSQL, under both the Optuna study and the server's store, crashes
+    (``pg_ctl stop -m immediate``) and starts again ~8 s later; then the server starts again
+    on the same store. Both runs keep training (points made during the outage arrive late,
+    with the time they were made; the workers' storage calls, the heartbeat included, wait
+    for the database) and end FINISHED with every point once, in order; exactly the two
+    tickets COMPLETE, none failed or re-run. (One test for both faults: each costs CI a
+    server restart and two runs.)"""
     server, _ = servers
     uri, storage = on_servers
     name = f"t-{uuid.uuid4().hex[:12]}"
     episodes, every = 2048, 128  # a run may end during the outage: it then waits for it
     over = dict(TINY, **{"train.log_every": every, "train.checkpoint_every": 1024})
-    run_study("inference", 2, 0, storage, name, episodes=episodes, overrides=over, prune=False)
-    procs = [start_worker(tmp_path / f"w{i}", uri, storage, name) for i in range(2)]
+    beat = {"heartbeat_interval": 1, "grace_period": 60}  # the heartbeat meets the outage
+    run_study(
+        "inference", 2, 0, storage, name, episodes=episodes, overrides=over, prune=False, **beat
+    )
+    flags = ("--heartbeat", "1", "--grace", "60")
+    procs = [start_worker(tmp_path / f"w{i}", uri, storage, name, *flags) for i in range(2)]
     client = MlflowClient(uri)
     ids = both_training(procs, load, name, client)
     server.kill()
     away = (time.time(), time.time() + 20)
-    time.sleep(20)
+    if PG_CTL:
+        time.sleep(2)
+        subprocess.run([*shlex.split(PG_CTL), "stop", "-m", "immediate"], check=True)
+        time.sleep(8)
+        subprocess.run([*shlex.split(PG_CTL), "start"], check=True)
+    time.sleep(max(0.0, away[1] - time.time()))
     server.start()
-    for proc in procs:
-        finish(proc)
+    outs = [finish(proc) for proc in procs]
 
     for run_id in ids:
         run = client.get_run(run_id)
@@ -345,38 +360,8 @@ def test_runs_train_through_a_tracking_server_outage(servers, on_servers, load, 
         assert steps(client, run_id) == list(range(every, episodes + 1, every))
         made = [m.timestamp / 1000 for m in client.get_metric_history(run_id, "train/reward")]
         assert any(away[0] <= t <= away[1] for t in made), "no point was made during the outage"
-
-
-@pytest.mark.skipif(not PG_CTL, reason="SOMLAB_TEST_POSTGRES_CTL is unset (.ci/postgres.sh)")
-def test_workers_ride_out_a_postgresql_restart(on_servers, load, tmp_path):
-    """PostgreSQL, under both the Optuna study and the tracking server's store, crashes
-    (``pg_ctl stop -m immediate``) while two workers train, and starts again ~8 s later.
-    The workers' storage calls wait for it and the server's 5xx answers go through the
-    outbox: exactly the two tickets COMPLETE, none failed or retried, both runs FINISHED
-    with every point once, in order."""
-    uri, storage = on_servers
-    name = f"t-{uuid.uuid4().hex[:12]}"
-    episodes, every = 1024, 128  # a run may end during the outage: its end waits for it
-    over = dict(TINY, **{"train.log_every": every, "train.checkpoint_every": 512})
-    beat = {"heartbeat_interval": 1, "grace_period": 60}  # the heartbeat meets the outage
-    run_study(
-        "inference", 2, 0, storage, name, episodes=episodes, overrides=over, prune=False, **beat
-    )
-    procs = [
-        start_worker(tmp_path / f"w{i}", uri, storage, name, "--heartbeat", "1", "--grace", "60")
-        for i in range(2)
-    ]
-    client = MlflowClient(uri)
-    ids = both_training(procs, load, name, client)
-    subprocess.run([*shlex.split(PG_CTL), "stop", "-m", "immediate"], check=True)
-    time.sleep(8)
-    subprocess.run([*shlex.split(PG_CTL), "start"], check=True)
-    outs = [finish(proc) for proc in procs]
-
-    assert any("database is unreachable" in out for out in outs), "no call met the outage"
     trials = load(name).get_trials()
     assert [t.state for t in trials] == [TrialState.COMPLETE] * 2, "a ticket failed or re-ran"
     assert sorted(t.user_attrs["run_id"] for t in trials) == sorted(ids)
-    for run_id in ids:
-        assert client.get_run(run_id).info.status == "FINISHED"
-        assert steps(client, run_id) == list(range(every, episodes + 1, every))
+    if PG_CTL:
+        assert any("database is unreachable" in out for out in outs), "no call met the crash"
