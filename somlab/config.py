@@ -51,8 +51,8 @@ class GameConfig:
 
     frame: str = "egocentric"
     """Observation frame: "egocentric" (re-centred on the observing agent; the default
-    because it learns Coin ~2.5x faster per episode, docs/DECISIONS.md) or "absolute" (the
-    paper's layout, SPEC §3)."""
+    because Coin is learnt in fewer episodes with it, measured in docs/DECISIONS.md) or
+    "absolute" (the paper's layout, SPEC §3)."""
     recipe_allow_same_recipe: bool = False
     """Recipe: may the adversarial partner get the very same recipe (paper is silent)."""
     door_pool_size: int = 5

@@ -107,10 +107,10 @@ def inference_iteration(
 
 
 ITERATIONS_PER_CALL = 5
-"""How many inference iterations one kernel call runs (:func:`inference_iterations`): 10
-iterations as two calls of 5 cost 16 ms per step instead of 19 as ten calls (Coin, B=1024;
-each call has a fixed cost of ~0.25 ms), while one kernel of 5 compiles in ~25 s (one of
-10: ~50 s). A remainder (``num_steps`` not a multiple of 5) is one more, shorter kernel."""
+"""How many inference iterations one kernel call runs (:func:`inference_iterations`): each
+call has a fixed cost, so fewer, longer calls are cheaper per step, while a longer kernel
+takes longer to compile; 5 is the compromise measured in docs/PERFORMANCE.md. A remainder
+(``num_steps`` not a multiple of 5) is one more, shorter kernel."""
 
 
 def inference_iterations(z: torch.Tensor, uniforms: torch.Tensor, *rest: torch.Tensor):

@@ -308,10 +308,10 @@ class _Heads(torch.autograd.Function):
     -> each head's ``[P, n, k_i]``; the same values and gradients as one linear layer each.
 
     The heads are narrow (k = 5 actions, 1 value), and MKL's batched product is slow for
-    narrow outputs in the layouts autograd picks: ``x @ w`` with ``w`` stored out-major and
-    the weight gradient as ``(dᵀ @ x)ᵀ`` instead of ``xᵀ @ d`` measured 2x and 4x faster
-    (``[2, 2560, 64]`` rows). A head whose output the loss does not use gets no gradient
-    (None), as its own layer would (SPP's opponent value head)."""
+    narrow outputs in the layouts autograd picks, so the forward is ``x @ w`` with ``w``
+    stored out-major and the weight gradient ``(dᵀ @ x)ᵀ`` rather than ``xᵀ @ d`` (the
+    timings are in docs/PERFORMANCE.md). A head whose output the loss does not use gets no
+    gradient (None), as its own layer would (SPP's opponent value head)."""
 
     @staticmethod
     def forward(ctx, x, *params):
