@@ -14,7 +14,7 @@ tickets, held by a storage that every worker can reach.
   ticket is queued again with the same parameters (:func:`retry`), and its retry continues
   the dead attempt's MLflow run from its last checkpoint.
 - **A database that restarts.** On a database, every storage call that fails because the
-  server cannot be reached is retried (:class:`_Reconnecting`): a worker rides out a
+  server cannot be reached is retried (:class:`_ReconnectingRDBStorage`): a worker rides out a
   PostgreSQL restart and loses no ticket and no result, up to ``SOMLAB_DB_OUTAGE_S``.
 - **One worker loop** (:func:`drain`): take a waiting ticket and run it; while only other
   workers' tickets run, wait (they may die and come back as retries); stop when none is left.
