@@ -7,6 +7,7 @@ import torch
 
 from somlab.games import CoinGame, make
 from somlab.games.coin import coin_reward
+from tests.games import assert_reset_is_seeded
 
 UP, DOWN, LEFT, RIGHT, PASS = range(5)
 
@@ -232,12 +233,7 @@ def test_episode_stats_self_other_neither():
 
 
 def test_determinism_of_reset():
-    a, b, c = CoinGame(8, seed=11), CoinGame(8, seed=11), CoinGame(8, seed=12)
-    for g in (a, b, c):
-        g.reset()
-    for name in ("coins", "pos", "goals", "first_mover"):
-        assert torch.equal(getattr(a, name), getattr(b, name))
-    assert not torch.equal(a.coins, c.coins)
+    assert_reset_is_seeded(CoinGame, 8, ("coins", "pos", "goals", "first_mover"), "coins")
 
 
 def test_incremental_reward_pays_each_collection_and_sums_to_the_paper_reward():

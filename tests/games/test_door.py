@@ -6,6 +6,7 @@ import pytest
 import torch
 
 from somlab.games import DoorGame, make
+from tests.games import assert_reset_is_seeded
 
 UP, DOWN, LEFT, RIGHT, PASS = range(5)
 
@@ -175,9 +176,4 @@ def test_start_cells_never_goals_doors_or_switches():
 
 
 def test_determinism_of_reset():
-    a, b, c = DoorGame(16, seed=11), DoorGame(16, seed=11), DoorGame(16, seed=12)
-    for g in (a, b, c):
-        g.reset()
-    for name in ("pos", "goals", "first_mover"):
-        assert torch.equal(getattr(a, name), getattr(b, name))
-    assert not torch.equal(a.pos, c.pos)
+    assert_reset_is_seeded(DoorGame, 16, ("pos", "goals", "first_mover"), "pos")

@@ -7,6 +7,7 @@ import torch
 
 from somlab.games import RecipeGame, make
 from somlab.games.recipe import RECIPE_NEEDS, recipe_reward
+from tests.games import assert_reset_is_seeded
 
 PASS, UP, DOWN, LEFT, RIGHT, PICK = range(6)
 SUN, STAR, MOON, LIGHTNING = range(4)
@@ -228,12 +229,7 @@ def test_fifty_steps_then_done():
 
 
 def test_determinism_of_reset():
-    a, b, c = RecipeGame(8, seed=11), RecipeGame(8, seed=11), RecipeGame(8, seed=12)
-    for g in (a, b, c):
-        g.reset()
-    for name in ("items", "pos", "goals", "first_mover"):
-        assert torch.equal(getattr(a, name), getattr(b, name))
-    assert not torch.equal(a.items, c.items)
+    assert_reset_is_seeded(RecipeGame, 8, ("items", "pos", "goals", "first_mover"), "items")
 
 
 def test_incremental_reward_pays_each_pick_to_the_picker_and_sums_to_the_paper_reward():
