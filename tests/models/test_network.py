@@ -185,12 +185,32 @@ def _grads(module: torch.nn.Module) -> dict[str, bool]:
     return {n: _has_grad(p) for n, p in module.named_parameters()}
 
 
+def _tiny_agent_and_batch(kind: str, seed: int) -> tuple[Agent, Sequences]:
+    """A fresh agent of ``kind`` (D, G, A = 20, 3, 5) and random sequences for it
+    (T = 3, N = 4), so each gradient test starts from its own untouched parameters."""
+    D, G, A = 20, 3, 5
+    return Agent(kind, D, G, A, H), random_sequences(3, 4, D, G, A, seed=seed)
+
+
+def _after_policy_value_loss(kind: str, seed: int, detach: bool = True) -> Agent:
+    """The agent of :func:`_tiny_agent_and_batch` after ``backward`` of :func:`_pv_loss`."""
+    agent, seq = _tiny_agent_and_batch(kind, seed)
+    _pv_loss(agent, seq, detach=detach).backward()
+    return agent
+
+
+def _after_cross_entropy(kind: str, seed: int) -> Agent:
+    """The agent of :func:`_tiny_agent_and_batch` after ``backward`` of the action-prediction
+    cross-entropy alone (no policy or value loss)."""
+    agent, seq = _tiny_agent_and_batch(kind, seed)
+    _, aux = agent_outputs(agent, seq)
+    action_prediction_loss(aux, seq.pred_target)[0].backward()
+    return agent
+
+
 @pytest.mark.parametrize("kind", MODEL_KINDS)
 def test_policy_value_loss_reaches_every_policy_parameter(kind: str):
-    D, G, A = 20, 3, 5
-    agent = Agent(kind, D, G, A, H)
-    seq = random_sequences(3, 4, D, G, A, seed=2)
-    _pv_loss(agent, seq).backward()
+    agent = _after_policy_value_loss(kind, seed=2)
     got = _grads(agent.net)
     expected = {n: not n.startswith("predict.") for n in got}
     assert got == expected
@@ -199,22 +219,14 @@ def test_policy_value_loss_reaches_every_policy_parameter(kind: str):
 
 
 def test_ipp_predict_head_trained_by_its_cross_entropy_only():
-    D, G, A = 20, 3, 5
-    agent = Agent("ipp", D, G, A, H)
-    seq = random_sequences(3, 4, D, G, A, seed=3)
-    _, aux = agent_outputs(agent, seq)
-    action_prediction_loss(aux, seq.pred_target)[0].backward()
+    agent = _after_cross_entropy("ipp", seed=3)
     got = _grads(agent.net)
     # the CE reaches the predict head and the shared trunk, not the policy / value heads
     assert got == {n: not n.startswith(("policy.", "value.")) for n in got}
 
 
 def test_spp_opponent_net_trained_by_cross_entropy_only():
-    D, G, A = 20, 3, 5
-    agent = Agent("spp", D, G, A, H)
-    seq = random_sequences(3, 4, D, G, A, seed=4)
-    _, aux = agent_outputs(agent, seq)
-    action_prediction_loss(aux, seq.pred_target)[0].backward()
+    agent = _after_cross_entropy("spp", seed=4)
     got = _grads(agent.opponent_net)
     # its value head is unused; everything on the path to its policy logits is trained
     assert got == {n: not n.startswith("value.") for n in got}
@@ -222,10 +234,7 @@ def test_spp_opponent_net_trained_by_cross_entropy_only():
 
 
 def test_spp_without_detach_policy_loss_reaches_opponent_lstm():
-    D, G, A = 20, 3, 5
-    agent = Agent("spp", D, G, A, H)
-    seq = random_sequences(3, 4, D, G, A, seed=5)
-    _pv_loss(agent, seq, detach=False).backward()
+    agent = _after_policy_value_loss("spp", seed=5, detach=False)
     got = _grads(agent.opponent_net)
     # the policy net sees the opponent's LSTM hidden state, so only the LSTM is reached
     assert got == {n: n.startswith(("w_in.", "w_hh.")) for n in got}
