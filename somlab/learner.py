@@ -12,6 +12,7 @@ tests/test_backends.py checks; the loss terms are both backends' (:mod:`somlab.l
 from __future__ import annotations
 
 from collections import defaultdict
+from collections.abc import Callable
 from dataclasses import dataclass
 from functools import partial
 from typing import Any, NamedTuple
@@ -19,8 +20,8 @@ from typing import Any, NamedTuple
 import torch
 from torch.nn.utils.rnn import pad_sequence
 
+from somlab.backend import Backend, OptimizerStates
 from somlab.config import RunConfig
-from somlab.games.base import TurnBasedGame
 from somlab.losses import actor_critic_loss, advantages, draw_minibatches, model_outputs
 from somlab.models.agents import Agent
 from somlab.models.pool import (
@@ -34,7 +35,7 @@ from somlab.models.pool import (
 )
 from somlab.models.sparse import SparseRows, cat_rows, sparse_rows
 from somlab.optim import StackedAdam
-from somlab.rollout import InferenceSettings, Rollout, Sequences, play_batch, slot_sequences
+from somlab.rollout import Rollout, Sequences, play_batch, slot_sequences
 
 
 class Minibatch(NamedTuple):
@@ -260,28 +261,16 @@ def update_learners(
     return dict(stats)
 
 
-class PooledBackend:
+class PooledBackend(Backend):
     """``train.backend = "pooled"``: the agents of one kind act, infer and learn together on
     stacked weights (:func:`somlab.rollout.play_batch`, :func:`update_learners`)."""
 
-    def __init__(
-        self,
-        agents: list[Agent],
-        config: RunConfig,
-        optimizer_states: list[dict[str, Any] | None] | None = None,
-    ) -> None:
-        self.agents, self.config = agents, config
-        self.learners = build_learners(agents, config, optimizer_states)
+    @property
+    def play_batch(self) -> Callable[..., Rollout]:
+        return partial(play_batch, sparse_obs=self.config.train.sparse_observations)
 
-    def play(
-        self,
-        game: TurnBasedGame,
-        agent_ids: torch.Tensor,
-        generator: torch.Generator,
-        inference: InferenceSettings,
-    ) -> Rollout:
-        sparse = self.config.train.sparse_observations
-        return play_batch(game, self.agents, agent_ids, generator, inference, sparse_obs=sparse)
+    def restore(self, optimizer_states: OptimizerStates) -> None:
+        self.learners = build_learners(self.agents, self.config, optimizer_states)
 
     def learn(self, ro: Rollout, num_goals: int, generator: torch.Generator) -> dict[str, float]:
         return update_learners(self.agents, self.learners, ro, num_goals, self.config, generator)

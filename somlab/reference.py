@@ -32,6 +32,7 @@ from typing import Any, NamedTuple
 import torch
 import torch.nn.functional as F
 
+from somlab.backend import Backend, OptimizerStates
 from somlab.config import RunConfig
 from somlab.games.base import TurnBasedGame
 from somlab.losses import actor_critic_loss, advantages, draw_minibatches, model_outputs
@@ -280,31 +281,20 @@ def update_agent(
 # ----------------------------------------------------------------------------- backend
 
 
-class ReferenceBackend:
+class ReferenceBackend(Backend):
     """:func:`play_batch`, then :func:`update_agent` for every learner in turn, each with
     its own ``torch.optim.Adam`` (``optimizer_states``: one ``state_dict`` per agent, None
-    for a fresh one). The trainer's interface, :class:`somlab.train.Backend`."""
+    for a fresh one). The trainer's interface, :class:`somlab.backend.Backend`."""
 
-    def __init__(
-        self,
-        agents: list[Agent],
-        config: RunConfig,
-        optimizer_states: list[dict[str, Any] | None] | None = None,
-    ) -> None:
-        self.agents, self.config = agents, config
-        self.optimizers = [make_optimizer(agent, config) for agent in agents]
-        for optimizer, state in zip(self.optimizers, optimizer_states or [], strict=False):
+    @property
+    def play_batch(self) -> Callable[..., Rollout]:
+        return play_batch
+
+    def restore(self, optimizer_states: OptimizerStates) -> None:
+        self.optimizers = [make_optimizer(agent, self.config) for agent in self.agents]
+        for optimizer, state in zip(self.optimizers, optimizer_states, strict=True):
             if state is not None:
                 optimizer.load_state_dict(state)
-
-    def play(
-        self,
-        game: TurnBasedGame,
-        agent_ids: torch.Tensor,
-        generator: torch.Generator,
-        inference: InferenceSettings,
-    ) -> Rollout:
-        return play_batch(game, self.agents, agent_ids, generator, inference)
 
     def learn(self, ro: Rollout, num_goals: int, generator: torch.Generator) -> dict[str, float]:
         """One update of every learner on the episodes it played, in learner order; the loss

@@ -16,10 +16,11 @@ import math
 import time
 from collections import defaultdict
 from collections.abc import Callable
-from typing import Any, Protocol
+from typing import Any
 
 import torch
 
+from somlab.backend import Backend, OptimizerStates
 from somlab.config import RunConfig
 from somlab.factories import (
     NetworkDims,
@@ -41,33 +42,6 @@ from somlab.stop import StopRequest
 # ----------------------------------------------------------------------------- backends
 
 
-class Backend(Protocol):
-    """What the trainer asks of a backend (``train.backend``). A backend is built for the
-    trainer's ``agents`` and their optimiser states (one ``torch.optim.Adam`` state dict per
-    agent, None: fresh, the checkpoint format of every backend) as
-    ``backend(agents, config, optimizer_states)``, and rebuilt when the agents change."""
-
-    agents: list[Agent]
-
-    def play(
-        self,
-        game: TurnBasedGame,
-        agent_ids: torch.Tensor,
-        generator: torch.Generator,
-        inference: InferenceSettings,
-    ) -> Rollout:
-        """One batch of ``game`` (reset here); ``agent_ids`` ``[B, 2]`` each slot's agent."""
-        ...
-
-    def learn(self, ro: Rollout, num_goals: int, generator: torch.Generator) -> dict[str, float]:
-        """One update of every learner on the episodes it played; mean loss terms."""
-        ...
-
-    def optimizer_state_dicts(self) -> list[dict[str, Any]]:
-        """Each agent's optimiser state as a ``torch.optim.Adam`` state dict."""
-        ...
-
-
 BACKENDS: dict[str, Callable[..., Backend]] = {
     "pooled": PooledBackend,
     "reference": ReferenceBackend,
@@ -75,9 +49,7 @@ BACKENDS: dict[str, Callable[..., Backend]] = {
 
 
 def make_backend(
-    agents: list[Agent],
-    config: RunConfig,
-    optimizer_states: list[dict[str, Any] | None] | None = None,
+    agents: list[Agent], config: RunConfig, optimizer_states: OptimizerStates | None = None
 ) -> Backend:
     """The backend ``train.backend`` names, for ``agents``."""
     return BACKENDS[config.train.backend](agents, config, optimizer_states)

@@ -39,6 +39,7 @@ LAYERS: list[tuple[str, ...]] = [
         "somlab.metrics",
         "somlab.reference",
         "somlab.learner",
+        "somlab.backend",
         "somlab.optim",
         "somlab.factories",
     ),
