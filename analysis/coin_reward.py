@@ -9,11 +9,7 @@ from analysis.plotting import DEFAULT_OUT, DrawResult, draw_model_curves
 
 NAME = "coin_reward"
 TITLE = "Figure 1 — Coin: reward vs training episodes"
-KEY = "train/reward"
-YARDSTICKS = ("random", "greedy-own", "greedy-both")
 
 
 def draw(out_dir: Path | str = DEFAULT_OUT) -> DrawResult:
-    return draw_model_curves(
-        NAME, "coin", KEY, YARDSTICKS, "mean reward per episode", "Coin", out_dir
-    )
+    return draw_model_curves(NAME, "coin", out_dir)

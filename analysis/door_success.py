@@ -9,18 +9,7 @@ from analysis.plotting import DEFAULT_OUT, DrawResult, draw_model_curves
 
 NAME = "door_success"
 TITLE = "Figure 4 — Door: success fraction vs training episodes"
-KEY = "door/success"
-YARDSTICKS = ("random", "greedy-own", "greedy-both")
 
 
 def draw(out_dir: Path | str = DEFAULT_OUT) -> DrawResult:
-    return draw_model_curves(
-        NAME,
-        "door",
-        KEY,
-        YARDSTICKS,
-        "success fraction",
-        "Door",
-        out_dir,
-        ylim=(-0.02, 1.02),
-    )
+    return draw_model_curves(NAME, "door", out_dir, ylim=(-0.02, 1.02))

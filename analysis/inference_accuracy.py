@@ -14,13 +14,9 @@ from analysis.plotting import (
     X_LABEL,
     X_LABEL_RECIPE,
     DrawResult,
-    Missing,
-    draw_band,
-    episode_axis,
-    finish,
-    new_figure,
-    no_data,
-    save,
+    Line,
+    Panel,
+    draw_panels,
 )
 from analysis.runs import (
     EXACT,
@@ -33,7 +29,6 @@ from analysis.runs import (
     som_runs,
     train_runs,
 )
-from analysis.stats import band
 
 NAME = "inference_accuracy"
 TITLE = "Figure 5 — SOM inference accuracy vs training episodes"
@@ -48,33 +43,31 @@ def series_color(label: str) -> str:
     return COLOR.get(other, COLOR["som"])
 
 
+def panel(game: str) -> Panel:
+    """``game``'s panel: one line per series of SOM's runs (:func:`analysis.runs.som_runs`)."""
+    xlabel = X_LABEL_RECIPE if game == "recipe" else X_LABEL
+    groups = som_runs(train_runs(game), game, exact=True)
+    if not groups:
+        return Panel(GAME_TITLE[game], missing=missing_model(game, "som"), xlabel=xlabel)
+    lines = [
+        Line(
+            label,
+            series_color(label),
+            curves_of(rows, KEY, histories(rows, [KEY])),
+            missing_metric(game, label, KEY),
+        )
+        for label, rows in groups.items()
+    ]
+    return Panel(GAME_TITLE[game], lines, xlabel=xlabel)
+
+
 def draw(out_dir: Path | str = DEFAULT_OUT) -> DrawResult:
-    fig = new_figure(len(GAMES), height=3.0, sharey=True)
-    missing: list[str] = []
-    drawn = 0
-    for ax, game in zip(fig.axes, GAMES, strict=True):
-        ax.set_title(GAME_TITLE[game])
-        episode_axis(ax, X_LABEL_RECIPE if game == "recipe" else X_LABEL)
-        groups = som_runs(train_runs(game), game, exact=True)
-        if not groups:
-            missing.append(missing_model(game, "som"))
-            no_data(ax)
-            continue
-        found = False
-        for label, rows in groups.items():
-            curves = curves_of(rows, KEY, histories(rows, [KEY]))
-            if not curves:
-                missing.append(missing_metric(game, label, KEY))
-                continue
-            draw_band(ax, band(curves), label, series_color(label))
-            found = True
-        if found:
-            ax.legend(fontsize=7, loc="lower right")
-            drawn += 1
-        else:
-            no_data(ax, f"no {KEY}")
-    if not drawn:
-        return Missing(NAME, missing)
-    fig.axes[0].set_ylabel("inference accuracy")
-    fig.axes[0].set_ylim(-0.02, 1.02)
-    return finish(NAME, save(fig, NAME, out_dir), missing)
+    return draw_panels(
+        NAME,
+        [panel(game) for game in GAMES],
+        "inference accuracy",
+        out_dir,
+        legend_loc="lower right",
+        no_lines=f"no {KEY}",
+        ylim=(-0.02, 1.02),
+    )

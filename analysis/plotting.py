@@ -17,8 +17,17 @@ from matplotlib.backends.backend_agg import FigureCanvasAgg
 from matplotlib.figure import Figure
 from matplotlib.ticker import FuncFormatter
 
-from analysis.runs import EXACT, LABEL, MODELS, model_curves, runs_of, train_runs, yardsticks
-from analysis.stats import Band, band
+from analysis.runs import (
+    EXACT,
+    LABEL,
+    MODELS,
+    SCORE_KEY,
+    model_curves,
+    runs_of,
+    train_runs,
+    yardsticks,
+)
+from analysis.stats import Band, RunCurve, band
 
 # the paper's colours (Figures 2 and 4 captions)
 COLOR = {
@@ -156,22 +165,22 @@ def save(fig: Figure, name: str, out_dir: Path | str = DEFAULT_OUT) -> list[Path
 # ----------------------------------------------------------------------------- by model
 
 
+MODEL_CURVES_YARDSTICKS = ("random", "greedy-own", "greedy-both")
+"""The scripted players drawn beside the learned models in Figures 1 and 4 (the ones both
+Coin and Door have)."""
+
+
 def draw_model_curves(
-    name: str,
-    game: str,
-    key: str,
-    yardstick_names: Sequence[str],
-    ylabel: str,
-    title: str,
-    out_dir: Path | str,
-    ylim: tuple[float, float] | None = None,
+    name: str, game: str, out_dir: Path | str, ylim: tuple[float, float] | None = None
 ) -> DrawResult:
-    """One panel: ``key`` vs episodes for the five models, and SOM-exact where it ran (mean ±
-    std over seeds), with the scripted yardsticks as dashed lines (Figures 1 and 4)."""
+    """One panel: the game's score (:data:`analysis.runs.SCORE_KEY`, axis label
+    :data:`SCORE_LABEL`) vs episodes for the five models, and SOM-exact where it ran (mean ±
+    std over seeds), with :data:`MODEL_CURVES_YARDSTICKS` as dashed lines (Figures 1 and 4)."""
+    key = SCORE_KEY[game]
     runs = train_runs(game)
     exact = [EXACT] if not runs_of(runs, EXACT).empty else []  # never reported missing
     curves, missing = model_curves(runs, game, key, [*MODELS, *exact])
-    ys, ys_missing = yardsticks(game, key, yardstick_names)
+    ys, ys_missing = yardsticks(game, key, MODEL_CURVES_YARDSTICKS)
     missing += ys_missing
     if not curves and not ys:
         return Missing(name, missing)
@@ -181,10 +190,78 @@ def draw_model_curves(
         draw_band(ax, band(runs), LABEL[model], COLOR[model])
     draw_yardsticks(ax, ys)
     episode_axis(ax)
-    ax.set_ylabel(ylabel)
+    ax.set_ylabel(SCORE_LABEL[game])
     if ylim is not None:
         ax.set_ylim(*ylim)
-    ax.set_title(title)
+    ax.set_title(GAME_TITLE[game])
     if curves:
         ax.legend(fontsize=8, loc="upper left")
+    return finish(name, save(fig, name, out_dir), missing)
+
+
+# ----------------------------------------------------------------------------- panels of bands
+
+
+@dataclass
+class Line:
+    """One band of a :class:`Panel`: its legend label and colour, its curves (one per seed),
+    and the line to report missing when there are none."""
+
+    label: str
+    color: str
+    curves: list[RunCurve]
+    missing: str
+
+
+@dataclass
+class Panel:
+    """One panel of :func:`draw_panels`: its title, its lines and its x-axis label, or (no
+    runs at all) the line to report ``missing`` instead of lines."""
+
+    title: str
+    lines: list[Line] = field(default_factory=list)
+    missing: str | None = None
+    xlabel: str = X_LABEL
+
+
+def draw_panels(
+    name: str,
+    panels: Sequence[Panel],
+    ylabel: str,
+    out_dir: Path | str,
+    legend_loc: str,
+    no_lines: str,
+    ylim: tuple[float, float] | None = None,
+) -> DrawResult:
+    """One row of panels sharing the y-axis, each line a band (Figures 2 and 5). A panel
+    without runs says "no runs", one whose runs log none of its lines says ``no_lines``; what
+    is missing is reported panel by panel, line by line. Nothing is saved when no panel has a
+    line to draw."""
+    fig = new_figure(len(panels), height=3.0, sharey=True)
+    missing: list[str] = []
+    drawn = 0
+    for ax, panel in zip(fig.axes, panels, strict=True):
+        ax.set_title(panel.title)
+        episode_axis(ax, panel.xlabel)
+        if panel.missing is not None:
+            missing.append(panel.missing)
+            no_data(ax)
+            continue
+        found = False
+        for line in panel.lines:
+            if not line.curves:
+                missing.append(line.missing)
+                continue
+            draw_band(ax, band(line.curves), line.label, line.color)
+            found = True
+        drawn += found
+        if found:
+            ax.legend(fontsize=7, loc=legend_loc)
+        else:
+            no_data(ax, no_lines)
+    if not drawn:
+        return Missing(name, missing)
+    fig.axes[0].set_ylabel(ylabel)
+    if ylim is not None:
+        fig.axes[0].set_ylim(*ylim)
     return finish(name, save(fig, name, out_dir), missing)
