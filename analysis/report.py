@@ -359,27 +359,53 @@ def _finals_of(
     return out, missing
 
 
+SOM_BEATS_BASELINES = {
+    "coin": (
+        "coin-som-beats-baselines",
+        "Coin: SOM earns more reward than NOM, IPP and SPP.",
+        "§4.2 (Coin Game): “Our model clearly outperforms all the baselines on this task.”",
+        ("reward", ""),
+    ),
+    "door": (
+        "door-som-beats-baselines",
+        "Door: SOM beats NOM, IPP and SPP.",
+        "§4.4 (Door Game): “While our model is still able to outperform the three "
+        "baselines”; Figure 4: “On average, SOM performs better than all the baselines.”",
+        ("success", "%"),
+    ),
+}
+"""The games where the paper says SOM beats the baselines: the claim's id, the paper's
+statement and sentence, and the name and unit of the score in the report."""
+
+
+def _som_beats_baselines(m: Measurements, game: str) -> Claim:
+    """The claim that SOM beats NOM, IPP and SPP on ``game`` (:data:`SOM_BEATS_BASELINES`):
+    each model's final score (:data:`analysis.runs.SCORE_KEY`), and a check per baseline
+    that SOM's mean is above it."""
+    claim_id, statement, quote, (name, unit) = SOM_BEATS_BASELINES[game]
+    key = SCORE_KEY[game]
+    scores, lacking = _finals_of(m, game, ("som", *BASELINES), key)
+    c = Claim(
+        claim_id,
+        statement,
+        f"Final {key} ({FINAL_TEXT}) of each model; check SOM's mean > each baseline's mean.",
+        quote=quote,
+        missing=lacking,
+    )
+    for k, v in scores.items():
+        c.add(f"{name}/{k}", v, "highest of the four" if k == "som" else "< SOM", unit)
+    if "som" in scores:
+        for b in BASELINES:
+            if b in scores:
+                c.checks[f"SOM > {LABEL[b]}"] = scores["som"].mean > scores[b].mean
+    return c
+
+
 # ----------------------------------------------------------------------------- Coin
 
 
 def coin_claims(m: Measurements) -> list[Claim]:
-    claims = []
-    reward, lacking = _finals_of(m, "coin", ("som", *BASELINES), "train/reward")
-    c = Claim(
-        "coin-som-beats-baselines",
-        "Coin: SOM earns more reward than NOM, IPP and SPP.",
-        f"Final train/reward ({FINAL_TEXT}) of each model; check SOM's mean > each "
-        "baseline's mean.",
-        quote="§4.2 (Coin Game): “Our model clearly outperforms all the baselines on this task.”",
-        missing=lacking,
-    )
-    for k, v in reward.items():
-        c.add(f"reward/{k}", v, "highest of the four" if k == "som" else "< SOM")
-    if "som" in reward:
-        for b in BASELINES:
-            if b in reward:
-                c.checks[f"SOM > {LABEL[b]}"] = reward["som"].mean > reward[b].mean
-    claims.append(c)
+    claims = [_som_beats_baselines(m, "coin")]
 
     reward, lacking = _finals_of(m, "coin", MODELS, "train/reward")
     c = Claim(
@@ -408,7 +434,6 @@ def coin_claims(m: Measurements) -> list[Claim]:
             count_missing[model] += [x for x in miss if x not in count_missing[model]]
             if found is not None:
                 counts[model][kind] = found
-    complete = {k for k, v in counts.items() if len(v) == 3}
     coins = "coins per agent and episode"
 
     c = Claim(
@@ -418,16 +443,11 @@ def coin_claims(m: Measurements) -> list[Claim]:
         f"|Other − Self| < {ABOUT_EQUAL:.0%} of the larger, and Neither <= {FEW:.0%} of Self.",
         quote="Figure 2 caption: “The TOG model learns to collect just as many Self as Other "
         "coins”; the optimal strategy has “no Neither coins”.",
-        missing=count_missing["tog"],
     )
     paper = {"self": "= Other", "other": "= Self", "neither": "none (optimal)"}
-    for kind, v in counts["tog"].items():
-        c.add(f"tog/{kind}", v, paper[kind])
-    if "tog" in complete:
-        t = counts["tog"]
-        diff = derive(rel_diff, t["other"], t["self"])
-        c.add("tog/|Other − Self| / larger", diff, "0 (“just as many”)", "%")
-        c.checks["Other ≈ Self"] = diff.value < ABOUT_EQUAL
+    t = _add_counts(c, "tog", counts["tog"], count_missing["tog"], paper)
+    if t is not None:
+        _about_as_many(c, "tog", t, ("other", "self"), "0 (“just as many”)", "Other ≈ Self")
         c.checks["few Neither"] = t["neither"].mean <= FEW * t["self"].mean
     claims.append(c)
 
@@ -441,19 +461,13 @@ def coin_claims(m: Measurements) -> list[Claim]:
         "“as many”).",
         quote="§4.2: “SOM also learns to collect significantly more Other than Neither coins "
         "(although not as many as Self coins)”.",
-        missing=count_missing["som"],
     )
     paper = {"self": "> Other", "other": "> Neither, < Self", "neither": "< Other"}
-    for kind, v in counts["som"].items():
-        c.add(f"som/{kind}", v, paper[kind])
-    if "som" in complete:
-        s = counts["som"]
-        on = derive(rel_margin, s["other"], s["neither"])
-        so = derive(rel_margin, s["self"], s["other"])
-        c.add("som/(Other − Neither) / larger", on, "“significantly more”", "%")
-        c.add("som/(Self − Other) / larger", so, "> 0 (“not as many”)", "%")
-        c.checks["Other clearly > Neither"] = on.value >= ABOUT_EQUAL
-        c.checks["Other clearly < Self"] = so.value >= ABOUT_EQUAL
+    s = _add_counts(c, "som", counts["som"], count_missing["som"], paper)
+    if s is not None:
+        more = "Other clearly > Neither"
+        _clearly_more(c, "som", s, ("other", "neither"), "“significantly more”", more)
+        _clearly_more(c, "som", s, ("self", "other"), "> 0 (“not as many”)", "Other clearly < Self")
     claims.append(c)
 
     c = Claim(
@@ -465,20 +479,14 @@ def coin_claims(m: Measurements) -> list[Claim]:
         f"{ABOUT_EQUAL:.0%} of the larger.",
         quote="§4.2: “the agents trained with the three baseline models collect significantly "
         "more Self coins, and as many Other as Neither coins on average.”",
-        missing=[x for b in BASELINES for x in count_missing[b]],
     )
     paper = {"self": "> Other", "other": "= Neither", "neither": "= Other"}
     for b in BASELINES:
-        for kind, v in counts[b].items():
-            c.add(f"{b}/{kind}", v, paper[kind])
-        if b in complete:
-            x = counts[b]
-            so = derive(rel_margin, x["self"], x["other"])
-            on = derive(rel_diff, x["other"], x["neither"])
-            c.add(f"{b}/(Self − Other) / larger", so, "“significantly more”", "%")
-            c.add(f"{b}/|Other − Neither| / larger", on, "0 (“as many”)", "%")
-            c.checks[f"{LABEL[b]}: Self clearly > Other"] = so.value >= ABOUT_EQUAL
-            c.checks[f"{LABEL[b]}: Other ≈ Neither"] = on.value < ABOUT_EQUAL
+        x = _add_counts(c, b, counts[b], count_missing[b], paper)
+        if x is not None:
+            more, same = f"{LABEL[b]}: Self clearly > Other", f"{LABEL[b]}: Other ≈ Neither"
+            _clearly_more(c, b, x, ("self", "other"), "“significantly more”", more)
+            _about_as_many(c, b, x, ("other", "neither"), "0 (“as many”)", same)
     claims.append(c)
 
     acc, lacking = _finals_of(m, "coin", ("ipp", "spp"), PRED_KEY)
@@ -498,6 +506,40 @@ def coin_claims(m: Measurements) -> list[Claim]:
     claims.append(c)
     claims.append(_coin_timing_claim(m))
     return claims
+
+
+def _add_counts(
+    c: Claim, model: str, counts: dict[str, Final], missing: list[str], paper: dict[str, str]
+) -> dict[str, Final] | None:
+    """Adds ``model``'s final Self, Other and Neither coins to ``c`` (``paper``: the paper's
+    word on each) and what of them is ``missing``; returns them when all three were
+    measured, else None (nothing to check)."""
+    c.missing += missing
+    for kind, v in counts.items():
+        c.add(f"{model}/{kind}", v, paper[kind])
+    return counts if len(counts) == 3 else None
+
+
+def _about_as_many(
+    c: Claim, model: str, counts: dict[str, Final], kinds: tuple[str, str], paper: str, check: str
+) -> None:
+    """Adds ``model``'s |x − y| relative to the larger for the coins ``kinds`` = (x, y) and
+    checks that x and y are "about as many" (:data:`ABOUT_EQUAL`)."""
+    x, y = kinds
+    diff = derive(rel_diff, counts[x], counts[y])
+    c.add(f"{model}/|{x.title()} − {y.title()}| / larger", diff, paper, "%")
+    c.checks[check] = diff.value < ABOUT_EQUAL
+
+
+def _clearly_more(
+    c: Claim, model: str, counts: dict[str, Final], kinds: tuple[str, str], paper: str, check: str
+) -> None:
+    """Adds ``model``'s (x − y) relative to the larger for the coins ``kinds`` = (x, y) and
+    checks that x is "clearly more" than y (:data:`ABOUT_EQUAL`)."""
+    x, y = kinds
+    margin = derive(rel_margin, counts[x], counts[y])
+    c.add(f"{model}/({x.title()} − {y.title()}) / larger", margin, paper, "%")
+    c.checks[check] = margin.value >= ABOUT_EQUAL
 
 
 def first_settled(steps: np.ndarray, ok: np.ndarray) -> float | None:
@@ -524,6 +566,19 @@ def _separation_curve(other: RunCurve, neither: RunCurve) -> RunCurve:
     common, io, ineither = np.intersect1d(other.steps, neither.steps, return_indices=True)
     values = (1 - ABOUT_EQUAL) * other.values[io] - neither.values[ineither]
     return RunCurve(other.run_id, other.seed, common, values)
+
+
+def _episode_found(
+    found: float | None, seeds: list[int], episodes: list[int], per_seed: dict[int, float | None]
+) -> Derived:
+    """An episode found on the mean curve over seeds (nan when it was not found), ± from the
+    same episode found on each seed's own curve (where it was)."""
+    return Derived(
+        math.nan if found is None else found,
+        seeds,
+        episodes,
+        {s: v for s, v in per_seed.items() if v is not None},
+    )
 
 
 def _coin_timing_claim(m: Measurements) -> Claim:
@@ -566,30 +621,12 @@ def _coin_timing_claim(m: Measurements) -> Claim:
     episodes = [x.last_step for x in acc]
     per_level = {x.seed: level_episode(x.steps, x.values, x.final) for x in acc}
     per_sep = {x.seed: first_settled(x.steps, x.values > 0) for x in sep}
-    nan = math.nan
-    c.add(
-        "som/episode accuracy levels",
-        Derived(
-            nan if t_level is None else t_level,
-            seeds,
-            episodes,
-            {s: v for s, v in per_level.items() if v is not None},
-        ),
-        "≈ 2M",
-        "ep",
-    )
-    c.add(
-        "som/episode Other separates from Neither",
-        Derived(
-            nan if t_sep is None else t_sep,
-            seeds,
-            episodes,
-            {s: v for s, v in per_sep.items() if v is not None},
-            note="" if t_sep is not None else "never (not at the last logged point)",
-        ),
-        "≈ 2M",
-        "ep",
-    )
+    level = _episode_found(t_level, seeds, episodes, per_level)
+    c.add("som/episode accuracy levels", level, "≈ 2M", "ep")
+    separates = _episode_found(t_sep, seeds, episodes, per_sep)
+    if t_sep is None:
+        separates.note = "never (not at the last logged point)"
+    c.add("som/episode Other separates from Neither", separates, "≈ 2M", "ep")
     c.checks["SOM separates Other from Neither"] = t_sep is not None
     if t_level is not None and t_sep is not None:
         per = {
@@ -612,16 +649,18 @@ def _coin_timing_claim(m: Measurements) -> Claim:
 # ----------------------------------------------------------------------------- Recipe
 
 
+WIN_TEXT = (
+    "final win fraction (recipe/win for the player in slot 0, recipe/win_opponent for "
+    f"slot 1; runs of both slot orders pooled; {FINAL_TEXT})"
+)
+
+
 def recipe_claims(m: Measurements) -> list[Claim]:
-    win_text = (
-        "final win fraction (recipe/win for the player in slot 0, recipe/win_opponent for "
-        f"slot 1; runs of both slot orders pooled; {FINAL_TEXT})"
-    )
     claims = [_pretrain_claim(m)]
     c = Claim(
         "recipe-som-wins",
         "Recipe: SOM wins about 75–80% of games against NOM, IPP and SPP.",
-        f"SOM's {win_text} in the pairings SOM–NOM, SOM–IPP, SOM–SPP; check each in "
+        f"SOM's {WIN_TEXT} in the pairings SOM–NOM, SOM–IPP, SOM–SPP; check each in "
         f"[{0.75 - RANGE_SLACK:.0%}, {0.80 + RANGE_SLACK:.0%}].",
         quote="§4.3 (Recipe Game): “SOM significantly outperfroms [sic] NOM, IPP, and SPP, winning "
         "∼75-80% of the time”.",
@@ -629,7 +668,7 @@ def recipe_claims(m: Measurements) -> list[Claim]:
     d = Claim(
         "recipe-baselines-win-little",
         "Recipe: NOM, IPP and SPP win only about 15–20% of games against SOM.",
-        f"The baseline's {win_text} in the pairings SOM–NOM, SOM–IPP, SOM–SPP; check each in "
+        f"The baseline's {WIN_TEXT} in the pairings SOM–NOM, SOM–IPP, SOM–SPP; check each in "
         f"[{0.15 - RANGE_SLACK:.0%}, {0.20 + RANGE_SLACK:.0%}].",
         quote="§4.3: “while the baselines can only win ∼15-20% of the games.”",
     )
@@ -644,37 +683,29 @@ def recipe_claims(m: Measurements) -> list[Claim]:
             d.checks[f"{LABEL[b]} vs SOM in range"] = in_range(other.mean, 0.15, 0.20)
     claims += [c, d]
 
-    nom, spp, miss = m.pair("nom", "spp")
-    c = Claim(
-        "recipe-spp-ties-nom",
-        "Recipe: SPP ties NOM.",
-        f"Each player's {win_text} in NOM–SPP; check |SPP − NOM| <= {TIE:.0%} (absolute).",
-        quote="§4.3: “SPP ties against NOM”.",
-        missing=miss,
+    ties = _difference_claim(
+        m,
+        ("nom", "spp"),
+        ("recipe-spp-ties-nom", "Recipe: SPP ties NOM.", "§4.3: “SPP ties against NOM”."),
+        (f"|SPP − NOM| <= {TIE:.0%}", "|SPP − NOM| <= tie", lambda diff: abs(diff) <= TIE),
+        ("= SPP", "= NOM", "0 (a tie)"),
     )
-    if nom is not None:
-        c.add("nom-vs-spp/nom", nom, "= SPP", "%")
-        c.add("nom-vs-spp/spp", spp, "= NOM", "%")
-        diff = derive(lambda a, b: b - a, nom, spp)
-        c.add("difference", diff, "0 (a tie)", "%")
-        c.checks["|SPP − NOM| <= tie"] = abs(diff.value) <= TIE
-    claims.append(c)
-
-    som, tog, miss = m.pair("som", "tog")
-    c = Claim(
-        "recipe-tog-beats-som",
-        "Recipe: TOG beats SOM clearly.",
-        f"Each player's {win_text} in SOM–TOG; check TOG − SOM >= {CLEAR_MARGIN:.0%} (absolute).",
-        quote="§4.3: “TOG outperforms SOM by a large margin.”",
-        missing=miss,
+    beats = _difference_claim(
+        m,
+        ("som", "tog"),
+        (
+            "recipe-tog-beats-som",
+            "Recipe: TOG beats SOM clearly.",
+            "§4.3: “TOG outperforms SOM by a large margin.”",
+        ),
+        (
+            f"TOG − SOM >= {CLEAR_MARGIN:.0%}",
+            "TOG − SOM >= clear margin",
+            lambda diff: diff >= CLEAR_MARGIN,
+        ),
+        ("< TOG", "> SOM", "“a large margin”"),
     )
-    if som is not None:
-        c.add("som-vs-tog/som", som, "< TOG", "%")
-        c.add("som-vs-tog/tog", tog, "> SOM", "%")
-        diff = derive(lambda a, b: b - a, som, tog)
-        c.add("difference", diff, "“a large margin”", "%")
-        c.checks["TOG − SOM >= clear margin"] = diff.value >= CLEAR_MARGIN
-    claims.append(c)
+    claims += [ties, beats]
 
     c = Claim(
         "recipe-same-type",
@@ -693,6 +724,37 @@ def recipe_claims(m: Measurements) -> list[Claim]:
             c.checks[f"{LABEL[model]}–{LABEL[model]} in range"] = in_range(win.mean, 0.40, 0.50)
     claims.append(c)
     return claims
+
+
+def _difference_claim(
+    m: Measurements,
+    pair: tuple[str, str],
+    claim: tuple[str, str, str],
+    check: tuple[str, str, Callable[[float], bool]],
+    paper: tuple[str, str, str],
+) -> Claim:
+    """Recipe: a claim on pairing a–b (``pair``) checked on b's final win fraction minus a's.
+    ``claim``: its id, the paper's statement and quote; ``check``: the bound as the
+    measurement states it, the check's name and the test of the difference; ``paper``: the
+    paper's words on a's and b's win fraction and on the difference."""
+    a, b = pair
+    claim_id, statement, quote = claim
+    bound, check_name, holds = check
+    first, second, miss = m.pair(a, b)
+    c = Claim(
+        claim_id,
+        statement,
+        f"Each player's {WIN_TEXT} in {LABEL[a]}–{LABEL[b]}; check {bound} (absolute).",
+        quote=quote,
+        missing=miss,
+    )
+    if first is not None:
+        c.add(f"{a}-vs-{b}/{a}", first, paper[0], "%")
+        c.add(f"{a}-vs-{b}/{b}", second, paper[1], "%")
+        diff = derive(lambda x, y: y - x, first, second)
+        c.add("difference", diff, paper[2], "%")
+        c.checks[check_name] = holds(diff.value)
+    return c
 
 
 def _pretrain_claim(m: Measurements) -> Claim:
@@ -733,23 +795,7 @@ def _pretrain_claim(m: Measurements) -> Claim:
 
 
 def door_claims(m: Measurements) -> list[Claim]:
-    success, lacking = _finals_of(m, "door", ("som", *BASELINES), "door/success")
-    c = Claim(
-        "door-som-beats-baselines",
-        "Door: SOM beats NOM, IPP and SPP.",
-        f"Final door/success ({FINAL_TEXT}) of each model; check SOM's mean > each baseline's "
-        "mean.",
-        quote="§4.4 (Door Game): “While our model is still able to outperform the three "
-        "baselines”; Figure 4: “On average, SOM performs better than all the baselines.”",
-        missing=list(lacking),
-    )
-    for k, v in success.items():
-        c.add(f"success/{k}", v, "highest of the four" if k == "som" else "< SOM", "%")
-    if "som" in success:
-        for b in BASELINES:
-            if b in success:
-                c.checks[f"SOM > {LABEL[b]}"] = success["som"].mean > success[b].mean
-    return [c, _door_margin_claim(m)]
+    return [_som_beats_baselines(m, "door"), _door_margin_claim(m)]
 
 
 def _door_margin_claim(m: Measurements) -> Claim:
