@@ -343,9 +343,12 @@ def cmd_figures(args: argparse.Namespace) -> int:
 
     try:
         runs = ExportSource(args.runs) if args.runs else None
-        analysis.draw_all(args.out, runs=runs)
+        result = analysis.draw_all(args.out, log_to_mlflow=not args.no_mlflow, runs=runs)
     except (ExportError, StoreError) as err:
         _fail(str(err))
+    print(f"report: {result['report']}")
+    if result["run_id"]:
+        print(f"MLflow run: {result['run_id']} (experiment 'report')")
     return 0
 
 
@@ -609,9 +612,13 @@ def parser() -> argparse.ArgumentParser:
         "figures",
         help="redraw the paper's figures from the logged runs",
         description="Redraw every figure from whatever runs MLflow has (or an export of "
-        "them, --runs), write REPORT.md, and say which figure lacks which runs.",
+        "them, --runs), write REPORT.md, and say which figure lacks which runs. Also "
+        "`python -m analysis`.",
     )
     f.add_argument("--out", default="figures", help="output folder (default figures/)")
+    f.add_argument(
+        "--no-mlflow", action="store_true", help="do not log the figures as an MLflow run"
+    )
     f.add_argument(
         "--runs",
         metavar="DIR",

@@ -47,10 +47,11 @@ LAYERS: list[tuple[str, ...]] = [
     ("somlab.outbox", "somlab.tracking", "somlab.runs"),
     ("somlab.queue",),
     ("somlab.reproduce", "somlab.study", "studies"),
-    ("somlab.cli", "somlab"),
+    ("somlab.cli", "somlab", "analysis.__main__"),
 ]
 ANALYSIS_MAY_IMPORT = ("somlab", "somlab.config", "somlab.tracking")
 IMPORTS_ANALYSIS = ("somlab.cli",)
+ENTRY_POINTS = ("analysis.__main__",)  # `python -m analysis` is `somlab figures`
 
 
 def module_name(path: Path) -> str:
@@ -103,7 +104,7 @@ def violations(graph: dict[str, set[str]]) -> list[tuple[str, str, str]]:
         for dep in sorted(deps):
             if dep == mod or dep.startswith(mod + "."):
                 continue  # a package importing its own modules
-            if mod.split(".")[0] == "analysis":
+            if mod.split(".")[0] == "analysis" and mod not in ENTRY_POINTS:
                 if dep.split(".")[0] != "analysis" and dep not in ANALYSIS_MAY_IMPORT:
                     out.append((mod, dep, "analysis reads runs only"))
                 continue
