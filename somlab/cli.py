@@ -441,13 +441,7 @@ def parser() -> argparse.ArgumentParser:
         help=f"training episodes (Recipe: after pre-training; default {DEFAULT_EPISODES})",
     )
     t.add_argument("--device", default="", help="cpu (default) or cuda")
-    t.add_argument(
-        "--set",
-        action="append",
-        metavar="FIELD=VALUE",
-        help="override a config field, e.g. --set train.lr=3e-4 "
-        "--set inference.num_steps=5 (repeatable)",
-    )
+    _set_option(t, "override a config field, e.g. --set train.lr=3e-4 --set inference.num_steps=5")
     t.add_argument(
         "--from-trial",
         default="",
@@ -473,11 +467,7 @@ def parser() -> argparse.ArgumentParser:
         "learning); log eval metrics and a per-episode trace "
         "(goals, estimate per step, t_inf, outcome) as a new run.",
     )
-    e.add_argument("run_id", help="MLflow run id of a training run")
-    e.add_argument("--episodes", type=int, default=1000, help="episodes to play (default 1000)")
-    e.add_argument(
-        "--seed", type=int, default=None, help="evaluation seed (default: the run's seed + 10000)"
-    )
+    _played_run_options(e, episodes=1000, what="episodes to play")
     e.add_argument(
         "--replays",
         type=int,
@@ -498,11 +488,7 @@ def parser() -> argparse.ArgumentParser:
         "predicted next action; NOM: none). Writes an animated GIF and a self-contained HTML "
         "page with a step slider per episode, and logs them to the run under replays/.",
     )
-    rp.add_argument("run_id", help="MLflow run id of a training run")
-    rp.add_argument("--episodes", type=int, default=1, help="episodes to replay (default 1)")
-    rp.add_argument(
-        "--seed", type=int, default=None, help="evaluation seed (default: the run's seed + 10000)"
-    )
+    _played_run_options(rp, episodes=1, what="episodes to replay")
     rp.add_argument(
         "--format", choices=("gif", "html", "both"), default="both", help="default both"
     )
@@ -527,18 +513,7 @@ def parser() -> argparse.ArgumentParser:
         help="overnight (default: ~12 h on 2 cores with --workers 2), paper (the paper's "
         "scale: 5 seeds, cluster-sized), quick (~1 h) or smoke (minutes, for tests)",
     )
-    r.add_argument(
-        "--workers",
-        type=int,
-        default=1,
-        help="worker processes on this machine (0: only queue the jobs, for somlab worker)",
-    )
-    r.add_argument(
-        "--storage",
-        default=None,
-        help="Optuna storage holding the queue: a journal file (default "
-        "./optuna.journal) or a postgresql:// URL shared by several machines",
-    )
+    _queue_options(r, "jobs")
     r.add_argument("--dry-run", action="store_true", help="print the plan and ETA, run nothing")
     r.add_argument(
         "--out",
@@ -559,28 +534,12 @@ def parser() -> argparse.ArgumentParser:
     )
     st.add_argument("name", help="inference, ninf or a2c")
     st.add_argument("--trials", type=int, default=8, help="trials to add (default 8)")
-    st.add_argument(
-        "--workers",
-        type=int,
-        default=1,
-        help="worker processes (0: only queue the trials, for somlab worker)",
-    )
-    st.add_argument(
-        "--storage",
-        default=None,
-        help="journal file (default ./optuna.journal) or postgresql:// URL",
-    )
+    _queue_options(st, "trials")
     st.add_argument("--study-name", default=None, help="default: the study module's name")
     st.add_argument("--game", default="", help="override the study's game")
     st.add_argument("--model", default="", help="override the study's model")
     st.add_argument("--episodes", type=int, default=None, help="episodes per trial")
-    st.add_argument(
-        "--set",
-        action="append",
-        default=[],
-        metavar="FIELD=VALUE",
-        help="override a config field of every trial (repeatable)",
-    )
+    _set_option(st, "override a config field of every trial")
     _heartbeat_options(st)
     st.set_defaults(func=cmd_study)
 
@@ -596,12 +555,7 @@ def parser() -> argparse.ArgumentParser:
     queue_of = w.add_mutually_exclusive_group()
     queue_of.add_argument("--study", default=None, metavar="NAME", help="a study's name")
     queue_of.add_argument("--profile", default=None, metavar="NAME", help="a reproduce profile")
-    w.add_argument(
-        "--storage",
-        default=None,
-        help="the queue's Optuna storage: journal file (default ./optuna.journal) or a "
-        "postgresql:// URL",
-    )
+    _queue_options(w, "")
     w.add_argument(
         "--threads", type=int, default=0, help="torch threads (default 0: torch's own choice)"
     )
@@ -643,6 +597,34 @@ def parser() -> argparse.ArgumentParser:
     x.add_argument("--out", required=True, metavar="DIR", help="the export folder to write")
     x.set_defaults(func=cmd_export)
     return p
+
+
+def _set_option(p: argparse.ArgumentParser, what: str) -> None:
+    p.add_argument(
+        "--set", action="append", default=[], metavar="FIELD=VALUE", help=f"{what} (repeatable)"
+    )
+
+
+def _played_run_options(p: argparse.ArgumentParser, episodes: int, what: str) -> None:
+    """A trained run and the episodes it plays without learning (eval, replay)."""
+    p.add_argument("run_id", help="MLflow run id of a training run")
+    p.add_argument("--episodes", type=int, default=episodes, help=f"{what} (default {episodes})")
+    seed_help = "evaluation seed (default: the run's seed + 10000)"
+    p.add_argument("--seed", type=int, default=None, help=seed_help)
+
+
+def _queue_options(p: argparse.ArgumentParser, jobs: str) -> None:
+    """``--storage`` of a queue and, where the command queues ``jobs``, ``--workers``."""
+    if jobs:
+        workers_help = (
+            f"worker processes on this machine (0: only queue the {jobs}, for somlab worker)"
+        )
+        p.add_argument("--workers", type=int, default=1, help=workers_help)
+    storage_help = (
+        "the queue's Optuna storage: a journal file (default ./optuna.journal) or a "
+        "postgresql:// URL shared by several machines"
+    )
+    p.add_argument("--storage", default=None, help=storage_help)
 
 
 def _heartbeat_options(p: argparse.ArgumentParser) -> None:
