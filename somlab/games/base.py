@@ -47,6 +47,8 @@ class TurnBasedGame:
     num_object_planes: int = 0
     num_agent_features: int = 0
     action_names: tuple[str, ...] = ()
+    numbered_rows: bool = False  # render_text starts each row with its number
+    symbols: str = ""  # render_text's letter per kind of object
 
     def __init__(
         self,
@@ -305,5 +307,28 @@ class TurnBasedGame:
         return {}
 
     def render_text(self, index: int = 0) -> str:
-        """A text grid of episode ``index`` (for the PettingZoo ``ansi`` render mode)."""
+        """A text grid of episode ``index`` (for the PettingZoo ``ansi`` render mode): the
+        agents as 0 and 1 (X: both on one cell) over the game's :meth:`_cell_symbols`,
+        then its :meth:`_status_line`."""
+        rows = []
+        for r, symbols in enumerate(self._cell_symbols(index)):
+            line = ""
+            for col, symbol in enumerate(symbols):
+                here = [s for s in (0, 1) if self.pos[index, s].tolist() == [r, col]]
+                line += ("X" if len(here) == 2 else str(here[0])) if here else symbol
+            rows.append(f"{r} {line}" if self.numbered_rows else line)
+        return "\n".join([*rows, self._status_line(index)])
+
+    def _cell_symbols(self, index: int) -> list[list[str]]:
+        """``[height][width]`` one character per cell of episode ``index``, agents aside: by
+        default the object on each cell (:meth:`_object_grid`) as the game's ``symbols``."""
+        grid = self._object_grid(index)
+        return [[self.symbols[i] if i >= 0 else "." for i in row] for row in grid]
+
+    def _object_grid(self, index: int) -> list[list[int]]:
+        """``[height][width]`` the kind of object on each cell of episode ``index`` (-1: none)."""
+        raise NotImplementedError
+
+    def _status_line(self, index: int) -> str:
+        """The line under :meth:`render_text`'s grid: the time, the goals, the outcome."""
         raise NotImplementedError

@@ -45,6 +45,7 @@ class CoinGame(TurnBasedGame):
     num_object_planes = 3
     action_names = ("up", "down", "left", "right", "pass")
     num_coins_per_colour = 4
+    symbols = "abc"  # the coin colours, in render_text
 
     def __init__(self, *args, reward_timing: str = "end", **kwargs) -> None:
         """``reward_timing``: "end" (the paper: R once, at the end of the episode) or
@@ -109,24 +110,12 @@ class CoinGame(TurnBasedGame):
             "reward": coin_reward(c, goals),
         }
 
-    def render_text(self, index: int = 0) -> str:
-        symbols = "abc"
-        rows = []
-        coins = self.coins[index].view(self.height, self.width)
-        for r in range(self.height):
-            line = ""
-            for col in range(self.width):
-                here = [s for s in (0, 1) if self.pos[index, s].tolist() == [r, col]]
-                if here:
-                    line += "X" if len(here) == 2 else str(here[0])
-                elif coins[r, col] >= 0:
-                    line += symbols[int(coins[r, col])]
-                else:
-                    line += "."
-            rows.append(line)
+    def _object_grid(self, index: int) -> list[list[int]]:
+        return self.coins[index].view(self.height, self.width).tolist()
+
+    def _status_line(self, index: int) -> str:
         g = self.goals[index].tolist()
-        rows.append(
-            f"t={self.t} goals: 0->{symbols[g[0]]} 1->{symbols[g[1]]} "
+        return (
+            f"t={self.t} goals: 0->{self.symbols[g[0]]} 1->{self.symbols[g[1]]} "
             f"collected={self.collected[index].tolist()}"
         )
-        return "\n".join(rows)

@@ -34,18 +34,14 @@ class DoorGame(TurnBasedGame):
     max_steps = 22
     num_object_planes = 17
     action_names = ("up", "down", "left", "right", "pass")
+    numbered_rows = True  # the goals are rows
 
     def __init__(
-        self,
-        batch_size: int,
-        device="cpu",
-        seed: int | None = 0,
-        generator=None,
-        frame: str = "absolute",
-        goal_reward: float = 3.0,
-        step_penalty: float = 0.1,
+        self, *args, goal_reward: float = 3.0, step_penalty: float = 0.1, **kwargs
     ) -> None:
-        super().__init__(batch_size, device, seed, generator, frame)
+        """The base's arguments (batch size, device, seed, generator, frame), then Door's
+        rewards."""
+        super().__init__(*args, **kwargs)
         self.goal_reward = goal_reward
         self.step_penalty = step_penalty
         H, W = self.height, self.width
@@ -116,26 +112,20 @@ class DoorGame(TurnBasedGame):
         """``success`` ``[B]`` (ended on a goal) and ``length`` ``[B]`` steps played."""
         return {"success": self.reached.float(), "length": self.ended_at.float()}
 
-    def render_text(self, index: int = 0) -> str:
-        opened = self.open_doors()[index]
-        rows = []
-        for r in range(self.height):
-            line = ""
-            for col in range(self.width):
-                here = [s for s in (0, 1) if self.pos[index, s].tolist() == [r, col]]
-                if here:
-                    line += "X" if len(here) == 2 else str(here[0])
-                elif col == GOAL_COL:
-                    line += "G"
-                elif col == DOOR_COL:
-                    line += "|" if not opened[r] else "_"
-                elif col == self.switch_col:
-                    line += "s"
-                elif self.blocks[r, col]:
-                    line += "#"
-                else:
-                    line += "."
-            rows.append(f"{r} {line}")
+    def _cell_symbols(self, index: int) -> list[list[str]]:
+        opened = self.open_doors()[index].tolist()
+
+        def symbol(r: int, col: int) -> str:
+            if col == GOAL_COL:
+                return "G"
+            if col == DOOR_COL:
+                return "_" if opened[r] else "|"
+            if col == self.switch_col:
+                return "s"
+            return "#" if self.blocks[r, col] else "."
+
+        return [[symbol(r, col) for col in range(self.width)] for r in range(self.height)]
+
+    def _status_line(self, index: int) -> str:
         g = self.goals[index].tolist()
-        rows.append(f"t={self.t} goals: 0->{g[0]} 1->{g[1]} reached={bool(self.reached[index])}")
-        return "\n".join(rows)
+        return f"t={self.t} goals: 0->{g[0]} 1->{g[1]} reached={bool(self.reached[index])}"

@@ -64,20 +64,19 @@ class RecipeGame(TurnBasedGame):
     num_object_planes = 4
     num_agent_features = 8
     action_names = ("pass", "up", "down", "left", "right", "pick")
+    symbols = "SRML"  # Sun, staR, Moon, Lightning, in render_text
 
     def __init__(
         self,
-        batch_size: int,
-        device="cpu",
-        seed: int | None = 0,
-        generator=None,
-        frame: str = "absolute",
+        *args,
         overlap: bool = True,
         allow_same_recipe: bool = False,
         unneeded_penalty: float = 0.1,
         reward_timing: str = "end",
+        **kwargs,
     ) -> None:
-        """``reward_timing`` (every timing's rewards sum to exactly the paper's per episode;
+        """The base's arguments (batch size, device, seed, generator, frame), then Recipe's.
+        ``reward_timing`` (every timing's rewards sum to exactly the paper's per episode;
         docs/DECISIONS.md):
 
         - "end": the paper, the reward once at the end of the episode;
@@ -88,8 +87,10 @@ class RecipeGame(TurnBasedGame):
           needed picks earned.
         """
         if reward_timing not in REWARD_TIMINGS:
-            raise ValueError(f"reward_timing must be 'end' or 'incremental', got {reward_timing!r}")
-        super().__init__(batch_size, device, seed, generator, frame)
+            raise ValueError(
+                f"reward_timing must be one of {REWARD_TIMINGS}, got {reward_timing!r}"
+            )
+        super().__init__(*args, **kwargs)
         self.reward_timing = reward_timing
         self.overlap = overlap
         self.allow_same_recipe = allow_same_recipe
@@ -182,24 +183,12 @@ class RecipeGame(TurnBasedGame):
             "reward": self._reward(),
         }
 
-    def render_text(self, index: int = 0) -> str:
-        symbols = "SRML"  # Sun, staR, Moon, Lightning
-        rows = []
-        for r in range(self.height):
-            line = ""
-            for col in range(self.width):
-                here = [s for s in (0, 1) if self.pos[index, s].tolist() == [r, col]]
-                item = int(self.items[index, r, col])
-                if here:
-                    line += "X" if len(here) == 2 else str(here[0])
-                elif item >= 0:
-                    line += symbols[item]
-                else:
-                    line += "."
-            rows.append(line)
+    def _object_grid(self, index: int) -> list[list[int]]:
+        return self.items[index].tolist()
+
+    def _status_line(self, index: int) -> str:
         g = self.goals[index].tolist()
-        rows.append(
+        return (
             f"t={self.t} recipes: 0->{g[0]} 1->{g[1]} picked={self.picked[index].tolist()}"
             f" crafted={self.crafted[index].tolist()}"
         )
-        return "\n".join(rows)
