@@ -13,8 +13,6 @@ from __future__ import annotations
 import os
 import shutil
 import sqlite3
-import subprocess
-import sys
 from contextlib import closing
 from dataclasses import MISSING, fields, is_dataclass
 from pathlib import Path
@@ -23,8 +21,9 @@ import mlflow
 import pytest
 import torch
 
-from somlab import cli, tracking
+from somlab import tracking
 from somlab.config import RunConfig, apply_overrides
+from tests.cli_helpers import assert_one_line_error, main_exit, run_somlab, somlab_home_at
 
 SMALL = [
     "train.batch_size=4",
@@ -183,11 +182,8 @@ def store(tmp_path_factory) -> dict:
 @pytest.fixture
 def project(store, monkeypatch) -> dict:
     """The module's store as SOMLAB_HOME and cwd, MLflow's own choice reset afterwards."""
-    monkeypatch.setenv("MLFLOW_TRACKING_URI", "")
-    monkeypatch.setenv("SOMLAB_HOME", str(store["home"]))
-    monkeypatch.chdir(store["home"])
-    yield store
-    mlflow.set_tracking_uri(None)
+    with somlab_home_at(store["home"], monkeypatch):
+        yield store
 
 
 def snapshot(home: Path) -> tuple:
@@ -206,24 +202,13 @@ def snapshot(home: Path) -> tuple:
     return rows, tuple(files)
 
 
-def main_exit(argv: list[str]) -> int:
-    try:
-        return cli.main(argv)
-    except SystemExit as stop:
-        return stop.code
-
-
 def assert_refused(project: dict, argv: list[str], capsys, needle: str = "") -> None:
     """``somlab argv`` exits 2 with one line on stderr and leaves the store as it was."""
     home = project["home"]
     before = snapshot(home)
     capsys.readouterr()
     code = main_exit(argv)
-    err = capsys.readouterr().err
-    lines = err.strip().splitlines()
-    assert code == 2, f"exit {code}; stderr:\n{err}"
-    assert len(lines) == 1 and lines[0].startswith("somlab: error: "), err
-    assert needle in lines[0], lines[0]
+    assert_one_line_error(code, capsys.readouterr().err, needle)
     assert snapshot(home) == before, "the command wrote to the store"
 
 
@@ -395,27 +380,11 @@ def test_checkpoints_of_the_store_are_what_the_cases_say(project):
 
 
 # --------------------------------------------------------------------------- real processes
-def console(home: Path, *args: str, **env: str) -> subprocess.CompletedProcess:
-    full = {k: v for k, v in os.environ.items() if k != "MLFLOW_TRACKING_URI"}
-    full.update(SOMLAB_HOME=str(home), OMP_NUM_THREADS="1", **env)
-    return subprocess.run(
-        [sys.executable, "-m", "somlab.cli", *args],
-        cwd=home,
-        env=full,
-        capture_output=True,
-        text=True,
-        timeout=120,
-    )
-
-
 def test_console_prints_one_line_and_exits_2(project):
     """The real console script with a bogus MLFLOW_TRACKING_URI: nothing MLflow prints at
     import or when it refuses the URI reaches stderr besides somlab's one line."""
     home = project["home"]
     before = snapshot(home)
-    proc = console(home, *TRAIN, MLFLOW_TRACKING_URI="bogus://x")
-    assert proc.returncode == 2, proc.stderr
-    lines = proc.stderr.strip().splitlines()
-    assert len(lines) == 1 and lines[0].startswith("somlab: error: "), proc.stderr
-    assert "bogus://x" in lines[0]
+    proc = run_somlab(home, *TRAIN, timeout=120, MLFLOW_TRACKING_URI="bogus://x")
+    assert_one_line_error(proc.returncode, proc.stderr, "bogus://x")
     assert snapshot(home) == before

@@ -14,13 +14,14 @@ import torch
 from mlflow.tracking import MlflowClient
 from PIL import Image
 
-from somlab import cli, rollout, tracking
+from somlab import rollout, tracking
 from somlab.config import RunConfig, apply_overrides
 from somlab.evaluate import eval_config
 from somlab.factories import build_game, draw_agent_ids, make_generator
 from somlab.metrics import inference_outcome
 from somlab.models import pool
 from somlab.replay import record_episodes, write_episode
+from tests.cli_helpers import assert_one_line_error, main_exit, somlab_home_at
 
 TINY = [
     "train.batch_size=4",
@@ -59,18 +60,9 @@ def store(tmp_path_factory) -> dict:
 
 @pytest.fixture
 def project(store, monkeypatch) -> dict:
-    monkeypatch.setenv("MLFLOW_TRACKING_URI", "")
-    monkeypatch.setenv("SOMLAB_HOME", str(store["home"]))
-    monkeypatch.chdir(store["home"])
-    yield store
-    mlflow.set_tracking_uri(None)
-
-
-def main_exit(argv: list[str]) -> int:
-    try:
-        return cli.main(argv)
-    except SystemExit as stop:
-        return stop.code
+    """The module's store as SOMLAB_HOME and cwd, MLflow's own choice reset afterwards."""
+    with somlab_home_at(store["home"], monkeypatch):
+        yield store
 
 
 @pytest.fixture(scope="module")
@@ -276,8 +268,5 @@ def test_bad_input_is_one_line_and_writes_nothing(project, capsys, argv, needle)
     argv = [project.get(a, a) for a in argv]
     before = snapshot(project["home"])
     capsys.readouterr()
-    assert main_exit(argv) == 2
-    lines = capsys.readouterr().err.strip().splitlines()
-    assert len(lines) == 1 and lines[0].startswith("somlab: error: "), lines
-    assert needle in lines[0]
+    assert_one_line_error(main_exit(argv), capsys.readouterr().err, needle)
     assert snapshot(project["home"]) == before
