@@ -33,7 +33,7 @@ from somlab.models.pool import (
     unroll,
     write_back,
 )
-from somlab.models.sparse import SparseRows, cat_rows, sparse_rows
+from somlab.models.sparse import as_sparse, cat_observations
 from somlab.optim import StackedAdam
 from somlab.rollout import Rollout, Sequences, play_batch, slot_sequences
 
@@ -78,12 +78,10 @@ def pool_sequences(
         if a is None and b is None:
             fields.append(None)
             continue
-        if isinstance(a, SparseRows):  # the observations, as their non-zeros
-            fields.append(cat_rows([a, b], dim=1))
-            continue
         a = a if a is not None else torch.zeros_like(b)  # a slot whose kind has no z_other
         b = b if b is not None else torch.zeros_like(a)
-        fields.append(torch.cat([a, b], dim=1))  # [K, 2B, ...]: slot 0's episodes, slot 1's
+        # [K, 2B, ...]: slot 0's episodes, then slot 1's (the observations may be sparse)
+        fields.append(cat_observations([a, b], dim=1))
     both = Sequences(*fields)
     learner = torch.cat([ro.agent_ids[:, 0], ro.agent_ids[:, 1]])  # [2B]
     dev = learner.device
@@ -160,8 +158,8 @@ def update_pool(
     first = agents[0]
     params = stack_parameters(agents, requires_grad=True)
     adv, returns = advantages(seq, config, dim=(0, 2))
-    if tc.sparse_observations and not isinstance(seq.obs, SparseRows):
-        seq = seq._replace(obs=sparse_rows(seq.obs))
+    if tc.sparse_observations:
+        seq = seq._replace(obs=as_sparse(seq.obs))
     P = len(agents)
     sums: dict[str, torch.Tensor] = {}
     taken = seq.actions.new_zeros(P, dtype=torch.float64)

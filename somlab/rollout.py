@@ -34,7 +34,7 @@ from somlab.models.agents import Agent
 from somlab.models.inference import update_log_posterior
 from somlab.models.network import LSTMState
 from somlab.models.pool import RowGroups, StackedAgent, group_by_kind, group_rows, stack_agents
-from somlab.models.sparse import SparseRows, rows_from_entries, stack_rows
+from somlab.models.sparse import Observations, SparseRows, rows_from_entries, stack_rows
 
 
 @dataclass
@@ -80,7 +80,7 @@ def initial_estimate(
 class Sequences(NamedTuple):
     """One learner's own-turn data; all shapes ``[K, N, ...]`` (N sequences)."""
 
-    obs: torch.Tensor  # [K, N, D]
+    obs: Observations  # [K, N, D], dense or its non-zeros (train.sparse_observations)
     z_self: torch.Tensor  # [K, N, G]
     z_other: torch.Tensor | None  # [K, N, G] one-hot fed to f_self (SOM, TOG) or None
     actions: torch.Tensor  # [K, N] long

@@ -92,6 +92,25 @@ def cat_rows(parts: list[SparseRows], dim: int) -> SparseRows:
     )
 
 
+Observations = torch.Tensor | SparseRows
+"""Observation rows ``[..., D]``, dense or as their non-zeros. Both kinds index and
+transpose alike, :func:`cat_observations` concatenates either, :func:`as_sparse` gives the
+non-zeros of either, and ``to_dense`` / the tensor itself is the dense view: code that
+carries observations (the rollout, the learners) need not ask which kind it holds."""
+
+
+def cat_observations(parts: list[Observations], dim: int) -> Observations:
+    """``torch.cat`` along a leading dimension, of dense rows or of :class:`SparseRows`."""
+    if isinstance(parts[0], SparseRows):
+        return cat_rows(parts, dim)
+    return torch.cat(parts, dim)
+
+
+def as_sparse(x: Observations) -> SparseRows:
+    """``x`` as its non-zeros (:func:`sparse_rows` of dense rows; sparse rows as they are)."""
+    return x if isinstance(x, SparseRows) else sparse_rows(x)
+
+
 def stack_rows(parts: list[SparseRows]) -> SparseRows:
     """``torch.stack`` of the dense tensors (a new leading dimension)."""
     return cat_rows([p[None] for p in parts], dim=0)
