@@ -25,7 +25,6 @@ import torch.nn.functional as F
 from somlab.config import ConfigError, GameConfig, RunConfig, apply_overrides
 from somlab.factories import draw_agent_ids
 from somlab.games import make
-from somlab.games.door import DoorGame
 from somlab.learner import PooledBackend
 from somlab.models import pool
 from somlab.models.agents import Agent
@@ -40,6 +39,7 @@ from tests.models import single_thread  # noqa: F401 (autouse fixture)
 from tests.models.test_pool import make_agents as noisy_agents
 from tests.test_backends import short_run as backend_run
 from tests.test_backends import train
+from tests.test_rollout import DoorAtTheDoor
 
 H = 16
 EXACT = InferenceSettings(method="exact")
@@ -63,18 +63,6 @@ def make_agents(kinds: list[str], dims: tuple[int, int, int], seed: int = 0) -> 
             agent.net.w_in.weight.mul_(2.0)
             agent.net.policy.weight.mul_(3.0)
     return agents
-
-
-class DoorAtTheDoor(DoorGame):
-    """Door with slot 0 in its own open door cell: its "left" ends the episode, so random
-    play ends many episodes early (finished episodes must keep their posterior)."""
-
-    def _reset(self) -> None:
-        super()._reset()
-        self.pos[:, 0, 0] = self.goals[:, 0]
-        self.pos[:, 0, 1] = 1
-        self.pos[:, 1, 0] = self.goals[:, 0]
-        self.pos[:, 1, 1] = self.width - 1
 
 
 # --------------------------------------------------------------------------- the plain loop
@@ -195,6 +183,8 @@ PLAY_CASES = [
 
 
 def fresh_game(name: str, B: int, seed: int = 14):
+    """A new game of ``name``; Door starts at the door, so random play ends many episodes
+    early (finished episodes must keep their posterior)."""
     return DoorAtTheDoor(B, seed=seed) if name == "door" else make(name, batch_size=B, seed=seed)
 
 
