@@ -6,6 +6,7 @@ STAMP   := $(VENV)/.installed
 HOST    := 127.0.0.1
 PORT    := 5000
 DASHBOARD_PORT := 8080
+PG_PORT := 5433
 # make reproduce-paper: the overnight profile (~12 h here, 2 workers); PROFILE=paper is the
 # paper's scale (its dry run says how many workers finish it in 24 h)
 PROFILE ?= overnight
@@ -13,7 +14,7 @@ WORKERS ?= 2
 # the stores somlab writes by default: $SOMLAB_HOME, else this folder (somlab/tracking.py)
 HOME_DIR = $${SOMLAB_HOME:-$(CURDIR)}
 
-.PHONY: install test lint format ui dashboard reproduce-paper reproduce-quick bench clean
+.PHONY: install test lint format ui dashboard servers reproduce-paper reproduce-quick bench clean
 
 install: $(STAMP)
 
@@ -49,6 +50,12 @@ dashboard: $(STAMP)
 	storage="$${OPTUNA_STORAGE:-$(HOME_DIR)/optuna.journal}"; \
 	case "$$storage" in *://*) ;; *) touch "$$storage" ;; esac; \
 	$(BIN)/optuna-dashboard "$$storage" --host $(HOST) --port $(DASHBOARD_PORT)
+
+# PostgreSQL (the queue and the tracking store) and an MLflow tracking server serving the
+# artifacts, for workers on several machines; in the foreground, Ctrl-C stops both
+# (tools/servers.sh; PORT, PG_PORT and HOST as for make ui)
+servers: $(STAMP)
+	HOST=$(HOST) PORT=$(PORT) PG_PORT=$(PG_PORT) bash tools/servers.sh
 
 reproduce-paper: $(STAMP)
 	$(BIN)/somlab reproduce --profile $(PROFILE) --workers $(WORKERS)

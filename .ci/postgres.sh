@@ -11,47 +11,11 @@
 set -euo pipefail
 
 PG_DIR=""
-PG_BIN=""
-PG_USER=""
-
-pg_bindir() {
-    local found
-    if found="$(command -v initdb)"; then
-        dirname "$(readlink -f "$found")"  # the real folder, with createdb beside initdb
-        return
-    fi
-    found="$(ls -d /usr/lib/postgresql/*/bin 2>/dev/null | sort -V | tail -n 1)"
-    [ -n "$found" ] && echo "$found"
-}
-
-pg_install() {
-    if [ "$(id -u)" != 0 ] || ! command -v apt-get >/dev/null; then
-        echo "postgres.sh: no PostgreSQL server binaries (initdb) and cannot install them" >&2
-        exit 1
-    fi
-    echo "postgres.sh: installing Debian's postgresql package" >&2
-    apt-get update -qq
-    DEBIAN_FRONTEND=noninteractive apt-get install -y -qq postgresql >/dev/null
-}
-
-as_pg() {
-    if [ -n "$PG_USER" ]; then
-        runuser -u "$PG_USER" -- "$@"
-    else
-        "$@"
-    fi
-}
+# shellcheck source=../tools/pg.sh
+source "$(dirname "$0")/../tools/pg.sh"
 
 pg_start() {
-    PG_BIN="$(pg_bindir || true)"
-    if [ -z "$PG_BIN" ]; then
-        pg_install
-        PG_BIN="$(pg_bindir)"
-    fi
-    if [ "$(id -u)" = 0 ]; then
-        PG_USER=nobody
-        id postgres >/dev/null 2>&1 && PG_USER=postgres
-    fi
+    pg_setup
     local base="${TMPDIR:-/tmp}"
     [ -n "$PG_USER" ] && base=/tmp # every user can reach /tmp; root's TMPDIR may be private
     PG_DIR="$(mktemp -d "$base/somlab-pg.XXXXXX")"
