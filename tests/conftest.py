@@ -2,24 +2,16 @@
 
 from __future__ import annotations
 
-import sys
 from pathlib import Path
 
 import pytest
 
+from tests.cli_helpers import somlab_home_at
+
 
 @pytest.fixture
 def somlab_home(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> Path:
-    """An empty project folder: ``SOMLAB_HOME`` and cwd point at it, no MLFLOW_TRACKING_URI.
-
-    ``mlflow.set_tracking_uri`` (called by ``somlab.tracking.setup``) writes
-    MLFLOW_TRACKING_URI into ``os.environ``; the empty value (= unset for somlab) makes
-    monkeypatch restore the variable afterwards, and MLflow's own choice is reset too.
-    """
-    monkeypatch.setenv("MLFLOW_TRACKING_URI", "")
-    monkeypatch.setenv("SOMLAB_HOME", str(tmp_path))
-    monkeypatch.chdir(tmp_path)
-    yield tmp_path
-    mlflow = sys.modules.get("mlflow")
-    if mlflow is not None:
-        mlflow.set_tracking_uri(None)
+    """An empty project folder: ``SOMLAB_HOME`` and cwd point at it, no MLFLOW_TRACKING_URI
+    (see :func:`tests.cli_helpers.somlab_home_at`)."""
+    with somlab_home_at(tmp_path, monkeypatch):
+        yield tmp_path

@@ -9,11 +9,9 @@ count runs without creating a store, with sqlite3 directly).
 from __future__ import annotations
 
 import json
-import os
 import re
 import sqlite3
 import subprocess
-import sys
 from contextlib import closing
 from dataclasses import dataclass
 from pathlib import Path
@@ -21,10 +19,11 @@ from pathlib import Path
 import mlflow
 import pytest
 import torch
+from mlflow.entities import Run
 
 from somlab.config import RunConfig, apply_overrides
+from tests.cli_helpers import CONSOLE_SCRIPT, assert_one_line_error, run_somlab, somlab_env
 
-SOMLAB = Path(sys.executable).with_name("somlab")
 REPO = Path(__file__).resolve().parents[1]
 RUN_ID = re.compile(r"^run id: ([0-9a-f]{32})$", re.MULTILINE)
 
@@ -34,22 +33,9 @@ COIN_ARGS += [a for s in COIN_SETS for a in ("--set", s)]
 
 
 # --------------------------------------------------------------------------- helpers
-def _env(home: Path) -> dict[str, str]:
-    env = {k: v for k, v in os.environ.items() if k != "MLFLOW_TRACKING_URI"}
-    env["SOMLAB_HOME"] = str(home)
-    env.setdefault("OMP_NUM_THREADS", "1")  # tiny networks; avoids oversubscribing the CPUs
-    return env
-
-
-def somlab(home: Path, *args: str, timeout: float = 300) -> subprocess.CompletedProcess:
-    return subprocess.run(
-        [str(SOMLAB), *args],
-        cwd=home,
-        env=_env(home),
-        capture_output=True,
-        text=True,
-        timeout=timeout,
-    )
+def somlab(home: Path, *args: str) -> subprocess.CompletedProcess:
+    """The installed console script, not ``python -m``: its entry point is tested too."""
+    return run_somlab(home, *args, program=CONSOLE_SCRIPT)
 
 
 class Pending:
@@ -58,9 +44,9 @@ class Pending:
     def __init__(self, home: Path, args: list[str]) -> None:
         self.home = home
         self.popen = subprocess.Popen(
-            [str(SOMLAB), *args],
+            [*CONSOLE_SCRIPT, *args],
             cwd=home,
-            env=_env(home),
+            env=somlab_env(home),
             stdout=subprocess.PIPE,
             stderr=subprocess.PIPE,
             text=True,
@@ -170,6 +156,17 @@ def coin_eval(coin_som) -> Trained:
     return Trained(coin_som.home, proc, run_id_of(proc))
 
 
+def finished_run(t: Trained, run_name: str, experiment: str) -> tuple[mlflow.MlflowClient, Run]:
+    """The run ``t`` made, read back from its store, once it is seen to have FINISHED under
+    ``run_name`` in ``experiment``; with the client that read it."""
+    c = client(t.home)
+    run = c.get_run(t.run_id)
+    assert run.info.status == "FINISHED"
+    assert run.info.run_name == run_name
+    assert c.get_experiment(run.info.experiment_id).name == experiment
+    return c, run
+
+
 def coin_config() -> RunConfig:
     return apply_overrides(RunConfig(game="coin", model="som", seed=0, episodes=64), COIN_SETS)
 
@@ -177,11 +174,7 @@ def coin_config() -> RunConfig:
 # --------------------------------------------------------------------------- (a) train
 @pytest.mark.slow
 def test_train_run_is_finished_named_tagged(coin_som):
-    c = client(coin_som.home)
-    run = c.get_run(coin_som.run_id)
-    assert run.info.status == "FINISHED"
-    assert run.info.run_name == "som-s0"
-    assert c.get_experiment(run.info.experiment_id).name == "coin"
+    _, run = finished_run(coin_som, "som-s0", "coin")
     tags = run.data.tags
     assert tags["game"] == "coin"
     assert tags["model"] == "som"
@@ -255,11 +248,7 @@ def test_train_logs_config_and_checkpoint_artifacts(coin_som):
 @pytest.mark.slow
 def test_eval_creates_a_linked_run(coin_som, coin_eval):
     assert coin_eval.run_id != coin_som.run_id
-    c = client(coin_som.home)
-    run = c.get_run(coin_eval.run_id)
-    assert run.info.status == "FINISHED"
-    assert run.info.run_name == "som-s0-eval"
-    assert c.get_experiment(run.info.experiment_id).name == "coin"
+    c, run = finished_run(coin_eval, "som-s0-eval", "coin")
     assert run.data.tags["somlab.source_run"] == coin_som.run_id
     assert run.data.tags["somlab.type"] == "eval"
     assert run.data.params["eval.episodes"] == "20"
@@ -357,10 +346,7 @@ def greedy(jobs) -> Trained:
 
 @pytest.mark.slow
 def test_scripted_player_logs_its_reward(greedy):
-    c = client(greedy.home)
-    run = c.get_run(greedy.run_id)
-    assert run.info.status == "FINISHED"
-    assert run.info.run_name == "greedy-own-s0"
+    c, run = finished_run(greedy, "greedy-own-s0", "coin")
     assert run.data.tags["model"] == "greedy-own"
     points = history(c, greedy.run_id, "train/reward")
     assert [s for s, _ in points] == [64]
@@ -373,22 +359,15 @@ def test_scripted_player_logs_its_reward(greedy):
 def test_eval_of_a_scripted_run_is_a_one_line_error(greedy):
     before = count(greedy.home, "runs")
     proc = somlab(greedy.home, "eval", greedy.run_id, "--episodes", "2")
-    assert proc.returncode == 2
+    assert_one_line_error(proc.returncode, proc.stderr, "scripted")
     assert count(greedy.home, "runs") == before
-    lines = proc.stderr.splitlines()
-    assert len(lines) == 1 and lines[0].startswith("somlab: error:"), proc.stderr
-    assert "scripted" in lines[0]
 
 
 # --------------------------------------------------------------------------- (e) recipe, door
 @pytest.mark.slow
 def test_recipe_pairing_pretrains_then_plays(jobs):
     t = _trained(jobs["recipe"])
-    c = client(t.home)
-    run = c.get_run(t.run_id)
-    assert run.info.status == "FINISHED"
-    assert run.info.run_name == "som-vs-nom-s0"
-    assert c.get_experiment(run.info.experiment_id).name == "recipe"
+    c, run = finished_run(t, "som-vs-nom-s0", "recipe")
     assert run.data.tags["opponent"] == "nom"
     assert run.data.params["opponent"] == "nom"
     metrics = set(run.data.metrics)
@@ -405,11 +384,7 @@ def test_recipe_pairing_pretrains_then_plays(jobs):
 @pytest.mark.slow
 def test_door_trains_a_pool_of_five(jobs):
     t = _trained(jobs["door"])
-    c = client(t.home)
-    run = c.get_run(t.run_id)
-    assert run.info.status == "FINISHED"
-    assert run.info.run_name == "nom-s0"
-    assert c.get_experiment(run.info.experiment_id).name == "door"
+    c, run = finished_run(t, "nom-s0", "door")
     assert run.data.params["game_options.door_pool_size"] == "5"
     assert [s for s, _ in history(c, t.run_id, "door/success")] == [32]
     assert checkpoint(t.home, "door", t.run_id)["agent_kinds"] == ["nom"] * 5
@@ -417,54 +392,30 @@ def test_door_trains_a_pool_of_five(jobs):
 
 # --------------------------------------------------------------------------- (f) bad input
 NO_CUDA = pytest.mark.skipif(torch.cuda.is_available(), reason="needs a machine without CUDA")
+SOM = ["train", "--game", "coin", "--model", "som"]
+"""A valid start of a command line, to which each case adds its one bad option."""
 BAD_TRAIN = [
     pytest.param(["train", "--game", "chess", "--model", "som"], "chess", id="unknown-game"),
     pytest.param(["train", "--game", "coin", "--model", "bogus"], "bogus", id="unknown-model"),
-    pytest.param(
-        ["train", "--game", "coin", "--model", "som", "--set", "train.nope=1"],
-        "train.nope",
-        id="unknown-field",
-    ),
-    pytest.param(
-        ["train", "--game", "coin", "--model", "som", "--set", "train.batch_size=-1"],
-        "train.batch_size",
-        id="out-of-range",
-    ),
-    pytest.param(
-        ["train", "--game", "coin", "--model", "som", "--set", "train.batch_size=abc"],
-        "train.batch_size",
-        id="bad-type",
-    ),
-    pytest.param(
-        ["train", "--game", "coin", "--model", "som", "--episodes", "0"], "episodes", id="episodes"
-    ),
-    pytest.param(
-        ["train", "--game", "coin", "--model", "som", "--opponent", "nom"],
-        "--opponent",
-        id="opponent-on-coin",
-    ),
-    pytest.param(
-        ["train", "--game", "coin", "--model", "som", "--device", "cuda"],
-        "cuda",
-        id="cuda-missing",
-        marks=NO_CUDA,
-    ),
+    pytest.param([*SOM, "--set", "train.nope=1"], "train.nope", id="unknown-field"),
+    pytest.param([*SOM, "--set", "train.batch_size=-1"], "train.batch_size", id="out-of-range"),
+    pytest.param([*SOM, "--set", "train.batch_size=abc"], "train.batch_size", id="bad-type"),
+    pytest.param([*SOM, "--episodes", "0"], "episodes", id="episodes"),
+    pytest.param([*SOM, "--opponent", "nom"], "--opponent", id="opponent-on-coin"),
+    pytest.param([*SOM, "--device", "cuda"], "cuda", id="cuda-missing", marks=NO_CUDA),
 ]
 
 
-def assert_one_line_error(proc: subprocess.CompletedProcess, needle: str) -> None:
-    assert proc.returncode == 2, f"exit {proc.returncode}\n{proc.stderr}"
-    lines = proc.stderr.splitlines()
-    assert len(lines) == 1, f"expected one line on stderr, got:\n{proc.stderr}"
-    assert lines[0].startswith("somlab: error: "), lines[0]
-    assert needle in lines[0], lines[0]
+def assert_refused(proc: subprocess.CompletedProcess, needle: str) -> None:
+    """The one-line error naming ``needle``, and no run started (no run id printed)."""
+    assert_one_line_error(proc.returncode, proc.stderr, needle)
     assert "run id:" not in proc.stdout
 
 
 @pytest.mark.parametrize(("args", "needle"), BAD_TRAIN)
 def test_bad_train_input_fresh_folder(tmp_path, args, needle):
     proc = somlab(tmp_path, *args)
-    assert_one_line_error(proc, needle)
+    assert_refused(proc, needle)
     assert count(tmp_path, "runs") in (None, 0)
     assert not (tmp_path / "mlartifacts").exists()
 
@@ -475,7 +426,7 @@ def test_bad_eval_run_id_fresh_folder(jobs):
     proc = job.result()
     assert count(job.home, "runs") in (None, 0)
     assert not (job.home / "mlartifacts").exists()
-    assert_one_line_error(proc, "0123456789abcdef0123456789abcdef")
+    assert_refused(proc, "0123456789abcdef0123456789abcdef")
 
 
 @pytest.mark.slow
@@ -491,7 +442,7 @@ def test_bad_input_leaves_an_existing_store_alone(coin_som, args, needle):
     before = (count(home, "runs"), count(home, "experiments"))
     assert before[0] >= 1
     proc = somlab(home, *args)
-    assert_one_line_error(proc, needle)
+    assert_refused(proc, needle)
     assert (count(home, "runs"), count(home, "experiments")) == before
 
 

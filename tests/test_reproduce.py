@@ -6,27 +6,16 @@ from __future__ import annotations
 
 import json
 import math
-import os
-import subprocess
-import sys
 
 import pytest
 
 from analysis import FIGURES
 from somlab.reproduce import plan
+from tests.cli_helpers import run_somlab
 
 
 def somlab(home, *args):
-    env = dict(os.environ, SOMLAB_HOME=str(home), OMP_NUM_THREADS="1")
-    env.pop("MLFLOW_TRACKING_URI", None)
-    return subprocess.run(
-        [sys.executable, "-m", "somlab.cli", *args],
-        env=env,
-        cwd=home,
-        capture_output=True,
-        text=True,
-        timeout=1200,
-    )
+    return run_somlab(home, *args, timeout=1200)
 
 
 def final(values: list[float]) -> float:

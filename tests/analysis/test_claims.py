@@ -8,7 +8,6 @@ earlier one, which is how a test flips the data.
 
 from __future__ import annotations
 
-import shutil
 from pathlib import Path
 
 import numpy as np
@@ -20,9 +19,7 @@ from analysis.runs import MAIN_NUM_STEPS, snapshot
 from tests.analysis.test_figures import (  # noqa: F401  (template_db is a fixture)
     STEP,
     Logged,
-    _fast_tmp,
-    _point_at,
-    _release_mlflow,
+    _fresh_store,
     log_eval,
     log_run,
     template_db,
@@ -34,12 +31,8 @@ BASELINES = ("nom", "ipp", "spp")
 @pytest.fixture
 def runs(tmp_path_factory: pytest.TempPathFactory, template_db: Path):  # noqa: F811
     """A fresh store (in memory where possible) and a logger of runs into it."""
-    home = _fast_tmp(tmp_path_factory, "claims")
-    with pytest.MonkeyPatch.context() as mp:
-        _point_at(mp, home, template_db)
+    with _fresh_store(tmp_path_factory, "claims", template_db):
         yield Logger(Logged(batched=True))
-    _release_mlflow()
-    shutil.rmtree(home, ignore_errors=True)
 
 
 class Logger:

@@ -41,7 +41,7 @@ from tests.analysis import test_figures
 from tests.analysis.test_figures import (
     STEP,
     Logged,
-    _fast_tmp,
+    _fresh_store,
     _point_at,
     _release_mlflow,
     log_eval,
@@ -98,24 +98,17 @@ def stores(tmp_path_factory: pytest.TempPathFactory, template_db: Path):
     """The full store of test_figures plus :func:`log_extras`, its export (``somlab
     export``), the figures drawn from the store, and those drawn from the export (``somlab
     figures --runs``) in a folder that has no store."""
-    home = _fast_tmp(tmp_path_factory, "export")
     bare = tmp_path_factory.mktemp("bare")
     logged = Logged(batched=True)
-    try:
-        with pytest.MonkeyPatch.context() as mp:
-            _point_at(mp, home, template_db)
-            log_everything(logged)
-            extras = log_extras(logged)
-            assert somlab_main(["export", "--out", str(home / "export")]) == 0
-            from_store = draw_all(home / "from_store", log_to_mlflow=False)
-            _point_at(mp, bare)  # no mlflow.db here, and none may appear
-            argv = ["figures", "--runs", str(home / "export"), "--out", str(bare / "figures")]
-            assert somlab_main(argv) == 0
-            yield {"home": home, "bare": bare, "logged": logged, "from_store": from_store, **extras}
-    finally:
-        _release_mlflow()
-        if str(home).startswith("/dev/shm/"):
-            shutil.rmtree(home, ignore_errors=True)
+    with _fresh_store(tmp_path_factory, "export", template_db) as (home, mp):
+        log_everything(logged)
+        extras = log_extras(logged)
+        assert somlab_main(["export", "--out", str(home / "export")]) == 0
+        from_store = draw_all(home / "from_store", log_to_mlflow=False)
+        _point_at(mp, bare)  # no mlflow.db here, and none may appear
+        argv = ["figures", "--runs", str(home / "export"), "--out", str(bare / "figures")]
+        assert somlab_main(argv) == 0
+        yield {"home": home, "bare": bare, "logged": logged, "from_store": from_store, **extras}
 
 
 @pytest.fixture

@@ -21,6 +21,8 @@ import shutil
 import sys
 import tempfile
 import time
+from collections.abc import Iterator
+from contextlib import contextmanager
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -84,6 +86,25 @@ def _release_mlflow() -> None:
     mlflow = sys.modules.get("mlflow")
     if mlflow is not None:
         mlflow.set_tracking_uri(None)
+
+
+@contextmanager
+def _fresh_store(
+    tmp_path_factory: pytest.TempPathFactory, name: str, template_db: Path
+) -> Iterator[tuple[Path, pytest.MonkeyPatch]]:
+    """A new store (a copy of ``template_db``) in a :func:`_fast_tmp` folder, with somlab
+    pointed at it for the block: yields the folder and the block's monkeypatch. Afterwards,
+    even when the block fails, MLflow lets go of the store and a tmpfs folder is removed
+    (memory; pytest keeps its own tmp folders)."""
+    home = _fast_tmp(tmp_path_factory, name)
+    try:
+        with pytest.MonkeyPatch.context() as mp:
+            _point_at(mp, home, template_db)
+            yield home, mp
+    finally:
+        _release_mlflow()
+        if str(home).startswith("/dev/shm/"):
+            shutil.rmtree(home, ignore_errors=True)
 
 
 @pytest.fixture
@@ -306,18 +327,11 @@ def full(tmp_path_factory: pytest.TempPathFactory, template_db: Path):
 
     Shared by the module's tests (read only), in memory where possible: SQLite waits for
     the disk at every commit, and some fifty runs make many commits."""
-    home = _fast_tmp(tmp_path_factory, "full")
     logged = Logged(batched=True)
-    try:
-        with pytest.MonkeyPatch.context() as mp:
-            _point_at(mp, home, template_db)
-            log_everything(logged)
-            result = draw_all(home / "figures", log_to_mlflow=True)
-            yield home, logged, result
-    finally:
-        _release_mlflow()
-        if str(home).startswith("/dev/shm/"):
-            shutil.rmtree(home, ignore_errors=True)
+    with _fresh_store(tmp_path_factory, "full", template_db) as (home, _):
+        log_everything(logged)
+        result = draw_all(home / "figures", log_to_mlflow=True)
+        yield home, logged, result
 
 
 def final_of(values: list[float]) -> float:
