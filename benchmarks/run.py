@@ -416,21 +416,13 @@ def parse(argv: list[str] | None = None) -> argparse.Namespace:
         action="store_true",
         help="skip SOM's rows with exact goal inference (inference.method=exact)",
     )
-    p.add_argument(
-        "--retries", type=int, default=1, help="retries of a repeat disturbed by other processes"
+    busy_machine = (  # how the benchmark meets other processes on the CPUs
+        ("--retries", int, 1, "retries of a repeat disturbed by other processes"),
+        ("--max-wait", float, 20.0, "seconds to wait, before each figure, for them to leave"),
+        ("--budget-s", float, 480.0, "after this many seconds, no more waiting or retries"),
     )
-    p.add_argument(
-        "--budget-s",
-        type=float,
-        default=480.0,
-        help="after this many seconds, no more waiting or retries (figures stay flagged)",
-    )
-    p.add_argument(
-        "--max-wait",
-        type=float,
-        default=20.0,
-        help="seconds to wait, before each figure, for other processes to leave the CPUs",
-    )
+    for flag, kind, default, text in busy_machine:
+        p.add_argument(flag, type=kind, default=default, help=f"{text} (default {default})")
     p.add_argument("--top", type=int, default=15, help="--profile: rows per table")
     p.add_argument("--no-mlflow", action="store_true", help="do not log to MLflow")
     args = p.parse_args(argv)
