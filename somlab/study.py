@@ -57,12 +57,28 @@ class TrialSettings:
         return cls(**{k: v for k, v in ticket.items() if k != "id"})
 
 
+STUDY_DEFAULTS: dict[str, Any] = {
+    "GAME": "coin",
+    "OPPONENT": "",
+    "EPISODES": 20_000,
+    "METRIC": "train/reward",
+    "DIRECTION": "maximize",
+    "base_overrides": {"train.log_every": 2_000},
+}
+"""What a study module of ``studies/`` leaves out (see ``studies/__init__.py``)."""
+
+
 def load_module(name: str):
+    """The study module ``studies.<name>``, with :data:`STUDY_DEFAULTS` where it sets none."""
     from studies import NAMES
 
     if name not in NAMES:
         raise ValueError(f"unknown study {name!r}; choose one of {', '.join(NAMES)}")
-    return importlib.import_module(f"studies.{name}")
+    module = importlib.import_module(f"studies.{name}")
+    for key, value in STUDY_DEFAULTS.items():
+        if not hasattr(module, key):
+            setattr(module, key, value)
+    return module
 
 
 def trial_config(module, settings: TrialSettings, sampled: dict[str, Any]) -> RunConfig:
@@ -71,7 +87,7 @@ def trial_config(module, settings: TrialSettings, sampled: dict[str, Any]) -> Ru
     base = RunConfig(
         game=settings.game or module.GAME,
         model=settings.model or module.MODEL,
-        opponent=getattr(module, "OPPONENT", ""),
+        opponent=module.OPPONENT,
         seed=settings.seed,
         episodes=settings.episodes or module.EPISODES,
     )

@@ -1,9 +1,11 @@
 """Optuna studies: each module declares a search space and an objective as config overrides.
 
-A study module defines ``GAME``, ``MODEL`` (and optionally ``OPPONENT``), ``EPISODES`` (the
-default budget of one trial), ``METRIC`` (the logged metric to optimise, last value) and
-``DIRECTION``, ``base_overrides`` (a dict applied to every trial) and ``space(trial)`` that
-returns the trial's overrides (``{"inference.lr": 0.05, ...}``). A module with a ``GRID``
+A study module defines ``MODEL`` and ``space(trial)``, which returns the trial's overrides
+(``{"inference.lr": 0.05, ...}``). It may set what differs from the defaults of
+:data:`somlab.study.STUDY_DEFAULTS`: ``GAME`` (coin), ``OPPONENT``, ``EPISODES`` (the budget
+of one trial, 20,000), ``METRIC`` (the logged metric to optimise, last value:
+``train/reward``), ``DIRECTION`` (maximize) and ``base_overrides`` (applied to every trial:
+a log every 2,000 episodes). A module with a ``GRID``
 (``{parameter: [values]}``) runs its grid points instead of sampling (TPE otherwise). Run one
 with ``somlab study NAME --trials N``.
 """

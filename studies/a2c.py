@@ -1,11 +1,6 @@
 """The actor-critic update: learning rate, batch size, entropy coefficient (any game/model)."""
 
-GAME = "coin"
 MODEL = "nom"
-EPISODES = 20_000
-METRIC = "train/reward"
-DIRECTION = "maximize"
-base_overrides = {"train.log_every": 2_000}
 
 
 def space(trial) -> dict:

@@ -1,11 +1,6 @@
 """SOM's goal inference on Coin: learning rate, number of steps, Gumbel temperature."""
 
-GAME = "coin"
 MODEL = "som"
-EPISODES = 20_000
-METRIC = "train/reward"
-DIRECTION = "maximize"
-base_overrides = {"train.log_every": 2_000}
 
 
 def space(trial) -> dict:

@@ -5,12 +5,7 @@ Each trial runs one grid point, least-run first; a point's repetitions use seeds
 
 from somlab.config import NINF_STEPS
 
-GAME = "coin"
 MODEL = "som"
-EPISODES = 20_000
-METRIC = "train/reward"
-DIRECTION = "maximize"
-base_overrides = {"train.log_every": 2_000}
 GRID = {"inference.num_steps": list(NINF_STEPS)}
 
 
