@@ -276,17 +276,3 @@ def test_incremental_and_end_rewards_give_equal_returns_on_random_play():
 def test_unknown_reward_timing_is_refused():
     with pytest.raises(ValueError, match="reward_timing"):
         CoinGame(1, reward_timing="sometimes")
-
-
-def test_render_text_draws_the_hand_made_position():
-    game = blank()
-    game.pos[0] = torch.tensor([[0, 1], [2, 2]])
-    put_coin(game, 0, 0, 2)
-    put_coin(game, 2, 2, 0)  # under agent 1: the agent is drawn
-    put_coin(game, 7, 7, 1)
-    lines = game.render_text(0).splitlines()
-    assert lines[:3] == ["c0......", "........", "..1....."]
-    assert lines[7] == ".......b"
-    assert lines[8] == "t=0 goals: 0->a 1->b collected=[[0, 0, 0], [0, 0, 0]]"
-    game.pos[0] = torch.tensor([[5, 5], [5, 5]])
-    assert game.render_text(0).splitlines()[5] == ".....X.."

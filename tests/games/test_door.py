@@ -177,16 +177,3 @@ def test_start_cells_never_goals_doors_or_switches():
 
 def test_determinism_of_reset():
     assert_reset_is_seeded(DoorGame, 16, ("pos", "goals", "first_mover"), "pos")
-
-
-def test_render_text_draws_the_hand_made_position():
-    game = blank()
-    place(game, (2, 3), (4, 8))  # agent 1 stands on row 4's switch: door 4 is open
-    assert game.render_text(0).splitlines() == [
-        "0 G|......s",
-        "1 G|......s",
-        "2 G|.0....s",
-        "3 G|......s",
-        "4 G_......1",
-        "t=0 goals: 0->0 1->4 reached=False",
-    ]

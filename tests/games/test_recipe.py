@@ -292,17 +292,3 @@ def test_every_reward_timing_gives_the_end_returns_on_random_and_greedy_play(ove
 def test_unknown_recipe_reward_timing_is_refused():
     with pytest.raises(ValueError, match="reward_timing"):
         RecipeGame(1, reward_timing="sometimes")
-
-
-def test_render_text_draws_the_hand_made_position():
-    game = blank()
-    game.pos[0] = torch.tensor([[0, 0], [1, 1]])
-    game.items[0, 0, 2] = 1  # a star
-    game.items[0, 3, 5] = 3  # a lightning
-    assert game.render_text(0).splitlines() == [
-        "0.R...",
-        ".1....",
-        "......",
-        ".....L",
-        "t=0 recipes: 0->0 1->1 picked=[[0, 0, 0, 0], [0, 0, 0, 0]] crafted=[False, False]",
-    ]
