@@ -7,8 +7,9 @@
 #     included) from a folder of this machine (--serve-artifacts).
 # Their data lasts: a second `make servers` starts them again on the same runs and queue.
 # Where: $SOMLAB_SERVERS (default $SOMLAB_HOME/servers, else ./servers) holds the artifacts
-# and the logs; PostgreSQL's data is in $SOMLAB_SERVERS/postgres, or as root (PostgreSQL
-# then runs as the `postgres` user, who cannot enter /root) in /var/lib/somlab/postgres.
+# and MLflow's log; PostgreSQL's data and log are in $SOMLAB_PG_DATA, by default $SOMLAB_SERVERS/postgres,
+# or as root (PostgreSQL then runs as the `postgres` user, who cannot enter /root)
+# /var/lib/somlab/postgres.
 # Prints the two variables workers need. Options via the environment: HOST (127.0.0.1),
 # PORT (5000), PG_PORT (5433), MLFLOW_WORKERS (the server's uvicorn workers, 1: each busy
 # starting worker takes a core; a busy machine answers uvicorn's health check late, so it
@@ -40,9 +41,8 @@ SERVERS="$(cd "$SERVERS" && pwd)"
 pg_setup
 PG_DATA="$SERVERS/postgres"
 [ -n "$PG_USER" ] && PG_DATA="/var/lib/somlab/postgres"
-PG_LOG="$SERVERS/postgres.log"
-touch "$PG_LOG"
-[ -n "$PG_USER" ] && chown "$PG_USER" "$PG_LOG"
+PG_DATA="${SOMLAB_PG_DATA:-$PG_DATA}"
+PG_LOG="$PG_DATA/server.log" # where the server's user can write it
 
 stop() {
     trap - EXIT INT TERM
