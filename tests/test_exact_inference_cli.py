@@ -52,5 +52,7 @@ def test_train_and_eval_som_with_exact_inference(tmp_path: Path):
 
 def test_a_bad_method_is_one_line_and_exit_2(tmp_path: Path):
     proc = somlab(tmp_path, *TRAIN, "--set", "inference.method=bayes")
-    assert_one_line_error(proc, "inference.method must be 'sgd' or 'exact', got 'bayes'")
+    assert_one_line_error(
+        proc.returncode, proc.stderr, "inference.method must be 'sgd' or 'exact', got 'bayes'"
+    )
     assert count(tmp_path, "runs") in (None, 0)
