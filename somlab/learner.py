@@ -199,9 +199,7 @@ class PoolLearner:
 
 
 def build_learners(
-    agents: list[Agent],
-    config: RunConfig,
-    optimizer_states: list[dict[str, Any] | None] | None = None,
+    agents: list[Agent], config: RunConfig, optimizer_states: OptimizerStates
 ) -> list[PoolLearner]:
     """One :class:`PoolLearner` per group of same-kind agents (:func:`group_by_kind`), its
     Adam state from ``optimizer_states`` (per agent, ``torch.optim.Adam`` format; ``None``:
@@ -210,7 +208,7 @@ def build_learners(
     for members in group_by_kind(agents):
         optimizer = StackedAdam(len(members), config)
         for j, i in enumerate(members):
-            if optimizer_states is not None and optimizer_states[i] is not None:
+            if optimizer_states[i] is not None:
                 optimizer.load_agent_state_dict(j, agents[i], optimizer_states[i])
         learners.append(PoolLearner(members, optimizer))
     return learners
