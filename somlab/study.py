@@ -22,6 +22,7 @@ PostgreSQL URL lets workers on many machines share a study. Pruning on intermedi
 
 from __future__ import annotations
 
+import copy
 import importlib
 import itertools
 import os
@@ -77,7 +78,7 @@ def load_module(name: str):
     module = importlib.import_module(f"studies.{name}")
     for key, value in STUDY_DEFAULTS.items():
         if not hasattr(module, key):
-            setattr(module, key, value)
+            setattr(module, key, copy.deepcopy(value))  # no module shares a default's dict
     return module
 
 
