@@ -11,6 +11,8 @@ PG_PORT := 5433
 # paper's scale (its dry run says how many workers finish it in 24 h)
 PROFILE ?= overnight
 WORKERS ?= 2
+# make test: test processes (pytest-xdist; tests/conftest.py keeps a module on one of them)
+TEST_WORKERS ?= 2
 # the stores somlab writes by default: $SOMLAB_HOME, else this folder (somlab/tracking.py)
 HOME_DIR = $${SOMLAB_HOME:-$(CURDIR)}
 
@@ -35,7 +37,7 @@ format: $(STAMP)
 	$(BIN)/ruff check --fix somlab tests studies analysis benchmarks experiments tools
 
 test: lint
-	$(BIN)/python -m pytest
+	$(BIN)/python -m pytest -n $(TEST_WORKERS) --dist loadgroup
 
 # MLflow 3 opens in its GenAI view: workflowType=machine_learning shows the training runs.
 # A busy machine answers uvicorn's 5 s health check late: allow it 120 s.

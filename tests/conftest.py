@@ -1,4 +1,9 @@
-"""Shared fixtures: an isolated somlab project folder so no test touches a real MLflow store."""
+"""Shared fixtures: an isolated somlab project folder so no test touches a real MLflow store.
+
+``make test`` runs the tests on several processes (pytest-xdist, ``--dist loadgroup``): each
+test module stays on one process, so that its module-scoped fixtures (trained runs, servers)
+are made once, and the modules on CI's shared PostgreSQL share one process, because one of
+them crashes that server on purpose (tests/test_servers.py)."""
 
 from __future__ import annotations
 
@@ -7,6 +12,16 @@ from pathlib import Path
 import pytest
 
 from tests.cli_helpers import somlab_home_at
+
+ON_SHARED_POSTGRES = {"test_servers.py", "test_study_workers.py"}
+
+
+@pytest.hookimpl(tryfirst=True)  # before xdist reads the groups
+def pytest_collection_modifyitems(items: list[pytest.Item]) -> None:
+    for item in items:
+        module = item.path.name
+        group = "postgres" if module in ON_SHARED_POSTGRES else str(item.path)
+        item.add_marker(pytest.mark.xdist_group(group))
 
 
 @pytest.fixture
