@@ -16,12 +16,17 @@ from tests.cli_helpers import somlab_home_at
 ON_SHARED_POSTGRES = {"test_servers.py", "test_study_workers.py"}
 
 
+def _group(item: pytest.Item) -> str:
+    return "postgres" if item.path.name in ON_SHARED_POSTGRES else str(item.path)
+
+
 @pytest.hookimpl(tryfirst=True)  # before xdist reads the groups
 def pytest_collection_modifyitems(items: list[pytest.Item]) -> None:
+    """Marks each test with its group; the PostgreSQL group, the longest (~5 min of a
+    busy CI), goes first, so that the other process drains the rest meanwhile."""
     for item in items:
-        module = item.path.name
-        group = "postgres" if module in ON_SHARED_POSTGRES else str(item.path)
-        item.add_marker(pytest.mark.xdist_group(group))
+        item.add_marker(pytest.mark.xdist_group(_group(item)))
+    items.sort(key=lambda item: _group(item) != "postgres")
 
 
 @pytest.fixture
