@@ -367,7 +367,7 @@ def run_profile(args: argparse.Namespace) -> None:
         "models/pool.py:infer_and_advance",
         "models/kernels.py:__call__",
         "models/pool.py:step",
-        "games/base.py:observe_sparse",
+        "models/sparse.py:observe",
         "games/base.py:step",
         "somlab/metrics.py:batch_metrics",
         "somlab/learner.py:update_learners",

@@ -71,7 +71,6 @@ def main(argv: list[str] | None = None) -> int:
         torch.set_num_threads(config.train.threads)
     generator = make_generator(config)
     game = build_game(config, generator, overlap=True, batch_size=min(config.batch_size, 1024))
-    basis = game.observation_basis() if config.train.sparse_observations else None
     inference = InferenceSettings.from_config(config, args.episodes)
     priors = {"exact, uniform prior": False}
     if config.game == "coin":
@@ -92,7 +91,7 @@ def main(argv: list[str] | None = None) -> int:
             for name, (inferred, t_infs) in rows.items():
                 if name in priors:
                     ro.estimate = exact_estimates(
-                        ro, agents, game.num_goals, basis, distinct_goals=priors[name]
+                        ro, agents, game.num_goals, distinct_goals=priors[name]
                     )
                 got = outcome(ro, kinds)
                 inferred += got[0]

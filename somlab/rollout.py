@@ -34,7 +34,7 @@ from somlab.models.agents import Agent
 from somlab.models.inference import update_log_posterior
 from somlab.models.network import LSTMState
 from somlab.models.pool import RowGroups, StackedAgent, group_by_kind, group_rows, stack_agents
-from somlab.models.sparse import Observations, SparseRows, rows_from_entries, stack_rows
+from somlab.models.sparse import Observations, SparseObserver, SparseRows, stack_rows
 
 
 @dataclass
@@ -229,8 +229,8 @@ def play_batch(
         goals=game.goals.clone(),
         agent_ids=agent_ids.clone(),
     )
-    basis = game.observation_basis() if sparse_obs else None
-    groups = _Groups(agents, dev, basis)
+    sparse = SparseObserver(game) if sparse_obs else None
+    groups = _Groups(agents, dev, sparse.basis if sparse else None)
     kinds = {agents[int(i)].kind for i in agent_ids.unique()}
     has_som = "som" in kinds
     if has_som:
@@ -246,9 +246,8 @@ def play_batch(
         acting = game.acting_agent()
         observer = 1 - acting
         live = ~game.done
-        if sparse_obs:  # the viewer's empty-board base row and the non-zeros beyond it
-            base, *entries = game.observe_sparse(acting)
-            obs_in = rows_from_entries(*entries, (B,), game.obs_dim, base, basis)
+        if sparse:  # the viewer's empty-board base row and the non-zeros beyond it
+            obs_in = sparse.observe(acting)
             obs_rows.append(obs_in)
         else:
             obs_in = game.observe(acting)
@@ -285,40 +284,10 @@ def play_batch(
         # SOM observers infer the acting agent's goal from its action (Algorithm 1, l.13-18;
         # or exactly, the posterior over the goals: inference.method).
         if has_som:
-            for stack, rows, rg in groups.rows(agent_ids[ar, observer]):
-                if stack.kind != "som":
-                    continue
-                slot = observer[rows]
-                saved = LSTMState(other_h[rows, slot], other_c[rows, slot])
-                z_old = z_est[rows, slot]
-                if inference.exact:
-                    log_lik, advanced = pool.goal_log_likelihoods(
-                        stack.net, rg, obs_in[rows], goal_onehot[rows, slot], saved, actions[rows]
-                    )
-                    z_new = update_log_posterior(z_old, log_lik)
-                else:
-                    z_new, advanced = pool.infer_and_advance(
-                        stack.net,
-                        rg,
-                        obs_in[rows],
-                        goal_onehot[rows, slot],
-                        z_old,
-                        saved,
-                        actions[rows],
-                        inference.num_steps,
-                        inference.lr,
-                        inference.temperature,
-                        generator,
-                        live=live[rows].float(),
-                        compiled=inference.compiled,
-                    )
-                keep = live[rows, None]
-                keep_state = keep[..., None] if inference.exact else keep  # [N, K, H] states
-                z_new = torch.where(keep, z_new, z_old)
-                z_est[rows, slot] = z_new
-                other_h[rows, slot] = torch.where(keep_state, advanced.h, saved.h)
-                other_c[rows, slot] = torch.where(keep_state, advanced.c, saved.c)
-                ro.estimate[t, rows] = z_new.argmax(-1)
+            ids = agent_ids[ar, observer]
+            z = (z_est, other_h, other_c)
+            args = (obs_in, goal_onehot, actions, live, inference, generator)
+            infer_other_goals(groups, ids, observer, *args, *z, ro.estimate[t])
         ro.acting[t] = acting
         if not sparse_obs:
             ro.obs[t] = obs_in
@@ -336,11 +305,68 @@ def play_batch(
     return ro
 
 
+def infer_other_goals(
+    groups: _Groups,
+    ids: torch.Tensor,
+    observer: torch.Tensor,
+    obs: Observations,
+    goal_onehot: torch.Tensor,
+    actions: torch.Tensor,
+    live: torch.Tensor,
+    inference: InferenceSettings,
+    generator: torch.Generator | None,
+    belief: torch.Tensor,
+    h: torch.Tensor,
+    c: torch.Tensor,
+    estimate: torch.Tensor,
+) -> None:
+    """One step of every SOM observer's inference of the acting agent's goal from its
+    ``actions`` ``[B]`` (Algorithm 1, l.13-18), in place: the observers' ``belief``
+    ``[B, 2, K]`` (SGD's estimate, or the log posterior: ``inference.method``), their
+    ``f_other`` states ``h``, ``c`` (``[B, 2, H]``; exact: ``[B, 2, K, H]``, one per
+    candidate goal) and ``estimate`` ``[B]``, the argmax. ``ids`` ``[B]``: the observer's
+    agent; ``observer`` ``[B]``: its slot. Episodes that are not ``live`` keep all three."""
+    for stack, rows, rg in groups.rows(ids):
+        if stack.kind != "som":
+            continue
+        slot = observer[rows]
+        saved = LSTMState(h[rows, slot], c[rows, slot])
+        z_old = belief[rows, slot]
+        goal = goal_onehot[rows, slot]
+        if inference.exact:
+            log_lik, advanced = pool.goal_log_likelihoods(
+                stack.net, rg, obs[rows], goal, saved, actions[rows]
+            )
+            z_new = update_log_posterior(z_old, log_lik)
+        else:
+            z_new, advanced = pool.infer_and_advance(
+                stack.net,
+                rg,
+                obs[rows],
+                goal,
+                z_old,
+                saved,
+                actions[rows],
+                inference.num_steps,
+                inference.lr,
+                inference.temperature,
+                generator,
+                live=live[rows].float(),
+                compiled=inference.compiled,
+            )
+        keep = live[rows, None]
+        keep_state = keep.view(-1, *[1] * (advanced.h.dim() - 1))  # [N, 1] or [N, 1, 1]
+        z_new = torch.where(keep, z_new, z_old)
+        belief[rows, slot] = z_new
+        h[rows, slot] = torch.where(keep_state, advanced.h, saved.h)
+        c[rows, slot] = torch.where(keep_state, advanced.c, saved.c)
+        estimate[rows] = z_new.argmax(-1)
+
+
 def exact_estimates(
     ro: Rollout,
     agents: list[Agent],
     num_goals: int,
-    basis: torch.Tensor | None = None,
     distinct_goals: bool = False,
 ) -> torch.Tensor:
     """What exact inference would have estimated on an already played batch: for every SOM
@@ -351,8 +377,7 @@ def exact_estimates(
 
     The recurrences are :func:`play_batch`'s under ``inference.method = "exact"``: one
     ``f_other`` state per candidate goal, a uniform prior; ``distinct_goals`` gives the
-    observer's own goal prior 0 instead (Coin draws two different goals). ``basis``: the
-    game's observation basis when the batch kept sparse rows (``ro.obs_rows``).
+    observer's own goal prior 0 instead (Coin draws two different goals).
     """
     T, B = ro.actions.shape
     dev = ro.actions.device
@@ -365,26 +390,16 @@ def exact_estimates(
     if distinct_goals:
         log_post = F.log_softmax(log_post.masked_fill(goal_onehot.bool(), -math.inf), -1)
     estimate = torch.full((T, B), -1, dtype=torch.long, device=dev)
-    groups = _Groups(agents, dev, basis if ro.obs_rows is not None else None)
+    basis = ro.obs_rows.basis if ro.obs_rows is not None else None
+    groups, exact = _Groups(agents, dev, basis), InferenceSettings(method="exact")
     with torch.no_grad():
         for t in range(T):
             observer = 1 - ro.acting[t]
             obs = ro.obs_rows[t] if ro.obs_rows is not None else ro.obs[t]
-            for stack, rows, rg in groups.rows(ro.agent_ids[ar, observer]):
-                if stack.kind != "som":
-                    continue
-                slot = observer[rows]
-                saved = LSTMState(h[rows, slot], c[rows, slot])
-                log_lik, advanced = pool.goal_log_likelihoods(
-                    stack.net, rg, obs[rows], goal_onehot[rows, slot], saved, ro.actions[t, rows]
-                )
-                keep = ro.step_valid[t, rows, None]
-                z_old = log_post[rows, slot]
-                z_new = torch.where(keep, update_log_posterior(z_old, log_lik), z_old)
-                log_post[rows, slot] = z_new
-                h[rows, slot] = torch.where(keep[..., None], advanced.h, saved.h)
-                c[rows, slot] = torch.where(keep[..., None], advanced.c, saved.c)
-                estimate[t, rows] = z_new.argmax(-1)
+            args = (obs, goal_onehot, ro.actions[t], ro.step_valid[t], exact, None)
+            infer_other_goals(
+                groups, ro.agent_ids[ar, observer], observer, *args, log_post, h, c, estimate[t]
+            )
     return estimate
 
 

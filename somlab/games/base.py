@@ -4,7 +4,9 @@ Every game steps a batch of ``B`` independent episodes at once as torch tensors.
 (slots 0 and 1) alternate; which slot moves first is drawn per episode. Observations are
 few-hot vectors built for a given *viewer* slot: the viewer's location goes in the "self"
 channel and the other agent's in the "other" channel. That swap happens here, in
-:meth:`TurnBasedGame._board` (read by ``observe`` and ``observe_sparse``), and nowhere else.
+:meth:`TurnBasedGame.board`, and nowhere else: ``observe`` lays that board out
+(:meth:`TurnBasedGame.layout`), and :class:`somlab.models.sparse.SparseObserver` reads the same
+board for the sparse observations.
 
 Observation layout (all games, ``frame="absolute"``, the paper's): ``[C, H, W]`` planes
 flattened channel-major, i.e. feature ``c * H * W + row * W + col``; the planes are the
@@ -71,8 +73,6 @@ class TurnBasedGame:
         self.generator = generator
         self.t = 0
         self._arange = torch.arange(batch_size, device=self.device)
-        self._basis: torch.Tensor | None = None  # observation_basis(), built on first use
-        self._ego_cols: torch.Tensor | None = None  # _egocentric_columns(), on first use
 
     # ----------------------------------------------------------------- sizes
     @property
@@ -160,61 +160,12 @@ class TurnBasedGame:
     def observe(self, viewer: torch.Tensor) -> torch.Tensor:
         """Observation ``[B, obs_dim]`` from the point of view of slot ``viewer`` ``[B]``.
 
-        "Self" and "other" are assigned in :meth:`_board` only, which this and
-        :meth:`observe_sparse` read.
+        "Self" and "other" are assigned in :meth:`board` only, which this and
+        :class:`somlab.models.sparse.SparseObserver` read.
         """
-        return self._observation(*self._board(viewer))
+        return self.layout(*self.board(viewer))
 
-    def observe_sparse(
-        self, viewer: torch.Tensor
-    ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
-        """:meth:`observe` as its base row and the non-zeros beyond it, without building the
-        dense rows: ``base`` ``[B]`` (:meth:`observation_base`) and ``rows``, ``features``,
-        ``values`` ``[n]``, the non-zeros of ``observe(viewer) - observation_basis()[base]``
-        row by row in feature order (tests/models/test_sparse.py checks the equality).
-
-        The residual lives on the board: the objects, the other agent, and "empty" minus the
-        empty board's (-1 where something but the viewer stands); the "self"/"inside" plane
-        is all in the base row. The egocentric window only moves a cell by the viewer's
-        offset, which keeps the feature order.
-        """
-        planes, self_pos, other_plane, per_agent = self._board(viewer)
-        self_plane = self._location_plane(self_pos)
-        occupied = planes.amax(dim=1) + self_plane + other_plane
-        empty = (occupied == 0).float() - (1.0 - self_plane)
-        board = torch.cat(
-            [planes, torch.zeros_like(planes[:, :1]), other_plane[:, None], empty[:, None]], dim=1
-        )
-        flat = board.flatten(1)
-        if per_agent.shape[1]:
-            flat = torch.cat([flat, per_agent], dim=1)
-        rows, cols = (flat != 0).nonzero(as_tuple=True)
-        values = flat[rows, cols]
-        base = self.observation_base(viewer)
-        if self.frame == "egocentric":
-            cols = self._egocentric_columns().view(-1)[base[rows] * flat.shape[1] + cols]
-        return base, rows, cols, values
-
-    def _egocentric_columns(self) -> torch.Tensor:
-        """``[H*W, C*H*W + F]`` long: where feature ``j`` of the absolute board (planes, then
-        agent features) lands in the egocentric observation of a viewer in cell ``v`` (the
-        window moves a cell by the viewer's offset; agent features follow the window's
-        planes). Built once: one gather per observation instead of the arithmetic."""
-        if self._ego_cols is None:
-            H, W, dev = self.height, self.width, self.device
-            cells, window = H * W, (2 * H - 1) * (2 * W - 1)
-            C = self.num_object_planes + 3
-            j = torch.arange(C * cells, device=dev)
-            plane, cell = j // cells, j % cells
-            v = torch.arange(cells, device=dev)[:, None]
-            r = cell // W - v // W + H - 1
-            c = cell % W - v % W + W - 1
-            board = plane * window + r * (2 * W - 1) + c  # [cells, C * cells]
-            feats = torch.arange(2 * self.num_agent_features, device=dev) + C * window
-            self._ego_cols = torch.cat([board, feats.expand(cells, -1)], dim=1)
-        return self._ego_cols
-
-    def _board(
+    def board(
         self, viewer: torch.Tensor
     ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
         """What ``viewer`` ``[B]`` sees, before the layout: the object planes, its cell
@@ -226,30 +177,7 @@ class TurnBasedGame:
         other_plane = self._location_plane(self.pos[self._arange, other])
         return self._object_planes(), self.pos[self._arange, viewer], other_plane, per_agent
 
-    def observation_basis(self) -> torch.Tensor:
-        """The empty board seen from each cell, ``[H*W, obs_dim]`` (no objects, no other
-        agent, no agent features; row ``row * W + col``). An observation is its viewer's
-        row (:meth:`observation_base`) plus a few non-zeros: the objects and the other
-        agent, each +1 in its plane and -1 in "empty" (:mod:`somlab.models.sparse`, "base
-        rows")."""
-        if self._basis is None:
-            cells = torch.arange(self.height * self.width, device=self.device)
-            pos = torch.stack([cells // self.width, cells % self.width], dim=1)
-            n = cells.shape[0]
-            dev = self.device
-            no_objects = torch.zeros(n, self.num_object_planes, self.height, self.width, device=dev)
-            no_other = torch.zeros(n, self.height, self.width, device=dev)
-            no_feats = torch.zeros(n, 2 * self.num_agent_features, device=dev)
-            self._basis = self._observation(no_objects, pos, no_other, no_feats)
-        return self._basis
-
-    def observation_base(self, viewer: torch.Tensor) -> torch.Tensor:
-        """Each episode's row of :meth:`observation_basis` for ``viewer`` ``[B]``: the cell
-        the viewer stands in, ``[B]`` long."""
-        pos = self.pos[self._arange, viewer.to(self.device).long()]
-        return pos[:, 0] * self.width + pos[:, 1]
-
-    def _observation(
+    def layout(
         self,
         planes: torch.Tensor,
         self_pos: torch.Tensor,

@@ -16,11 +16,11 @@ transposing act on the leading dimensions, so it goes wherever the dense rows we
 
 **Base rows.** Most of a grid observation's non-zeros say where the grid is and which of
 its cells are empty ("inside" and "empty" planes: 127 of Coin's ~128), and they are the
-same for every episode with the viewer in the same cell. A game can name such a *basis*
-(``basis`` ``[nb, D]``, e.g. the empty board seen from each cell) and each row's entry in
-it (``base`` ``[...]``): the row is then ``basis[base] + residual`` and only the residual's
-non-zeros are listed (Coin: ~26 instead of ~128: the coins and the other agent, each +1 in
-its plane and -1 in "empty"). The projection adds ``(basis @ W)[base]``, one small matrix
+same for every episode with the viewer in the same cell. Given such a *basis* (``basis``
+``[nb, D]``; :class:`SparseObserver`'s is the empty board seen from each cell) and each
+row's entry in it (``base`` ``[...]``), the row is ``basis[base] + residual`` and only the
+residual's non-zeros are listed (Coin: ~26 instead of ~128: the coins and the other agent,
+each +1 in its plane and -1 in "empty"). The projection adds ``(basis @ W)[base]``, one small matrix
 product and a row gather; both parts are exact sums of the same terms up to their order
 (the residual's values are exact differences of the games' 0/1 features).
 """
@@ -159,6 +159,90 @@ def rows_from_entries(
     idx[rows, pos] = cols
     val[rows, pos] = vals
     return SparseRows(idx.view(*lead, width), val.view(*lead, width), dim, base, basis)
+
+
+class SparseObserver:
+    """A grid game's observations as base rows and the non-zeros beyond them (the module's
+    "base rows"), made from what the game observes without building the dense rows.
+
+    The game gives what a viewer sees, ``game.board(viewer)`` (the object planes, the
+    viewer's cell, the other's plane, the agent features), and how boards are laid out as
+    observations, ``game.layout(...)``; this class keeps the rest. The basis is the empty
+    board seen from each cell, ``[H*W, obs_dim]`` (row ``row * W + col``), and a row's base
+    is its viewer's cell. The residual lives on the board: the objects, the other agent, and
+    "empty" minus the empty board's (-1 where something but the viewer stands); the
+    "self"/"inside" plane is all in the base row. The egocentric window only moves a cell by
+    the viewer's offset, which keeps the feature order: one gather through a lookup built
+    once. tests/models/test_sparse.py checks ``observe(v).to_dense() == game.observe(v)``.
+    """
+
+    def __init__(self, game) -> None:
+        self.game = game
+        H, W, dev = game.height, game.width, game.device
+        cells = torch.arange(H * W, device=dev)
+        pos = torch.stack([cells // W, cells % W], dim=1)
+        n = cells.shape[0]
+        self.basis = game.layout(
+            torch.zeros(n, game.num_object_planes, H, W, device=dev),
+            pos,
+            torch.zeros(n, H, W, device=dev),
+            torch.zeros(n, 2 * game.num_agent_features, device=dev),
+        )
+        """``[H*W, obs_dim]``: the empty board (no objects, no other, no agent features)
+        seen from each cell."""
+        self._columns = self._egocentric_columns() if game.frame == "egocentric" else None
+
+    def base(self, viewer: torch.Tensor) -> torch.Tensor:
+        """Each episode's row of :attr:`basis` for ``viewer`` ``[B]``: the viewer's cell."""
+        game = self.game
+        pos = game.pos[torch.arange(game.batch_size, device=game.device), viewer.long()]
+        return pos[:, 0] * game.width + pos[:, 1]
+
+    def observe(self, viewer: torch.Tensor) -> SparseRows:
+        """``game.observe(viewer)`` ``[B, obs_dim]`` as :class:`SparseRows` over
+        :attr:`basis`."""
+        game = self.game
+        planes, self_pos, other_plane, per_agent = game.board(viewer)
+        B = self_pos.shape[0]
+        self_plane = _cell_plane(self_pos, game.height, game.width)
+        occupied = planes.amax(dim=1) + self_plane + other_plane
+        empty = (occupied == 0).float() - (1.0 - self_plane)
+        board = torch.cat(
+            [planes, torch.zeros_like(planes[:, :1]), other_plane[:, None], empty[:, None]], dim=1
+        )
+        flat = board.flatten(1)
+        if per_agent.shape[1]:
+            flat = torch.cat([flat, per_agent], dim=1)
+        rows, cols = (flat != 0).nonzero(as_tuple=True)
+        values = flat[rows, cols]
+        base = self_pos[:, 0] * game.width + self_pos[:, 1]
+        if self._columns is not None:
+            cols = self._columns.view(-1)[base[rows] * flat.shape[1] + cols]
+        return rows_from_entries(rows, cols, values, (B,), game.obs_dim, base, self.basis)
+
+    def _egocentric_columns(self) -> torch.Tensor:
+        """``[H*W, C*H*W + F]`` long: where feature ``j`` of the absolute board (planes, then
+        agent features) lands in the egocentric observation of a viewer in cell ``v`` (the
+        window moves a cell by the viewer's offset; agent features follow the window's
+        planes)."""
+        game = self.game
+        H, W, dev = game.height, game.width, game.device
+        cells, window = H * W, (2 * H - 1) * (2 * W - 1)
+        C = game.num_object_planes + 3
+        j = torch.arange(C * cells, device=dev)
+        plane, cell = j // cells, j % cells
+        v = torch.arange(cells, device=dev)[:, None]
+        r = cell // W - v // W + H - 1
+        c = cell % W - v % W + W - 1
+        board = plane * window + r * (2 * W - 1) + c  # [cells, C * cells]
+        feats = torch.arange(2 * game.num_agent_features, device=dev) + C * window
+        return torch.cat([board, feats.expand(cells, -1)], dim=1)
+
+
+def _cell_plane(pos: torch.Tensor, height: int, width: int) -> torch.Tensor:
+    """``[n, H, W]``: 1 in each row's cell ``pos`` ``[n, 2]``."""
+    cells = F.one_hot(pos[:, 0] * width + pos[:, 1], height * width).float()
+    return cells.view(-1, height, width)
 
 
 class _BagSum(torch.autograd.Function):

@@ -267,11 +267,10 @@ def test_exact_estimates_replay_the_exact_method_on_a_played_batch(game_name, ki
     pooled = PooledBackend(agents, config)
     game = fresh_game(game_name, B, seed=33)
     ro = pooled.play(game, ids, gen(34), EXACT)
-    basis = game.observation_basis()
-    assert torch.equal(exact_estimates(ro, agents, K, basis), ro.estimate)
+    assert torch.equal(exact_estimates(ro, agents, K), ro.estimate)
 
     sgd = pooled.play(fresh_game(game_name, B, seed=35), ids, gen(36), InferenceSettings())
-    scored = exact_estimates(sgd, agents, K, basis)
+    scored = exact_estimates(sgd, agents, K)
     assert not torch.equal(scored, sgd.estimate)
     obs = sgd.dense_obs()
     for b in range(B):
@@ -292,7 +291,7 @@ def test_distinct_goals_never_estimate_the_own_goal():
     ids = draw_agent_ids(config, B, gen(42), torch.device("cpu"))
     game = fresh_game("coin", B, seed=43)
     ro = PooledBackend(agents, config).play(game, ids, gen(44), InferenceSettings())
-    est = exact_estimates(ro, agents, 3, game.observation_basis(), distinct_goals=True)
+    est = exact_estimates(ro, agents, 3, distinct_goals=True)
     observer = 1 - ro.acting
     own = ro.goals.gather(1, observer.T).T  # [T, B] the observer's own goal
     assert (est >= 0).all() and (est != own).all()

@@ -7,12 +7,12 @@ import torch
 
 from somlab.games import make
 from somlab.models.sparse import (
+    SparseObserver,
     SparseRows,
     append_columns,
     bag_weight,
     basis_table,
     cat_rows,
-    rows_from_entries,
     sparse_matmul,
     sparse_rows,
     stack_rows,
@@ -272,22 +272,21 @@ def test_sparse_matmul_over_a_basis_gradcheck():
 def test_game_observation_is_its_base_row_plus_few_non_zeros(game: str, frame: str):
     """Every observation (both viewers, every step) is the empty board seen from the
     viewer's cell plus a residual far sparser than the observation itself, and
-    ``observe_sparse`` gives that residual without the dense rows."""
+    :class:`SparseObserver` gives that residual, entry for entry, without the dense rows."""
     env = make(game, batch_size=32, seed=0, frame=frame)
     env.reset()
-    basis = env.observation_basis()
+    observer = SparseObserver(env)
+    basis = observer.basis
     assert basis.shape == (env.height * env.width, env.obs_dim)
     g = torch.Generator().manual_seed(12)
     for _ in range(env.max_steps):
         for viewer in (env.acting_agent(), 1 - env.acting_agent()):
             obs = env.observe(viewer)
-            base = env.observation_base(viewer)
+            base = observer.base(viewer)
             sp = sparse_rows(obs, base, basis)
             assert torch.equal(sp.to_dense(), obs)
-            # the same rows, entry for entry, built without the dense observation
-            got_base, rows, features, values = env.observe_sparse(viewer)
-            built = rows_from_entries(rows, features, values, (32,), env.obs_dim, got_base, basis)
-            assert torch.equal(built.base, base)
+            built = observer.observe(viewer)  # the same rows, without the dense observation
+            assert torch.equal(built.base, base) and built.basis is basis
             assert torch.equal(built.idx, sp.idx) and torch.equal(built.val, sp.val)
             plain = sparse_rows(obs).idx.shape[-1]
             assert sp.idx.shape[-1] <= (plain // 2 if frame == "egocentric" else plain * 3 // 4)
@@ -299,5 +298,5 @@ def test_game_observation_is_its_base_row_plus_few_non_zeros(game: str, frame: s
     if game == "coin" and frame == "egocentric":
         env.reset()
         viewer = env.acting_agent()
-        sp = sparse_rows(env.observe(viewer), env.observation_base(viewer), basis)
+        sp = sparse_rows(env.observe(viewer), observer.base(viewer), basis)
         assert sp.idx.shape[-1] == 26
