@@ -15,7 +15,7 @@ import sys
 from pathlib import Path
 from typing import Any, NoReturn
 
-from somlab.config import ConfigError, RunConfig, apply_overrides
+from somlab.config import GAME_NAMES, ConfigError, RunConfig, apply_overrides
 from somlab.outbox import ServerAway
 from somlab.stop import StopRequest
 
@@ -238,9 +238,19 @@ def cmd_reproduce(args: argparse.Namespace) -> int:
         _fail(f"unknown profile {args.profile!r}; choose one of {', '.join(reproduce.PROFILES)}")
     if args.workers < 0:
         _fail(f"--workers must be >= 0, got {args.workers}")
+    games = tuple(g for g in args.games.split(",") if g)
+    unknown = [g for g in games if g not in GAME_NAMES]
+    if unknown:
+        _fail(f"unknown game {unknown[0]!r} in --games; choose from {', '.join(GAME_NAMES)}")
     _check_storage(args.storage)
     out = reproduce.reproduce(
-        args.profile, args.storage, args.workers, args.dry_run, args.figures_dir, args.stop
+        args.profile,
+        args.storage,
+        args.workers,
+        args.dry_run,
+        args.figures_dir,
+        args.stop,
+        games,
     )
     if not args.dry_run and not out.get("queued"):
         import analysis
@@ -515,6 +525,13 @@ def parser() -> argparse.ArgumentParser:
     )
     _queue_options(r, "jobs")
     r.add_argument("--dry-run", action="store_true", help="print the plan and ETA, run nothing")
+    r.add_argument(
+        "--games",
+        default="",
+        metavar="G,G",
+        help="only these games' runs (comma-separated, e.g. recipe,door): a part of the "
+        "protocol, whose figures and report say what they miss (default: all three)",
+    )
     r.add_argument(
         "--out",
         "--figures-dir",

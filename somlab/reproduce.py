@@ -151,8 +151,10 @@ class Job:
         return apply_overrides(base, dict(self.overrides))
 
 
-def plan(profile_name: str) -> list[Job]:
-    """Every job of a profile, training before the evaluations that depend on it."""
+def plan(profile_name: str, games: tuple[str, ...] = ()) -> list[Job]:
+    """Every job of a profile, training before the evaluations that depend on it; with
+    ``games``, only those games' jobs (a part of the protocol: its figures and claims then
+    say what they miss)."""
     if profile_name not in PROFILES:
         raise ValueError(f"unknown profile {profile_name!r}; choose one of {', '.join(PROFILES)}")
     prof = PROFILES[profile_name]
@@ -232,7 +234,7 @@ def plan(profile_name: str) -> list[Job]:
                     source=job.key,
                 )
             )
-    return jobs
+    return [j for j in jobs if j.game in games] if games else jobs
 
 
 # ----------------------------------------------------------------------------- the queue
@@ -619,9 +621,11 @@ def reproduce(
     dry_run: bool = False,
     figures_dir: str | None = None,
     stop: Any = None,
+    games: tuple[str, ...] = (),
 ) -> dict[str, Any]:
-    """Prints the plan and ETA and drains the queue with ``workers`` processes (0: only
-    queues the jobs, for ``somlab worker`` processes started elsewhere). Returns the
+    """Prints the plan (``games``: only those games' jobs) and ETA and drains the queue
+    with ``workers`` processes (0: only queues the jobs, for ``somlab worker`` processes
+    started elsewhere). Returns the
     finished runs (``{job key: run id}``), the plan's params and ``figures_dir`` (default
     :func:`figures_home`), from which the CLI draws the figures and the report. Re-running
     continues where it stopped."""
@@ -632,7 +636,7 @@ def reproduce(
         tracking.setup()
     storage_url = storage_url or queue.default_storage()
     figures_dir = figures_dir or figures_home(profile)
-    jobs = plan(profile)
+    jobs = plan(profile, games)
     if dry_run:  # reads the queue and the store where they exist; writes nothing
         study, state = None, _queue_state(storage_url, profile)
     else:
@@ -645,7 +649,8 @@ def reproduce(
     else:
         measured = measure_throughput(jobs, workers, threads, read_runs=_store_exists())
     table, left_s = describe(jobs, state, measured.rates)
-    print(f"profile {profile}: {len(jobs)} runs, {len(left_s)} left; queue {storage_url}")
+    part = f" of {', '.join(games)}" if games else ""
+    print(f"profile {profile}: {len(jobs)} runs{part}, {len(left_s)} left; queue {storage_url}")
     print(table)
     eta = makespan(left_s, workers)
     print(

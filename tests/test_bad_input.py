@@ -246,6 +246,7 @@ NAMES = [
     pytest.param(["study", "ninf", "--game", "chess"], "chess", id="study-game"),
     pytest.param(["reproduce", "--profile", "nope"], "nope", id="profile"),
     pytest.param(["reproduce", "--workers", "-1"], "--workers", id="workers"),
+    pytest.param(["reproduce", "--games", "coin,chess"], "chess", id="reproduce-games"),
     pytest.param(["study", "ninf", "--workers", "-1"], "--workers", id="study-workers"),
     pytest.param(["worker"], "--study", id="worker-no-queue"),
     pytest.param(["worker", "--profile", "nope"], "nope", id="worker-profile"),

@@ -152,6 +152,14 @@ def test_overnight_covers_the_seeds_sweep_and_ablation_it_promises():
     assert len(keys) == len(set(keys))
 
 
+def test_a_part_of_the_protocol_is_every_job_of_its_games_and_nothing_else():
+    whole = plan("quick")
+    part = plan("quick", ("recipe", "door"))
+    assert part == [j for j in whole if j.game in ("recipe", "door")]
+    assert {j.game for j in part} == {"recipe", "door"} and any(j.kind == "eval" for j in part)
+    assert all(j.source in {p.key for p in part} for j in part if j.kind == "eval")
+
+
 def test_makespan_plays_the_queue_in_order_on_the_workers():
     from somlab.reproduce import makespan, workers_for
 
