@@ -17,7 +17,8 @@ batched/reference ratio, SOM's cost per env step relative to NOM's on each game 
 peak resident memory; all of it is logged to the MLflow experiment ``bench``. The last
 line printed is ``som-coin speedup vs per-episode: <ratio>x``.
 
-``--profile`` instead profiles one SOM-Coin training batch (torch.profiler and cProfile).
+``--profile`` instead profiles one training batch (torch.profiler and cProfile): SOM-Coin, or
+the first of ``--games`` and ``--models``.
 
 Usage: ``python benchmarks/run.py [--quick] [--profile] [--games coin,door] ...``
 """
@@ -331,19 +332,22 @@ def log_mlflow(params, metrics, results, ref, lines, batch_sizes) -> None:
 
 
 def run_profile(args: argparse.Namespace) -> None:
-    """One SOM-Coin training batch under torch.profiler, then one under cProfile."""
+    """One training batch of the first of ``--games`` and ``--models`` (by default SOM on
+    Coin) under torch.profiler, then one under cProfile."""
     import cProfile
     import io
     import pstats
 
     from torch.profiler import ProfilerActivity, profile
 
-    bench = TrainerBench("coin", "som")
+    game, model = args.games[0], args.models[0]
+    bench = TrainerBench(game, model)
     bench.batch()  # warm-up
     with profile(activities=[ProfilerActivity.CPU]) as prof:
         timing = bench.batch()
     print(
-        f"SOM-Coin training batch (B={bench.batch_size}, {timing.steps} env steps): "
+        f"{model.upper()}-{game.capitalize()} training batch (B={bench.batch_size}, "
+        f"{timing.steps} env steps): "
         f"{timing.seconds:.2f} s, act {timing.act_s:.2f} s, update {timing.update_s:.2f} s "
         "(under torch.profiler)"
     )
@@ -392,7 +396,11 @@ def run_profile(args: argparse.Namespace) -> None:
 def parse(argv: list[str] | None = None) -> argparse.Namespace:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("--quick", action="store_true", help="1 repeat of 1 batch (development)")
-    p.add_argument("--profile", action="store_true", help="profile one SOM-Coin batch only")
+    p.add_argument(
+        "--profile",
+        action="store_true",
+        help="profile one batch of the first of --games and --models (default SOM-Coin)",
+    )
     p.add_argument("--games", default=",".join(GAMES), help="comma-separated subset of games")
     p.add_argument("--models", default=",".join(MODELS), help="comma-separated subset")
     p.add_argument("--repeats", type=int, default=None, help="timed repeats (default 3)")
