@@ -174,7 +174,7 @@ class TurnBasedGame:
         other = 1 - viewer
         feats = self._agent_features()
         per_agent = torch.cat([feats[self._arange, viewer], feats[self._arange, other]], dim=1)
-        other_plane = self._location_plane(self.pos[self._arange, other])
+        other_plane = self.location_plane(self.pos[self._arange, other])
         return self._object_planes(), self.pos[self._arange, viewer], other_plane, per_agent
 
     def layout(
@@ -186,7 +186,7 @@ class TurnBasedGame:
     ) -> torch.Tensor:
         """The observation of ``n`` boards: object planes ``[n, C, H, W]``, the viewer's cell
         ``[n, 2]``, the other's plane ``[n, H, W]`` and the agent features ``[n, ·]``."""
-        self_plane = self._location_plane(self_pos)
+        self_plane = self.location_plane(self_pos)
         occupied = planes.amax(dim=1) + self_plane + other_plane
         empty = (occupied == 0).float()
         if self.frame == "egocentric":
@@ -211,7 +211,8 @@ class TurnBasedGame:
         view = padded.view(n, C, -1).gather(2, flat.expand(n, C, -1))
         return view.view(n, C, 2 * H - 1, 2 * W - 1)
 
-    def _location_plane(self, pos: torch.Tensor) -> torch.Tensor:
+    def location_plane(self, pos: torch.Tensor) -> torch.Tensor:
+        """``[n, H, W]``: 1 on each row's cell ``pos`` ``[n, 2]`` (an agent's plane)."""
         n = pos.shape[0]
         plane = torch.zeros(n, self.height * self.width, device=self.device)
         plane[torch.arange(n, device=self.device), pos[:, 0] * self.width + pos[:, 1]] = 1.0

@@ -195,7 +195,9 @@ class SparseObserver:
     def base(self, viewer: torch.Tensor) -> torch.Tensor:
         """Each episode's row of :attr:`basis` for ``viewer`` ``[B]``: the viewer's cell."""
         game = self.game
-        pos = game.pos[torch.arange(game.batch_size, device=game.device), viewer.long()]
+        pos = game.pos[
+            torch.arange(game.batch_size, device=game.device), viewer.to(game.device).long()
+        ]
         return pos[:, 0] * game.width + pos[:, 1]
 
     def observe(self, viewer: torch.Tensor) -> SparseRows:
@@ -204,7 +206,7 @@ class SparseObserver:
         game = self.game
         planes, self_pos, other_plane, per_agent = game.board(viewer)
         B = self_pos.shape[0]
-        self_plane = _cell_plane(self_pos, game.height, game.width)
+        self_plane = game.location_plane(self_pos)
         occupied = planes.amax(dim=1) + self_plane + other_plane
         empty = (occupied == 0).float() - (1.0 - self_plane)
         board = torch.cat(
@@ -215,7 +217,7 @@ class SparseObserver:
             flat = torch.cat([flat, per_agent], dim=1)
         rows, cols = (flat != 0).nonzero(as_tuple=True)
         values = flat[rows, cols]
-        base = self_pos[:, 0] * game.width + self_pos[:, 1]
+        base = self.base(viewer)
         if self._columns is not None:
             cols = self._columns.view(-1)[base[rows] * flat.shape[1] + cols]
         return rows_from_entries(rows, cols, values, (B,), game.obs_dim, base, self.basis)
@@ -237,12 +239,6 @@ class SparseObserver:
         board = plane * window + r * (2 * W - 1) + c  # [cells, C * cells]
         feats = torch.arange(2 * game.num_agent_features, device=dev) + C * window
         return torch.cat([board, feats.expand(cells, -1)], dim=1)
-
-
-def _cell_plane(pos: torch.Tensor, height: int, width: int) -> torch.Tensor:
-    """``[n, H, W]``: 1 in each row's cell ``pos`` ``[n, 2]``."""
-    cells = F.one_hot(pos[:, 0] * width + pos[:, 1], height * width).float()
-    return cells.view(-1, height, width)
 
 
 class _BagSum(torch.autograd.Function):
