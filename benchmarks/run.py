@@ -18,7 +18,7 @@ peak resident memory; all of it is logged to the MLflow experiment ``bench``. Th
 line printed is ``som-coin speedup vs per-episode: <ratio>x``.
 
 ``--profile`` instead profiles one training batch (torch.profiler and cProfile): SOM-Coin, or
-the first of ``--games`` and ``--models``.
+the first of ``--games`` and ``--models`` (``--exact``: SOM with exact goal inference).
 
 Usage: ``python benchmarks/run.py [--quick] [--profile] [--games coin,door] ...``
 """
@@ -341,12 +341,13 @@ def run_profile(args: argparse.Namespace) -> None:
     from torch.profiler import ProfilerActivity, profile
 
     game, model = args.games[0], args.models[0]
-    bench = TrainerBench(game, model)
+    bench = TrainerBench(game, model, EXACT if args.exact else [])
     bench.batch()  # warm-up
     with profile(activities=[ProfilerActivity.CPU]) as prof:
         timing = bench.batch()
+    name = f"{model.upper()}{'-exact' if args.exact else ''}-{game.capitalize()}"
     print(
-        f"{model.upper()}-{game.capitalize()} training batch (B={bench.batch_size}, "
+        f"{name} training batch (B={bench.batch_size}, "
         f"{timing.steps} env steps): "
         f"{timing.seconds:.2f} s, act {timing.act_s:.2f} s, update {timing.update_s:.2f} s "
         "(under torch.profiler)"
@@ -369,6 +370,7 @@ def run_profile(args: argparse.Namespace) -> None:
     for key in (
         "somlab/rollout.py:play_batch",
         "models/pool.py:infer_and_advance",
+        "models/pool.py:goal_log_likelihoods",
         "models/kernels.py:__call__",
         "models/pool.py:step",
         "models/sparse.py:observe",
@@ -431,6 +433,11 @@ def parse(argv: list[str] | None = None) -> argparse.Namespace:
     )
     for flag, kind, default, text in busy_machine:
         p.add_argument(flag, type=kind, default=default, help=f"{text} (default {default})")
+    p.add_argument(
+        "--exact",
+        action="store_true",
+        help="--profile: SOM with exact goal inference (inference.method=exact)",
+    )
     p.add_argument("--top", type=int, default=15, help="--profile: rows per table")
     p.add_argument("--no-mlflow", action="store_true", help="do not log to MLflow")
     args = p.parse_args(argv)
@@ -442,6 +449,8 @@ def parse(argv: list[str] | None = None) -> argparse.Namespace:
     for m in args.models:
         if m not in MODELS:
             p.error(f"unknown model {m!r}; choose from {', '.join(MODELS)}")
+    if args.exact and (not args.profile or args.models[0] != "som"):
+        p.error("--exact goes with --profile and --models som")
     if args.repeats is None:
         args.repeats = 1 if args.quick else 3
     if args.quick and not args.batches:

@@ -65,17 +65,6 @@ class RowGroups(NamedTuple):
         """``[P, M, ...]`` -> ``[N, ...]`` (padding dropped)."""
         return y.flatten(0, 1)[self.flat]
 
-    def repeat(self, k: int) -> RowGroups:
-        """The grouping of ``N * k`` rows, row ``n * k + j`` the j-th copy of row n, each
-        copy in its row's group and right after the one before (``[P, M * k]``; no host
-        sync): exact inference's rows, an episode once per candidate goal."""
-        copies = torch.arange(k, device=self.index.device)
-        return RowGroups(
-            (self.index[..., None] * k + copies).flatten(1),
-            self.mask[..., None].expand(-1, -1, k).flatten(1),
-            (self.flat[:, None] * k + copies).flatten(),
-        )
-
 
 def group_rows(member: torch.Tensor, size: int) -> RowGroups:
     """Groups rows by ``member`` ``[N]`` (pool positions in ``[0, size)``); one host sync (M)."""
@@ -470,29 +459,32 @@ def goal_log_likelihoods(
 ) -> tuple[torch.Tensor, LSTMState]:
     """Exact inference's step for ``N`` rows of P agents (``groups``):
     :func:`~somlab.models.inference.goal_log_likelihoods` with every row and candidate goal
-    in one :func:`step`, the ``N * K`` (row, candidate) pairs grouped by
-    :meth:`RowGroups.repeat`.
+    in one step.
+
+    The K candidates of a row differ only in the candidate goal's input block and their
+    recurrent states, so the rest of the input gates (the observation, the own goal and the
+    biases) is made once per row, not once per (row, candidate) pair; the recurrence, the
+    trunk and the heads run on all ``N * K`` pairs.
 
     obs_other_view ``[N, D]`` (dense or :class:`~somlab.models.sparse.SparseRows`),
     z_self ``[N, K]``, actions ``[N]`` in row order; states ``[N, K, H]`` each row's
     ``f_other`` state per candidate. Returns ``log π̃_k(a)`` ``[N, K]`` and the states one
     step on, ``[N, K, H]``.
     """
-    n, k = z_self.shape
-    pairs = groups.repeat(k)
-    episode, candidate = pairs.index // k, pairs.index % k  # [P, M * K] each
+    k = z_self.shape[1]
     with torch.no_grad():
-        state = LSTMState(
-            pairs.gather(states.h.flatten(0, 1)), pairs.gather(states.c.flatten(0, 1))
-        )
-        goal = F.one_hot(candidate, k).to(z_self.dtype)
-        out, new = step(net, obs_other_view[episode], goal, z_self[episode], state)
-        log_pi = F.log_softmax(out.logits, dim=-1)
-        log_lik = log_pi.gather(-1, actions[episode][..., None]).squeeze(-1)
-    shape = states.h.shape
-    return pairs.scatter(log_lik).view(n, k), LSTMState(
-        pairs.scatter(new.h).view(shape), pairs.scatter(new.c).view(shape)
-    )
+        z_self_g = groups.gather(z_self)  # [P, M, K]
+        no_candidate = torch.zeros_like(z_self_g)
+        shared = input_gates(net, groups.gather(obs_other_view), no_candidate, z_self_g, True)
+        h, c = groups.gather(states.h), groups.gather(states.c)  # [P, M, K, H]
+        P, M, _, H = h.shape
+        recurrent = torch.bmm(h.reshape(P, M * k, H), net.w_hh).view(P, M, k, -1)
+        w_candidate = net.input_blocks()[1]  # [P, K, 4H]: candidate k's row is its input
+        new = lstm_update(recurrent + shared[:, :, None] + w_candidate[:, None], c)
+        log_pi = F.log_softmax(heads(net, new.h.reshape(P, M * k, H)).logits, dim=-1)
+        taken = groups.gather(actions)[:, :, None, None].expand(P, M, k, 1)
+        log_lik = log_pi.view(P, M, k, -1).gather(-1, taken).squeeze(-1)
+    return groups.scatter(log_lik), LSTMState(groups.scatter(new.h), groups.scatter(new.c))
 
 
 def infer_and_advance(

@@ -160,18 +160,6 @@ def test_the_posterior_is_the_plain_loops(backend: str, game: str, P: int, spars
     assert len(set(got[-1].argmax(-1).tolist())) > 1
 
 
-def test_row_groups_repeat_pairs_each_row_with_its_copies():
-    member = torch.tensor([2, 0, 2, 3])
-    rg = group_rows(member, 4)
-    pairs = rg.repeat(3)
-    assert pairs.index.shape == (4, 6)
-    x = torch.arange(12.0)[:, None]  # row n * 3 + j: copy j of row n
-    assert pairs.gather(x)[2, :, 0].tolist() == [0, 1, 2, 6, 7, 8]
-    assert pairs.mask.sum() == 12 and not pairs.mask[1].any()
-    assert torch.equal(pairs.scatter(pairs.gather(x)), x)
-    assert torch.equal(pairs.index[pairs.mask] // 3, rg.index[rg.mask].repeat_interleave(3))
-
-
 # --------------------------------------------------------------------------- whole batches
 
 PLAY_CASES = [
