@@ -447,17 +447,15 @@ def work(
 
 
 def job_episodes(job: Job) -> int:
-    """The episodes ``job`` plays: all phases of a Recipe run."""
-    episodes = job.episodes
-    if job.kind == "train" and job.game == "recipe":
-        over = dict(job.overrides)
-        episodes += over.get("train.recipe_pretrain_episodes", 0)
-        episodes += over.get("train.recipe_frozen_episodes", 0)
-    return episodes
+    """The episodes ``job`` plays: all phases of a Recipe run, the pre-training of the
+    config's defaults included (:attr:`RunConfig.played_episodes`)."""
+    return job.config().played_episodes if job.kind == "train" else job.episodes
 
 
 def job_seconds(job: Job, eps_per_s: dict[tuple[str, str], float]) -> float:
-    """The seconds ``job`` takes at the measured rate (100 episodes/s where none is)."""
+    """The seconds ``job`` takes at the measured rate (100 episodes/s where none is). A
+    Recipe run's pre-training is costed at the rate of its adversarial phase, which the
+    probe measures: a bound from above for SOM, which pre-trains as NOM."""
     rate = eps_per_s.get((job.game, job.model), 0.0) or 100.0
     return job_episodes(job) / rate + RUN_OVERHEAD_S
 

@@ -160,6 +160,26 @@ def test_a_part_of_the_protocol_is_every_job_of_its_games_and_nothing_else():
     assert all(j.source in {p.key for p in part} for j in part if j.kind == "eval")
 
 
+def test_a_recipe_runs_eta_counts_its_pre_training_at_the_configs_default():
+    """The overnight profile leaves Recipe's pre-training at the config's default (150k
+    episodes, more than the 100k of its adversarial phase): the ETA must count it."""
+    from somlab.config import RunConfig
+    from somlab.reproduce import job_episodes, job_seconds
+
+    default = RunConfig().train.recipe_pretrain_episodes
+    assert default > 0
+    jobs = {j.key: j for j in plan("overnight")}
+    som = jobs["recipe/som-vs-nom/s0"]
+    assert "train.recipe_pretrain_episodes" not in dict(som.overrides)
+    assert job_episodes(som) == 100_000 + default
+    assert job_episodes(jobs["coin/som/s0"]) == 700_000
+    assert job_episodes(jobs["eval/recipe/som-vs-nom/s0"]) == 1000  # no pre-training
+    paper = {j.key: j for j in plan("paper")}["recipe/som-vs-nom/s0"]
+    assert job_episodes(paper) == 1_000_000 + 500_000 + 100_000  # the profile's own phases
+    rate = {("recipe", "som"): 100.0}
+    assert job_seconds(som, rate) == pytest.approx((100_000 + default) / 100.0, abs=10)
+
+
 def test_makespan_plays_the_queue_in_order_on_the_workers():
     from somlab.reproduce import makespan, workers_for
 
