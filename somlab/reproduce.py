@@ -165,12 +165,16 @@ def plan(profile_name: str, games: tuple[str, ...] = ()) -> list[Job]:
         if learned:
             over.update(prof.game_overrides.get(game, {}))
         over.update(dict(extra))
-        if not learned:
+        if not learned:  # a scripted yardstick: nothing to learn, so no Recipe pre-training
             over = {
                 k: v
                 for k, v in over.items()
                 if k.startswith("train.log") or k == "train.batch_size"
             }
+            if game == "recipe":
+                over.update(
+                    {"train.recipe_pretrain_episodes": 0, "train.recipe_frozen_episodes": 0}
+                )
         name = f"{model}-vs-{opponent}" if opponent else model
         suffix = "".join(f"-{k.split('.')[-1]}{v}" for k, v in extra)
         key = f"{game}/{name}{suffix}/s{seed}"

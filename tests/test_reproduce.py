@@ -176,6 +176,9 @@ def test_a_recipe_runs_eta_counts_its_pre_training_at_the_configs_default():
     assert job_episodes(jobs["eval/recipe/som-vs-nom/s0"]) == 1000  # no pre-training
     paper = {j.key: j for j in plan("paper")}["recipe/som-vs-nom/s0"]
     assert job_episodes(paper) == 1_000_000 + 500_000 + 100_000  # the profile's own phases
+    yardstick = jobs["recipe/greedy-own/s0"]  # scripted: plays no pre-training
+    assert job_episodes(yardstick) == 10_000
+    assert yardstick.config().train.recipe_pretrain_episodes == 0
     rate = {("recipe", "som"): 100.0}
     assert job_seconds(som, rate) == pytest.approx((100_000 + default) / 100.0, abs=10)
 
