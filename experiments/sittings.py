@@ -1,0 +1,164 @@
+"""How long a reproduction took on its machine, summed over its sittings, from its runs.
+
+    .venv/bin/python experiments/sittings.py STORE [--profile overnight] [--pauses FILE]
+
+A reproduction that outlasts a sitting is continued by re-running ``somlab reproduce``, so
+no single process saw its whole wall-clock. Its runs did. A training run logs a point every
+``train.log_every`` episodes; it was running between two consecutive points unless the gap
+between them is much longer than its usual one (over ``--gap`` seconds and three times the
+run's median gap): then it had been killed with its sitting and was continued later from a
+checkpoint, in the same MLflow run. An evaluation run counts from its start to its end. A
+run still running counts to now. A sitting is a stretch of time in which at least one run
+of the profile (tag ``somlab.profile``) was running, and the reproduction's wall-clock is
+the sum of the sittings.
+
+Time in which the queue was stopped on purpose (SIGSTOP, to time a benchmark on a quiet
+machine) is left out where it shows as such a gap; a shorter stop is not, unless
+``--pauses`` gives it: one per line, ``START END [what]`` in ISO 8601 UTC
+(``2026-12-18T00:24:20``); ``#`` starts a comment. What of them lies inside a sitting is
+subtracted.
+
+A store is an MLflow tracking URI or a folder holding ``mlflow.db`` (a ``SOMLAB_HOME``).
+Exit status 2 (one line) when the store has no run of the profile or a pause is malformed.
+"""
+
+from __future__ import annotations
+
+import argparse
+import statistics
+import sys
+import time
+from datetime import UTC, datetime
+from pathlib import Path
+
+from mlflow.tracking import MlflowClient
+
+Interval = tuple[float, float]  # seconds since the epoch
+
+
+def client_of(store: str) -> MlflowClient:
+    if "://" in store:
+        return MlflowClient(store)
+    return MlflowClient(f"sqlite:///{Path(store).resolve() / 'mlflow.db'}")
+
+
+def run_intervals(client: MlflowClient, profile: str, gap_s: float) -> list[Interval]:
+    """The stretches in which each run tagged with ``profile`` was running."""
+    now = time.time()
+    out: list[Interval] = []
+    for exp in client.search_experiments():
+        for run in client.search_runs(
+            [exp.experiment_id], f"tags.`somlab.profile` = '{profile}'", max_results=50_000
+        ):
+            out += running_stretches(client, run, gap_s, now)
+    return out
+
+
+def running_stretches(client: MlflowClient, run, gap_s: float, now: float) -> list[Interval]:
+    """``run``'s stretches between its start, its logged points and its end (now, while it
+    runs), cut where two of them lie more than ``gap_s`` and three median gaps apart."""
+    start = run.info.start_time / 1000
+    if run.info.status == "RUNNING":
+        end: float | None = now
+    elif run.info.status == "FINISHED":
+        end = run.info.end_time / 1000 if run.info.end_time else None
+    else:  # KILLED or FAILED: ended when it was found dead, not when it died
+        end = None
+    if run.data.tags.get("somlab.type") == "eval" and end is not None:
+        return [(start, end)]
+    stamps = {start}
+    for key in run.data.metrics:
+        stamps.update(m.timestamp / 1000 for m in client.get_metric_history(run.info.run_id, key))
+    if end is not None:
+        stamps.add(end)
+    times = sorted(stamps)
+    gaps = [b - a for a, b in zip(times, times[1:], strict=False)]
+    if not gaps:
+        return []
+    limit = max(gap_s, 3 * statistics.median(gaps))
+    return [(a, b) for a, b in zip(times, times[1:], strict=False) if b - a <= limit]
+
+
+def union(intervals: list[Interval]) -> list[Interval]:
+    """The intervals merged where they overlap or touch, in order."""
+    merged: list[list[float]] = []
+    for start, end in sorted(intervals):
+        if merged and start <= merged[-1][1]:
+            merged[-1][1] = max(merged[-1][1], end)
+        else:
+            merged.append([start, end])
+    return [(a, b) for a, b in merged]
+
+
+def overlap(a: Interval, b: Interval) -> float:
+    return max(0.0, min(a[1], b[1]) - max(a[0], b[0]))
+
+
+def read_pauses(path: Path) -> list[tuple[Interval, str]]:
+    """``START END [what]`` lines (ISO 8601, UTC) -> intervals; ValueError on a bad line."""
+    out = []
+    for number, line in enumerate(path.read_text().splitlines(), 1):
+        line = line.split("#", 1)[0].strip()
+        if not line:
+            continue
+        parts = line.split(maxsplit=2)
+        try:
+            start, end = (
+                datetime.fromisoformat(p).replace(tzinfo=UTC).timestamp() for p in parts[:2]
+            )
+        except (ValueError, IndexError) as exc:
+            raise ValueError(f"{path}:{number}: expected 'START END [what]' in ISO 8601") from exc
+        if end < start:
+            raise ValueError(f"{path}:{number}: the pause ends before it starts")
+        out.append(((start, end), parts[2] if len(parts) > 2 else ""))
+    return out
+
+
+def hours(seconds: float) -> str:
+    return f"{seconds / 3600:.2f} h"
+
+
+def stamp(t: float) -> str:
+    return datetime.fromtimestamp(t, UTC).strftime("%Y-%m-%d %H:%M")
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("store", help="MLflow tracking URI or SOMLAB_HOME folder")
+    parser.add_argument("--profile", default="overnight", help="default overnight")
+    parser.add_argument("--pauses", type=Path, help="stretches the queue was stopped on purpose")
+    parser.add_argument(
+        "--gap",
+        type=float,
+        default=900.0,
+        help="seconds between two points of a run beyond which it was not running (default 900)",
+    )
+    args = parser.parse_args(argv)
+    try:
+        pauses = read_pauses(args.pauses) if args.pauses else []
+    except (OSError, ValueError) as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
+    sittings = union(run_intervals(client_of(args.store), args.profile, args.gap))
+    if not sittings:
+        print(f"error: no run of profile {args.profile!r} in {args.store}", file=sys.stderr)
+        return 2
+    total = paused = 0.0
+    print(f"{'sitting':<8}{'start (UTC)':<18}{'end (UTC)':<18}{'length':>9}{'paused':>9}")
+    for i, sitting in enumerate(sittings, 1):
+        length = sitting[1] - sitting[0]
+        stopped = sum(overlap(sitting, p) for p, _ in pauses)
+        total, paused = total + length, paused + stopped
+        print(
+            f"{i:<8}{stamp(sitting[0]):<18}{stamp(sitting[1]):<18}"
+            f"{hours(length):>9}{hours(stopped):>9}"
+        )
+    print(
+        f"{len(sittings)} sitting(s): {hours(total)} with runs running, {hours(paused)} of it "
+        f"paused on purpose, {hours(total - paused)} of reproduction"
+    )
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

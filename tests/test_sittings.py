@@ -1,0 +1,91 @@
+"""experiments/sittings.py on a real MLflow store with made-up times: a reproduction's
+wall-clock is the time in which some run of its profile ran, cut where the runs stopped
+logging, less the pauses it is told of."""
+
+from __future__ import annotations
+
+import subprocess
+import sys
+from pathlib import Path
+
+from mlflow.entities import Metric
+from mlflow.tracking import MlflowClient
+
+ROOT = Path(__file__).resolve().parents[1]
+T0 = 1_800_000_000.0  # seconds; a made-up day
+MIN = 60.0
+
+
+def add_run(client, exp, profile, start_min, points_min, end_min, status="FINISHED", kind="train"):
+    run = client.create_run(
+        exp,
+        start_time=int((T0 + start_min * MIN) * 1000),
+        tags={"somlab.profile": profile, "somlab.type": kind},
+    )
+    metrics = [
+        Metric("coin/train/reward", 1.0, int((T0 + t * MIN) * 1000), i)
+        for i, t in enumerate(points_min)
+    ]
+    if metrics:
+        client.log_batch(run.info.run_id, metrics=metrics)
+    end = int((T0 + end_min * MIN) * 1000) if end_min is not None else None
+    client.set_terminated(run.info.run_id, status, end_time=end)
+
+
+def sittings(home: Path, *args: str) -> subprocess.CompletedProcess:
+    return subprocess.run(
+        [sys.executable, str(ROOT / "experiments" / "sittings.py"), str(home), *args],
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
+
+
+def test_sittings_sum_the_time_runs_ran_and_leave_out_gaps_and_pauses(tmp_path):
+    client = MlflowClient(f"sqlite:///{tmp_path / 'mlflow.db'}")
+    exp = client.create_experiment("coin")
+    every = [2 * i for i in range(16)]  # a point every 2 min, 0..30
+    # sitting 1: 0..30 min, run A; a second run B beside it, 10..30
+    add_run(client, exp, "overnight", 0, every, 30)
+    add_run(client, exp, "overnight", 10, [10 + 2 * i for i in range(11)], 30)
+    # run C killed at the end of sitting 1 (last point at 40), continued 100 min later in
+    # the same run (points 140..160) and finished at 160: sitting 2 is 140..160
+    add_run(client, exp, "overnight", 30, [32, 34, 36, 38, 40, 140, 142, 150, 160], 160)
+    add_run(client, exp, "overnight", 160, [], 161, kind="eval")  # an evaluation: 160..161
+    add_run(client, exp, "quick", 500, [502, 504], 506)  # another profile: not counted
+
+    out = sittings(tmp_path, "--gap", "600")
+    assert out.returncode == 0, out.stderr
+    assert "2 sitting(s): 1.02 h with runs running" in out.stdout  # 40 + 21 min
+    assert "1.02 h of reproduction" in out.stdout
+
+    pauses = tmp_path / "pauses.txt"
+    pauses.write_text(
+        "# stopped for a benchmark\n"
+        f"{iso(20)} {iso(26)} bench\n"  # 6 min inside sitting 1
+        f"{iso(60)} {iso(90)} inside the gap: already left out\n"
+    )
+    out = sittings(tmp_path, "--gap", "600", "--pauses", str(pauses))
+    assert out.returncode == 0, out.stderr
+    assert "1.02 h with runs running, 0.10 h of it paused on purpose, 0.92 h" in out.stdout
+
+    assert "1 sitting(s): 0.10 h" in sittings(tmp_path, "--profile", "quick").stdout
+
+
+def test_bad_input_is_one_line_and_exit_2(tmp_path):
+    client = MlflowClient(f"sqlite:///{tmp_path / 'mlflow.db'}")
+    client.create_experiment("coin")
+    out = sittings(tmp_path)
+    assert out.returncode == 2 and out.stderr.strip().count("\n") == 0
+    assert "no run of profile 'overnight'" in out.stderr
+    bad = tmp_path / "pauses.txt"
+    bad.write_text("yesterday today\n")
+    out = sittings(tmp_path, "--pauses", str(bad))
+    assert out.returncode == 2 and out.stderr.strip().count("\n") == 0
+    assert "pauses.txt:1" in out.stderr
+
+
+def iso(minutes: float) -> str:
+    from datetime import UTC, datetime
+
+    return datetime.fromtimestamp(T0 + minutes * MIN, UTC).strftime("%Y-%m-%dT%H:%M:%S")
