@@ -15,7 +15,9 @@ writes, so that the paper's figures and REPORT.md can be redrawn from the reposi
 - ``eval_traces.csv.gz``: the ``eval_trace.json`` table of every eval run that has one, with a
   run_id column; list cells (the estimates after each step) as JSON text;
 - ``manifest.json``: format and version, date, git commit, the tracking URI read, what was
-  selected, counts, each file's size and SHA-256, and each trace table's own columns.
+  selected, counts, each file's size and SHA-256, and each trace table's own columns and
+  their kinds (bool, int, float; the stacked CSV mixes tables, and each run's columns are
+  read back as they were).
 
 The runs exported are those the analysis can read: the FINISHED train and eval runs of the three
 games, Optuna trials (tag ``somlab.study``) left out. Floats are written as Python's shortest
@@ -217,7 +219,7 @@ def export_runs(out_dir: Path | str) -> dict[str, Any]:
             f"{', '.join(GAME_NAMES)}: nothing to export (set MLFLOW_TRACKING_URI or SOMLAB_HOME)"
         )
     metrics = _collect_metrics(source, runs)
-    traces, columns = _collect_traces(source, runs)
+    traces, columns, kinds = _collect_traces(source, runs)
     json_columns = sorted(c for c in traces.columns if _holds_lists(traces[c]))
     for column in json_columns:
         traces[column] = traces[column].map(_to_json)
@@ -228,7 +230,11 @@ def export_runs(out_dir: Path | str) -> dict[str, Any]:
         for frame, name in ((runs, RUNS_FILE), (metrics, METRICS_FILE), (traces, TRACES_FILE)):
             frame.to_csv(tmp / name, index=False, compression=_GZIP, lineterminator="\n")
         manifest = _manifest(tmp, uri, runs, metrics, traces)
-        manifest["eval_traces"] = {"json_columns": json_columns, "columns": columns}
+        manifest["eval_traces"] = {
+            "json_columns": json_columns,
+            "columns": columns,
+            "kinds": kinds,
+        }
         (tmp / MANIFEST_FILE).write_text(json.dumps(manifest, indent=2) + "\n")
         _replace(tmp, out)
     except OSError as err:  # a full disk, a folder that refuses new entries
@@ -338,19 +344,34 @@ def _collect_metrics(source: MlflowSource, runs: pd.DataFrame) -> pd.DataFrame:
 
 def _collect_traces(
     source: MlflowSource, runs: pd.DataFrame
-) -> tuple[pd.DataFrame, dict[str, list[str]]]:
-    """The eval runs' trace tables stacked, and each one's own columns (in its order)."""
-    tables, columns = [], {}
+) -> tuple[pd.DataFrame, dict[str, list[str]], dict[str, dict[str, str]]]:
+    """The eval runs' trace tables stacked, each one's own columns (in its order) and
+    their kinds (:func:`_kind`)."""
+    tables, columns, kinds = [], {}, {}
     for run_id in runs.loc[runs["tags.somlab.type"] == "eval", "run_id"]:
         table = source.eval_trace(run_id)
         if table is None or table.empty:
             continue
         columns[run_id] = [str(c) for c in table.columns]
+        kinds[run_id] = {str(c): _kind(table[c]) for c in table.columns}
         tables.append(table.assign(run_id=run_id))
     if not tables:
-        return pd.DataFrame(columns=["run_id"]), {}
+        return pd.DataFrame(columns=["run_id"]), {}, {}
     stacked = pd.concat(tables, ignore_index=True)
-    return stacked[["run_id", *[c for c in stacked.columns if c != "run_id"]]], columns
+    return stacked[["run_id", *[c for c in stacked.columns if c != "run_id"]]], columns, kinds
+
+
+def _kind(column: pd.Series) -> str:
+    """``bool``, ``int``, ``float`` or ``other``: what a trace column is read back as. The
+    stacked CSV mixes the tables, so one run's booleans (Coin: no empty cell) and another's
+    floats (Recipe, where the NOM slot has none) share a column that reads as text."""
+    if pd.api.types.is_bool_dtype(column):
+        return "bool"
+    if pd.api.types.is_integer_dtype(column):
+        return "int"
+    if pd.api.types.is_float_dtype(column):
+        return "float"
+    return "other"
 
 
 def _holds_lists(column: pd.Series) -> bool:
@@ -460,5 +481,23 @@ def _split_traces(traces: pd.DataFrame, layout: dict[str, Any]) -> dict[str, pd.
     out = {}
     for run_id, rows in traces.groupby("run_id", sort=False):
         columns = layout.get("columns", {}).get(run_id, [c for c in rows if c != "run_id"])
-        out[str(run_id)] = rows[columns].reset_index(drop=True)
+        table = rows[columns].reset_index(drop=True)
+        # exports before 2026-12-18 hold no kinds: their columns stay as read
+        for column, kind in layout.get("kinds", {}).get(run_id, {}).items():
+            table[column] = _as_kind(table[column], kind)
+        out[str(run_id)] = table
     return out
+
+
+_BOOLS = {"True": True, "False": False, True: True, False: False}
+
+
+def _as_kind(column: pd.Series, kind: str) -> pd.Series:
+    """A stacked CSV column, for one run's rows, back as the kind it was (:func:`_kind`)."""
+    if kind == "bool":
+        return column.map(_BOOLS).astype(bool)
+    if kind == "int":
+        return pd.to_numeric(column).astype("int64")
+    if kind == "float":
+        return pd.to_numeric(column).astype("float64")
+    return column

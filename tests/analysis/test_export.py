@@ -208,6 +208,7 @@ def assert_same_table(got: pd.DataFrame | None, want: pd.DataFrame | None) -> No
         return
     assert list(got.columns) == list(want.columns)
     assert len(got) == len(want)
+    assert got.dtypes.map(str).to_dict() == want.dtypes.map(str).to_dict()
     for column in want:
         for a, b in zip(got[column], want[column], strict=True):
             missing = not isinstance(b, list) and pd.isna(b)
@@ -300,7 +301,7 @@ def test_a_new_export_replaces_an_earlier_one_with_the_same_data(store, capsys):
     evals = ExportSource(out).finished_runs("coin", "eval")
     assert list(evals["tags.somlab.source_run"]) == [source]
     trace = ExportSource(out).eval_trace(evals["run_id"][0])
-    assert list(trace["t_inf"].dropna()) == [1, 2, -1] and len(trace) == 6
+    assert list(trace["t_inf"].dropna()) == [1, 2, -1] and len(trace) == 3  # Coin: SOM rows
 
     # drawn from the export with logging asked for: still no report run in the store
     assert analysis_main(["--runs", str(out), "--out", str(store / "figures")]) == 0

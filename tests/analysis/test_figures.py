@@ -174,7 +174,9 @@ def log_run(
 
 def log_eval(logged: Logged, label: str, source: str, game: str, t_infs: list[int]) -> None:
     """An eval run of ``source`` whose SOM slot infers with these t_inf (-1 = not inferred);
-    on Recipe slot 1 is a NOM player (no inference columns)."""
+    on Recipe slot 1 is a NOM player (no inference columns), which makes MLflow read the
+    Recipe table's ``inferred`` back as floats, and the other tables' as booleans (as the
+    real evaluations' are: tests/analysis/test_export.py reads both back from one CSV)."""
     config = RunConfig(game=game, model="som", opponent="nom" if game == "recipe" else "")
     rows = []
     for episode, t_inf in enumerate(t_infs):
@@ -192,7 +194,8 @@ def log_eval(logged: Logged, label: str, source: str, game: str, t_infs: list[in
                 "outcome": "success",
             }
         )
-        rows.append({"episode": episode, "slot": 1, "model": "nom", "outcome": "success"})
+        if game == "recipe":
+            rows.append({"episode": episode, "slot": 1, "model": "nom", "outcome": "success"})
     run = tracking.TrainingRun(config, run_type="eval", extra_tags={"somlab.source_run": source})
     run.log_table(rows, "eval_trace.json")
     run.end()
@@ -437,7 +440,8 @@ def test_report_numbers_equal_those_recomputed_from_the_logged_values(full):
         assert within["mean"] == pytest.approx(np.mean([x <= 5 for x in t]))
         assert within["total"] == len(t)
         inferred = claims["inference-inferred-fraction"]["values"][f"{game}/inferred"]
-        assert inferred["total"] == len(logged.traces[game]) // 2  # the SOM slot only
+        som_rows = [r for r in logged.traces[game] if r["model"] == "som"]
+        assert inferred["total"] == len(som_rows)  # the SOM slot only (Recipe: a NOM slot too)
         assert inferred["hits"] == len(t)
     assert claims["inference-within-5"]["values"]["coin/within_5"]["mean"] == pytest.approx(0.8)
 
