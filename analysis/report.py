@@ -42,6 +42,7 @@ import pandas as pd
 from analysis import inference_cdf, inference_steps
 from analysis.plotting import GAME_TITLE, DrawResult, result_missing, result_paths
 from analysis.runs import (
+    EXACT,
     GAMES,
     LABEL,
     MAIN_NUM_STEPS,
@@ -1262,6 +1263,45 @@ def attach_ablation(claims: list[Claim], m: Measurements, ablation: Measurements
         )
 
 
+def exact_vs_sgd(m: Measurements) -> list[dict[str, Any]]:
+    """Coin: SOM (its SGD inference) and SOM-exact on each seed both trained, at the episodes
+    both reached (each run's final value up to that count): reward, inference accuracy and
+    training episodes per second; and, from each one's evaluation traces, the fraction of
+    its episode-slots whose goal was inferred and the mean t_inf of those. None where a
+    run logged no such value."""
+    runs, cache = m.runs["coin"], m.cache["coin"]
+
+    def by_seed(model: str, key: str) -> dict[int, RunCurve]:
+        return {x.seed: x for x in curves_of(runs_of(runs, model), key, cache)}
+
+    models = (("som", "sgd"), (EXACT, "exact"))
+    traces = {"som": eval_traces("coin")[0], EXACT: eval_traces("coin", EXACT)[0]}
+    reward = {model: by_seed(model, "train/reward") for model, _ in models}
+    rows = []
+    for seed in sorted(set(reward["som"]) & set(reward[EXACT])):
+        episodes = min(reward["som"][seed].last_step, reward[EXACT][seed].last_step)
+        row: dict[str, Any] = {"seed": int(seed), "episodes": int(episodes)}
+        for model, name in models:
+            for key, label in (
+                ("train/reward", "reward"),
+                (ACC_KEY, "accuracy"),
+                (RATE_KEY, "episodes_per_s"),
+            ):
+                curve = by_seed(model, key).get(seed)
+                value = float("nan") if curve is None else float(final_upto(curve, episodes))
+                row[f"{label}_{name}"] = value if math.isfinite(value) else None
+            t = traces[model]
+            t = t[t["seed"] == seed] if not t.empty else t
+            inferred = t["inferred"].astype(bool) if len(t) else pd.Series(dtype=bool)
+            row[f"slots_{name}"] = len(t)
+            row[f"inferred_{name}"] = float(inferred.mean()) if len(t) else None
+            row[f"t_inf_{name}"] = (
+                float(t.loc[inferred, "t_inf"].mean()) if inferred.any() else None
+            )
+        rows.append(row)
+    return rows
+
+
 def measure_claims() -> list[Claim]:
     """Every SPEC §6 claim, measured from the current run source (with the ablation's notes)."""
     with snapshot():  # one read of each query (draw_all's snapshot, if any, is reused)
@@ -1359,6 +1399,45 @@ def _ablation_section(claims: list[Claim]) -> list[str]:
     return lines
 
 
+def _exact_section(rows: list[dict[str, Any]]) -> list[str]:
+    lines = [
+        "## SOM-exact against SOM on Coin (not the paper's)",
+        "",
+        'SOM-exact (`inference.method = "exact"`, docs/DECISIONS.md) keeps the posterior '
+        "over the other's goal under the agent's own network, where SOM takes gradient steps "
+        "on its estimate; the policy and the learning are SOM's. It shows how far SOM's "
+        "inference is from the best its own network allows. Each row: one seed, both runs "
+        "at the episodes both reached (final values up to that count); inferred and t_inf "
+        "from each run's evaluation traces (t_inf over the episode-slots inferred); "
+        "episodes/s is the training rate.",
+        "",
+    ]
+    if not rows:
+        return [*lines, "No seed with finished Coin runs of both SOM and SOM-exact.", ""]
+    lines += [
+        "| seed | episodes | reward SOM | reward exact | accuracy SOM | accuracy exact "
+        "| inferred SOM | inferred exact | t_inf SOM | t_inf exact | episodes/s SOM "
+        "| episodes/s exact |",
+        "| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |",
+    ]
+
+    def cell(x: float | None, unit: str = "") -> str:
+        return "—" if x is None else _fmt(x, unit)
+
+    for r in rows:
+        cells = [str(r["seed"]), f"{r['episodes']:,}"]
+        for label, unit in (
+            ("reward", ""),
+            ("accuracy", "%"),
+            ("inferred", "%"),
+            ("t_inf", ""),
+            ("episodes_per_s", ""),
+        ):
+            cells += [cell(r[f"{label}_sgd"], unit), cell(r[f"{label}_exact"], unit)]
+        lines.append("| " + " | ".join(cells) + " |")
+    return [*lines, ""]
+
+
 def _title(name: str) -> str:
     try:
         return importlib.import_module(f"analysis.{name}").TITLE
@@ -1446,7 +1525,9 @@ def write_report(
         "| --- | --- |",
     ]
     lines += [f"| {c.claim} | {c.verdict} |" for c in claims]
-    lines += ["", *_ablation_section(claims), "## Claims", ""]
+    with snapshot():
+        exact_rows = exact_vs_sgd(Measurements())
+    lines += ["", *_ablation_section(claims), *_exact_section(exact_rows), "## Claims", ""]
     for c in claims:
         lines += _claim_lines(c)
     lines += ["## Figures", ""]
@@ -1483,6 +1564,7 @@ def write_report(
             "score_keys": SCORE_KEY,
         },
         "claims": [c.to_dict() for c in claims],
+        "exact_vs_sgd": exact_rows,
         "figures": {
             name: {
                 "paths": [p.name for p in result_paths(r)],

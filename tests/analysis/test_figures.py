@@ -567,6 +567,25 @@ def test_som_exact_runs_are_a_model_of_their_own_beside_som(store):
     claims = {c.id: c for c in measure_claims()}
     assert claims["coin-som-beats-baselines"].values["reward/som"].seeds == [0]
 
+    # the report's table of SOM-exact against SOM: seed by seed, at equal episodes
+    from analysis.report import Measurements, exact_vs_sgd, write_report
+    from analysis.stats import final_value
+
+    (row,) = exact_vs_sgd(Measurements())
+    assert row["seed"] == 0 and row["episodes"] == POINTS * STEP
+    assert row["reward_sgd"] == pytest.approx(final_value(np.array(ramp(10.0, 0))))
+    assert row["reward_exact"] == pytest.approx(final_value(np.array(ramp(11.0, 0))))
+    assert row["accuracy_exact"] == pytest.approx(final_value(np.array(ramp(0.8, 0))))
+    assert row["accuracy_sgd"] is None  # SOM's run here logged no accuracy
+    assert (row["slots_sgd"], row["inferred_sgd"], row["t_inf_sgd"]) == (5, 0.8, 4.5)
+    assert (row["slots_exact"], row["inferred_exact"]) == (4, 0.75)
+    assert row["t_inf_exact"] == pytest.approx(4 / 3)
+    write_report(out, {})
+    report = (out / "REPORT.md").read_text()
+    assert "## SOM-exact against SOM on Coin (not the paper's)" in report
+    assert "| 0 | " in report.split("## SOM-exact against SOM")[1].split("## Claims")[0]
+    assert json.loads((out / "report.json").read_text())["exact_vs_sgd"][0]["slots_exact"] == 4
+
 
 def test_verdicts_follow_the_data(store):
     logged = Logged()
