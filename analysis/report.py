@@ -1267,8 +1267,9 @@ def exact_vs_sgd(m: Measurements) -> list[dict[str, Any]]:
     """Coin: SOM (its SGD inference) and SOM-exact on each seed both trained, at the episodes
     both reached (each run's final value up to that count): reward, inference accuracy and
     training episodes per second; and, from each one's evaluation traces, the fraction of
-    its episode-slots whose goal was inferred and the mean t_inf of those. None where a
-    run logged no such value."""
+    its episode-slots whose goal was inferred and the mean t_inf of those. The traces are
+    played at each run's final checkpoint, so they are left out (None) where the two runs'
+    budgets differ; None too where a run logged no such value."""
     runs, cache = m.runs["coin"], m.cache["coin"]
 
     def by_seed(model: str, key: str) -> dict[int, RunCurve]:
@@ -1279,7 +1280,8 @@ def exact_vs_sgd(m: Measurements) -> list[dict[str, Any]]:
     reward = {model: by_seed(model, "train/reward") for model, _ in models}
     rows = []
     for seed in sorted(set(reward["som"]) & set(reward[EXACT])):
-        episodes = min(reward["som"][seed].last_step, reward[EXACT][seed].last_step)
+        ends = (reward["som"][seed].last_step, reward[EXACT][seed].last_step)
+        episodes = min(ends)
         row: dict[str, Any] = {"seed": int(seed), "episodes": int(episodes)}
         for model, name in models:
             for key, label in (
@@ -1291,7 +1293,7 @@ def exact_vs_sgd(m: Measurements) -> list[dict[str, Any]]:
                 value = float("nan") if curve is None else float(final_upto(curve, episodes))
                 row[f"{label}_{name}"] = value if math.isfinite(value) else None
             t = traces[model]
-            t = t[t["seed"] == seed] if not t.empty else t
+            t = t[t["seed"] == seed] if not t.empty and ends[0] == ends[1] else t.iloc[:0]
             inferred = t["inferred"].astype(bool) if len(t) else pd.Series(dtype=bool)
             row[f"slots_{name}"] = len(t)
             row[f"inferred_{name}"] = float(inferred.mean()) if len(t) else None
@@ -1408,7 +1410,8 @@ def _exact_section(rows: list[dict[str, Any]]) -> list[str]:
         "on its estimate; the policy and the learning are SOM's. It shows how far SOM's "
         "inference is from the best its own network allows. Each row: one seed, both runs "
         "at the episodes both reached (final values up to that count); inferred and t_inf "
-        "from each run's evaluation traces (t_inf over the episode-slots inferred); "
+        "from each run's evaluation traces, played at its final checkpoint (t_inf over the "
+        "episode-slots inferred; '—' where the two runs' budgets differ); "
         "episodes/s is the training rate.",
         "",
     ]
@@ -1478,7 +1481,9 @@ def write_report(
     :func:`measure_claims` (read from the current run source)."""
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
-    claims = measure_claims() if claims is None else claims
+    with snapshot():  # one read of the store for the claims and the table
+        claims = measure_claims() if claims is None else claims
+        exact_rows = exact_vs_sgd(Measurements())
     lines = [
         "# somlab: the paper's claims beside the measurements",
         "",
@@ -1525,8 +1530,6 @@ def write_report(
         "| --- | --- |",
     ]
     lines += [f"| {c.claim} | {c.verdict} |" for c in claims]
-    with snapshot():
-        exact_rows = exact_vs_sgd(Measurements())
     lines += ["", *_ablation_section(claims), *_exact_section(exact_rows), "## Claims", ""]
     for c in claims:
         lines += _claim_lines(c)

@@ -48,7 +48,7 @@ from somlab import tracking
 from somlab.config import GAME_NAMES
 
 FORMAT = "somlab-runs"
-FORMAT_VERSION = 1
+FORMAT_VERSION = 2
 RUNS_FILE = "runs.csv.gz"
 METRICS_FILE = "metrics.csv.gz"
 TRACES_FILE = "eval_traces.csv.gz"
@@ -131,7 +131,8 @@ class ExportSource:
             traces = pd.read_csv(
                 self.folder / TRACES_FILE, dtype={"run_id": str}, **_STRINGS, **_EXACT_FLOATS
             )
-        except (OSError, ValueError, KeyError) as err:  # gzip, CSV and dtype errors
+            self._traces = _split_traces(traces, self.manifest.get("eval_traces", {}))
+        except (OSError, ValueError, KeyError) as err:  # gzip, CSV, dtype and kind errors
             raise ExportError(
                 f"{self.folder} is not a readable somlab export ({tracking.first_line(err)})"
             ) from None
@@ -139,7 +140,6 @@ class ExportSource:
             raise ExportError(f"{self.folder / METRICS_FILE} lacks the columns {METRIC_COLUMNS}")
         self._metrics = metrics
         self._rows_of = metrics.groupby(["run_id", "key"], sort=False).indices
-        self._traces = _split_traces(traces, self.manifest.get("eval_traces", {}))
 
     @property
     def key(self) -> str:
@@ -365,9 +365,10 @@ def _kind(column: pd.Series) -> str:
     """``bool``, ``int``, ``float`` or ``other``: what a trace column is read back as. The
     stacked CSV mixes the tables, so one run's booleans (Coin: no empty cell) and another's
     floats (Recipe, where the NOM slot has none) share a column that reads as text."""
-    if pd.api.types.is_bool_dtype(column):
+    complete = bool(column.notna().all())  # a nullable bool or int column with NA: not either
+    if pd.api.types.is_bool_dtype(column) and complete:
         return "bool"
-    if pd.api.types.is_integer_dtype(column):
+    if pd.api.types.is_integer_dtype(column) and complete:
         return "int"
     if pd.api.types.is_float_dtype(column):
         return "float"
@@ -482,7 +483,6 @@ def _split_traces(traces: pd.DataFrame, layout: dict[str, Any]) -> dict[str, pd.
     for run_id, rows in traces.groupby("run_id", sort=False):
         columns = layout.get("columns", {}).get(run_id, [c for c in rows if c != "run_id"])
         table = rows[columns].reset_index(drop=True)
-        # exports before 2026-12-18 hold no kinds: their columns stay as read
         for column, kind in layout.get("kinds", {}).get(run_id, {}).items():
             table[column] = _as_kind(table[column], kind)
         out[str(run_id)] = table
@@ -495,7 +495,10 @@ _BOOLS = {"True": True, "False": False, True: True, False: False}
 def _as_kind(column: pd.Series, kind: str) -> pd.Series:
     """A stacked CSV column, for one run's rows, back as the kind it was (:func:`_kind`)."""
     if kind == "bool":
-        return column.map(_BOOLS).astype(bool)
+        values = column.map(_BOOLS)
+        if values.isna().any():
+            raise ValueError(f"column {column.name!r} holds a value that is not True or False")
+        return values.astype(bool)
     if kind == "int":
         return pd.to_numeric(column).astype("int64")
     if kind == "float":

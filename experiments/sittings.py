@@ -14,9 +14,9 @@ the sum of the sittings.
 
 Time in which the queue was stopped on purpose (SIGSTOP, to time a benchmark on a quiet
 machine) is left out where it shows as such a gap; a shorter stop is not, unless
-``--pauses`` gives it: one per line, ``START END [what]`` in ISO 8601 UTC
-(``2026-12-18T00:24:20``); ``#`` starts a comment. What of them lies inside a sitting is
-subtracted.
+``--pauses`` gives it: one per line, ``START END [what]`` in ISO 8601, UTC unless a zone is
+given (``2026-12-18T00:24:20``); ``#`` starts a comment. What of them lies inside a sitting
+is subtracted, overlapping pauses once.
 
 A store is an MLflow tracking URI or a folder holding ``mlflow.db`` (a ``SOMLAB_HOME``).
 Exit status 2 (one line) when the store has no run of the profile or a pause is malformed.
@@ -64,8 +64,8 @@ def running_stretches(client: MlflowClient, run, gap_s: float, now: float) -> li
         end = run.info.end_time / 1000 if run.info.end_time else None
     else:  # KILLED or FAILED: ended when it was found dead, not when it died
         end = None
-    if run.data.tags.get("somlab.type") == "eval" and end is not None:
-        return [(start, end)]
+    if run.data.tags.get("somlab.type") == "eval":  # logs no points along the way
+        return [(start, end)] if end is not None else []
     stamps = {start}
     for key in run.data.metrics:
         stamps.update(m.timestamp / 1000 for m in client.get_metric_history(run.info.run_id, key))
@@ -73,9 +73,10 @@ def running_stretches(client: MlflowClient, run, gap_s: float, now: float) -> li
         stamps.add(end)
     times = sorted(stamps)
     gaps = [b - a for a, b in zip(times, times[1:], strict=False)]
-    if not gaps:
-        return []
-    limit = max(gap_s, 3 * statistics.median(gaps))
+    # the run's usual gap, from those that are surely not a stop (a run of few points with
+    # one long stop would otherwise take the stop for usual)
+    usual = [g for g in gaps if g <= gap_s]
+    limit = max(gap_s, 3 * statistics.median(usual)) if usual else gap_s
     return [(a, b) for a, b in zip(times, times[1:], strict=False) if b - a <= limit]
 
 
@@ -103,15 +104,18 @@ def read_pauses(path: Path) -> list[tuple[Interval, str]]:
             continue
         parts = line.split(maxsplit=2)
         try:
-            start, end = (
-                datetime.fromisoformat(p).replace(tzinfo=UTC).timestamp() for p in parts[:2]
-            )
+            start, end = (_utc(datetime.fromisoformat(p)).timestamp() for p in parts[:2])
         except (ValueError, IndexError) as exc:
             raise ValueError(f"{path}:{number}: expected 'START END [what]' in ISO 8601") from exc
         if end < start:
             raise ValueError(f"{path}:{number}: the pause ends before it starts")
         out.append(((start, end), parts[2] if len(parts) > 2 else ""))
     return out
+
+
+def _utc(t: datetime) -> datetime:
+    """A time without a zone is UTC; one with a zone is converted, not relabelled."""
+    return t.replace(tzinfo=UTC) if t.tzinfo is None else t.astimezone(UTC)
 
 
 def hours(seconds: float) -> str:
@@ -143,11 +147,12 @@ def main(argv: list[str] | None = None) -> int:
     if not sittings:
         print(f"error: no run of profile {args.profile!r} in {args.store}", file=sys.stderr)
         return 2
+    stops = union([p for p, _ in pauses])  # overlapping pauses count once
     total = paused = 0.0
     print(f"{'sitting':<8}{'start (UTC)':<18}{'end (UTC)':<18}{'length':>9}{'paused':>9}")
     for i, sitting in enumerate(sittings, 1):
         length = sitting[1] - sitting[0]
-        stopped = sum(overlap(sitting, p) for p, _ in pauses)
+        stopped = sum(overlap(sitting, p) for p in stops)
         total, paused = total + length, paused + stopped
         print(
             f"{i:<8}{stamp(sitting[0]):<18}{stamp(sitting[1]):<18}"

@@ -53,6 +53,8 @@ def test_sittings_sum_the_time_runs_ran_and_leave_out_gaps_and_pauses(tmp_path):
     add_run(client, exp, "overnight", 30, [32, 34, 36, 38, 40, 140, 142, 150, 160], 160)
     add_run(client, exp, "overnight", 160, [], 161, kind="eval")  # an evaluation: 160..161
     add_run(client, exp, "quick", 500, [502, 504], 506)  # another profile: not counted
+    # few points and one long stop: the stop (600 min) is not taken for its usual gap
+    add_run(client, exp, "quick", 1000, [1002, 1600], 1601)
 
     out = sittings(tmp_path, "--gap", "600")
     assert out.returncode == 0, out.stderr
@@ -63,13 +65,15 @@ def test_sittings_sum_the_time_runs_ran_and_leave_out_gaps_and_pauses(tmp_path):
     pauses.write_text(
         "# stopped for a benchmark\n"
         f"{iso(20)} {iso(26)} bench\n"  # 6 min inside sitting 1
+        f"{iso(24, '+01:00')} {iso(28, '+01:00')} overlaps the one before: 2 more min\n"
         f"{iso(60)} {iso(90)} inside the gap: already left out\n"
     )
     out = sittings(tmp_path, "--gap", "600", "--pauses", str(pauses))
     assert out.returncode == 0, out.stderr
-    assert "1.02 h with runs running, 0.10 h of it paused on purpose, 0.92 h" in out.stdout
+    assert "1.02 h with runs running, 0.13 h of it paused on purpose, 0.88 h" in out.stdout
 
-    assert "1 sitting(s): 0.10 h" in sittings(tmp_path, "--profile", "quick").stdout
+    quick = sittings(tmp_path, "--profile", "quick", "--gap", "600").stdout
+    assert "3 sitting(s): 0.15 h" in quick  # 6 + 2 + 1 min
 
 
 def test_bad_input_is_one_line_and_exit_2(tmp_path):
@@ -85,7 +89,12 @@ def test_bad_input_is_one_line_and_exit_2(tmp_path):
     assert "pauses.txt:1" in out.stderr
 
 
-def iso(minutes: float) -> str:
-    from datetime import UTC, datetime
+def iso(minutes: float, zone: str = "") -> str:
+    """``T0 + minutes`` in ISO 8601: UTC without a zone, or the same instant at ``zone``."""
+    from datetime import UTC, datetime, timedelta, timezone
 
-    return datetime.fromtimestamp(T0 + minutes * MIN, UTC).strftime("%Y-%m-%dT%H:%M:%S")
+    t = datetime.fromtimestamp(T0 + minutes * MIN, UTC)
+    if not zone:
+        return t.strftime("%Y-%m-%dT%H:%M:%S")
+    hours = int(zone[1:3]) * (1 if zone[0] == "+" else -1)
+    return t.astimezone(timezone(timedelta(hours=hours))).isoformat(timespec="seconds")

@@ -20,7 +20,8 @@ tests/models/test_pool.py and tests/models/test_kernels.py check each against it
 against autograd. Exact inference (``inference.method = "exact"``) is
 :func:`goal_log_likelihoods`, the twin of
 :func:`~somlab.models.inference.goal_log_likelihoods`: every (episode, candidate goal) pair
-as a row of one :func:`step` (tests/models/test_exact_inference.py). The ``Agent`` modules
+in one batched step, the input gates' share of the observation made once per episode
+(tests/models/test_exact_inference.py). The ``Agent`` modules
 stay the owners of the weights (checkpoints, ``load_run``, evaluation): a pool is a
 stacked copy (:func:`stack_parameters`, and :func:`write_back` after an update).
 

@@ -150,7 +150,7 @@ def test_export_holds_the_finished_train_and_eval_runs_but_no_trials(at_home, st
     assert ids == expected and len(ids) == len(logged.runs) - 1 + len(logged.traces) + 1
     assert manifest["counts"]["eval_traces"] == 3
     assert manifest["counts"]["eval_trace_rows"] == sum(map(len, stores["logged"].traces.values()))
-    assert manifest["format"] == "somlab-runs" and manifest["version"] == 1
+    assert manifest["format"] == "somlab-runs" and manifest["version"] == 2
     assert manifest["tracking_uri"] == tracking.tracking_uri()
     assert re.fullmatch(r"[0-9a-f]{40}(-dirty)?|unknown", manifest["git_commit"])
     for name, entry in manifest["files"].items():
