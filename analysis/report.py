@@ -1277,19 +1277,17 @@ def exact_vs_sgd(m: Measurements) -> list[dict[str, Any]]:
 
     models = (("som", "sgd"), (EXACT, "exact"))
     traces = {"som": eval_traces("coin")[0], EXACT: eval_traces("coin", EXACT)[0]}
-    reward = {model: by_seed(model, "train/reward") for model, _ in models}
+    keys = (("train/reward", "reward"), (ACC_KEY, "accuracy"), (RATE_KEY, "episodes_per_s"))
+    curves = {(model, key): by_seed(model, key) for model, _ in models for key, _ in keys}
+    reward = {model: curves[model, "train/reward"] for model, _ in models}
     rows = []
     for seed in sorted(set(reward["som"]) & set(reward[EXACT])):
         ends = (reward["som"][seed].last_step, reward[EXACT][seed].last_step)
         episodes = min(ends)
         row: dict[str, Any] = {"seed": int(seed), "episodes": int(episodes)}
         for model, name in models:
-            for key, label in (
-                ("train/reward", "reward"),
-                (ACC_KEY, "accuracy"),
-                (RATE_KEY, "episodes_per_s"),
-            ):
-                curve = by_seed(model, key).get(seed)
+            for key, label in keys:
+                curve = curves[model, key].get(seed)
                 value = float("nan") if curve is None else float(final_upto(curve, episodes))
                 row[f"{label}_{name}"] = value if math.isfinite(value) else None
             t = traces[model]
