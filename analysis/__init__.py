@@ -125,7 +125,7 @@ def _log_report(
     import pandas as pd
     from mlflow.tracking import MlflowClient
 
-    from somlab.tracking import NOTE_TAG, experiment_id, git_commit, setup
+    from somlab.tracking import NOTE_TAG, create_run, experiment_id, git_commit, setup
 
     client = MlflowClient(setup())
     exp = experiment_id(REPORT_EXPERIMENT)
@@ -147,7 +147,7 @@ def _log_report(
         )
         run_id = found[0].info.run_id if found else None
     if run_id is None:
-        run_id = client.create_run(exp, run_name=name, tags=tags).info.run_id
+        run_id = create_run(exp, name, tags, client).info.run_id
         if reproduction is not None:
             for key, value in reproduction.plan.items():
                 client.log_param(run_id, f"plan.{key}", value)

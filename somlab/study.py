@@ -110,10 +110,10 @@ def _parent_run(study_name: str, game: str) -> str:
     )
     if found:
         return found[0].info.run_id
-    run = MlflowClient().create_run(
+    run = tracking.create_run(
         exp,
-        run_name=f"study-{study_name}",
-        tags={
+        f"study-{study_name}",
+        {
             "somlab.type": "study",
             "somlab.study": study_name,
             "git_commit": tracking.git_commit(),

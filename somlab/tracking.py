@@ -28,9 +28,10 @@ from urllib.parse import unquote, urlparse
 import mlflow
 from mlflow.entities import Metric, RunTag
 from mlflow.tracking import MlflowClient
+from mlflow.tracking.context import registry as context_registry
 
 from somlab.config import LEARNED_MODELS, SCRIPTED_MODELS, RunConfig
-from somlab.outbox import Outbox
+from somlab.outbox import MAX_RETRY_S, Outbox, is_outage
 
 CHECKPOINT_PATH = "checkpoints/latest.pt"
 SCRIPTED_NAMES = {name for names in SCRIPTED_MODELS.values() for name in names}
@@ -92,6 +93,53 @@ def _fail_fast(call, *args, **kwargs):
             call(*args, **kwargs)
 
     return deliver
+
+
+CREATION_TAG = "somlab.creation"
+"""A fresh id on each run that :func:`create_run` makes, to find it again after a broken
+connection."""
+
+
+def create_run(
+    experiment: str,
+    run_name: str | None,
+    tags: dict[str, str],
+    client: MlflowClient | None = None,
+) -> Any:
+    """A new run in ``experiment``, made exactly once, even when the connection to a tracking
+    server breaks after the server made it.
+
+    MLflow does not send a CreateRun again once the request may have reached the server,
+    since a second one would make a second run: a connection reset (as a server closing an
+    idle keep-alive connection just as the request goes out) fails the caller at once. Here
+    the run carries a fresh :data:`CREATION_TAG`; after an outage the server is asked for a
+    run with that tag, and the request is sent again only if there is none. Gives up, with
+    the last error, after :func:`outage_limit_s`, like a training run.
+    """
+    client = client or MlflowClient()
+    creation = uuid.uuid4().hex
+    tags = {**tags, CREATION_TAG: creation}
+    deadline = time.monotonic() + outage_limit_s()
+    wait = 1.0
+    while True:
+        try:
+            return client.create_run(experiment, run_name=run_name, tags=tags)
+        except Exception as err:
+            if not is_outage(err) or time.monotonic() > deadline:
+                raise
+        while True:
+            time.sleep(wait)
+            wait = min(2 * wait, MAX_RETRY_S)
+            try:
+                found = client.search_runs(
+                    [experiment], f"tags.`{CREATION_TAG}` = '{creation}'", max_results=1
+                )
+                break
+            except Exception as err:
+                if not is_outage(err) or time.monotonic() > deadline:
+                    raise
+        if found:
+            return found[0]
 
 
 class RunNotFound(LookupError):
@@ -226,13 +274,21 @@ def experiment_id(name: str) -> str:
     if tracking_uri().startswith("sqlite:"):
         location = (project_root() / "mlartifacts" / name).as_uri()
     tags = {NOTE_TAG: EXPERIMENT_NOTES[name]} if name in EXPERIMENT_NOTES else None
-    try:
-        return client.create_experiment(name, artifact_location=location, tags=tags)
-    except mlflow.exceptions.MlflowException:  # created meanwhile by another process
-        exp = client.get_experiment_by_name(name)
-        if exp is None:
-            raise
-        return exp.experiment_id
+    deadline = time.monotonic() + outage_limit_s()
+    wait = 1.0
+    while True:
+        try:
+            return client.create_experiment(name, artifact_location=location, tags=tags)
+        except mlflow.exceptions.MlflowException as err:
+            # made meanwhile by another process, or by this request before its connection
+            # broke; else sent again while the server is away (see create_run)
+            exp = client.get_experiment_by_name(name)
+            if exp is not None:
+                return exp.experiment_id
+            if not is_outage(err) or time.monotonic() > deadline:
+                raise
+        time.sleep(wait)
+        wait = min(2 * wait, MAX_RETRY_S)
 
 
 def log_artifacts(run_id: str, folder: Path, artifact_path: str) -> None:
@@ -429,9 +485,12 @@ class TrainingRun:
         }
         tags.update(extra_tags or {})
         tags.setdefault(NOTE_TAG, run_note(config, run_type, tags))
-        self.run = mlflow.start_run(
-            experiment_id=exp, run_name=run_name or config.run_name, tags=tags, nested=nested
-        )
+        if nested and mlflow.active_run() is not None:
+            tags.setdefault("mlflow.parentRunId", mlflow.active_run().info.run_id)
+        # the tags mlflow.start_run would add itself: user, source, ...
+        tags = context_registry.resolve_tags(tags)
+        made = create_run(exp, run_name or config.run_name, tags, self.client)
+        self.run = mlflow.start_run(run_id=made.info.run_id, nested=nested)
         self.run_id = self.run.info.run_id
         mlflow.log_params({**config.flat(), **config.effective()})
         mlflow.log_text(config.to_json(), CONFIG_PATH)

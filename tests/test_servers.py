@@ -13,8 +13,10 @@ import os
 import shlex
 import signal
 import socket
+import struct
 import subprocess
 import sys
+import threading
 import time
 import urllib.request
 import uuid
@@ -365,3 +367,117 @@ def test_runs_train_through_a_tracking_server_outage_and_a_postgresql_crash(
     assert sorted(t.user_attrs["run_id"] for t in trials) == sorted(ids)
     if PG_CTL:
         assert any("database is unreachable" in out for out in outs), "no call met the crash"
+
+
+class BreakingProxy:
+    """A proxy in front of the tracking server that breaks the connection of the first
+    request whose path contains ``path``: with a reset (RST) either ``before`` it reaches the
+    server or ``after`` the server answered it, as a server closing an idle keep-alive
+    connection or a load balancer dropping one does. Other requests pass, one per
+    connection."""
+
+    def __init__(self, upstream_port: int, path: str, when: str) -> None:
+        self.upstream = ("127.0.0.1", upstream_port)
+        self.path = path.encode()
+        self.when = when
+        self.broken = 0
+        self.sock = socket.create_server(("127.0.0.1", 0))
+        self.uri = f"http://127.0.0.1:{self.sock.getsockname()[1]}"
+        threading.Thread(target=self._accept, daemon=True).start()
+
+    def _accept(self) -> None:
+        while True:
+            try:
+                conn, _ = self.sock.accept()
+            except OSError:  # closed
+                return
+            threading.Thread(target=self._serve, args=(conn,), daemon=True).start()
+
+    @staticmethod
+    def _read_request(conn: socket.socket) -> bytes:
+        data = b""
+        while b"\r\n\r\n" not in data:
+            chunk = conn.recv(65536)
+            if not chunk:
+                return b""
+            data += chunk
+        head, body = data.split(b"\r\n\r\n", 1)
+        length = 0
+        for line in head.split(b"\r\n")[1:]:
+            key, _, value = line.partition(b":")
+            if key.strip().lower() == b"content-length":
+                length = int(value)
+        while len(body) < length:
+            body += conn.recv(65536)
+        return head + b"\r\n\r\n" + body
+
+    @staticmethod
+    def _closing(message: bytes) -> bytes:
+        """``message`` with ``Connection: close``, so each connection carries one request."""
+        head, _, body = message.partition(b"\r\n\r\n")
+        lines = [
+            line for line in head.split(b"\r\n") if not line.lower().startswith(b"connection:")
+        ]
+        return b"\r\n".join([*lines, b"Connection: close"]) + b"\r\n\r\n" + body
+
+    def _serve(self, conn: socket.socket) -> None:
+        with conn:
+            request = self._read_request(conn)
+            if not request:
+                return
+            breaks = self.path in request.split(b"\r\n", 1)[0] and not self.broken
+            if breaks:
+                self.broken += 1
+            response = b""
+            if not (breaks and self.when == "before"):
+                with socket.create_connection(self.upstream) as up:
+                    up.sendall(self._closing(request))
+                    while chunk := up.recv(65536):
+                        response += chunk
+            if breaks:  # an RST instead of the answer
+                conn.setsockopt(socket.SOL_SOCKET, socket.SO_LINGER, struct.pack("ii", 1, 0))
+                return
+            conn.sendall(self._closing(response))
+
+    def close(self) -> None:
+        self.sock.close()
+
+
+@pytest.mark.parametrize("when", ["before", "after"])
+def test_a_run_is_made_once_when_its_creation_loses_the_connection(on_servers, monkeypatch, when):
+    """CI failed once on a worker whose CreateRun met "Connection reset by peer": MLflow does
+    not send a CreateRun again once it may have reached the server. somlab's runs are made
+    once either way: sent again if the server never saw them, found if it made them."""
+    from mlflow.exceptions import MlflowException
+
+    from somlab import tracking
+    from somlab.config import RunConfig
+
+    uri, _ = on_servers
+    server = MlflowClient(uri)
+    port = int(uri.rsplit(":", 1)[1])
+    game_exp = tracking.experiment_id("coin")
+
+    # the fault, on MLflow's own client: it fails, and the run may exist all the same
+    proxy = BreakingProxy(port, "/runs/create", when)
+    plain = f"plain-{uuid.uuid4().hex[:8]}"
+    with pytest.raises(MlflowException, match="Connection"):
+        MlflowClient(proxy.uri).create_run(game_exp, run_name=plain)
+    made = server.search_runs([game_exp], f"attributes.run_name = '{plain}'")
+    assert len(made) == (1 if when == "after" else 0)
+    proxy.close()
+
+    proxy = BreakingProxy(port, "/runs/create", when)
+    monkeypatch.setenv("MLFLOW_TRACKING_URI", proxy.uri)
+    config = RunConfig(game="coin", model="nom", seed=0, episodes=8)
+    name = f"once-{uuid.uuid4().hex[:8]}"
+    run = tracking.TrainingRun(config, run_name=name)
+    run.end()
+    proxy.close()
+    assert proxy.broken == 1
+    found = server.search_runs([game_exp], f"attributes.run_name = '{name}'")
+    assert [r.info.run_id for r in found] == [run.run_id]
+    assert found[0].info.status == "FINISHED"
+    assert found[0].data.tags["model"] == "nom"
+    assert found[0].data.tags["mlflow.user"]  # the tags mlflow.start_run adds itself
+    assert found[0].data.params["seed"] == "0"
