@@ -90,7 +90,7 @@ PROFILES: dict[str, Profile] = {
         episodes={"coin": 700_000, "recipe": 100_000, "door": 500_000},
         eval_episodes=1000,
         ninf_seeds={"coin": 2, "recipe": 1, "door": 1},
-        ablation_seeds=1,
+        ablation_seeds=2,  # issue #16: SOM and NOM, 2 seeds, the paper's frame and timing
         exact_seeds=2,
         overrides={"train.log_every": 10_240, "train.checkpoint_every": 51_200},
     ),

@@ -134,7 +134,12 @@ def test_overnight_covers_the_seeds_sweep_and_ablation_it_promises():
     assert len([j for j in sweep if j.game == "coin"]) == 3 * 2  # 1, 5, 20 steps; 2 seeds
     assert len([j for j in sweep if j.game == "door"]) == 3
     ablation = [j for j in train if dict(j.tags).get("somlab.ablation")]
-    assert sorted((j.model, j.seed) for j in ablation) == [("nom", 0), ("som", 0)]
+    assert sorted((j.model, j.seed) for j in ablation) == [
+        ("nom", 0),
+        ("nom", 1),
+        ("som", 0),
+        ("som", 1),
+    ]
     for j in ablation:
         config = j.config()
         assert (config.game_options.frame, config.game_options.coin_reward_timing) == (
