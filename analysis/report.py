@@ -1362,6 +1362,24 @@ def _value_rows(c: Claim) -> list[str]:
     return rows
 
 
+def _summary_row(c: Claim) -> str:
+    """One claim in the summary: its verdict, and each quantity's paper and measured values
+    (``<br>`` between them); the range of seed counts and of episodes over the quantities."""
+    values = "<br>".join(
+        f"{name}: *{c.paper.get(name, '—')}* → {_measured(value, c.units.get(name, ''))}"
+        for name, value in c.values.items()
+    )
+    counts = sorted({len(v.seeds) for v in c.values.values()})
+    seeds = "—" if not counts else "–".join(str(n) for n in dict.fromkeys((counts[0], counts[-1])))
+    episodes = [e for v in c.values.values() for e in v.episodes]
+    span = "—"
+    if episodes:
+        lo, hi = min(episodes), max(episodes)
+        span = f"{lo:,}" if lo == hi else f"{lo:,}–{hi:,}"
+    cells = [c.claim, c.verdict, values or "—", seeds, span]
+    return "| " + " | ".join(cell.replace("|", "\\|") for cell in cells) + " |"
+
+
 def _ablation_section(claims: list[Claim]) -> list[str]:
     table = next((c.table for c in claims if c.table), [])
     lines = [
@@ -1524,10 +1542,13 @@ def write_report(
         "",
         "## Summary",
         "",
-        "| claim | verdict |",
-        "| --- | --- |",
+        "Each quantity as *paper* → measured (mean ± std over seeds); the claims' sections "
+        "below give each quantity's seeds and episodes, and its checks.",
+        "",
+        "| claim | verdict | paper → measured | seeds | episodes |",
+        "| --- | --- | --- | --- | --- |",
     ]
-    lines += [f"| {c.claim} | {c.verdict} |" for c in claims]
+    lines += [_summary_row(c) for c in claims]
     lines += ["", *_ablation_section(claims), *_exact_section(exact_rows), "## Claims", ""]
     for c in claims:
         lines += _claim_lines(c)

@@ -429,6 +429,19 @@ def test_every_claim_row_gives_paper_measured_std_seeds_and_episodes(runs, tmp_p
     assert all(line.replace("\\|", "").count("|") == 6 for line in table_rows)
     assert "| spp/\\|Other − Neither\\| / larger | 0 (“as many”) | 2.9% ± — |" in text
     assert "| spp/self | > Other | 2.000 ± — | 1 (0) | 3,000 |" in table_rows
+    # the summary: one row per claim, with each quantity's paper and measured values
+    summary = text.split("## Summary", 1)[1].split("\n## ", 1)[0]
+    rows = [line for line in summary.splitlines() if line.startswith("| Coin: SOM earns")]
+    assert len(rows) == 1, summary
+    assert "reward/som: *highest of the four* → 10.500 ± 0.707<br>" in rows[0]
+    assert rows[0].endswith("| 2 | 3,000 |")
+    c = Claim("x", "A claim.", "How.", checks={"a > b": True})
+    c.add("a", report.Final(np.array([1.0, 3.0]), [0, 1], ["a0", "a1"], [10, 10]), "2", "")
+    c.add("b", report.Final(np.array([0.5]), [0], ["b0"], [20]), "|x|", "%")
+    assert report._summary_row(c) == (
+        "| A claim. | holds | a: *2* → 2.000 ± 1.414<br>b: *\\|x\\|* → 50.0% ± — | 1–2 | 10–20 |"
+    )
+    assert len([line for line in summary.splitlines() if line.startswith("| ")]) == len(claims) + 2
 
 
 def test_derived_values_come_from_the_means_and_their_spread_from_each_seed():
