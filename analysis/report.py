@@ -1164,6 +1164,16 @@ def time_claims(m: Measurements) -> list[Claim]:
                     c.checks[f"{GAME_TITLE[game]}: SOM slower than {LABEL[b]}"] = (
                         rates["som"].mean < rates[b].mean
                     )
+    failed = [name for name, ok in c.checks.items() if not ok]
+    if failed and all(name.endswith(f"than {LABEL['spp']}") for name in failed):
+        c.notes.append(
+            f"Only the checks against {LABEL['spp']} fail: SOM is slower than every other "
+            f"baseline wherever measured. somlab's {LABEL['spp']} steps a second recurrent "
+            "network on each of the agent's own turns and feeds its hidden state to the "
+            "policy as a goal input (docs/DECISIONS.md, Models); on this CPU that costs more "
+            "than SOM's inference. The verdict against it is one of somlab's implementation; "
+            "the paper gives no training times."
+        )
     return [c]
 
 

@@ -359,6 +359,13 @@ def test_som_trains_slower_than_the_baselines(runs):
     assert not c.checks["Door: SOM slower than NOM"]
     assert c.checks["Coin: SOM slower than NOM"]
     assert c.verdict == "does not hold"
+    assert not any("Only the checks against SPP fail" in note for note in c.notes)
+
+    runs.log("door", "som", perf__episodes_per_s=20.0)
+    runs.log("door", "spp", perf__episodes_per_s=5.0)  # only SPP slower than SOM
+    c = claims_of(report.time_claims)["som-slower"]
+    assert [name for name, ok in c.checks.items() if not ok] == ["Door: SOM slower than SPP"]
+    assert any("Only the checks against SPP fail" in note for note in c.notes), c.notes
 
 
 # --------------------------------------------------------------------------- the ablation
