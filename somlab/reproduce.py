@@ -788,8 +788,16 @@ def _watch(study, jobs: list[Job], procs, seconds: dict[str, float]) -> None:
         "{desc}: {percentage:3.0f}%|{bar}| {n:.1f}/{total:.1f} worker-h "
         "[{elapsed}<{remaining}{postfix}]"
     )
+    # smoothing=0: the time left from the mean rate of the sitting. The default moving
+    # average jumps with each finished job (hours at once, after minutes of none) and then
+    # promised the rest of a night in twenty minutes.
     with tqdm(
-        total=total, initial=start, desc="protocol", bar_format=fmt, dynamic_ncols=True
+        total=total,
+        initial=start,
+        desc="protocol",
+        bar_format=fmt,
+        dynamic_ncols=True,
+        smoothing=0,
     ) as bar:
         while any(p.is_alive() for p in procs):
             hours, runs = done()
