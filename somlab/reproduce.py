@@ -199,7 +199,8 @@ def plan(profile_name: str, games: tuple[str, ...] = ()) -> list[Job]:
             add_train(game, name, "", 0, learned=False, tags=(("somlab.protocol", "yardstick"),))
     ninf_tag = (("somlab.sweep", "ninf"),)
     # The queue's order: the slowest game first, then the main runs before the sweep, and the
-    # seeds of one model next to each other (with two workers they train side by side).
+    # seeds of one model next to each other (with two workers they train side by side);
+    # SOM-exact's seeds follow SOM's on Coin.
     for game in ("door", "recipe", "coin"):
         if game == "recipe":
             pairs = [*RECIPE_PAIRS, *((m, m) for m in MODELS)]
@@ -209,6 +210,10 @@ def plan(profile_name: str, games: tuple[str, ...] = ()) -> list[Job]:
             swept = model == "som" and opponent in ("", "nom")
             for seed in range(prof.seeds_of(game)):
                 add_train(game, model, opponent, seed, tags=ninf_tag if swept else ())
+            if game == "coin" and model == "som":
+                # SOM-exact beside SOM: the best inference SOM's network allows
+                for seed in range(prof.exact_seeds):
+                    add_train("coin", "som", "", seed, (("inference.method", "exact"),))
     for game, opponent in (("coin", ""), ("door", ""), ("recipe", "nom")):
         for steps in NINF_STEPS:
             if steps == NUM_STEPS_DEFAULT[game]:
@@ -220,8 +225,6 @@ def plan(profile_name: str, games: tuple[str, ...] = ()) -> list[Job]:
         for model in ("som", "nom"):
             for seed in range(prof.ablation_seeds):
                 add_train("coin", model, "", seed, extra, (("somlab.ablation", name),))
-    for seed in range(prof.exact_seeds):  # SOM-exact: the best inference SOM's network allows
-        add_train("coin", "som", "", seed, (("inference.method", "exact"),))
     for job in list(jobs):
         ablation = dict(job.tags).get("somlab.ablation")
         if job.model == "som" and "num_steps" not in job.key and not ablation:
