@@ -285,6 +285,7 @@ PRETRAIN_KEYS = ("pretrain/recipe/win", "pretrain/recipe/win_opponent")
 PRED_KEY = "pred/action_acc"
 RATE_KEY = "perf/episodes_per_s"
 ACC_KEY = "som/inference_acc"
+T_INF_KEY = "som/t_inf_mean"  # per logged point: the mean t_inf of the inferred episodes
 
 
 class PerGame(dict):
@@ -316,7 +317,9 @@ class Measurements:
         self.ablation = ablation
         self.runs: dict[str, pd.DataFrame] = PerGame(self._runs)
         self.cache: dict[str, dict[tuple[str, str], RunCurve]] = PerGame(
-            lambda game: histories(self.runs[game], [*HISTORY_KEYS[game], ACC_KEY, RATE_KEY])
+            lambda game: histories(
+                self.runs[game], [*HISTORY_KEYS[game], ACC_KEY, T_INF_KEY, RATE_KEY]
+            )
         )
         if ablation is None:
             self.traces = PerGame(eval_traces)
@@ -1275,8 +1278,9 @@ def attach_ablation(claims: list[Claim], m: Measurements, ablation: Measurements
 
 def exact_vs_sgd(m: Measurements) -> list[dict[str, Any]]:
     """Coin: SOM (its SGD inference) and SOM-exact on each seed both trained, at the episodes
-    both reached (each run's final value up to that count): reward, inference accuracy and
-    training episodes per second; and, from each one's evaluation traces, the fraction of
+    both reached (each run's final value up to that count): reward, inference accuracy, the
+    mean t_inf of the inferred episodes (``t_inf_train``) and training episodes per second;
+    and, from each one's evaluation traces, the fraction of
     its episode-slots whose goal was inferred and the mean t_inf of those. The traces are
     played at each run's final checkpoint, so they are left out (None) where the two runs'
     budgets differ; None too where a run logged no such value."""
@@ -1287,7 +1291,12 @@ def exact_vs_sgd(m: Measurements) -> list[dict[str, Any]]:
 
     models = (("som", "sgd"), (EXACT, "exact"))
     traces = {"som": eval_traces("coin")[0], EXACT: eval_traces("coin", EXACT)[0]}
-    keys = (("train/reward", "reward"), (ACC_KEY, "accuracy"), (RATE_KEY, "episodes_per_s"))
+    keys = (
+        ("train/reward", "reward"),
+        (ACC_KEY, "accuracy"),
+        (T_INF_KEY, "t_inf_train"),
+        (RATE_KEY, "episodes_per_s"),
+    )
     curves = {(model, key): by_seed(model, key) for model, _ in models for key, _ in keys}
     reward = {model: curves[model, "train/reward"] for model, _ in models}
     rows = []
@@ -1435,19 +1444,20 @@ def _exact_section(rows: list[dict[str, Any]]) -> list[str]:
         "over the other's goal under the agent's own network, where SOM takes gradient steps "
         "on its estimate; the policy and the learning are SOM's. It shows how far SOM's "
         "inference is from the best its own network allows. Each row: one seed, both runs "
-        "at the episodes both reached (final values up to that count); inferred and t_inf "
-        "from each run's evaluation traces, played at its final checkpoint (t_inf over the "
-        "episode-slots inferred; '—' where the two runs' budgets differ); "
-        "episodes/s is the training rate.",
+        "at the episodes both reached (final values up to that count) in training: reward, "
+        "inference accuracy, t_inf (the mean over the inferred episodes) and episodes/s, the "
+        "training rate; then the fraction inferred and t_inf of each run's evaluation traces, "
+        "played at its final checkpoint (t_inf over the episode-slots inferred; '—' where "
+        "the two runs' budgets differ or a run has no evaluation yet).",
         "",
     ]
     if not rows:
         return [*lines, "No seed with finished Coin runs of both SOM and SOM-exact.", ""]
     lines += [
         "| seed | episodes | reward SOM | reward exact | accuracy SOM | accuracy exact "
-        "| inferred SOM | inferred exact | t_inf SOM | t_inf exact | episodes/s SOM "
-        "| episodes/s exact |",
-        "| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |",
+        "| t_inf SOM | t_inf exact | episodes/s SOM | episodes/s exact "
+        "| eval inferred SOM | eval inferred exact | eval t_inf SOM | eval t_inf exact |",
+        "| --- " * 14 + "|",
     ]
 
     def cell(x: float | None, unit: str = "") -> str:
@@ -1458,9 +1468,10 @@ def _exact_section(rows: list[dict[str, Any]]) -> list[str]:
         for label, unit in (
             ("reward", ""),
             ("accuracy", "%"),
+            ("t_inf_train", ""),
+            ("episodes_per_s", ""),
             ("inferred", "%"),
             ("t_inf", ""),
-            ("episodes_per_s", ""),
         ):
             cells += [cell(r[f"{label}_sgd"], unit), cell(r[f"{label}_exact"], unit)]
         lines.append("| " + " | ".join(cells) + " |")

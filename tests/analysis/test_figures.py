@@ -541,7 +541,11 @@ def test_som_exact_runs_are_a_model_of_their_own_beside_som(store):
     ids = coin_runs(logged, {"som": 10.0, "tog": 12.0, "nom": 9.0, "ipp": 8.0, "spp": 8.5})
     out = store / "figures"
     assert not any("exact" in m for m in result_missing(FIGURES["coin_reward"].draw(out)))
-    curves = {"train/reward": ramp(11.0, 0), "som/inference_acc": ramp(0.8, 0)}
+    curves = {
+        "train/reward": ramp(11.0, 0),
+        "som/inference_acc": ramp(0.8, 0),
+        "som/t_inf_mean": ramp(3.0, 0),
+    }
     curves.update({f"coin/{k}": ramp(1.0, 0) for k in ("self", "other", "neither")})
     exact = log_run(logged, "exact/0", "coin", "som", 0, curves, method="exact")
     log_eval(logged, "exact", exact, "coin", [1, 1, 2, -1])
@@ -577,13 +581,21 @@ def test_som_exact_runs_are_a_model_of_their_own_beside_som(store):
     assert row["reward_exact"] == pytest.approx(final_value(np.array(ramp(11.0, 0))))
     assert row["accuracy_exact"] == pytest.approx(final_value(np.array(ramp(0.8, 0))))
     assert row["accuracy_sgd"] is None  # SOM's run here logged no accuracy
+    assert row["t_inf_train_exact"] == pytest.approx(final_value(np.array(ramp(3.0, 0))))
+    assert row["t_inf_train_sgd"] is None
     assert (row["slots_sgd"], row["inferred_sgd"], row["t_inf_sgd"]) == (5, 0.8, 4.5)
     assert (row["slots_exact"], row["inferred_exact"]) == (4, 0.75)
     assert row["t_inf_exact"] == pytest.approx(4 / 3)
     write_report(out, {})
     report = (out / "REPORT.md").read_text()
     assert "## SOM-exact against SOM on Coin (not the paper's)" in report
-    assert "| 0 | " in report.split("## SOM-exact against SOM")[1].split("## Claims")[0]
+    section = report.split("## SOM-exact against SOM")[1].split("## Claims")[0]
+    (line,) = [x for x in section.splitlines() if x.startswith("| 0 | ")]
+    header = [x for x in section.splitlines() if x.startswith("| seed |")][0]
+    assert line.count("|") == header.count("|") == 15
+    cells = dict(zip(header.split("|")[1:-1], line.split("|")[1:-1], strict=True))
+    assert cells[" eval inferred exact "].strip() == "75.0%"
+    assert cells[" t_inf SOM "].strip() == "—"
     assert json.loads((out / "report.json").read_text())["exact_vs_sgd"][0]["slots_exact"] == 4
 
 
