@@ -12,7 +12,9 @@ always differ, also a prior that excludes the observer's own goal. For each esti
 prints the final-estimate accuracy (the share of SOM-observed episode slots whose estimate
 after the other's last action is the other's goal: ``som/inference_acc``), with a 95%
 interval, and the mean ``t_inf`` of the inferred ones. The difference between SOM's row and
-the exact rows is what SOM's gradient steps leave on the table. Nothing is logged.
+the exact rows is what SOM's gradient steps leave on the table. ``--method sgd`` plays a run
+trained with exact inference with SOM's SGD instead, so that both are scored on one network.
+Nothing is logged.
 """
 
 from __future__ import annotations
@@ -24,6 +26,7 @@ import sys
 import torch
 
 from somlab import tracking
+from somlab.config import INFERENCE_METHODS
 from somlab.evaluate import eval_config
 from somlab.factories import build_game, draw_agent_ids, make_generator
 from somlab.metrics import inference_outcome, som_slots
@@ -53,6 +56,12 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("run_id", help="a finished or checkpointed SOM training run")
     parser.add_argument("--episodes", type=int, default=2048, help="evaluation episodes")
     parser.add_argument("--seed", type=int, default=0, help="evaluation seed")
+    parser.add_argument(
+        "--method",
+        choices=INFERENCE_METHODS,
+        help="the inference that plays the rollouts (default: the run's own); e.g. sgd on a "
+        "run trained with exact inference, to compare the two on one network",
+    )
     args = parser.parse_args(argv)
     if args.episodes < 1:
         print(f"--episodes must be >= 1, got {args.episodes}", file=sys.stderr)
@@ -60,6 +69,8 @@ def main(argv: list[str] | None = None) -> int:
     try:
         loaded = tracking.load_run(args.run_id)
         config = eval_config(loaded.config, args.seed)
+        if args.method:
+            config.inference.method = args.method
     except (tracking.RunNotFound, tracking.StoreError, ValueError) as err:
         print(err, file=sys.stderr)
         return 2
