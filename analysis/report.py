@@ -1529,6 +1529,18 @@ def write_report(
         "",
         f"Drawn on {datetime.now(UTC):%Y-%m-%d}.",
         "",
+        "## Summary",
+        "",
+        "Each quantity as *paper* → measured (mean ± std over seeds; how, in the next "
+        "section); the claims' sections below give each quantity's seeds and episodes, and "
+        "its checks.",
+        "",
+        "| claim | verdict | paper → measured | seeds | episodes |",
+        "| --- | --- | --- | --- | --- |",
+    ]
+    lines += [_summary_row(c) for c in claims]
+    lines += [
+        "",
         "## How it is measured",
         "",
         "- Runs: FINISHED training runs of each game's experiment, Optuna trials (tag "
@@ -1561,16 +1573,11 @@ def write_report(
         f"again with {PAPER_SETTING} (section Ablation); notes under a claim say how its "
         "checks fare there.",
         "",
-        "## Summary",
+        *_ablation_section(claims),
+        *_exact_section(exact_rows),
+        "## Claims",
         "",
-        "Each quantity as *paper* → measured (mean ± std over seeds); the claims' sections "
-        "below give each quantity's seeds and episodes, and its checks.",
-        "",
-        "| claim | verdict | paper → measured | seeds | episodes |",
-        "| --- | --- | --- | --- | --- |",
     ]
-    lines += [_summary_row(c) for c in claims]
-    lines += ["", *_ablation_section(claims), *_exact_section(exact_rows), "## Claims", ""]
     for c in claims:
         lines += _claim_lines(c)
     lines += ["## Figures", ""]
