@@ -31,7 +31,7 @@ from mlflow.tracking import MlflowClient
 from mlflow.tracking.context import registry as context_registry
 
 from somlab.config import LEARNED_MODELS, SCRIPTED_MODELS, RunConfig
-from somlab.outbox import MAX_RETRY_S, Outbox, is_outage
+from somlab.outbox import FIRST_RETRY_S, MAX_RETRY_S, Outbox, is_outage
 
 CHECKPOINT_PATH = "checkpoints/latest.pt"
 SCRIPTED_NAMES = {name for names in SCRIPTED_MODELS.values() for name in names}
@@ -120,7 +120,7 @@ def create_run(
     creation = uuid.uuid4().hex
     tags = {**tags, CREATION_TAG: creation}
     deadline = time.monotonic() + outage_limit_s()
-    wait = 1.0
+    wait = FIRST_RETRY_S
     while True:
         try:
             return client.create_run(experiment, run_name=run_name, tags=tags)
@@ -275,7 +275,7 @@ def experiment_id(name: str) -> str:
         location = (project_root() / "mlartifacts" / name).as_uri()
     tags = {NOTE_TAG: EXPERIMENT_NOTES[name]} if name in EXPERIMENT_NOTES else None
     deadline = time.monotonic() + outage_limit_s()
-    wait = 1.0
+    wait = FIRST_RETRY_S
     while True:
         try:
             return client.create_experiment(name, artifact_location=location, tags=tags)
