@@ -21,6 +21,9 @@ import time
 from collections import deque
 from collections.abc import Callable
 from dataclasses import dataclass
+from typing import TypeVar
+
+T = TypeVar("T")
 
 FIRST_RETRY_S = 1.0
 MAX_RETRY_S = 60.0
@@ -45,6 +48,28 @@ def is_outage(err: BaseException) -> bool:
             return True
         return err.get_http_status_code() >= 500
     return False
+
+
+def retry_outages(
+    attempt: Callable[[], T],
+    limit_s: float,
+    clock: Callable[[], float] = time.monotonic,
+    sleep: Callable[[float], None] = time.sleep,
+) -> T:
+    """``attempt()``'s result, calling it again after each outage (:func:`is_outage`) with
+    the outbox's backoff (1 s, doubling to at most 60 s). For a call that must succeed
+    before the caller can go on, such as making a run: unlike :class:`Outbox`, it blocks.
+    Any other error is raised at once, and an outage's error once ``limit_s`` has passed."""
+    deadline = clock() + limit_s
+    wait = FIRST_RETRY_S
+    while True:
+        try:
+            return attempt()
+        except Exception as err:
+            if not is_outage(err) or clock() > deadline:
+                raise
+        sleep(wait)
+        wait = min(2 * wait, MAX_RETRY_S)
 
 
 @dataclass

@@ -31,7 +31,7 @@ from mlflow.tracking import MlflowClient
 from mlflow.tracking.context import registry as context_registry
 
 from somlab.config import LEARNED_MODELS, SCRIPTED_MODELS, RunConfig
-from somlab.outbox import FIRST_RETRY_S, MAX_RETRY_S, Outbox, is_outage
+from somlab.outbox import Outbox, retry_outages
 
 CHECKPOINT_PATH = "checkpoints/latest.pt"
 SCRIPTED_NAMES = {name for names in SCRIPTED_MODELS.values() for name in names}
@@ -119,27 +119,20 @@ def create_run(
     client = client or MlflowClient()
     creation = uuid.uuid4().hex
     tags = {**tags, CREATION_TAG: creation}
-    deadline = time.monotonic() + outage_limit_s()
-    wait = FIRST_RETRY_S
-    while True:
-        try:
-            return client.create_run(experiment, run_name=run_name, tags=tags)
-        except Exception as err:
-            if not is_outage(err) or time.monotonic() > deadline:
-                raise
-        while True:
-            time.sleep(wait)
-            wait = min(2 * wait, MAX_RETRY_S)
-            try:
-                found = client.search_runs(
-                    [experiment], f"tags.`{CREATION_TAG}` = '{creation}'", max_results=1
-                )
-                break
-            except Exception as err:
-                if not is_outage(err) or time.monotonic() > deadline:
-                    raise
-        if found:
-            return found[0]
+    sent = False
+
+    def attempt() -> Any:
+        nonlocal sent
+        if sent:
+            found = client.search_runs(
+                [experiment], f"tags.`{CREATION_TAG}` = '{creation}'", max_results=1
+            )
+            if found:
+                return found[0]
+        sent = True
+        return client.create_run(experiment, run_name=run_name, tags=tags)
+
+    return retry_outages(attempt, outage_limit_s())
 
 
 class RunNotFound(LookupError):
@@ -274,21 +267,19 @@ def experiment_id(name: str) -> str:
     if tracking_uri().startswith("sqlite:"):
         location = (project_root() / "mlartifacts" / name).as_uri()
     tags = {NOTE_TAG: EXPERIMENT_NOTES[name]} if name in EXPERIMENT_NOTES else None
-    deadline = time.monotonic() + outage_limit_s()
-    wait = FIRST_RETRY_S
-    while True:
+
+    def attempt() -> str:
         try:
             return client.create_experiment(name, artifact_location=location, tags=tags)
-        except mlflow.exceptions.MlflowException as err:
+        except mlflow.exceptions.MlflowException:
             # made meanwhile by another process, or by this request before its connection
             # broke; else sent again while the server is away (see create_run)
             exp = client.get_experiment_by_name(name)
             if exp is not None:
                 return exp.experiment_id
-            if not is_outage(err) or time.monotonic() > deadline:
-                raise
-        time.sleep(wait)
-        wait = min(2 * wait, MAX_RETRY_S)
+            raise
+
+    return retry_outages(attempt, outage_limit_s())
 
 
 def log_artifacts(run_id: str, folder: Path, artifact_path: str) -> None:

@@ -12,7 +12,14 @@ from mlflow.protos.databricks_pb2 import (
     TEMPORARILY_UNAVAILABLE,
 )
 
-from somlab.outbox import FIRST_RETRY_S, MAX_RETRY_S, Outbox, ServerAway, is_outage
+from somlab.outbox import (
+    FIRST_RETRY_S,
+    MAX_RETRY_S,
+    Outbox,
+    ServerAway,
+    is_outage,
+    retry_outages,
+)
 
 
 class Server:
@@ -135,6 +142,52 @@ def test_a_refused_request_is_a_bug_not_an_outage(setup):
 
     with pytest.raises(MlflowException, match="bad metric"):
         box.send(refused)
+
+
+class Flaky:
+    """A call that fails with an outage ``down`` times, then answers; records its calls'
+    times."""
+
+    def __init__(self, clock: Clock, down: int, answer: str = "made") -> None:
+        self.clock, self.down, self.answer = clock, down, answer
+        self.at: list[float] = []
+
+    def __call__(self) -> str:
+        self.at.append(self.clock.now)
+        if len(self.at) <= self.down:
+            raise ConnectionResetError(104, "Connection reset by peer")
+        return self.answer
+
+
+def test_retry_outages_waits_with_the_outbox_backoff_until_the_call_answers():
+    clock = Clock()
+    call = Flaky(clock, down=8)
+    assert retry_outages(call, limit_s=1000, clock=clock, sleep=clock.sleep) == "made"
+    waits = [b - a for a, b in zip(call.at, call.at[1:], strict=False)]
+    assert len(call.at) == 9
+    assert waits == [1.0, 2.0, 4.0, 8.0, 16.0, 32.0, 60.0, 60.0]  # doubling, at most 60 s
+    assert (waits[0], waits[-1]) == (FIRST_RETRY_S, MAX_RETRY_S)
+
+
+def test_retry_outages_gives_up_with_the_outage_after_its_limit():
+    clock = Clock()
+    call = Flaky(clock, down=10**6)
+    with pytest.raises(ConnectionResetError):
+        retry_outages(call, limit_s=300, clock=clock, sleep=clock.sleep)
+    assert 300 < call.at[-1] <= 300 + MAX_RETRY_S  # the last try is the first past the limit
+
+
+def test_retry_outages_raises_a_refusal_at_once():
+    clock = Clock()
+    tries = []
+
+    def refused() -> None:
+        tries.append(clock.now)
+        raise MlflowException("bad", error_code=INVALID_PARAMETER_VALUE)
+
+    with pytest.raises(MlflowException, match="bad"):
+        retry_outages(refused, limit_s=300, clock=clock, sleep=clock.sleep)
+    assert tries == [0.0]
 
 
 @pytest.mark.parametrize(
