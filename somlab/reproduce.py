@@ -707,7 +707,8 @@ def reproduce(
         ]
         for p in procs:
             p.start()
-        _watch(study, jobs, procs, {j.key: job_seconds(j, measured.rates) for j in jobs})
+        seconds = {j.key: job_seconds(j, measured.rates) for j in jobs}
+        _watch(study, jobs, procs, seconds, profile)
         failed = [p.exitcode for p in procs if p.exitcode]
         if failed:
             raise RuntimeError(f"{len(failed)} worker(s) failed; re-run to retry their jobs")
@@ -775,15 +776,69 @@ def plan_params(profile: str, jobs: list[Job]) -> dict[str, Any]:
     }
 
 
-def _watch(study, jobs: list[Job], procs, seconds: dict[str, float]) -> None:
-    """A progress bar in worker-hours of the ETA (a finished job counts its estimated
-    seconds), so that its rate and time left are those of the whole queue, and the number
-    of finished runs beside it."""
+def played_episodes(run_id: str) -> int:
+    """The episodes a training run has played, from its logged points: those of Recipe's
+    pre-training (logged under ``pretrain/``) and those of the phases after it (whose steps
+    go on from the frozen phase's)."""
+    from mlflow.tracking import MlflowClient
+
+    client = MlflowClient()
+    return sum(
+        max((m.step for m in client.get_metric_history(run_id, key)), default=0)
+        for key in ("pretrain/perf/wall_s", "perf/wall_s")
+    )
+
+
+def running_fractions(profile: str, jobs: list[Job]) -> dict[str, float]:
+    """For each training job of ``jobs`` with an unfinished run of ``profile`` (RUNNING, or
+    KILLED and to be continued from its checkpoint), the fraction of its episodes played so
+    far (at most 1)."""
+    import mlflow
+
+    planned = {j.key: job_episodes(j) for j in jobs if j.kind == "train"}
+    fractions: dict[str, float] = {}
+    for status in ("RUNNING", "KILLED"):
+        runs = mlflow.search_runs(
+            search_all_experiments=True,
+            filter_string=f"attributes.status = '{status}' and tags.`somlab.profile` = '{profile}'",
+            output_format="list",
+        )
+        for run in runs:
+            key = run.data.tags.get("somlab.job")
+            if key in planned:
+                played = min(1.0, played_episodes(run.info.run_id) / max(1, planned[key]))
+                fractions[key] = max(fractions.get(key, 0.0), played)
+    return fractions
+
+
+def _watch(study, jobs: list[Job], procs, seconds: dict[str, float], profile: str) -> None:
+    """A progress bar in worker-hours of the ETA, so that its rate and time left are those
+    of the whole queue, and the number of finished runs beside it. A finished job counts
+    its estimated seconds, an unfinished one the share of them its logged episodes make
+    (read once a minute); so a sitting that continues checkpointed runs does not count, as
+    done in it, the hours they had played before."""
     from tqdm.auto import tqdm
 
+    from somlab.outbox import is_outage
+
+    fractions: dict[str, float] = {}
+    polled = 0.0
+
     def done() -> tuple[float, int]:
+        nonlocal fractions, polled
         finished = finished_run_ids(study)
-        return sum(seconds.get(k, 0.0) for k in finished) / 3600, len(finished)
+        if time.monotonic() - polled >= 60:
+            polled = time.monotonic()
+            try:
+                fractions = running_fractions(profile, jobs)
+            except Exception as err:  # the server away: keep the last reading
+                if not is_outage(err):
+                    raise
+        hours = sum(seconds.get(k, 0.0) for k in finished) / 3600
+        hours += (
+            sum(f * seconds.get(k, 0.0) for k, f in fractions.items() if k not in finished) / 3600
+        )
+        return hours, len(finished)
 
     start, _ = done()
     total = sum(seconds.values()) / 3600
@@ -804,9 +859,10 @@ def _watch(study, jobs: list[Job], procs, seconds: dict[str, float]) -> None:
     ) as bar:
         while any(p.is_alive() for p in procs):
             hours, runs = done()
-            bar.update(hours - bar.n)
+            bar.update(max(0.0, hours - bar.n))
             bar.set_postfix_str(f"{runs}/{len(jobs)} runs")
             time.sleep(5)
+        polled = 0.0
         hours, runs = done()
-        bar.update(hours - bar.n)
+        bar.update(max(0.0, hours - bar.n))
         bar.set_postfix_str(f"{runs}/{len(jobs)} runs")

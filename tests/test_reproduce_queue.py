@@ -124,3 +124,42 @@ def test_a_restart_without_interrupted_jobs_keeps_the_queue(somlab_home):
     before = [t.number for t in study.get_trials(deepcopy=False)]
     reproduce.sync_queue(study, jobs)
     assert [t.number for t in study.get_trials(deepcopy=False)] == before
+
+
+def test_the_progress_bar_counts_the_episodes_unfinished_runs_have_played(somlab_home):
+    """A run continued in a new sitting brings the episodes it played before: they count
+    as done from the start (they once counted only when the run finished, so the sitting's
+    rate, and its time left, took them as played in it). Recipe's pre-training, logged
+    under ``pretrain/``, counts too."""
+    from mlflow.tracking import MlflowClient
+
+    from somlab import tracking
+
+    jobs = [j for j in reproduce.plan("smoke") if j.kind == "train" and j.model == "som"]
+    coin = next(j for j in jobs if j.game == "coin")
+    recipe = next(j for j in jobs if j.game == "recipe")
+    client = MlflowClient(tracking.setup())
+    tags = {"somlab.profile": "smoke"}
+    killed = tracking.TrainingRun(recipe.config(), extra_tags={**tags, "somlab.job": recipe.key})
+    pretrain = recipe.config().train.recipe_pretrain_episodes
+    killed.log_metrics({"pretrain/perf/wall_s": 1.0}, step=pretrain)
+    killed.log_metrics({"perf/wall_s": 1.0}, step=recipe.episodes // 2)
+    killed.end("KILLED")
+    other = tracking.TrainingRun(coin.config(), extra_tags={"somlab.profile": "quick"})
+    other.log_metrics({"perf/wall_s": 1.0}, step=coin.episodes)  # another profile's run
+    other.end("KILLED")
+    running = tracking.TrainingRun(coin.config(), extra_tags={**tags, "somlab.job": coin.key})
+    running.log_metrics({"perf/wall_s": 1.0}, step=coin.episodes // 4)
+
+    fractions = reproduce.running_fractions("smoke", jobs)
+
+    assert fractions == {
+        coin.key: pytest.approx((coin.episodes // 4) / reproduce.job_episodes(coin)),
+        recipe.key: pytest.approx(
+            (pretrain + recipe.episodes // 2) / reproduce.job_episodes(recipe)
+        ),
+    }
+    assert 0 < fractions[recipe.key] < 1
+    running.end("FINISHED")
+    assert coin.key not in reproduce.running_fractions("smoke", jobs)
+    assert client.get_run(killed.run_id).info.status == "KILLED"
