@@ -47,6 +47,7 @@ from analysis.runs import (
     LABEL,
     MAIN_NUM_STEPS,
     MODELS,
+    RATE_KEY,
     SCORE_KEY,
     curves_of,
     eval_traces,
@@ -68,6 +69,7 @@ from analysis.stats import (
     final_value,
     finals,
     mean_of_curves,
+    median_value,
 )
 from somlab.config import NINF_STEPS
 
@@ -283,7 +285,6 @@ def _jsonable(value: Any) -> Any:
 
 PRETRAIN_KEYS = ("pretrain/recipe/win", "pretrain/recipe/win_opponent")
 PRED_KEY = "pred/action_acc"
-RATE_KEY = "perf/episodes_per_s"
 ACC_KEY = "som/inference_acc"
 T_INF_KEY = "som/t_inf_mean"  # per logged point: the mean t_inf of the inferred episodes
 
@@ -333,12 +334,15 @@ class Measurements:
             return pd.DataFrame(columns=RUN_COLUMNS)
         return train_runs(game, ablation=self.ablation)
 
-    def final(self, game: str, model: str, key: str) -> tuple[Final | None, list[str]]:
-        """Final ``key`` of ``model`` playing itself, or the reason it is missing."""
+    def final(
+        self, game: str, model: str, key: str, of: Callable[[np.ndarray], float] = final_value
+    ) -> tuple[Final | None, list[str]]:
+        """Final ``key`` of ``model`` playing itself (or the value ``of`` its points), or
+        the reason it is missing."""
         rows = runs_of(self.runs[game], model)
         if rows.empty:
             return None, [missing_model(game, model)]
-        found = finals(curves_of(rows, key, self.cache[game]))
+        found = finals(curves_of(rows, key, self.cache[game]), of)
         if found is None:
             return None, [missing_metric(game, f"model {model}", key)]
         return found, []
@@ -352,11 +356,15 @@ class Measurements:
 
 
 def _finals_of(
-    m: Measurements, game: str, models: tuple[str, ...], key: str
+    m: Measurements,
+    game: str,
+    models: tuple[str, ...],
+    key: str,
+    of: Callable[[np.ndarray], float] = final_value,
 ) -> tuple[dict[str, Final], list[str]]:
     out, missing = {}, []
     for model in models:
-        found, lacking = m.final(game, model, key)
+        found, lacking = m.final(game, model, key, of)
         missing += lacking
         if found is not None:
             out[model] = found
@@ -1145,15 +1153,17 @@ def time_claims(m: Measurements) -> list[Claim]:
     c = Claim(
         "som-slower",
         "SOM takes longer to train than the baselines (its inference costs compute).",
-        f"Final {RATE_KEY} (training episodes per second of wall-clock time over a log "
-        f"interval; {FINAL_TEXT}) of each model playing itself, per game; check SOM's rate < "
-        "each baseline's. Runs that trained side by side share the CPUs, so rates are "
-        "comparable only roughly.",
+        "Each run's training episodes per second: the median over its log intervals of the "
+        "episodes over the wall-clock seconds between two points (from perf/wall_s; an "
+        "interval across a continuation from a checkpoint left out), so that a pause of the "
+        "queue does not count; then the mean over seeds, of each model playing itself, per "
+        "game; check SOM's rate < each baseline's. Runs that trained side by side share the "
+        "CPUs, so rates are comparable only roughly.",
         quote="§5: “One limitation of SOM is that it requires a longer training time than the "
         "other baselines, since we back-propagate through the network at each step.”",
     )
     for game in GAMES:
-        rates, lacking = _finals_of(m, game, ("som", *BASELINES), RATE_KEY)
+        rates, lacking = _finals_of(m, game, ("som", *BASELINES), RATE_KEY, median_value)
         c.missing += lacking
         for model, v in rates.items():
             c.add(
@@ -1279,7 +1289,8 @@ def attach_ablation(claims: list[Claim], m: Measurements, ablation: Measurements
 def exact_vs_sgd(m: Measurements) -> list[dict[str, Any]]:
     """Coin: SOM (its SGD inference) and SOM-exact on each seed both trained, at the episodes
     both reached (each run's final value up to that count): reward, inference accuracy, the
-    mean t_inf of the inferred episodes (``t_inf_train``) and training episodes per second;
+    mean t_inf of the inferred episodes (``t_inf_train``) and training episodes per second
+    (the median of its log intervals up to that count);
     and, from each one's evaluation traces, the fraction of
     its episode-slots whose goal was inferred and the mean t_inf of those. The traces are
     played at each run's final checkpoint, so they are left out (None) where the two runs'
@@ -1307,7 +1318,12 @@ def exact_vs_sgd(m: Measurements) -> list[dict[str, Any]]:
         for model, name in models:
             for key, label in keys:
                 curve = curves[model, key].get(seed)
-                value = float("nan") if curve is None else float(final_upto(curve, episodes))
+                if curve is None:
+                    value = float("nan")
+                elif key == RATE_KEY:  # a rate: the median of its intervals up to there
+                    value = median_value(curve.values[curve.steps <= episodes])
+                else:
+                    value = float(final_upto(curve, episodes))
                 row[f"{label}_{name}"] = value if math.isfinite(value) else None
             t = traces[model]
             t = t[t["seed"] == seed] if not t.empty and ends[0] == ends[1] else t.iloc[:0]
@@ -1446,7 +1462,7 @@ def _exact_section(rows: list[dict[str, Any]]) -> list[str]:
         "inference is from the best its own network allows. Each row: one seed, both runs "
         "at the episodes both reached (final values up to that count) in training: reward, "
         "inference accuracy, t_inf (the mean over the inferred episodes) and episodes/s, the "
-        "training rate; then the fraction inferred and t_inf of each run's evaluation traces, "
+        "training rate (the median over its log intervals up to that count); then the fraction inferred and t_inf of each run's evaluation traces, "
         "played at its final checkpoint (t_inf over the episode-slots inferred; '—' where "
         "the two runs' budgets differ or a run has no evaluation yet).",
         "",

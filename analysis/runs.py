@@ -27,6 +27,7 @@ import pandas as pd
 
 from analysis.source import current_source
 from analysis.stats import RunCurve, mean_of_curves
+from somlab import tracking
 from somlab.config import LEARNED_MODELS, NUM_STEPS_DEFAULT
 
 GAMES = ("coin", "recipe", "door")
@@ -53,6 +54,12 @@ and 5 on Recipe)."""
 
 # the metric that measures "how well a model plays" each game (its Figure 1/3/4 quantity)
 SCORE_KEY = {"coin": "train/reward", "recipe": "recipe/win", "door": "door/success"}
+
+RATE_KEY = "perf/interval_episodes_per_s"
+"""Not a logged metric: each log interval's training episodes per second, derived from
+``perf/wall_s`` (:func:`somlab.tracking.interval_rates`), read like one. The logged
+``perf/episodes_per_s`` is the mean since the process started the phase, which a pause of
+the queue (SIGSTOP, to run CI on a quiet machine) drags down for the rest of the sitting."""
 
 Histories = dict[tuple[str, str], RunCurve]
 """``{(run_id, key): RunCurve}``, as :func:`histories` gives them."""
@@ -241,7 +248,15 @@ def histories(runs: pd.DataFrame, keys: Iterable[str]) -> Histories:
 
 def _history(run_id: str, key: str) -> tuple[np.ndarray, np.ndarray] | None:
     """(episode counts, values) of one metric of one run, one value per episode count (the
-    last logged wins), ascending; None when the run never logged it."""
+    last logged wins), ascending; None when the run never logged it. :data:`RATE_KEY` is
+    derived from the run's wall-clock points."""
+    if key == RATE_KEY:
+        wall = _history(run_id, tracking.WALL_KEY)
+        rates = [] if wall is None else tracking.interval_rates(*wall)
+        if not rates:
+            return None
+        steps, values = zip(*rates, strict=True)
+        return np.array(steps, dtype=float), np.array(values, dtype=float)
     long = current_source().metric_history([run_id], [key])
     if long.empty:
         return None

@@ -9,13 +9,14 @@ Pure functions of logged histories (:class:`RunCurve`); they read no run and dra
   (ddof = 1; 0 for a single seed).
 - **Final value** of a run (:func:`final_value`): the mean of its last :data:`FINAL_FRACTION`
   (10%) of logged points of that metric (at least one point); over seeds (:func:`finals`), the
-  mean and sample std of the finals.
+  mean and sample std of the finals. A rate is the median of all its points instead
+  (:func:`median_value`).
 """
 
 from __future__ import annotations
 
 import math
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from typing import Any
 
@@ -116,13 +117,23 @@ class Final:
         }
 
 
-def finals(curves: Sequence[RunCurve]) -> Final | None:
-    """Final value of each curve; None when there is none."""
+def median_value(values: Sequence[float] | np.ndarray) -> float:
+    """The median of all of ``values``: a run's rate, which moves with what else the machine
+    ran, not with learning (NaN when there are none)."""
+    values = np.asarray(values, dtype=float)
+    return float(np.median(values)) if values.size else math.nan
+
+
+def finals(
+    curves: Sequence[RunCurve], of: Callable[[np.ndarray], float] = final_value
+) -> Final | None:
+    """The value ``of`` each curve's values (:func:`final_value` unless told), one per run;
+    None when there is none."""
     if not curves:
         return None
     ordered = sorted(curves, key=lambda c: c.seed)
     return Final(
-        np.array([c.final for c in ordered], dtype=float),
+        np.array([of(c.values) for c in ordered], dtype=float),
         [c.seed for c in ordered],
         [c.run_id for c in ordered],
         [c.last_step for c in ordered],

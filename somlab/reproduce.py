@@ -573,8 +573,9 @@ def probe_rate(config: RunConfig, threads: int, retries: int = 1) -> tuple[float
 def measure_throughput(
     jobs: list[Job], workers: int = 1, threads: int = 1, read_runs: bool = True
 ) -> Throughput:
-    """The rates of every (game, model) of ``jobs``: the median ``perf/episodes_per_s`` of
-    finished runs where MLflow has them (``read_runs``), else a probe (:func:`probe_rate`)
+    """The rates of every (game, model) of ``jobs``: the median over finished runs of each
+    run's rate (:func:`~somlab.tracking.training_rate`) where MLflow has them
+    (``read_runs``), else a probe (:func:`probe_rate`)
     on ``threads`` threads. With several workers, the heaviest probed run is also timed
     ``workers`` times at once in as many processes, and the probed rates are scaled by the
     slowdown this shows (workers share memory bandwidth and caches even with a core each)."""
@@ -583,10 +584,16 @@ def measure_throughput(
     rates: dict[tuple[str, str], float] = {}
     for game in ("coin", "recipe", "door") if read_runs else ():
         frame = tracking.runs_frame(game)
-        if len(frame) and "metrics.perf/episodes_per_s" in frame:
-            for model, value in frame.groupby("params.model")["metrics.perf/episodes_per_s"]:
-                if value.notna().any():
-                    rates[(game, model)] = float(value.median())
+        if not len(frame):
+            continue
+        walls = tracking.metric_history(list(frame.run_id), [tracking.WALL_KEY])
+        per_run = {
+            run_id: tracking.training_rate(list(h.step), list(h.value))
+            for run_id, h in walls.sort_values("step").groupby("run_id")
+        }
+        frame = frame.assign(rate=frame.run_id.map(per_run)).dropna(subset=["rate"])
+        for model, value in frame.groupby("params.model")["rate"]:
+            rates[(game, model)] = float(value.median())
     out = Throughput(rates)
     probed: dict[tuple[str, str], RunConfig] = {}
     for job in jobs:

@@ -685,6 +685,38 @@ def last_steps(run_id: str) -> dict[str, int]:
     }
 
 
+WALL_KEY = "perf/wall_s"
+"""Seconds since the training phase started in its process, at each logged point (so it
+starts again from 0 when a run is continued from a checkpoint). Its namesake
+``perf/episodes_per_s`` is the mean rate over those seconds, so a pause of the process
+(SIGSTOP, a suspended machine) drags every later point of the sitting down: rates are read
+from the intervals instead (:func:`interval_rates`)."""
+
+
+def interval_rates(steps, wall_s) -> list[tuple[float, float]]:
+    """``(episode count, episodes per second)`` of each log interval of a training run,
+    from its :data:`WALL_KEY` points (ascending steps): an interval in which the wall-clock
+    grew, and the first point's own from 0. An interval across a continuation from a
+    checkpoint (the wall-clock starts again) is left out; one across a pause is kept, slow,
+    which is why :func:`training_rate` takes the median."""
+    pairs = list(zip(steps, wall_s, strict=True))
+    out = [(pairs[0][0], pairs[0][0] / pairs[0][1])] if pairs and pairs[0][1] > 0 else []
+    for (s0, w0), (s1, w1) in zip(pairs, pairs[1:], strict=False):
+        if s1 > s0 and w1 > w0:
+            out.append((s1, (s1 - s0) / (w1 - w0)))
+    return out
+
+
+def training_rate(steps, wall_s) -> float | None:
+    """A training run's episodes per second: the median over its log intervals
+    (:func:`interval_rates`), so that neither a pause nor a continuation moves it; None
+    when it logged no :data:`WALL_KEY` point."""
+    import statistics
+
+    rates = [rate for _, rate in interval_rates(steps, wall_s)]
+    return statistics.median(rates) if rates else None
+
+
 def metric_history(run_ids: list[str], keys: list[str]):
     """Long-format metric histories: DataFrame(run_id, key, step, value)."""
     import pandas as pd

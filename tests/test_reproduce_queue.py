@@ -163,3 +163,20 @@ def test_the_progress_bar_counts_the_episodes_unfinished_runs_have_played(somlab
     running.end("FINISHED")
     assert coin.key not in reproduce.running_fractions("smoke", jobs)
     assert client.get_run(killed.run_id).info.status == "KILLED"
+
+
+def test_the_eta_reads_a_finished_runs_rate_from_its_intervals(somlab_home):
+    """A run paused for an hour before its last point, and continued from a checkpoint
+    once, trained at 100 episodes/s: the ETA takes that rate (the mean since the start,
+    which the run logs as perf/episodes_per_s, says under 1), and probes nothing."""
+    from somlab import tracking
+
+    jobs = [j for j in reproduce.plan("smoke") if j.kind == "train" and j.game == "coin"]
+    jobs = [j for j in jobs if j.model == "nom"]
+    run = tracking.TrainingRun(jobs[0].config())
+    for step, wall in [(100, 1.0), (200, 2.0), (300, 3.0), (400, 1.0), (500, 2.0), (600, 3603.0)]:
+        run.log_metrics({"perf/wall_s": wall, "perf/episodes_per_s": step / wall}, step)
+    run.end()
+    measured = reproduce.measure_throughput(jobs, workers=1, read_runs=True)
+    assert measured.rates == {("coin", "nom"): pytest.approx(100.0)}
+    assert measured.busy == 0.0  # nothing was probed

@@ -163,3 +163,23 @@ def test_runs_and_experiments_say_what_they_are_in_the_mlflow_ui(somlab_home):
     assert tracking.NOTE_TAG not in client.get_experiment(old).tags
     tracking.experiment_id("door")
     assert client.get_experiment(old).tags[tracking.NOTE_TAG] == tracking.EXPERIMENT_NOTES["door"]
+
+
+def test_a_runs_rate_is_read_from_its_intervals_not_from_its_sittings_mean():
+    """perf/wall_s counts from the phase's start in each process. A continuation from a
+    checkpoint starts it again (that interval is left out); a pause stays inside one
+    interval, which the median outvotes."""
+    from somlab.tracking import interval_rates, training_rate
+
+    steps = [100, 200, 300, 400, 500, 600]
+    wall = [1.0, 2.0, 3.0, 503.0, 1.0, 2.0]  # 100 eps/s; a 499 s pause; resumed at 400
+    assert interval_rates(steps, wall) == [
+        (100, 100.0),
+        (200, 100.0),
+        (300, 100.0),
+        (400, 0.2),
+        (600, 100.0),
+    ]
+    assert training_rate(steps, wall) == 100.0
+    assert training_rate([], []) is None
+    assert interval_rates([100], [0.0]) == []

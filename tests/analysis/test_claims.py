@@ -23,6 +23,7 @@ from tests.analysis.test_figures import (  # noqa: F401  (template_db is a fixtu
     log_eval,
     log_run,
     template_db,
+    wall_s,
 )
 
 BASELINES = ("nom", "ipp", "spp")
@@ -349,23 +350,34 @@ def test_score_and_accuracy_rise_with_the_inference_steps(runs):
 def test_som_trains_slower_than_the_baselines(runs):
     for game in ("coin", "recipe", "door"):
         for model in ("som", *BASELINES):
-            runs.log(game, model, perf__episodes_per_s=10.0 if model == "som" else 50.0)
+            runs.log(game, model, perf__wall_s=wall_s(10.0 if model == "som" else 50.0))
     c = claims_of(report.time_claims)["som-slower"]
     assert c.verdict == "holds"
     assert len(c.checks) == 9
 
-    runs.log("door", "som", perf__episodes_per_s=80.0)
+    runs.log("door", "som", perf__wall_s=wall_s(80.0))
     c = claims_of(report.time_claims)["som-slower"]
     assert not c.checks["Door: SOM slower than NOM"]
     assert c.checks["Coin: SOM slower than NOM"]
     assert c.verdict == "does not hold"
     assert not any("Only the checks against SPP fail" in note for note in c.notes)
 
-    runs.log("door", "som", perf__episodes_per_s=20.0)
-    runs.log("door", "spp", perf__episodes_per_s=5.0)  # only SPP slower than SOM
+    runs.log("door", "som", perf__wall_s=wall_s(20.0))
+    runs.log("door", "spp", perf__wall_s=wall_s(5.0))  # only SPP slower than SOM
     c = claims_of(report.time_claims)["som-slower"]
     assert [name for name, ok in c.checks.items() if not ok] == ["Door: SOM slower than SPP"]
     assert any("Only the checks against SPP fail" in note for note in c.notes), c.notes
+
+
+def test_a_pause_of_the_queue_does_not_make_a_run_slow(runs):
+    """A run paused (SIGSTOP) for hours before its last point trained as fast as before:
+    its rate is the median of its intervals, not the mean since its start."""
+    for model in ("som", *BASELINES):
+        runs.log("coin", model, perf__wall_s=wall_s(10.0 if model == "som" else 50.0))
+    runs.log("coin", "nom", perf__wall_s=wall_s(50.0, pause_s=10_000))
+    c = claims_of(report.time_claims)["som-slower"]
+    assert c.values["coin/nom/episodes per s"].mean == pytest.approx(50.0)
+    assert c.checks["Coin: SOM slower than NOM"]
 
 
 # --------------------------------------------------------------------------- the ablation

@@ -121,6 +121,13 @@ def ramp(final: float, seed: int, points: int = POINTS, spread: float = 0.0) -> 
     return [final * (0.6 + 0.4 * k / points) + offset for k in range(1, points + 1)]
 
 
+def wall_s(rate: float, points: int = POINTS, pause_s: float = 0.0) -> list[float]:
+    """``perf/wall_s`` of a run training at ``rate`` episodes/s from its start, one point
+    per :data:`STEP` episodes, as the trainer logs it: the seconds since the start, which
+    a pause of ``pause_s`` before the last point adds to."""
+    return [(k + 1) * STEP / rate + (pause_s if k == points - 1 else 0.0) for k in range(points)]
+
+
 @dataclass
 class Logged:
     """What a test logged: the values of each run by a label, for recomputing."""
@@ -210,8 +217,7 @@ COIN = {
     "ipp": {"train/reward": 8.5, "coin/self": 2.0, "coin/other": 0.7, "coin/neither": 0.68},
     "spp": {"train/reward": 9.0, "coin/self": 2.0, "coin/other": 0.72, "coin/neither": 0.7},
 }
-for _model, _targets in COIN.items():  # SOM trains slowest; IPP and SPP predict actions
-    _targets["perf/episodes_per_s"] = 50.0 if _model == "som" else 200.0
+for _model, _targets in COIN.items():  # IPP and SPP predict actions
     if _model in ("ipp", "spp"):
         _targets["pred/action_acc"] = 0.5
 COIN_SOM_SHAPE = {  # SOM's accuracy levels off where its Other coins part from Neither
@@ -250,6 +256,7 @@ def log_everything(logged: Logged) -> dict[str, str]:
         for seed in (0, 1):
             points = LONG if model == "som" else POINTS
             curves = {k: ramp(v, seed, points, spread=0.04 * v) for k, v in targets.items()}
+            curves["perf/wall_s"] = wall_s(50.0 if model == "som" else 200.0, points)  # slowest
             tags = None
             if model == "som":  # the main SOM runs are the sweep's 10-step points (reproduce)
                 curves.update(
@@ -285,7 +292,7 @@ def log_everything(logged: Logged) -> dict[str, str]:
         curves = {"recipe/win": ramp(0.45, 0), "recipe/win_opponent": ramp(0.44, 0)}
         curves["pretrain/recipe/win"] = ramp(0.9, 0)
         curves["pretrain/recipe/win_opponent"] = ramp(0.88, 0)
-        curves["perf/episodes_per_s"] = ramp(20.0 if model == "som" else 80.0, 0)
+        curves["perf/wall_s"] = wall_s(20.0 if model == "som" else 80.0)
         if model == "som":
             curves.update(acc)
         log_run(logged, f"recipe/{model}-{model}/0", "recipe", model, 0, curves)
@@ -303,7 +310,7 @@ def log_everything(logged: Logged) -> dict[str, str]:
     for model, success in DOOR.items():
         for seed in (0, 1) if model == "som" else (0,):
             rate = 30.0 if model == "som" else 100.0
-            curves = {"door/success": ramp(success, 0), "perf/episodes_per_s": ramp(rate, 0)}
+            curves = {"door/success": ramp(success, 0), "perf/wall_s": wall_s(rate)}
             tags = None
             if model == "som":  # two seeds that learn to infer at different stages
                 curves["som/inference_acc"] = ramp(0.65 + 0.1 * seed, 0)
