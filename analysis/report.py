@@ -374,9 +374,10 @@ def _finals_of(
 SOM_BEATS_BASELINES = {
     "coin": (
         "coin-som-beats-baselines",
-        "Coin: SOM earns more reward than NOM, IPP and SPP.",
+        "Coin: SOM earns clearly more reward than NOM, IPP and SPP.",
         "§4.2 (Coin Game): “Our model clearly outperforms all the baselines on this task.”",
         ("reward", ""),
+        ABOUT_EQUAL,
     ),
     "door": (
         "door-som-beats-baselines",
@@ -384,23 +385,31 @@ SOM_BEATS_BASELINES = {
         "§4.4 (Door Game): “While our model is still able to outperform the three "
         "baselines”; Figure 4: “On average, SOM performs better than all the baselines.”",
         ("success", "%"),
+        0.0,
     ),
 }
 """The games where the paper says SOM beats the baselines: the claim's id, the paper's
-statement and sentence, and the name and unit of the score in the report."""
+statement and sentence, the name and unit of the score in the report, and the margin SOM
+needs (relative to the larger score): on Coin the paper says "clearly" (the report's
+"clearly more", :data:`ABOUT_EQUAL`); on Door it says only that SOM outperforms them."""
 
 
 def _som_beats_baselines(m: Measurements, game: str) -> Claim:
     """The claim that SOM beats NOM, IPP and SPP on ``game`` (:data:`SOM_BEATS_BASELINES`):
     each model's final score (:data:`analysis.runs.SCORE_KEY`), and a check per baseline
-    that SOM's mean is above it."""
-    claim_id, statement, quote, (name, unit) = SOM_BEATS_BASELINES[game]
+    that SOM's mean is above it, by the game's margin where the paper says "clearly"."""
+    claim_id, statement, quote, (name, unit), margin = SOM_BEATS_BASELINES[game]
     key = SCORE_KEY[game]
     scores, lacking = _finals_of(m, game, ("som", *BASELINES), key)
+    how = (
+        f"check (SOM − baseline) / the larger >= {margin:.0%} (“clearly”) for each baseline"
+        if margin
+        else "check SOM's mean > each baseline's mean"
+    )
     c = Claim(
         claim_id,
         statement,
-        f"Final {key} ({FINAL_TEXT}) of each model; check SOM's mean > each baseline's mean.",
+        f"Final {key} ({FINAL_TEXT}) of each model; {how}.",
         quote=quote,
         missing=lacking,
     )
@@ -408,7 +417,13 @@ def _som_beats_baselines(m: Measurements, game: str) -> Claim:
         c.add(f"{name}/{k}", v, "highest of the four" if k == "som" else "< SOM", unit)
     if "som" in scores:
         for b in BASELINES:
-            if b in scores:
+            if b not in scores:
+                continue
+            if margin:
+                over = derive(rel_margin, scores["som"], scores[b])
+                c.add(f"margin over {b}", over, f"≥ {margin:.0%} (“clearly”)", "%")
+                c.checks[f"SOM clearly > {LABEL[b]}"] = over.value >= margin
+            else:
                 c.checks[f"SOM > {LABEL[b]}"] = scores["som"].mean > scores[b].mean
     return c
 
@@ -1462,7 +1477,8 @@ def _exact_section(rows: list[dict[str, Any]]) -> list[str]:
         "inference is from the best its own network allows. Each row: one seed, both runs "
         "at the episodes both reached (final values up to that count) in training: reward, "
         "inference accuracy, t_inf (the mean over the inferred episodes) and episodes/s, the "
-        "training rate (the median over its log intervals up to that count); then the fraction inferred and t_inf of each run's evaluation traces, "
+        "training rate (the median over its log intervals up to that count); then the "
+        "fraction inferred and t_inf of each run's evaluation traces, "
         "played at its final checkpoint (t_inf over the episode-slots inferred; '—' where "
         "the two runs' budgets differ or a run has no evaluation yet).",
         "",

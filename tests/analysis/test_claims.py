@@ -383,6 +383,24 @@ def test_a_pause_of_the_queue_does_not_make_a_run_slow(runs):
 # --------------------------------------------------------------------------- the ablation
 
 
+def test_coin_needs_a_clear_margin_and_door_only_a_higher_mean(runs):
+    """The paper: SOM "clearly outperforms" the baselines on Coin, and on Door is "still
+    able to outperform" them: 5% ahead holds on Door, not on Coin."""
+    for model, score in {"som": 10.5, "nom": 10.0, "ipp": 8.0, "spp": 8.0}.items():
+        runs.log("coin", model, train__reward=score)
+        runs.log("door", model, door__success=score / 20)
+    coin = claims_of(report.coin_claims)["coin-som-beats-baselines"]
+    assert coin.checks == {
+        "SOM clearly > NOM": False,
+        "SOM clearly > IPP": True,  # (10.5 − 8) / 10.5 = 24%
+        "SOM clearly > SPP": True,
+    }
+    assert coin.values["margin over nom"].value == pytest.approx(0.5 / 10.5)
+    assert coin.verdict == "does not hold"
+    door = claims_of(report.door_claims)["door-som-beats-baselines"]
+    assert door.checks == {"SOM > NOM": True, "SOM > IPP": True, "SOM > SPP": True}
+
+
 def coin_pair(runs: Logger, som: list[float], nom: list[float], tags=None) -> None:
     for seed in (0, 1):
         runs.log("coin", "som", seed, tags=tags, train__reward=[x + seed for x in som])
@@ -401,11 +419,11 @@ def test_a_claim_that_holds_only_under_the_deviations_says_so(runs, tmp_path):
     claims = claims_of()
     c = claims["coin-som-beats-baselines"]
     assert c.values["reward/som"].mean == pytest.approx(10.5)  # the ablation stays out
-    assert c.checks == {"SOM > NOM": True}
-    assert c.ablation is not None and c.ablation.checks == {"SOM > NOM": False}
-    assert any("“SOM > NOM” holds only under somlab's deviations" in note for note in c.notes), (
-        c.notes
-    )
+    assert c.checks == {"SOM clearly > NOM": True}
+    assert c.ablation is not None and c.ablation.checks == {"SOM clearly > NOM": False}
+    assert any(
+        "“SOM clearly > NOM” holds only under somlab's deviations" in note for note in c.notes
+    ), c.notes
     rows = {(r["setting"], r["seed"]): r for r in c.table}
     assert rows[("defaults", 0)]["som_minus_nom"] == pytest.approx(3.0)
     assert rows[("paper", 1)]["episodes"] == 3 * STEP
@@ -422,8 +440,8 @@ def test_a_claim_that_holds_only_under_the_deviations_says_so(runs, tmp_path):
 
     coin_pair(runs, [8.0, 9.0, 10.0], [5.0, 6.0, 7.0], tags=paper)  # now SOM ahead there too
     c = claims_of()["coin-som-beats-baselines"]
-    assert c.ablation.checks == {"SOM > NOM": True}
-    assert any("“SOM > NOM” holds with the paper's" in note for note in c.notes)
+    assert c.ablation.checks == {"SOM clearly > NOM": True}
+    assert any("“SOM clearly > NOM” holds with the paper's" in note for note in c.notes)
     assert not any("only under" in note for note in c.notes)
 
 

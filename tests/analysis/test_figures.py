@@ -630,9 +630,9 @@ def test_verdicts_follow_the_data(store):
     claims = {c.id: c for c in measure_claims()}
     assert claims["coin-som-beats-baselines"].verdict == "does not hold"
     assert claims["coin-som-beats-baselines"].checks == {
-        "SOM > NOM": False,
-        "SOM > IPP": False,
-        "SOM > SPP": False,
+        "SOM clearly > NOM": False,
+        "SOM clearly > IPP": False,
+        "SOM clearly > SPP": False,
     }
     assert claims["coin-som-beats-baselines"].values["reward/som"].seeds == [0, 1]
 
