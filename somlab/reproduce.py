@@ -586,11 +586,9 @@ def measure_throughput(
         frame = tracking.runs_frame(game)
         if not len(frame):
             continue
-        walls = tracking.metric_history(list(frame.run_id), [tracking.WALL_KEY])
-        per_run = {
-            run_id: tracking.training_rate(list(h.step), list(h.value))
-            for run_id, h in walls.sort_values("step").groupby("run_id")
-        }
+        keys = [tracking.INTERVAL_RATE_KEY, tracking.WALL_KEY]
+        history = tracking.metric_history(list(frame.run_id), keys)
+        per_run = {run_id: tracking.training_rate(h) for run_id, h in history.groupby("run_id")}
         frame = frame.assign(rate=frame.run_id.map(per_run)).dropna(subset=["rate"])
         for model, value in frame.groupby("params.model")["rate"]:
             rates[(game, model)] = float(value.median())
@@ -797,13 +795,14 @@ def played_episodes(run_id: str) -> int:
 
 
 def running_fractions(profile: str, jobs: list[Job]) -> dict[str, float]:
-    """For each training job of ``jobs`` with an unfinished run of ``profile`` (RUNNING, or
-    KILLED and to be continued from its checkpoint), the fraction of its episodes played so
-    far (at most 1)."""
+    """For each training job of ``jobs`` whose latest run of ``profile`` is unfinished
+    (RUNNING, or KILLED and to be continued), the fraction of its episodes played so far (at
+    most 1). Only the latest run of a job counts: one started again from nothing leaves
+    its earlier run behind, and the new one's episodes are what the job has."""
     import mlflow
 
     planned = {j.key: job_episodes(j) for j in jobs if j.kind == "train"}
-    fractions: dict[str, float] = {}
+    latest: dict[str, Any] = {}
     for status in ("RUNNING", "KILLED"):
         runs = mlflow.search_runs(
             search_all_experiments=True,
@@ -812,10 +811,14 @@ def running_fractions(profile: str, jobs: list[Job]) -> dict[str, float]:
         )
         for run in runs:
             key = run.data.tags.get("somlab.job")
-            if key in planned:
-                played = min(1.0, played_episodes(run.info.run_id) / max(1, planned[key]))
-                fractions[key] = max(fractions.get(key, 0.0), played)
-    return fractions
+            if key in planned and (
+                key not in latest or run.info.start_time > latest[key].info.start_time
+            ):
+                latest[key] = run
+    return {
+        key: min(1.0, played_episodes(run.info.run_id) / max(1, planned[key]))
+        for key, run in latest.items()
+    }
 
 
 def _watch(study, jobs: list[Job], procs, seconds: dict[str, float], profile: str) -> None:
@@ -826,10 +829,11 @@ def _watch(study, jobs: list[Job], procs, seconds: dict[str, float], profile: st
     done in it, the hours they had played before."""
     from tqdm.auto import tqdm
 
-    from somlab.outbox import is_outage
+    from somlab.tracking import first_line
 
     fractions: dict[str, float] = {}
     polled = 0.0
+    warned: list[BaseException] = []
 
     def done() -> tuple[float, int]:
         nonlocal fractions, polled
@@ -838,9 +842,10 @@ def _watch(study, jobs: list[Job], procs, seconds: dict[str, float], profile: st
             polled = time.monotonic()
             try:
                 fractions = running_fractions(profile, jobs)
-            except Exception as err:  # the server away: keep the last reading
-                if not is_outage(err):
-                    raise
+            except Exception as err:  # the bar is no reason to stop the queue's workers
+                if not warned:
+                    tqdm.write(f"progress: cannot read the runs' episodes ({first_line(err)})")
+                    warned.append(err)
         hours = sum(seconds.get(k, 0.0) for k in finished) / 3600
         hours += (
             sum(f * seconds.get(k, 0.0) for k, f in fractions.items() if k not in finished) / 3600

@@ -689,16 +689,20 @@ WALL_KEY = "perf/wall_s"
 """Seconds since the training phase started in its process, at each logged point (so it
 starts again from 0 when a run is continued from a checkpoint). Its namesake
 ``perf/episodes_per_s`` is the mean rate over those seconds, so a pause of the process
-(SIGSTOP, a suspended machine) drags every later point of the sitting down: rates are read
-from the intervals instead (:func:`interval_rates`)."""
+(SIGSTOP, a suspended machine) drags every later point of the sitting down."""
+INTERVAL_RATE_KEY = "perf/interval_episodes_per_s"
+"""Each log interval's own episodes per second, logged by the trainer since 2026-12-18;
+for runs logged before, :func:`interval_rates` derives it from :data:`WALL_KEY`."""
 
 
 def interval_rates(steps, wall_s) -> list[tuple[float, float]]:
-    """``(episode count, episodes per second)`` of each log interval of a training run,
-    from its :data:`WALL_KEY` points (ascending steps): an interval in which the wall-clock
-    grew, and the first point's own from 0. An interval across a continuation from a
-    checkpoint (the wall-clock starts again) is left out; one across a pause is kept, slow,
-    which is why :func:`training_rate` takes the median."""
+    """``(episode count, episodes per second)`` of each log interval of a training run
+    that did not log :data:`INTERVAL_RATE_KEY`, from its :data:`WALL_KEY` points (one per
+    step, ascending): an interval in which the wall-clock grew, and the first point's own
+    from 0. An interval across a continuation from a checkpoint is left out where the
+    wall-clock starts again below where it was; one whose new wall-clock has already passed
+    the old (a sitting shorter than the next one's first interval) reads too fast, and one
+    across a pause too slow, which is why :func:`training_rate` takes the median."""
     pairs = list(zip(steps, wall_s, strict=True))
     out = [(pairs[0][0], pairs[0][0] / pairs[0][1])] if pairs and pairs[0][1] > 0 else []
     for (s0, w0), (s1, w1) in zip(pairs, pairs[1:], strict=False):
@@ -707,14 +711,20 @@ def interval_rates(steps, wall_s) -> list[tuple[float, float]]:
     return out
 
 
-def training_rate(steps, wall_s) -> float | None:
-    """A training run's episodes per second: the median over its log intervals
-    (:func:`interval_rates`), so that neither a pause nor a continuation moves it; None
-    when it logged no :data:`WALL_KEY` point."""
+def training_rate(history) -> float | None:
+    """A training run's episodes per second, from its metric history (a frame with columns
+    key, step and value, in logged order): the median of its :data:`INTERVAL_RATE_KEY`
+    points where it logged them, else of :func:`interval_rates`; so that neither a pause
+    nor a continuation moves it. None when it logged neither."""
     import statistics
 
-    rates = [rate for _, rate in interval_rates(steps, wall_s)]
-    return statistics.median(rates) if rates else None
+    rates = history[history.key == INTERVAL_RATE_KEY]
+    if len(rates):
+        return float(rates.value.median())
+    wall = history[history.key == WALL_KEY].drop_duplicates("step", keep="last")
+    wall = wall.sort_values("step", kind="stable")
+    found = [rate for _, rate in interval_rates(list(wall.step), list(wall.value))]
+    return statistics.median(found) if found else None
 
 
 def metric_history(run_ids: list[str], keys: list[str]):

@@ -191,12 +191,18 @@ class Trainer:
         next_log = (done // tc.log_every + 1) * tc.log_every
         next_ckpt = (done // tc.checkpoint_every + 1) * tc.checkpoint_every
         t0 = time.perf_counter()
+        since = [t0, done]  # the last log point's time and episode count in this process
 
         def flush() -> None:
-            elapsed = time.perf_counter() - t0
+            now = time.perf_counter()
+            elapsed = now - t0
             logged = {namespace + k: sum(v) / len(v) for k, v in window.items()}
             logged[namespace + "perf/episodes_per_s"] = (done - start) / max(elapsed, 1e-9)
             logged[namespace + "perf/wall_s"] = elapsed
+            # this interval's own rate, which a pause before it does not drag down
+            interval = (done - since[1]) / max(now - since[0], 1e-9)
+            logged[namespace + "perf/interval_episodes_per_s"] = interval
+            since[:] = [now, done]
             if self.stopped_early:
                 logged[namespace + "perf/stopped_early"] = 1.0
             self.log(logged, step_offset + done)

@@ -130,7 +130,7 @@ def test_the_progress_bar_counts_the_episodes_unfinished_runs_have_played(somlab
     """A run continued in a new sitting brings the episodes it played before: they count
     as done from the start (they once counted only when the run finished, so the sitting's
     rate, and its time left, took them as played in it). Recipe's pre-training, logged
-    under ``pretrain/``, counts too."""
+    under ``pretrain/``, counts too; of a job's runs only the latest."""
     from mlflow.tracking import MlflowClient
 
     from somlab import tracking
@@ -163,6 +163,15 @@ def test_the_progress_bar_counts_the_episodes_unfinished_runs_have_played(somlab
     running.end("FINISHED")
     assert coin.key not in reproduce.running_fractions("smoke", jobs)
     assert client.get_run(killed.run_id).info.status == "KILLED"
+
+    # the Recipe job started again from nothing (its run had no checkpoint): its new run's
+    # episodes are what it has, not the killed one's
+    fresh = tracking.TrainingRun(recipe.config(), extra_tags={**tags, "somlab.job": recipe.key})
+    fresh.log_metrics({"pretrain/perf/wall_s": 1.0}, step=pretrain // 4)
+    assert reproduce.running_fractions("smoke", jobs) == {
+        recipe.key: pytest.approx((pretrain // 4) / reproduce.job_episodes(recipe))
+    }
+    fresh.end()
 
 
 def test_the_eta_reads_a_finished_runs_rate_from_its_intervals(somlab_home):

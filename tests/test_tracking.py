@@ -168,8 +168,11 @@ def test_runs_and_experiments_say_what_they_are_in_the_mlflow_ui(somlab_home):
 def test_a_runs_rate_is_read_from_its_intervals_not_from_its_sittings_mean():
     """perf/wall_s counts from the phase's start in each process. A continuation from a
     checkpoint starts it again (that interval is left out); a pause stays inside one
-    interval, which the median outvotes."""
-    from somlab.tracking import interval_rates, training_rate
+    interval, which the median outvotes. A run that logged its intervals' own rates is
+    read from them."""
+    import pandas as pd
+
+    from somlab.tracking import INTERVAL_RATE_KEY, WALL_KEY, interval_rates, training_rate
 
     steps = [100, 200, 300, 400, 500, 600]
     wall = [1.0, 2.0, 3.0, 503.0, 1.0, 2.0]  # 100 eps/s; a 499 s pause; resumed at 400
@@ -180,6 +183,15 @@ def test_a_runs_rate_is_read_from_its_intervals_not_from_its_sittings_mean():
         (400, 0.2),
         (600, 100.0),
     ]
-    assert training_rate(steps, wall) == 100.0
-    assert training_rate([], []) is None
     assert interval_rates([100], [0.0]) == []
+
+    def history(key, values, at=steps):
+        return pd.DataFrame({"key": key, "step": at, "value": values})
+
+    assert training_rate(history(WALL_KEY, wall)) == 100.0
+    # a step logged twice (re-logged after a continuation): the later point counts
+    again = history(WALL_KEY, [1.0, 2.0, 3.0, 1.0, 2.0], at=[100, 200, 300, 200, 300])
+    assert training_rate(again) == 100.0
+    logged = pd.concat([history(WALL_KEY, wall), history(INTERVAL_RATE_KEY, [90.0] * 6)])
+    assert training_rate(logged) == 90.0
+    assert training_rate(history(WALL_KEY, [], at=[])) is None

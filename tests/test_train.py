@@ -8,6 +8,7 @@ import hashlib
 import pytest
 import torch
 
+from somlab import tracking
 from somlab.config import RunConfig, apply_overrides
 from somlab.factories import load_agents
 from somlab.train import Trainer
@@ -59,6 +60,12 @@ def test_training_changes_parameters_and_logs_each_interval():
     assert param_hash(trainer) != before
     assert [s for s, _ in logged] == [8, 16]
     assert {"train/reward", "coin/self", "som/inference_acc", "losses/policy"} <= set(logged[-1][1])
+    # each point's rate is its own interval's: 8 episodes over the seconds since the last
+    # point, not the mean since the start (which a pause of the process would drag down)
+    walls = [m[tracking.WALL_KEY] for _, m in logged]
+    rates = [m[tracking.INTERVAL_RATE_KEY] for _, m in logged]
+    assert rates[0] == pytest.approx(8 / walls[0], rel=1e-3)
+    assert rates[1] == pytest.approx(8 / (walls[1] - walls[0]), rel=1e-3)
 
 
 def test_recipe_phases_and_som_starts_from_pretrained_nom():
