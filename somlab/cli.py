@@ -520,7 +520,7 @@ def parser() -> argparse.ArgumentParser:
     r.add_argument(
         "--profile",
         default="overnight",
-        help="overnight (default: ~12 h on 2 cores with --workers 2), paper (the paper's "
+        help="overnight (default: 12-14 h on 2 cores with --workers 2), paper (the paper's "
         "scale: 5 seeds, cluster-sized), quick (~1 h) or smoke (minutes, for tests)",
     )
     _queue_options(r, "jobs")
