@@ -115,7 +115,16 @@ def draw(out_dir: Path | str = DEFAULT_OUT) -> DrawResult:
         twin.set_ylim(-0.02, 1.02)
         handles = ax.get_legend_handles_labels()
         twin_handles = twin.get_legend_handles_labels()
-        ax.legend(handles[0] + twin_handles[0], handles[1] + twin_handles[1], fontsize=7)
+        # below the axes: inside, a legend of one axes would cover the other's line
+        ax.legend(
+            handles[0] + twin_handles[0],
+            handles[1] + twin_handles[1],
+            fontsize=7,
+            loc="upper center",
+            bbox_to_anchor=(0.5, -0.16),
+            ncol=2,
+            frameon=False,
+        )
         drawn += 1
     if not drawn:
         return Missing(NAME, missing)
