@@ -56,8 +56,8 @@ and 5 on Recipe)."""
 SCORE_KEY = {"coin": "train/reward", "recipe": "recipe/win", "door": "door/success"}
 
 RATE_KEY = tracking.INTERVAL_RATE_KEY
-"""Each log interval's training episodes per second: logged since 2026-12-18, derived from
-``perf/wall_s`` for the runs before (:func:`somlab.tracking.interval_rates`). The logged
+"""Each log interval's training episodes per second: as the trainer logs it, else derived
+from ``perf/wall_s`` (:func:`somlab.tracking.interval_rates`). The logged
 ``perf/episodes_per_s`` is the mean since the process started the phase, which a pause of
 the queue (SIGSTOP, to run CI on a quiet machine) drags down for the rest of the sitting."""
 

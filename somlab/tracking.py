@@ -691,8 +691,8 @@ starts again from 0 when a run is continued from a checkpoint). Its namesake
 ``perf/episodes_per_s`` is the mean rate over those seconds, so a pause of the process
 (SIGSTOP, a suspended machine) drags every later point of the sitting down."""
 INTERVAL_RATE_KEY = "perf/interval_episodes_per_s"
-"""Each log interval's own episodes per second, logged by the trainer since 2026-12-18;
-for runs logged before, :func:`interval_rates` derives it from :data:`WALL_KEY`."""
+"""Each log interval's own episodes per second, as the trainer logs it; for a run without
+it, :func:`interval_rates` derives it from :data:`WALL_KEY`."""
 
 
 def interval_rates(steps, wall_s) -> list[tuple[float, float]]:

@@ -378,7 +378,7 @@ def test_a_pause_of_the_queue_does_not_make_a_run_slow(runs):
     c = claims_of(report.time_claims)["som-slower"]
     assert c.values["coin/nom/episodes per s"].mean == pytest.approx(50.0)
     assert c.checks["Coin: SOM slower than NOM"]
-    # a run that logged its intervals' own rates (the trainer since 2026-12-18) is read
+    # a run that logged its intervals' own rates (as the trainer does) is read
     # from them: the median, 40, not the final window's 0.1
     runs.log("coin", "nom", perf__interval_episodes_per_s=[40.0, 40.0, 0.1])
     c = claims_of(report.time_claims)["som-slower"]
