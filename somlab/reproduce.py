@@ -833,10 +833,10 @@ def _watch(study, jobs: list[Job], procs, seconds: dict[str, float], profile: st
 
     fractions: dict[str, float] = {}
     polled = 0.0
-    warned: list[BaseException] = []
+    warned = False
 
     def done() -> tuple[float, int]:
-        nonlocal fractions, polled
+        nonlocal fractions, polled, warned
         finished = finished_run_ids(study)
         if time.monotonic() - polled >= 60:
             polled = time.monotonic()
@@ -845,7 +845,7 @@ def _watch(study, jobs: list[Job], procs, seconds: dict[str, float], profile: st
             except Exception as err:  # the bar is no reason to stop the queue's workers
                 if not warned:
                     tqdm.write(f"progress: cannot read the runs' episodes ({first_line(err)})")
-                    warned.append(err)
+                    warned = True
         hours = sum(seconds.get(k, 0.0) for k in finished) / 3600
         hours += (
             sum(f * seconds.get(k, 0.0) for k, f in fractions.items() if k not in finished) / 3600
