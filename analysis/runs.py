@@ -57,7 +57,7 @@ SCORE_KEY = {"coin": "train/reward", "recipe": "recipe/win", "door": "door/succe
 
 RATE_KEY = tracking.INTERVAL_RATE_KEY
 """Each log interval's training episodes per second: as the trainer logs it, else derived
-from ``perf/wall_s`` (:func:`somlab.tracking.interval_rates`). The logged
+from ``perf/wall_s`` (:func:`somlab.tracking.interval_rate_curve`). The logged
 ``perf/episodes_per_s`` is the mean since the process started the phase, which a pause of
 the queue (SIGSTOP, to run CI on a quiet machine) drags down for the rest of the sitting."""
 
@@ -248,16 +248,17 @@ def histories(runs: pd.DataFrame, keys: Iterable[str]) -> Histories:
 
 def _history(run_id: str, key: str) -> tuple[np.ndarray, np.ndarray] | None:
     """(episode counts, values) of one metric of one run, one value per episode count (the
-    last logged wins), ascending; None when the run never logged it. :data:`RATE_KEY`, for
-    a run logged before the trainer logged it, is derived from its wall-clock points."""
-    long = current_source().metric_history([run_id], [key])
-    if long.empty and key == RATE_KEY:
-        wall = _history(run_id, tracking.WALL_KEY)
-        rates = [] if wall is None else tracking.interval_rates(*wall)
+    last logged wins), ascending; None when the run never logged it. :data:`RATE_KEY` is
+    :func:`somlab.tracking.interval_rate_curve`: logged, else derived from the run's
+    wall-clock points."""
+    if key == RATE_KEY:
+        long = current_source().metric_history([run_id], [RATE_KEY, tracking.WALL_KEY])
+        rates = tracking.interval_rate_curve(long)
         if not rates:
             return None
         steps, values = zip(*rates, strict=True)
         return np.array(steps, dtype=float), np.array(values, dtype=float)
+    long = current_source().metric_history([run_id], [key])
     if long.empty:
         return None
     long = long.drop_duplicates("step", keep="last").sort_values("step", kind="stable")

@@ -711,19 +711,32 @@ def interval_rates(steps, wall_s) -> list[tuple[float, float]]:
     return out
 
 
+def interval_rate_curve(history) -> list[tuple[float, float]]:
+    """``(episode count, episodes per second)`` of each log interval of a training run, from
+    its metric history (a frame with columns key, step and value, in logged order): its
+    :data:`INTERVAL_RATE_KEY` points where it logged them, else :func:`interval_rates` of its
+    :data:`WALL_KEY` points. One point per episode count (a step logged again after a
+    continuation from a checkpoint: the later point counts), ascending. Both the ETA
+    (:func:`training_rate`) and the report's per-episode cost read a run's rate from here."""
+
+    def last(key):
+        rows = history[history.key == key].drop_duplicates("step", keep="last")
+        return rows.sort_values("step", kind="stable")
+
+    rates = last(INTERVAL_RATE_KEY)
+    if len(rates):
+        return list(zip(rates.step.astype(float), rates.value.astype(float), strict=True))
+    wall = last(WALL_KEY)
+    return interval_rates(list(wall.step), list(wall.value))
+
+
 def training_rate(history) -> float | None:
-    """A training run's episodes per second, from its metric history (a frame with columns
-    key, step and value, in logged order): the median of its :data:`INTERVAL_RATE_KEY`
-    points where it logged them, else of :func:`interval_rates`; so that neither a pause
-    nor a continuation moves it. None when it logged neither."""
+    """A training run's episodes per second: the median over its
+    :func:`interval_rate_curve`, so that neither a pause nor a continuation moves it. None
+    when it logged neither key."""
     import statistics
 
-    rates = history[history.key == INTERVAL_RATE_KEY]
-    if len(rates):
-        return float(rates.value.median())
-    wall = history[history.key == WALL_KEY].drop_duplicates("step", keep="last")
-    wall = wall.sort_values("step", kind="stable")
-    found = [rate for _, rate in interval_rates(list(wall.step), list(wall.value))]
+    found = [rate for _, rate in interval_rate_curve(history)]
     return statistics.median(found) if found else None
 
 

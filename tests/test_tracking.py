@@ -172,7 +172,13 @@ def test_a_runs_rate_is_read_from_its_intervals_not_from_its_sittings_mean():
     read from them."""
     import pandas as pd
 
-    from somlab.tracking import INTERVAL_RATE_KEY, WALL_KEY, interval_rates, training_rate
+    from somlab.tracking import (
+        INTERVAL_RATE_KEY,
+        WALL_KEY,
+        interval_rate_curve,
+        interval_rates,
+        training_rate,
+    )
 
     steps = [100, 200, 300, 400, 500, 600]
     wall = [1.0, 2.0, 3.0, 503.0, 1.0, 2.0]  # 100 eps/s; a 499 s pause; resumed at 400
@@ -195,3 +201,8 @@ def test_a_runs_rate_is_read_from_its_intervals_not_from_its_sittings_mean():
     logged = pd.concat([history(WALL_KEY, wall), history(INTERVAL_RATE_KEY, [90.0] * 6)])
     assert training_rate(logged) == 90.0
     assert training_rate(history(WALL_KEY, [], at=[])) is None
+    # the logged rates, one per step too: a re-logged step's later value replaces the earlier
+    relogged = history(INTERVAL_RATE_KEY, [90.0, 90.0, 10.0, 80.0], at=[100, 200, 300, 300])
+    assert interval_rate_curve(relogged) == [(100.0, 90.0), (200.0, 90.0), (300.0, 80.0)]
+    assert training_rate(relogged) == 90.0
+    assert interval_rate_curve(history(WALL_KEY, wall)) == interval_rates(steps, wall)
