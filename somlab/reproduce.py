@@ -803,7 +803,7 @@ def running_fractions(profile: str, jobs: list[Job]) -> dict[str, float]:
 
     planned = {j.key: job_episodes(j) for j in jobs if j.kind == "train"}
     latest: dict[str, Any] = {}
-    for status in ("RUNNING", "KILLED"):
+    for status in ("RUNNING", "KILLED"):  # MLflow's search takes a list (IN) only for run_id
         runs = mlflow.search_runs(
             search_all_experiments=True,
             filter_string=f"attributes.status = '{status}' and tags.`somlab.profile` = '{profile}'",
