@@ -151,14 +151,15 @@ def no_data(ax: Axes, text: str = "no runs") -> None:
 
 
 def save(fig: Figure, name: str, out_dir: Path | str = DEFAULT_OUT) -> list[Path]:
-    """Writes ``<out_dir>/<name>.png`` (150 dpi) and ``.pdf``; returns both paths."""
+    """Writes ``<out_dir>/<name>.png`` (150 dpi) and ``.pdf`` (undated); returns both paths."""
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     paths = [out / f"{name}.png", out / f"{name}.pdf"]
     fig.savefig(paths[0], dpi=150)
     # the layout is solved once, for the PNG; the PDF keeps it (same inches, same points)
     fig.set_layout_engine("none")
-    fig.savefig(paths[1])
+    # no creation date: the same runs give the same bytes, so a committed PDF diffs clean
+    fig.savefig(paths[1], metadata={"CreationDate": None})
     return paths
 
 

@@ -7,7 +7,7 @@ import matplotlib
 matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 
-from analysis.plotting import draw_yardsticks  # noqa: E402
+from analysis.plotting import draw_yardsticks, save  # noqa: E402
 
 
 def test_equal_yardsticks_share_one_label():
@@ -17,3 +17,18 @@ def test_equal_yardsticks_share_one_label():
     plt.close(fig)
     assert len(ax.lines) == 3  # one line per player
     assert labels == {"random = greedy-own (0.00)", "greedy-both (1.00)"}
+
+
+def test_the_same_figure_saves_to_the_same_bytes(tmp_path):
+    """The PDF carries no creation date, so redrawing committed figures from the same runs
+    changes no file."""
+    drawn = []
+    for out in ("a", "b"):
+        fig, ax = plt.subplots()
+        ax.plot([0, 1], [1, 0])
+        drawn.append(save(fig, "line", tmp_path / out))
+        plt.close(fig)
+    (png_a, pdf_a), (png_b, pdf_b) = drawn
+    assert b"CreationDate" not in pdf_a.read_bytes()
+    assert pdf_a.read_bytes() == pdf_b.read_bytes()
+    assert png_a.read_bytes() == png_b.read_bytes()
