@@ -128,8 +128,15 @@ class ExportSource:
                 **_STRINGS,
                 **_EXACT_FLOATS,
             )
+            # read whole, not in chunks: the runs' tables are stacked, so a column holds
+            # several runs' kinds (a Coin run's bools beside a Door run's blanks), which
+            # _split_traces gives back per run; chunk-wise inference would only warn
             traces = pd.read_csv(
-                self.folder / TRACES_FILE, dtype={"run_id": str}, **_STRINGS, **_EXACT_FLOATS
+                self.folder / TRACES_FILE,
+                dtype={"run_id": str},
+                low_memory=False,
+                **_STRINGS,
+                **_EXACT_FLOATS,
             )
             self._traces = _split_traces(traces, self.manifest.get("eval_traces", {}))
         except (OSError, ValueError, KeyError) as err:  # gzip, CSV, dtype and kind errors
