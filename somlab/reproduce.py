@@ -574,7 +574,8 @@ def measure_throughput(
     jobs: list[Job], workers: int = 1, threads: int = 1, read_runs: bool = True
 ) -> Throughput:
     """The rates of every (game, model) of ``jobs``: the median over finished runs of each
-    run's rate (:func:`~somlab.tracking.training_rate`) where MLflow has them
+    run's rate (:func:`~somlab.tracking.training_rate`; runs at a main run's cost,
+    :func:`_costs_as_main_run`) where MLflow has them
     (``read_runs``), else a probe (:func:`probe_rate`)
     on ``threads`` threads. With several workers, the heaviest probed run is also timed
     ``workers`` times at once in as many processes, and the probed rates are scaled by the
@@ -584,6 +585,7 @@ def measure_throughput(
     rates: dict[tuple[str, str], float] = {}
     for game in ("coin", "recipe", "door") if read_runs else ():
         frame = tracking.runs_frame(game)
+        frame = frame[_costs_as_main_run(frame, game)] if len(frame) else frame
         if not len(frame):
             continue
         keys = [tracking.INTERVAL_RATE_KEY, tracking.WALL_KEY]
@@ -611,6 +613,29 @@ def measure_throughput(
         for pair in probed:
             rates[pair] *= out.side_by_side
     return out
+
+
+def _costs_as_main_run(frame, game: str):
+    """Which runs of ``frame`` (:func:`~somlab.tracking.runs_frame` of ``game``) train at a
+    main run's cost, so that their rates stand for a (game, model): SGD inference at the
+    game's default number of steps (a run without inference logs neither), no Optuna trial,
+    no ablation. SOM's cost depends on its steps and method (overnight Coin runs, episodes
+    per second: 727-874 at 1 step, 571-681 at 10, SOM-exact 775-794), so a (game, model)
+    median over the sweep's and SOM-exact's runs would cost the main runs too low."""
+    import pandas as pd
+
+    def column(name: str):
+        return frame[name] if name in frame else pd.Series(pd.NA, index=frame.index)
+
+    method = column("params.inference.method").fillna("sgd")
+    steps = pd.to_numeric(column("params.inference.num_steps"), errors="coerce").fillna(0)
+    steps = steps.where(steps > 0, NUM_STEPS_DEFAULT[game])
+    return (
+        (method == "sgd")
+        & (steps == NUM_STEPS_DEFAULT[game])
+        & column("tags.somlab.study").isna()
+        & column("tags.somlab.ablation").isna()
+    )
 
 
 def _stamp(stamps: list[float], metrics: dict[str, float], step: int) -> None:

@@ -189,3 +189,27 @@ def test_the_eta_reads_a_finished_runs_rate_from_its_intervals(somlab_home):
     measured = reproduce.measure_throughput(jobs, workers=1, read_runs=True)
     assert measured.rates == {("coin", "nom"): pytest.approx(100.0)}
     assert measured.busy == 0.0  # nothing was probed
+
+
+def test_the_eta_reads_a_models_rate_from_runs_at_its_main_runs_cost(somlab_home):
+    """SOM at 1 inference step, SOM-exact and an ablation run train faster than a main SOM
+    run: the ETA's rate for (coin, som) is read from the main run alone."""
+    from somlab import tracking
+    from somlab.config import apply_overrides
+
+    jobs = [j for j in reproduce.plan("smoke") if j.kind == "train" and j.game == "coin"]
+    jobs = [j for j in jobs if j.model == "som"][:1]
+    base = jobs[0].config()
+    others = [
+        ({"inference.num_steps": 1}, {"somlab.sweep": "ninf"}, 300.0),
+        ({"inference.method": "exact"}, {}, 200.0),
+        ({"game_options.frame": "absolute"}, {"somlab.ablation": "paper-frame-timing"}, 400.0),
+    ]
+    for over, tags, rate in [({}, {}, 100.0), *others]:
+        run = tracking.TrainingRun(apply_overrides(base, over), extra_tags=tags)
+        for step in (100, 200, 300):
+            run.log_metrics({tracking.WALL_KEY: step / rate}, step)
+        run.end()
+    measured = reproduce.measure_throughput(jobs, workers=1, read_runs=True)
+    assert measured.rates == {("coin", "som"): pytest.approx(100.0)}
+    assert measured.busy == 0.0  # nothing was probed
