@@ -585,7 +585,7 @@ def measure_throughput(
     rates: dict[tuple[str, str], float] = {}
     for game in ("coin", "recipe", "door") if read_runs else ():
         frame = tracking.runs_frame(game)
-        frame = frame[_costs_as_main_run(frame, game)] if len(frame) else frame
+        frame = frame[_costs_as_main_run(frame, game)]
         if not len(frame):
             continue
         keys = [tracking.INTERVAL_RATE_KEY, tracking.WALL_KEY]
@@ -812,10 +812,12 @@ def played_episodes(run_id: str) -> int:
     go on from the frozen phase's)."""
     from mlflow.tracking import MlflowClient
 
+    from somlab import tracking
+
     client = MlflowClient()
     return sum(
         max((m.step for m in client.get_metric_history(run_id, key)), default=0)
-        for key in ("pretrain/perf/wall_s", "perf/wall_s")
+        for key in (f"pretrain/{tracking.WALL_KEY}", tracking.WALL_KEY)
     )
 
 
