@@ -24,6 +24,10 @@ import numpy as np
 
 FINAL_FRACTION = 0.1
 MAX_GRID_POINTS = 400
+SLOPE_FRACTION = 0.2
+"""The share of a run's training episodes at its end over which :func:`end_slope` fits."""
+SLOPE_PER = 100_000
+"""Slopes are per this many episodes."""
 
 
 @dataclass
@@ -51,6 +55,34 @@ def final_value(values: Sequence[float] | np.ndarray) -> float:
         return math.nan
     k = max(1, math.ceil(FINAL_FRACTION * values.size))
     return float(values[-k:].mean())
+
+
+def end_slope(curve: RunCurve, fraction: float = SLOPE_FRACTION) -> float:
+    """The least-squares slope of ``curve`` over the last ``fraction`` of its episodes (the
+    points logged at episode counts of at least ``(1 - fraction) * last``), per
+    :data:`SLOPE_PER` episodes: how fast the run still moved when it stopped. NaN with
+    fewer than 3 such points."""
+    start = (1 - fraction) * curve.steps[-1]
+    keep = curve.steps >= start
+    if keep.sum() < 3:
+        return math.nan
+    x = curve.steps[keep].astype(float)
+    return float(np.polyfit(x, curve.values[keep].astype(float), 1)[0] * SLOPE_PER)
+
+
+def levels_at(curve: RunCurve, tolerance: float, fraction: float = SLOPE_FRACTION) -> int:
+    """The first logged episode count from which a moving mean of ``curve`` (over a window
+    of ``fraction / 2`` of its points) stays within ``tolerance`` of its final value
+    (:func:`final_value`) to the end: where it levelled off, as far as its budget shows."""
+    values = np.asarray(curve.values, dtype=float)
+    window = max(1, int(round(fraction / 2 * values.size)))
+    smooth = np.convolve(values, np.ones(window) / window, mode="full")[: values.size]
+    smooth[: window - 1] = np.cumsum(values[: window - 1]) / np.arange(1, window)
+    off = np.abs(smooth - final_value(values)) > tolerance
+    if not off.any():
+        return int(curve.steps[0])
+    last_off = int(np.nonzero(off)[0][-1])
+    return int(curve.steps[min(last_off + 1, values.size - 1)])
 
 
 def mean_of_curves(a: RunCurve, b: RunCurve) -> RunCurve:

@@ -59,9 +59,20 @@ class Profile:
     ninf_seeds: int | dict[str, int] = 0
     ablation_seeds: int = 0  # seeds of SOM and NOM on Coin per entry of ABLATIONS (0 = none)
     exact_seeds: int = 0  # seeds of SOM-exact on Coin (inference.method = "exact"; 0 = none)
+    # {game: {model: n}}: a model's main-run seeds or episodes where they differ from the
+    # game's (Coin's TOG levels off long before the others; IPP and SPP get fewer seeds)
+    model_seeds: dict[str, dict[str, int]] = field(default_factory=dict)
+    model_episodes: dict[str, dict[str, int]] = field(default_factory=dict)
+    ninf_episodes: dict[str, int] = field(default_factory=dict)  # the sweep's; absent: the game's
+    ablation_episodes: int = 0  # the ablation's Coin runs (0 = Coin's budget)
 
-    def seeds_of(self, game: str) -> int:
-        return self.seeds[game] if isinstance(self.seeds, dict) else self.seeds
+    def seeds_of(self, game: str, model: str = "") -> int:
+        n = self.model_seeds.get(game, {}).get(model, 0)
+        return n or (self.seeds[game] if isinstance(self.seeds, dict) else self.seeds)
+
+    def episodes_of(self, game: str, model: str = "") -> int:
+        """A main run's budget: the model's own where the profile gives one, else the game's."""
+        return self.model_episodes.get(game, {}).get(model) or self.episodes[game]
 
     def ninf_seeds_of(self, game: str) -> int:
         n = self.ninf_seeds.get(game, 0) if isinstance(self.ninf_seeds, dict) else self.ninf_seeds
@@ -87,10 +98,15 @@ PROFILES: dict[str, Profile] = {
     # learning curves of docs/DECISIONS.md ("Budgets of the overnight profile").
     "overnight": Profile(
         seeds={"coin": 3, "recipe": 2, "door": 2},
-        episodes={"coin": 700_000, "recipe": 100_000, "door": 500_000},
+        episodes={"coin": 3_000_000, "recipe": 50_000, "door": 400_000},
         eval_episodes=1000,
-        ninf_seeds={"coin": 2, "recipe": 1, "door": 1},
+        game_overrides={"recipe": {"train.recipe_pretrain_episodes": 120_000}},
+        model_seeds={"coin": {"ipp": 2, "spp": 2}},
+        model_episodes={"coin": {"tog": 1_000_000}},
+        ninf_seeds={"coin": 1, "recipe": 1, "door": 1},
+        ninf_episodes={"coin": 2_000_000},
         ablation_seeds=2,  # issue #16: SOM and NOM, 2 seeds, the paper's frame and timing
+        ablation_episodes=700_000,
         exact_seeds=2,
         overrides={"train.log_every": 10_240, "train.checkpoint_every": 51_200},
     ),
@@ -160,7 +176,7 @@ def plan(profile_name: str, games: tuple[str, ...] = ()) -> list[Job]:
     prof = PROFILES[profile_name]
     jobs: list[Job] = []
 
-    def add_train(game, model, opponent, seed, extra=(), tags=(), learned=True):
+    def add_train(game, model, opponent, seed, extra=(), tags=(), learned=True, episodes=0):
         over = dict(prof.overrides)
         if learned:
             over.update(prof.game_overrides.get(game, {}))
@@ -178,7 +194,8 @@ def plan(profile_name: str, games: tuple[str, ...] = ()) -> list[Job]:
         name = f"{model}-vs-{opponent}" if opponent else model
         suffix = "".join(f"-{k.split('.')[-1]}{v}" for k, v in extra)
         key = f"{game}/{name}{suffix}/s{seed}"
-        episodes = prof.episodes[game] if learned else prof.yardstick_episodes
+        if not learned:
+            episodes = prof.yardstick_episodes
         jobs.append(
             Job(
                 key,
@@ -187,7 +204,7 @@ def plan(profile_name: str, games: tuple[str, ...] = ()) -> list[Job]:
                 model,
                 opponent if opponent != model else "",
                 seed,
-                episodes,
+                episodes or prof.episodes_of(game, model),
                 tuple(sorted(over.items())),
                 tuple(tags),
             )
@@ -198,33 +215,58 @@ def plan(profile_name: str, games: tuple[str, ...] = ()) -> list[Job]:
         for name in YARDSTICKS[game]:
             add_train(game, name, "", 0, learned=False, tags=(("somlab.protocol", "yardstick"),))
     ninf_tag = (("somlab.sweep", "ninf"),)
-    # The queue's order: the slowest game first, then the main runs before the sweep, and the
-    # seeds of one model next to each other (with two workers they train side by side);
-    # SOM-exact's seeds follow SOM's on Coin.
-    for game in ("door", "recipe", "coin"):
+    # The queue's order: the longest runs first, so that the night does not end on one long
+    # run with a worker idle: Coin's main runs (SOM and NOM seed by seed, so that each seed's
+    # pair trains side by side and the paired comparison grows with every finished seed;
+    # then SOM-exact, SPP, IPP, TOG), then Door's and Recipe's, the seeds of one model next
+    # to each other; then the sweep and the ablation.
+    coin_order = ["som", "nom"]
+    coin_order += [m for m in MODELS if m not in coin_order]
+    for seed in range(max(prof.seeds_of("coin", m) for m in coin_order[:2])):
+        for model in coin_order[:2]:
+            if seed < prof.seeds_of("coin", model):
+                add_train("coin", model, "", seed, tags=ninf_tag if model == "som" else ())
+    for seed in range(prof.exact_seeds):  # the best inference SOM's network allows
+        add_train("coin", "som", "", seed, (("inference.method", "exact"),))
+    for model in ("spp", "ipp", "tog"):
+        for seed in range(prof.seeds_of("coin", model)):
+            add_train("coin", model, "", seed)
+    for game in ("door", "recipe"):
         if game == "recipe":
             pairs = [*RECIPE_PAIRS, *((m, m) for m in MODELS)]
         else:
             pairs = [(m, "") for m in MODELS]
         for model, opponent in pairs:
             swept = model == "som" and opponent in ("", "nom")
-            for seed in range(prof.seeds_of(game)):
+            for seed in range(prof.seeds_of(game, model)):
                 add_train(game, model, opponent, seed, tags=ninf_tag if swept else ())
-            if game == "coin" and model == "som":
-                # SOM-exact beside SOM: the best inference SOM's network allows
-                for seed in range(prof.exact_seeds):
-                    add_train("coin", "som", "", seed, (("inference.method", "exact"),))
     for game, opponent in (("coin", ""), ("door", ""), ("recipe", "nom")):
         for steps in NINF_STEPS:
             if steps == NUM_STEPS_DEFAULT[game]:
                 continue  # the main SOM runs are the points at the game's default
             for seed in range(prof.ninf_seeds_of(game)):
                 extra = (("inference.num_steps", steps),)
-                add_train(game, "som", opponent, seed, extra, ninf_tag)
+                add_train(
+                    game,
+                    "som",
+                    opponent,
+                    seed,
+                    extra,
+                    ninf_tag,
+                    episodes=prof.ninf_episodes.get(game, 0),
+                )
     for name, extra in ABLATIONS.items():
         for model in ("som", "nom"):
             for seed in range(prof.ablation_seeds):
-                add_train("coin", model, "", seed, extra, (("somlab.ablation", name),))
+                add_train(
+                    "coin",
+                    model,
+                    "",
+                    seed,
+                    extra,
+                    (("somlab.ablation", name),),
+                    episodes=prof.ablation_episodes,
+                )
     for job in list(jobs):
         ablation = dict(job.tags).get("somlab.ablation")
         if job.model == "som" and "num_steps" not in job.key and not ablation:

@@ -121,17 +121,24 @@ def test_overnight_covers_the_seeds_sweep_and_ablation_it_promises():
     main = [j for j in main if "somlab.ablation" not in dict(j.tags)]
     exact = [j for j in main if dict(j.overrides).get("inference.method") == "exact"]
     assert sorted((j.game, j.model, j.seed, j.episodes) for j in exact) == [
-        ("coin", "som", 0, 700_000),
-        ("coin", "som", 1, 700_000),
+        ("coin", "som", 0, 3_000_000),
+        ("coin", "som", 1, 3_000_000),
     ]  # SOM-exact beside SOM (issue #19), at SOM's budget
     main = [j for j in main if j not in exact]
-    for game, seeds in (("coin", 3), ("recipe", 2), ("door", 2)):
+    coin = {(j.model, j.seed): j.episodes for j in main if j.game == "coin"}
+    # issue #28: SOM and NOM to the paper's 3M on 3 seeds, IPP and SPP on 2, TOG to 1M
+    assert coin == {
+        **{(m, s): 3_000_000 for m in ("som", "nom") for s in range(3)},
+        **{(m, s): 3_000_000 for m in ("ipp", "spp") for s in range(2)},
+        **{("tog", s): 1_000_000 for s in range(3)},
+    }
+    for game, seeds in (("recipe", 2), ("door", 2)):
         assert {j.seed for j in main if j.game == game} == set(range(seeds)), game
         per_setting = 10 if game == "recipe" else 5  # Recipe: 5 pairings + 5 same-type pairs
         assert len([j for j in main if j.game == game]) == per_setting * seeds, game
         assert {j.episodes for j in main if j.game == game} == {prof.episodes[game]}
     sweep = [j for j in train if "inference.num_steps" in dict(j.overrides)]
-    assert len([j for j in sweep if j.game == "coin"]) == 3 * 2  # 1, 5, 20 steps; 2 seeds
+    assert len([j for j in sweep if j.game == "coin"]) == 3  # 1, 5, 20 steps; 1 seed
     assert len([j for j in sweep if j.game == "door"]) == 3
     ablation = [j for j in train if dict(j.tags).get("somlab.ablation")]
     assert sorted((j.model, j.seed) for j in ablation) == [
@@ -150,9 +157,18 @@ def test_overnight_covers_the_seeds_sweep_and_ablation_it_promises():
     # the 1000-episode evaluations: every main SOM run, no sweep point, no ablation
     evals = {j.source for j in jobs if j.kind == "eval"}
     assert evals == {j.key for j in main + exact if j.model == "som"}
-    # the queue's order: Door's main runs first, the seeds of one model side by side
+    # the queue's order: Coin's SOM and NOM first, seed by seed, then SOM-exact
     learned = [j.key for j in jobs if j.kind == "train" and not j.config().is_scripted]
-    assert learned[:4] == ["door/som/s0", "door/som/s1", "door/tog/s0", "door/tog/s1"]
+    assert learned[:8] == [
+        "coin/som/s0",
+        "coin/nom/s0",
+        "coin/som/s1",
+        "coin/nom/s1",
+        "coin/som/s2",
+        "coin/nom/s2",
+        "coin/som-methodexact/s0",
+        "coin/som-methodexact/s1",
+    ]
     keys = [j.key for j in jobs]
     assert len(keys) == len(set(keys))
 
@@ -165,19 +181,24 @@ def test_a_part_of_the_protocol_is_every_job_of_its_games_and_nothing_else():
     assert all(j.source in {p.key for p in part} for j in part if j.kind == "eval")
 
 
-def test_a_recipe_runs_eta_counts_its_pre_training_at_the_configs_default():
-    """The overnight profile leaves Recipe's pre-training at the config's default (150k
-    episodes, more than the 100k of its adversarial phase): the ETA must count it."""
+def test_a_recipe_runs_eta_counts_its_pre_training():
+    """A Recipe run plays its pre-training before its adversarial episodes: the ETA counts
+    both, at the profile's pre-training where it sets one and the config's default where it
+    does not."""
+    import dataclasses
+
     from somlab.config import RunConfig
-    from somlab.reproduce import job_episodes, job_seconds
+    from somlab.reproduce import Job, job_episodes, job_seconds
 
     default = RunConfig().train.recipe_pretrain_episodes
     assert default > 0
     jobs = {j.key: j for j in plan("overnight")}
     som = jobs["recipe/som-vs-nom/s0"]
-    assert "train.recipe_pretrain_episodes" not in dict(som.overrides)
-    assert job_episodes(som) == 100_000 + default
-    assert job_episodes(jobs["coin/som/s0"]) == 700_000
+    assert dict(som.overrides)["train.recipe_pretrain_episodes"] == 120_000
+    assert job_episodes(som) == 50_000 + 120_000
+    bare = dataclasses.replace(som, overrides=(("train.log_every", 10_240),))
+    assert isinstance(bare, Job) and job_episodes(bare) == 50_000 + default
+    assert job_episodes(jobs["coin/som/s0"]) == 3_000_000
     assert job_episodes(jobs["eval/recipe/som-vs-nom/s0"]) == 1000  # no pre-training
     paper = {j.key: j for j in plan("paper")}["recipe/som-vs-nom/s0"]
     assert job_episodes(paper) == 1_000_000 + 500_000 + 100_000  # the profile's own phases
@@ -185,7 +206,7 @@ def test_a_recipe_runs_eta_counts_its_pre_training_at_the_configs_default():
     assert job_episodes(yardstick) == 10_000
     assert yardstick.config().train.recipe_pretrain_episodes == 0
     rate = {("recipe", "som"): 100.0}
-    assert job_seconds(som, rate) == pytest.approx((100_000 + default) / 100.0, abs=10)
+    assert job_seconds(bare, rate) == pytest.approx((50_000 + default) / 100.0, abs=10)
 
 
 def test_makespan_plays_the_queue_in_order_on_the_workers():
