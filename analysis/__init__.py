@@ -26,8 +26,9 @@ from analysis import (
     inference_steps,
     recipe_win,
 )
+from analysis.claims import measure_claims
 from analysis.plotting import DEFAULT_OUT, DrawResult, Missing, result_missing, result_paths
-from analysis.report import measure_claims, write_report
+from analysis.report import write_report
 from analysis.runs import snapshot
 from analysis.source import MlflowSource, RunSource, use_source
 

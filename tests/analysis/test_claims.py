@@ -13,9 +13,13 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from analysis import claims as groups
 from analysis import report
-from analysis.report import ABLATION, Claim, Derived, Measurements, measure_claims, write_report
-from analysis.runs import MAIN_NUM_STEPS, snapshot
+from analysis.claims import ABLATION, Claim, Derived, Measurements, measure_claims
+from analysis.claims.base import derive
+from analysis.report import write_report
+from analysis.runs import MAIN_NUM_STEPS, MODELS, snapshot
+from analysis.stats import Final
 from tests.analysis.test_figures import (  # noqa: F401  (template_db is a fixture)
     STEP,
     Logged,
@@ -82,7 +86,7 @@ def test_som_collects_fewer_other_than_self_and_baselines_more_self_than_other(r
     runs.log("coin", "som", coin__self=2.0, coin__other=1.4, coin__neither=0.6)
     for b in BASELINES:
         runs.log("coin", b, coin__self=2.0, coin__other=0.7, coin__neither=0.68)
-    claims = claims_of(report.coin_claims)
+    claims = claims_of(groups.coin_claims)
     som, base = claims["coin-som-other-neither"], claims["coin-baselines-other-neither"]
     assert som.verdict == "holds" and base.verdict == "holds"
     assert som.values["som/(Self − Other) / larger"].value == pytest.approx(0.6 / 2.0)
@@ -91,7 +95,7 @@ def test_som_collects_fewer_other_than_self_and_baselines_more_self_than_other(r
     # SOM picks up about as many Other as Self (TOG's strategy); NOM hardly prefers Self
     runs.log("coin", "som", coin__self=2.0, coin__other=1.9, coin__neither=0.6)
     runs.log("coin", "nom", coin__self=0.75, coin__other=0.7, coin__neither=0.68)
-    claims = claims_of(report.coin_claims)
+    claims = claims_of(groups.coin_claims)
     som, base = claims["coin-som-other-neither"], claims["coin-baselines-other-neither"]
     assert som.checks == {"Other clearly > Neither": True, "Other clearly < Self": False}
     assert som.verdict == "does not hold"
@@ -104,13 +108,13 @@ def test_prediction_accuracy_of_ipp_and_spp_is_about_half(runs):
     for model in ("ipp", "spp"):
         for seed in (0, 1):
             runs.log("coin", model, seed, pred__action_acc=0.48 + 0.04 * seed)
-    c = claims_of(report.coin_claims)["coin-prediction-accuracy"]
+    c = claims_of(groups.coin_claims)["coin-prediction-accuracy"]
     assert c.verdict == "holds"
     assert c.values["spp/action prediction accuracy"].mean == pytest.approx(0.50)
     assert c.values["spp/action prediction accuracy"].std == pytest.approx(0.04 / np.sqrt(2))
 
     runs.log("coin", "spp", 1, pred__action_acc=0.9)  # seed 1 again: SPP predicts too well
-    c = claims_of(report.coin_claims)["coin-prediction-accuracy"]
+    c = claims_of(groups.coin_claims)["coin-prediction-accuracy"]
     assert c.checks == {"IPP ≈ 50%": True, "SPP ≈ 50%": False}
     assert c.verdict == "does not hold"
 
@@ -127,7 +131,7 @@ def test_accuracy_levels_when_other_coins_part_from_neither(runs):
     rising = [0.40, 0.47, 0.54, 0.61, 0.68] + [0.76] * 6  # at its level from episode 6000
     for seed in (0, 1):
         som_coin(runs, seed, rising, [0.62] * 5 + [1.4] * 6)  # clearly > 0.6 from 6000
-    c = claims_of(report.coin_claims)["coin-accuracy-with-separation"]
+    c = claims_of(groups.coin_claims)["coin-accuracy-with-separation"]
     assert c.verdict == "holds", c.checks
     assert c.values["som/episode accuracy levels"].value == 6 * STEP
     assert c.values["som/episode Other separates from Neither"].value == 6 * STEP
@@ -137,7 +141,7 @@ def test_accuracy_levels_when_other_coins_part_from_neither(runs):
     slow = [0.30 + 0.045 * k for k in range(11)]
     for seed in (0, 1):
         som_coin(runs, seed, slow, [1.4] * 11)
-    c = claims_of(report.coin_claims)["coin-accuracy-with-separation"]
+    c = claims_of(groups.coin_claims)["coin-accuracy-with-separation"]
     assert c.values["som/episode Other separates from Neither"].value == STEP
     assert c.values["som/episode accuracy levels"].value == 10 * STEP
     assert c.checks == {"SOM separates Other from Neither": True, "the two coincide": False}
@@ -146,7 +150,7 @@ def test_accuracy_levels_when_other_coins_part_from_neither(runs):
     # SOM never separates: Other stays about as many as Neither
     for seed in (0, 1):
         som_coin(runs, seed, rising, [0.65] * 11)
-    c = claims_of(report.coin_claims)["coin-accuracy-with-separation"]
+    c = claims_of(groups.coin_claims)["coin-accuracy-with-separation"]
     assert c.checks == {"SOM separates Other from Neither": False}
     assert c.verdict == "does not hold"
 
@@ -155,19 +159,19 @@ def test_accuracy_levels_when_other_coins_part_from_neither(runs):
 
 
 def test_pretraining_crafts_at_least_about_ninety_percent(runs):
-    for model in report.MODELS:
+    for model in MODELS:
         runs.log("recipe", model, pretrain__recipe__win=0.92, pretrain__recipe__win_opponent=0.88)
-    c = claims_of(report.recipe_claims)["recipe-pretrain-crafting"]
+    c = claims_of(groups.recipe_claims)["recipe-pretrain-crafting"]
     assert c.verdict == "holds"
     assert c.values["nom-vs-nom/pre-training crafting"].mean == pytest.approx(0.90)
 
     # crafting more often than the paper's agents is learning the simpler task too
     runs.log("recipe", "tog", pretrain__recipe__win=0.99, pretrain__recipe__win_opponent=0.98)
-    c = claims_of(report.recipe_claims)["recipe-pretrain-crafting"]
+    c = claims_of(groups.recipe_claims)["recipe-pretrain-crafting"]
     assert c.checks["TOG ≥ 85%"] is True and c.verdict == "holds"
 
     runs.log("recipe", "ipp", pretrain__recipe__win=0.5, pretrain__recipe__win_opponent=0.6)
-    c = claims_of(report.recipe_claims)["recipe-pretrain-crafting"]
+    c = claims_of(groups.recipe_claims)["recipe-pretrain-crafting"]
     assert c.checks["IPP ≥ 85%"] is False and c.checks["NOM ≥ 85%"] is True
     assert c.verdict == "does not hold"
 
@@ -175,14 +179,14 @@ def test_pretraining_crafts_at_least_about_ninety_percent(runs):
 def test_baselines_win_fifteen_to_twenty_percent_against_som(runs):
     for b in BASELINES:
         runs.log("recipe", "som", opponent=b, recipe__win=0.78, recipe__win_opponent=0.18)
-    claims = claims_of(report.recipe_claims)
+    claims = claims_of(groups.recipe_claims)
     assert claims["recipe-baselines-win-little"].verdict == "holds"
     assert claims["recipe-som-wins"].verdict == "holds"
     assert claims["recipe-baselines-win-little"].values["som-vs-spp/spp"].mean == 0.18
 
     # IPP in slot 0 now (a later run of the pairing in the other slot order is pooled)
     runs.log("recipe", "ipp", 1, opponent="som", recipe__win=0.45, recipe__win_opponent=0.5)
-    claims = claims_of(report.recipe_claims)
+    claims = claims_of(groups.recipe_claims)
     c = claims["recipe-baselines-win-little"]
     assert c.values["som-vs-ipp/ipp"].mean == pytest.approx((0.18 + 0.45) / 2)
     assert c.checks["IPP vs SOM in range"] is False
@@ -204,14 +208,14 @@ def margins_store(runs: Logger, door: dict[str, float], coin_spp: float = 9.0) -
 def test_door_margin_is_smaller_than_in_coin_and_recipe_and_slight_over_spp(runs):
     # NOM beats IPP and SPP on Door: no matter, the comparison is across games
     margins_store(runs, {"som": 0.8, "ipp": 0.7, "spp": 0.72, "nom": 0.79})
-    c = claims_of(report.door_claims)["door-smaller-margin"]
+    c = claims_of(groups.door_claims)["door-smaller-margin"]
     assert c.verdict == "holds", c.checks
     assert c.values["door/margin over spp"].value == pytest.approx((0.8 - 0.72) / 0.8)
     assert c.values["coin/margin over ipp"].value == pytest.approx((12 - 8.5) / 12)
     assert c.values["recipe/margin over spp"].value == pytest.approx((0.77 - 0.2) / 0.77)
 
     runs.log("door", "ipp", door__success=0.2)  # Door's margin over IPP the largest of all
-    c = claims_of(report.door_claims)["door-smaller-margin"]
+    c = claims_of(groups.door_claims)["door-smaller-margin"]
     assert c.checks["margin over IPP: Door < Coin"] is False
     assert c.checks["margin over IPP: Door < Recipe"] is False
     assert c.checks["Door: SOM beats SPP only slightly"] is True
@@ -221,7 +225,7 @@ def test_door_margin_is_smaller_than_in_coin_and_recipe_and_slight_over_spp(runs
     runs.log("door", "ipp", door__success=0.7)
     runs.log("door", "spp", door__success=0.6)
     runs.log("coin", "spp", train__reward=6.0)
-    c = claims_of(report.door_claims)["door-smaller-margin"]
+    c = claims_of(groups.door_claims)["door-smaller-margin"]
     assert c.values["door/margin over spp"].value == pytest.approx(0.25)
     assert c.checks["margin over SPP: Door < Coin"] is True  # Coin's is 0.5
     assert c.checks["Door: SOM beats SPP only slightly"] is False
@@ -239,7 +243,7 @@ def test_door_accuracy_spreads_most_over_seeds(runs):
     runs.log("recipe", "som", 0, opponent="spp", som__inference_acc=0.1)  # 1 seed: left out
     runs.log("door", "som", 0, som__inference_acc=[0.2, 0.4, 0.6])
     runs.log("door", "som", 1, som__inference_acc=[0.5, 0.7, 0.8])
-    c = claims_of(report.inference_claims)["inference-door-spread"]
+    c = claims_of(groups.inference_claims)["inference-door-spread"]
     assert c.verdict == "holds", (c.checks, c.missing)
     spread = np.mean(np.std([[0.2, 0.4, 0.6], [0.5, 0.7, 0.8]], axis=0, ddof=1))
     assert c.values["door/SOM/spread"].value == pytest.approx(spread)
@@ -248,7 +252,7 @@ def test_door_accuracy_spreads_most_over_seeds(runs):
     assert c.notes == ["recipe/SOM vs SPP left out: 1 seed (a spread needs 2)."]
 
     runs.log("door", "som", 1, som__inference_acc=[0.2, 0.4, 0.605])  # the seeds agree
-    c = claims_of(report.inference_claims)["inference-door-spread"]
+    c = claims_of(groups.inference_claims)["inference-door-spread"]
     assert c.checks == {"Door > coin/SOM": False, "Door > recipe/SOM vs NOM": False}
     assert c.verdict == "does not hold"
 
@@ -261,14 +265,14 @@ def test_goals_are_inferred_in_seventy_to_eighty_percent_of_eval_episodes(runs):
     }
     for game, source in sources.items():
         log_eval(runs.logged, game, source, game, [1, 2, 3, -1] * 5)  # 15 of 20: 75%
-    c = claims_of(report.inference_claims)["inference-inferred-fraction"]
+    c = claims_of(groups.inference_claims)["inference-inferred-fraction"]
     assert c.verdict == "holds"
     assert c.values["coin/inferred"].value == pytest.approx(0.75)
     assert c.values["coin/inferred"].detail["total"] == 20
 
     # a second evaluation of the Coin run, pooled with the first, where few goals are inferred
     log_eval(runs.logged, "coin-2", sources["coin"], "coin", [-1, -1, -1, 2] * 5)
-    c = claims_of(report.inference_claims)["inference-inferred-fraction"]
+    c = claims_of(groups.inference_claims)["inference-inferred-fraction"]
     assert c.values["coin/inferred"].value == pytest.approx(20 / 40)
     assert c.checks == {"coin in range": False, "recipe in range": True, "door in range": True}
     assert c.verdict == "does not hold"
@@ -300,28 +304,28 @@ def sweep_store(runs: Logger, coin: dict[int, float], acc: float = 0.6, all_game
 
 def test_inference_steps_gain_the_papers_six_point_nine_and_under_point_45_percent(runs):
     sweep_store(runs, {1: 10.0, 5: 10.69, 10: 12.0, 20: 12.04}, all_games=False)
-    c = claims_of(report.ninf_claims)["ninf-threshold"]
+    c = claims_of(groups.ninf_claims)["ninf-threshold"]
     assert c.verdict == "holds", c.checks
     assert c.values["coin/gain/1-5"].value == pytest.approx(0.069)
     assert c.values["coin/gain/10-20"].value == pytest.approx(0.04 / 12)
 
     # +1.7% from 10 to 20: below a quarter of 6.9% (the old check), above the paper's 0.45%
     runs.log("coin", "som", num_steps=20, tags=NINF, train__reward=12.2, som__inference_acc=0.8)
-    c = claims_of(report.ninf_claims)["ninf-threshold"]
+    c = claims_of(groups.ninf_claims)["ninf-threshold"]
     assert c.checks == {"Coin: gain 1→5 ≈ 6.9%": True, "Coin: gain 10→20 < 0.45%": False}
     assert c.verdict == "does not hold"
 
     # 10→20 as before; +20% from 1 to 5: the right sign, not the paper's size
     runs.log("coin", "som", num_steps=20, tags=NINF, train__reward=12.04, som__inference_acc=0.8)
     runs.log("coin", "som", num_steps=5, tags=NINF, train__reward=12.0, som__inference_acc=0.7)
-    c = claims_of(report.ninf_claims)["ninf-threshold"]
+    c = claims_of(groups.ninf_claims)["ninf-threshold"]
     assert c.checks == {"Coin: gain 1→5 ≈ 6.9%": False, "Coin: gain 10→20 < 0.45%": True}
     assert c.verdict == "does not hold"
 
 
 def test_score_and_accuracy_rise_with_the_inference_steps(runs):
     sweep_store(runs, {1: 10.0, 5: 10.69, 10: 12.0, 20: 12.04})
-    claims = claims_of(report.ninf_claims)
+    claims = claims_of(groups.ninf_claims)
     assert claims["ninf-score-rises"].verdict == "holds"
     assert claims["ninf-accuracy-rises"].verdict == "holds"
     assert claims["ninf-accuracy-rises"].values["door/accuracy/20"].mean == pytest.approx(0.8)
@@ -333,7 +337,7 @@ def test_score_and_accuracy_rise_with_the_inference_steps(runs):
             "recipe", "som", opponent="nom", num_steps=n, tags=NINF, recipe__win=win,
             recipe__win_opponent=0.3, som__inference_acc=0.8,
         )  # fmt: skip
-    claims = claims_of(report.ninf_claims)
+    claims = claims_of(groups.ninf_claims)
     acc, score = claims["ninf-accuracy-rises"], claims["ninf-score-rises"]
     assert acc.checks["door: most steps > fewest"] is False
     assert acc.checks["coin: most steps > fewest"] is True
@@ -351,12 +355,12 @@ def test_som_trains_slower_than_the_baselines(runs):
     for game in ("coin", "recipe", "door"):
         for model in ("som", *BASELINES):
             runs.log(game, model, perf__wall_s=wall_s(10.0 if model == "som" else 50.0))
-    c = claims_of(report.time_claims)["som-slower"]
+    c = claims_of(groups.time_claims)["som-slower"]
     assert c.verdict == "holds"
     assert len(c.checks) == 9
 
     runs.log("door", "som", perf__wall_s=wall_s(80.0))
-    c = claims_of(report.time_claims)["som-slower"]
+    c = claims_of(groups.time_claims)["som-slower"]
     assert not c.checks["Door: SOM slower than NOM"]
     assert c.checks["Coin: SOM slower than NOM"]
     assert c.verdict == "does not hold"
@@ -364,7 +368,7 @@ def test_som_trains_slower_than_the_baselines(runs):
 
     runs.log("door", "som", perf__wall_s=wall_s(20.0))
     runs.log("door", "spp", perf__wall_s=wall_s(5.0))  # only SPP slower than SOM
-    c = claims_of(report.time_claims)["som-slower"]
+    c = claims_of(groups.time_claims)["som-slower"]
     assert [name for name, ok in c.checks.items() if not ok] == ["Door: SOM slower than SPP"]
     assert any("Only the checks against SPP fail" in note for note in c.notes), c.notes
 
@@ -375,13 +379,13 @@ def test_a_pause_of_the_queue_does_not_make_a_run_slow(runs):
     for model in ("som", *BASELINES):
         runs.log("coin", model, perf__wall_s=wall_s(10.0 if model == "som" else 50.0))
     runs.log("coin", "nom", perf__wall_s=wall_s(50.0, pause_s=10_000))
-    c = claims_of(report.time_claims)["som-slower"]
+    c = claims_of(groups.time_claims)["som-slower"]
     assert c.values["coin/nom/episodes per s"].mean == pytest.approx(50.0)
     assert c.checks["Coin: SOM slower than NOM"]
     # a run that logged its intervals' own rates (as the trainer does) is read
     # from them: the median, 40, not the final window's 0.1
     runs.log("coin", "nom", perf__interval_episodes_per_s=[40.0, 40.0, 0.1])
-    c = claims_of(report.time_claims)["som-slower"]
+    c = claims_of(groups.time_claims)["som-slower"]
     assert c.values["coin/nom/episodes per s"].mean == pytest.approx(40.0)
 
 
@@ -394,7 +398,7 @@ def test_coin_needs_a_clear_margin_and_door_only_a_higher_mean(runs):
     for model, score in {"som": 10.5, "nom": 10.0, "ipp": 8.0, "spp": 8.0}.items():
         runs.log("coin", model, train__reward=score)
         runs.log("door", model, door__success=score / 20)
-    coin = claims_of(report.coin_claims)["coin-som-beats-baselines"]
+    coin = claims_of(groups.coin_claims)["coin-som-beats-baselines"]
     assert coin.checks == {
         "SOM clearly > NOM": False,
         "SOM clearly > IPP": True,  # (10.5 − 8) / 10.5 = 24%
@@ -402,7 +406,7 @@ def test_coin_needs_a_clear_margin_and_door_only_a_higher_mean(runs):
     }
     assert coin.values["margin over nom"].value == pytest.approx(0.5 / 10.5)
     assert coin.verdict == "does not hold"
-    door = claims_of(report.door_claims)["door-som-beats-baselines"]
+    door = claims_of(groups.door_claims)["door-som-beats-baselines"]
     assert door.checks == {"SOM > NOM": True, "SOM > IPP": True, "SOM > SPP": True}
 
 
@@ -478,8 +482,8 @@ def test_every_claim_row_gives_paper_measured_std_seeds_and_episodes(runs, tmp_p
     assert "reward/som: *highest of the four* → 10.500 ± 0.707<br>" in rows[0]
     assert rows[0].endswith("| 2 | 3,000 |")
     c = Claim("x", "A claim.", "How.", checks={"a > b": True})
-    c.add("a", report.Final(np.array([1.0, 3.0]), [0, 1], ["a0", "a1"], [10, 10]), "2", "")
-    c.add("b", report.Final(np.array([0.5]), [0], ["b0"], [20]), "|x|", "%")
+    c.add("a", Final(np.array([1.0, 3.0]), [0, 1], ["a0", "a1"], [10, 10]), "2", "")
+    c.add("b", Final(np.array([0.5]), [0], ["b0"], [20]), "|x|", "%")
     assert report._summary_row(c) == (
         "| A claim. | holds | a: *2* → 2.000 ± 1.414<br>b: *\\|x\\|* → 50.0% ± — | 1–2 | 10–20 |"
     )
@@ -487,14 +491,14 @@ def test_every_claim_row_gives_paper_measured_std_seeds_and_episodes(runs, tmp_p
 
 
 def test_derived_values_come_from_the_means_and_their_spread_from_each_seed():
-    a = report.Final(np.array([1.0, 3.0]), [0, 1], ["a0", "a1"], [10, 10])
-    b = report.Final(np.array([2.0, 2.0]), [0, 1], ["b0", "b1"], [10, 20])
-    d = report.derive(lambda x, y: x - y, a, b)
+    a = Final(np.array([1.0, 3.0]), [0, 1], ["a0", "a1"], [10, 10])
+    b = Final(np.array([2.0, 2.0]), [0, 1], ["b0", "b1"], [10, 20])
+    d = derive(lambda x, y: x - y, a, b)
     assert isinstance(d, Derived)
     assert d.value == 0.0 and d.per_seed == {0: -1.0, 1: 1.0}
     assert d.std == pytest.approx(np.std([-1.0, 1.0], ddof=1))
     assert d.episodes == [10, 10, 10, 20] and d.seeds == [0, 1]
     # two runs of one seed (both slot orders of a Recipe pairing): no seed-by-seed values
-    c = report.Final(np.array([1.0, 2.0]), [0, 0], ["c0", "c1"], [10, 10])
-    assert report.derive(lambda x, y: x - y, c, b).per_seed == {}
-    assert np.isnan(report.derive(lambda x, y: x - y, c, b).std)
+    c = Final(np.array([1.0, 2.0]), [0, 0], ["c0", "c1"], [10, 10])
+    assert derive(lambda x, y: x - y, c, b).per_seed == {}
+    assert np.isnan(derive(lambda x, y: x - y, c, b).std)

@@ -1,0 +1,392 @@
+"""What every claim is made of: the tolerances that turn the paper's words into checks, the
+measured and derived quantities, the :class:`Claim` and its verdict, and the
+:class:`Measurements` the claim groups read (analysis/claims/ has one module per group)."""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+import pandas as pd
+
+from analysis import inference_steps
+from analysis.plotting import GAME_TITLE
+from analysis.runs import (
+    LABEL,
+    MAIN_NUM_STEPS,
+    RATE_KEY,
+    SCORE_KEY,
+    curves_of,
+    eval_traces,
+    histories,
+    missing_metric,
+    missing_model,
+    missing_pair,
+    pair_curves,
+    runs_of,
+    train_runs,
+)
+from analysis.stats import (
+    FINAL_FRACTION,
+    Final,
+    RunCurve,
+    final_value,
+    finals,
+)
+
+ABOUT_EQUAL = 0.15
+"""Two quantities are "about as many" when they differ by less than 15% of the larger; one is
+"clearly more" (or the other "not as many") when it exceeds the other by at least that much,
+and "slightly more" when it exceeds it by less."""
+FEW = 0.25
+""""Few Neither coins": at most a quarter of the Self coins."""
+RANGE_SLACK = 0.05
+"""A stated range "about 75–80%" is checked as [75 − 5, 80 + 5]%; "about 50%" as [45, 55]%."""
+TIE = 0.05
+"""Two win fractions "tie" when they differ by at most 5 points."""
+CLEAR_MARGIN = 0.10
+""""Beats clearly": wins by at least 10 points more."""
+WITHIN_5_TARGET = 0.80
+"""The paper: 80% of correct inferences within the first five steps (checked with the slack)."""
+PAPER_GAIN_1_5 = 0.069
+"""Figure 7 text: "from 1 to 5 translates into a performance gain of 6.9% on the Coin game"."""
+PAPER_GAIN_10_20 = 0.0045
+"""Figure 7 text: "from 10 to 20 only translates into less than 0.45% performance gain"."""
+GAIN_SLACK = 0.03
+"""The 6.9% gain is checked as [6.9 − 3, 6.9 + 3]%."""
+LEVEL_FRACTION = 0.9
+"""A curve "reaches its level" at the first episode from which it stays above 90% of its rise
+from its first logged point to its final value."""
+COINCIDE = 0.2
+"""Two moments of training "coincide" when they are at most 20% of the training episodes
+apart (the paper: both at about 2M episodes)."""
+BASELINES = ("nom", "ipp", "spp")
+ABLATION = "paper-frame-timing"
+"""The ablation of somlab/reproduce.py's ``ABLATIONS``: SOM and NOM on Coin with
+``game_options.frame=absolute`` and ``game_options.coin_reward_timing=end``."""
+PAPER_SETTING = "the paper's absolute frame and Coin reward paid at the end"
+DEFAULT_SETTING = "somlab's defaults (egocentric frame, incremental Coin reward)"
+
+# ----------------------------------------------------------------------------- quantities
+
+
+@dataclass
+class Derived:
+    """A quantity computed from measured ones. ``value`` (from the inputs' means, or from the
+    pooled evaluation episodes) is what checks use; ``per_seed`` holds the same quantity
+    computed seed by seed where the inputs pair by seed (one run per seed), for the std."""
+
+    value: float
+    seeds: list[int]
+    """The seeds of the inputs (all of them)."""
+    episodes: list[int]
+    """The inputs' last logged episode counts (traces: the training budget of the runs)."""
+    per_seed: dict[int, float] = field(default_factory=dict)
+    detail: dict[str, Any] = field(default_factory=dict)
+    """Extra numbers for report.json (counts of evaluation episodes, run ids, ...)."""
+    note: str = ""
+    """Shown beside the value in REPORT.md."""
+
+    @property
+    def mean(self) -> float:
+        return self.value
+
+    @property
+    def std(self) -> float:
+        good = [v for v in self.per_seed.values() if math.isfinite(v)]
+        return float(np.std(good, ddof=1)) if len(good) > 1 else math.nan
+
+    def to_dict(self) -> dict[str, Any]:
+        return {
+            "mean": self.value,
+            "std": self.std,
+            "n_seeds": len(self.seeds),
+            "seeds": list(self.seeds),
+            "per_seed": {str(s): v for s, v in self.per_seed.items()},
+            "episodes": [min(self.episodes), max(self.episodes)] if self.episodes else [],
+            **self.detail,
+        }
+
+
+def derive(fn: Callable[..., float], *inputs: Final) -> Derived:
+    """``fn`` of the inputs' means; per seed where every input has one run per seed."""
+    value = fn(*(x.mean for x in inputs))
+    by_seed = [dict(zip(x.seeds, x.values.tolist(), strict=True)) for x in inputs]
+    per_seed: dict[int, float] = {}
+    if all(len(d) == len(x.seeds) for d, x in zip(by_seed, inputs, strict=True)):
+        common = set.intersection(*(set(d) for d in by_seed))
+        per_seed = {s: fn(*(d[s] for d in by_seed)) for s in sorted(common)}
+    seeds = sorted(set().union(*(x.seeds for x in inputs)))
+    episodes = [e for x in inputs for e in x.episodes]
+    return Derived(value, seeds, episodes, per_seed)
+
+
+def rel_diff(a: float, b: float) -> float:
+    """|a − b| relative to the larger magnitude (0 when both are 0)."""
+    scale = max(abs(a), abs(b))
+    return abs(a - b) / scale if scale else 0.0
+
+
+def rel_margin(a: float, b: float) -> float:
+    """(a − b) relative to the larger magnitude (0 when both are 0): the signed
+    :func:`rel_diff`, comparable across games whatever their units."""
+    scale = max(abs(a), abs(b))
+    return (a - b) / scale if scale else 0.0
+
+
+def gain(lo: float, hi: float) -> float:
+    """The relative gain from ``lo`` to ``hi``: (hi − lo) / |lo| (nan when lo is 0)."""
+    return (hi - lo) / abs(lo) if lo else math.nan
+
+
+def in_range(x: float, lo: float, hi: float) -> bool:
+    return lo - RANGE_SLACK <= x <= hi + RANGE_SLACK
+
+
+def finite(*xs: float) -> bool:
+    return all(isinstance(x, int | float) and math.isfinite(x) for x in xs)
+
+
+FINAL_TEXT = (
+    f"final = the mean of each run's last {FINAL_FRACTION:.0%} of logged points (at least "
+    "one), then the mean over seeds"
+)
+
+
+# ----------------------------------------------------------------------------- claims
+
+
+@dataclass
+class Claim:
+    id: str
+    claim: str
+    """The paper's statement (SPEC §6)."""
+    measurement: str
+    """What is measured and how the check is made."""
+    quote: str = ""
+    """The paper's sentence, verbatim (paper.tex), with where it stands."""
+    values: dict[str, Any] = field(default_factory=dict)
+    """Quantities by name: :class:`Final` or :class:`Derived`."""
+    paper: dict[str, str] = field(default_factory=dict)
+    """The paper's value of each quantity (its words where it gives no number)."""
+    units: dict[str, str] = field(default_factory=dict)
+    """How a quantity is shown: "" (a number), "%" (a fraction as a percentage), "+%" (a
+    relative change), "ep" (episodes)."""
+    checks: dict[str, bool] = field(default_factory=dict)
+    missing: list[str] = field(default_factory=list)
+    notes: list[str] = field(default_factory=list)
+    """Lines under the claim (what the ablation says about it)."""
+    ablation: Claim | None = None
+    """The same claim measured on the ablation's runs (only where some check could be)."""
+    table: list[dict[str, Any]] = field(default_factory=list)
+    """The ablation's SOM-vs-NOM rows at equal episodes (one claim carries them)."""
+
+    def add(self, name: str, value: Final | Derived, paper: str, unit: str = "") -> None:
+        self.values[name] = value
+        self.paper[name] = paper
+        self.units[name] = unit
+
+    @property
+    def verdict(self) -> str:
+        return verdict(self.checks, self.missing)
+
+    def to_dict(self) -> dict[str, Any]:
+        out = {
+            "id": self.id,
+            "claim": self.claim,
+            "quote": self.quote,
+            "measurement": self.measurement,
+            "values": _jsonable(self.values),
+            "paper": dict(self.paper),
+            "checks": {name: bool(ok) for name, ok in self.checks.items()},
+            "missing": list(self.missing),
+            "notes": list(self.notes),
+            "verdict": self.verdict,
+        }
+        if self.ablation is not None:
+            a = self.ablation
+            out["ablation"] = {
+                "name": ABLATION,
+                "values": _jsonable(a.values),
+                "checks": {name: bool(ok) for name, ok in a.checks.items()},
+                "missing": list(a.missing),
+            }
+        if self.table:
+            out["ablation_table"] = _jsonable(self.table)
+        return out
+
+
+def main_steps() -> str:
+    return ", ".join(f"{GAME_TITLE[g]} {n}" for g, n in MAIN_NUM_STEPS.items())
+
+
+def verdict(checks: dict[str, bool], missing: list[str]) -> str:
+    if not all(checks.values()):
+        return "does not hold"
+    if missing or not checks:
+        return f"no data (missing: {'; '.join(missing) or 'everything'})"
+    return "holds"
+
+
+def _jsonable(value: Any) -> Any:
+    if isinstance(value, Final | Derived):
+        return _jsonable(value.to_dict())
+    if isinstance(value, dict):
+        return {str(k): _jsonable(v) for k, v in value.items()}
+    if isinstance(value, list | tuple):
+        return [_jsonable(v) for v in value]
+    if isinstance(value, float) and not math.isfinite(value):
+        return None
+    if hasattr(value, "item"):  # numpy scalars
+        return _jsonable(value.item())
+    return value
+
+
+# ----------------------------------------------------------------------------- measuring
+
+PRETRAIN_KEYS = ("pretrain/recipe/win", "pretrain/recipe/win_opponent")
+PRED_KEY = "pred/action_acc"
+ACC_KEY = "som/inference_acc"
+T_INF_KEY = "som/t_inf_mean"  # per logged point: the mean t_inf of the inferred episodes
+
+
+class PerGame(dict):
+    """``{game: value}`` read on first use (a claim group reads only the games it needs)."""
+
+    def __init__(self, load: Callable[[str], Any]) -> None:
+        super().__init__()
+        self._load = load
+
+    def __missing__(self, game: str) -> Any:
+        self[game] = self._load(game)
+        return self[game]
+
+
+HISTORY_KEYS = {
+    "coin": ["train/reward", "coin/self", "coin/other", "coin/neither", PRED_KEY],
+    "recipe": ["recipe/win", "recipe/win_opponent", *PRETRAIN_KEYS],
+    "door": ["door/success"],
+}
+RUN_COLUMNS = ["run_id", "model", "opponent", "seed", "num_steps", "episodes", "frozen"]
+
+
+class Measurements:
+    """Everything the claims need, read once from the run source (each game on first use):
+    the main runs, or (``ablation``) the Coin runs tagged ``somlab.ablation`` = ``ablation``
+    (no eval traces, no sweep; the ablation trains Coin only)."""
+
+    def __init__(self, ablation: str | None = None) -> None:
+        self.ablation = ablation
+        self.runs: dict[str, pd.DataFrame] = PerGame(self._runs)
+        self.cache: dict[str, dict[tuple[str, str], RunCurve]] = PerGame(
+            lambda game: histories(
+                self.runs[game], [*HISTORY_KEYS[game], ACC_KEY, T_INF_KEY, RATE_KEY]
+            )
+        )
+        if ablation is None:
+            self.traces = PerGame(eval_traces)
+            self.sweeps = PerGame(inference_steps.sweep)
+        else:  # the protocol neither evaluates nor sweeps the ablation's runs
+            self.traces = PerGame(lambda g: (pd.DataFrame(), [f"{g}: ablation: no eval traces"]))
+            self.sweeps = PerGame(lambda g: ({}, [f"{g}: ablation: no sweep"]))
+
+    def _runs(self, game: str) -> pd.DataFrame:
+        if self.ablation is not None and game != "coin":
+            return pd.DataFrame(columns=RUN_COLUMNS)
+        return train_runs(game, ablation=self.ablation)
+
+    def final(
+        self, game: str, model: str, key: str, of: Callable[[np.ndarray], float] = final_value
+    ) -> tuple[Final | None, list[str]]:
+        """Final ``key`` of ``model`` playing itself (or the value ``of`` its points), or
+        the reason it is missing."""
+        rows = runs_of(self.runs[game], model)
+        if rows.empty:
+            return None, [missing_model(game, model)]
+        found = finals(curves_of(rows, key, self.cache[game]), of)
+        if found is None:
+            return None, [missing_metric(game, f"model {model}", key)]
+        return found, []
+
+    def pair(self, a: str, b: str) -> tuple[Final | None, Final | None, list[str]]:
+        """Recipe: final win fractions of player a and player b in pairing a–b."""
+        wins_a, wins_b = pair_curves(self.runs["recipe"], a, b, self.cache["recipe"])
+        if not wins_a:
+            return None, None, [missing_pair(a, b)]
+        return finals(wins_a), finals(wins_b), []
+
+
+def finals_of(
+    m: Measurements,
+    game: str,
+    models: tuple[str, ...],
+    key: str,
+    of: Callable[[np.ndarray], float] = final_value,
+) -> tuple[dict[str, Final], list[str]]:
+    out, missing = {}, []
+    for model in models:
+        found, lacking = m.final(game, model, key, of)
+        missing += lacking
+        if found is not None:
+            out[model] = found
+    return out, missing
+
+
+SOM_BEATS_BASELINES = {
+    "coin": (
+        "coin-som-beats-baselines",
+        "Coin: SOM earns clearly more reward than NOM, IPP and SPP.",
+        "§4.2 (Coin Game): “Our model clearly outperforms all the baselines on this task.”",
+        ("reward", ""),
+        ABOUT_EQUAL,
+    ),
+    "door": (
+        "door-som-beats-baselines",
+        "Door: SOM beats NOM, IPP and SPP.",
+        "§4.4 (Door Game): “While our model is still able to outperform the three "
+        "baselines”; Figure 4: “On average, SOM performs better than all the baselines.”",
+        ("success", "%"),
+        0.0,
+    ),
+}
+"""The games where the paper says SOM beats the baselines: the claim's id, the paper's
+statement and sentence, the name and unit of the score in the report, and the margin SOM
+needs (relative to the larger score): on Coin the paper says "clearly" (the report's
+"clearly more", :data:`ABOUT_EQUAL`); on Door it says only that SOM outperforms them."""
+
+
+def som_beats_baselines(m: Measurements, game: str) -> Claim:
+    """The claim that SOM beats NOM, IPP and SPP on ``game`` (:data:`SOM_BEATS_BASELINES`):
+    each model's final score (:data:`analysis.runs.SCORE_KEY`), and a check per baseline
+    that SOM's mean is above it, by the game's margin where the paper says "clearly"."""
+    claim_id, statement, quote, (name, unit), margin = SOM_BEATS_BASELINES[game]
+    key = SCORE_KEY[game]
+    scores, lacking = finals_of(m, game, ("som", *BASELINES), key)
+    how = (
+        f"check (SOM − baseline) / the larger >= {margin:.0%} (“clearly”) for each baseline"
+        if margin
+        else "check SOM's mean > each baseline's mean"
+    )
+    c = Claim(
+        claim_id,
+        statement,
+        f"Final {key} ({FINAL_TEXT}) of each model; {how}.",
+        quote=quote,
+        missing=lacking,
+    )
+    for k, v in scores.items():
+        c.add(f"{name}/{k}", v, "highest of the four" if k == "som" else "< SOM", unit)
+    if "som" in scores:
+        for b in BASELINES:
+            if b not in scores:
+                continue
+            if margin:
+                over = derive(rel_margin, scores["som"], scores[b])
+                c.add(f"margin over {b}", over, f"≥ {margin:.0%} (“clearly”)", "%")
+                c.checks[f"SOM clearly > {LABEL[b]}"] = over.value >= margin
+            else:
+                c.checks[f"SOM > {LABEL[b]}"] = scores["som"].mean > scores[b].mean
+    return c
