@@ -7,6 +7,7 @@ HOST    := 127.0.0.1
 PORT    := 5000
 DASHBOARD_PORT := 8080
 PG_PORT := 5433
+PG_ALLOW :=
 # make reproduce-paper: the overnight profile (ETA 11.5 h here with 2 workers; its run to
 # the end took 13.1 h, docs/results/overnight); PROFILE=paper is the paper's scale (its dry
 # run says how many workers finish it in 24 h)
@@ -56,9 +57,10 @@ dashboard: $(STAMP)
 
 # PostgreSQL (the queue and the tracking store) and an MLflow tracking server serving the
 # artifacts, for workers on several machines; in the foreground, Ctrl-C stops both
-# (tools/servers.sh; PORT, PG_PORT and HOST as for make ui)
+# (tools/servers.sh; PORT, PG_PORT and HOST as for make ui; PG_ALLOW: networks let in to
+# PostgreSQL with the password, README "Many machines")
 servers: $(STAMP)
-	HOST=$(HOST) PORT=$(PORT) PG_PORT=$(PG_PORT) bash tools/servers.sh
+	HOST=$(HOST) PORT=$(PORT) PG_PORT=$(PG_PORT) PG_ALLOW=$(PG_ALLOW) bash tools/servers.sh
 
 reproduce-paper: $(STAMP)
 	$(BIN)/somlab reproduce --profile $(PROFILE) --workers $(WORKERS)

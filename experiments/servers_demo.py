@@ -122,6 +122,7 @@ def main() -> int:
     servers = Servers(env, args.dir / "servers.out")
     servers.start()
     somlab = [sys.executable, "-m", "somlab.cli"]
+    os.environ["PGPASSFILE"] = str(args.dir / "servers" / "pgpass")  # make servers' password
     worker_env = dict(os.environ, MLFLOW_TRACKING_URI=uri, OMP_NUM_THREADS="1")
     home = args.dir / "queue"
     home.mkdir()

@@ -176,6 +176,20 @@ class _QueueOnlyJournalStorage(JournalStorage):
         return super().create_new_trial(study_id, template_trial)
 
 
+PASSWORD_FILE = "servers/pgpass"
+"""Where ``make servers`` keeps PostgreSQL's password (under ``$SOMLAB_HOME``), and so where
+a worker looks for it unless ``PGPASSFILE`` names another libpq password file."""
+
+
+def use_password_file() -> None:
+    """Points libpq at ``$SOMLAB_HOME/servers/pgpass`` when ``PGPASSFILE`` is unset and that
+    file exists: a worker beside ``make servers`` (or given a copy of its password file)
+    logs in with no password in its URL. A password in the URL wins over the file."""
+    path = os.path.join(os.environ.get("SOMLAB_HOME", os.getcwd()), PASSWORD_FILE)
+    if "PGPASSFILE" not in os.environ and os.path.isfile(path):
+        os.environ["PGPASSFILE"] = path
+
+
 def open_storage(
     url: str,
     heartbeat_interval: int = 60,
@@ -194,6 +208,7 @@ def open_storage(
     from optuna.storages.journal import JournalFileBackend
 
     if "://" in url:
+        use_password_file()
         rdb = _QueueOnlyRDBStorage if queue_only else _ReconnectingRDBStorage
         return rdb(
             url,
