@@ -7,6 +7,7 @@ Overrides use the same dotted names: ``--set train.lr=3e-4 --set inference.num_s
 from __future__ import annotations
 
 import dataclasses
+import decimal
 import json
 import math
 from dataclasses import asdict, dataclass, field, fields
@@ -421,10 +422,7 @@ def _parse_value(text: str, current: Any, name: str) -> Any:
         raise ConfigError(f"{name} expects true or false, got {text!r}")
     try:
         if isinstance(current, int):
-            as_float = float(text)
-            if not as_float.is_integer():
-                raise ValueError
-            return int(as_float)
+            return _parse_int(text)
         if isinstance(current, float):
             return float(text)
     except ValueError:
@@ -432,6 +430,23 @@ def _parse_value(text: str, current: Any, name: str) -> Any:
             f"{name} expects a value of type {type(current).__name__}, got {text!r}"
         ) from None
     return text
+
+
+def _parse_int(text: str) -> int:
+    """An integer written as one (``9007199254740993``, ``-3``, ``1_000``) or in decimal
+    notation with an integer value (``1e6``, ``16.0``), exactly: no float in between,
+    which would round anything beyond 2**53. ValueError otherwise, or beyond 100 digits."""
+    try:
+        return int(text)
+    except ValueError:
+        pass
+    try:
+        number = decimal.Decimal(text.strip())
+    except decimal.InvalidOperation:
+        raise ValueError(text) from None
+    if not number.is_finite() or number.adjusted() > 100 or number != number.to_integral_value():
+        raise ValueError(text)
+    return int(number)
 
 
 def _check_type(value: Any, current: Any, name: str) -> Any:

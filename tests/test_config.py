@@ -386,3 +386,18 @@ def test_from_dict_fills_defaults_and_rejects_unknown_fields():
         RunConfig.from_dict({"train": {"nope": 1}})
     with pytest.raises(ConfigError, match="chess"):
         RunConfig.from_dict({"game": "chess"})
+
+
+@pytest.mark.parametrize(
+    ("text", "value"),
+    [("9007199254740993", 9007199254740993), ("0", 0), ("1_000", 1000), ("1e6", 10**6)],
+)
+def test_integers_parse_exactly_with_no_float_in_between(text, value):
+    config = apply_overrides(RunConfig(game="coin", model="nom"), [f"seed={text}"])
+    assert config.seed == value and type(config.seed) is int  # 2**53 + 1 is not rounded
+
+
+@pytest.mark.parametrize("text", ["1.5", "nan", "inf", "1e1000", "0x10", ""])
+def test_a_non_integer_or_absurd_integer_is_refused(text):
+    with pytest.raises(ConfigError, match="seed expects a value of type int"):
+        apply_overrides(RunConfig(game="coin", model="nom"), [f"seed={text}"])
