@@ -17,7 +17,7 @@ from typing import Any, NoReturn
 
 from somlab.config import GAME_NAMES, ConfigError, RunConfig, apply_overrides
 from somlab.outbox import ServerAway
-from somlab.stop import StopRequest
+from somlab.stop import Stopped, StopRequest
 
 EXIT_USAGE = 2
 DEFAULT_EPISODES = 100_000
@@ -142,6 +142,9 @@ def cmd_train(args: argparse.Namespace) -> int:
     except ServerAway as err:
         print(f"somlab: {err}", file=sys.stderr)
         return 1
+    except tracking.DiskFull as err:
+        print(f"somlab: run {started[0]} failed: {err}", file=sys.stderr)
+        return 1
     summary = ", ".join(f"{k}={v:.3f}" for k, v in metrics.items() if not k.startswith("perf"))
     print(f"final: {summary}")
     print(f"run id: {run_id}")
@@ -238,6 +241,8 @@ def cmd_reproduce(args: argparse.Namespace) -> int:
         _fail(f"unknown profile {args.profile!r}; choose one of {', '.join(reproduce.PROFILES)}")
     if args.workers < 0:
         _fail(f"--workers must be >= 0, got {args.workers}")
+    if args.probe_budget is not None and args.probe_budget < 0:
+        _fail(f"--probe-budget must be >= 0 seconds, got {args.probe_budget}")
     games = tuple(g for g in args.games.split(",") if g)
     unknown = [g for g in games if g not in GAME_NAMES]
     if unknown:
@@ -251,6 +256,7 @@ def cmd_reproduce(args: argparse.Namespace) -> int:
         args.figures_dir,
         args.stop,
         games,
+        args.probe_budget,
     )
     if not args.dry_run and not out.get("queued"):
         import analysis
@@ -367,7 +373,7 @@ def cmd_export(args: argparse.Namespace) -> int:
     from somlab.tracking import StoreError
 
     try:
-        manifest = export_runs(args.out)
+        manifest = export_runs(args.out, keep_personal=args.keep_personal)
     except (ExportError, StoreError) as err:
         _fail(str(err))
     counts = manifest["counts"]
@@ -539,6 +545,14 @@ def parser() -> argparse.ArgumentParser:
         default=None,
         help="where figures and REPORT.md go (default $SOMLAB_HOME/figures/<profile>)",
     )
+    r.add_argument(
+        "--probe-budget",
+        type=float,
+        default=None,
+        metavar="S",
+        help="seconds the throughput probe may take in all (default 60); models it has no "
+        "time for take the overnight run's rates, and the ETA says so",
+    )
     r.set_defaults(func=cmd_reproduce)
 
     st = sub.add_parser(
@@ -612,6 +626,12 @@ def parser() -> argparse.ArgumentParser:
         "beside and renamed into place, so a failure leaves it as it was.",
     )
     x.add_argument("--out", required=True, metavar="DIR", help="the export folder to write")
+    x.add_argument(
+        "--keep-personal",
+        action="store_true",
+        help="keep user names, host names and absolute paths (tags mlflow.user, somlab.host, "
+        "mlflow.source.*, the store's folder), which are left out by default",
+    )
     x.set_defaults(func=cmd_export)
     return p
 
@@ -683,8 +703,18 @@ def main(argv: list[str] | None = None) -> int:
     # a stopped run is checkpointed and marked KILLED; the caller's handlers come back after
     handler = _stop_handler(args.stop)
     previous = {s: signal.signal(s, handler) for s in (signal.SIGTERM, signal.SIGINT)}
+    from somlab.tracking import RunBusy, StoreError
+
     try:
         return args.func(args)
+    except (StoreError, RunBusy) as err:  # a store that cannot be used; a run another holds
+        _fail(str(err))
+    except ServerAway as err:  # a tracking server away for longer than the outage limit
+        print(f"somlab: {err}", file=sys.stderr)
+        return 1
+    except Stopped as stopped:  # a stop that saved what it could says what
+        print(f"somlab: {stopped}", file=sys.stderr)
+        return 130
     except KeyboardInterrupt:
         print("somlab: interrupted; the run was checkpointed and marked KILLED", file=sys.stderr)
         return 130

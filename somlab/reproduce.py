@@ -19,6 +19,7 @@ import itertools
 import os
 import statistics
 import time
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from functools import partial
 from typing import Any
@@ -438,15 +439,27 @@ def work(
     heartbeat_interval: int = 60,
     grace_period: int = 180,
     stop: Any = None,
+    on_job: Callable[[bool], None] | None = None,
 ) -> int:
     """One worker (:func:`somlab.queue.drain`): runs the profile's queued jobs until none is
     waiting or running; returns how many it ran. An evaluation whose training run another
     worker has waits for it; one whose training run is still queued goes back to the end of
-    the queue. Any number of workers, on any machines sharing the storage, may run."""
+    the queue. Any number of workers, on any machines sharing the storage, may run.
+
+    ``stop`` (a :class:`~somlab.stop.StopRequest`) stops a training job after its current
+    batch (checkpointed, KILLED, its ticket FAIL so that a restart continues it first); set
+    between jobs, it stops before the next one. Either way :class:`~somlab.stop.Stopped`
+    is raised, saying which job it stopped, and Optuna's per-trial failure warning (with
+    the KeyboardInterrupt's traceback) is not printed. ``on_job(True)`` is called as a
+    job starts and ``on_job(False)`` as it ends (a worker's signal handler reads it)."""
+    import optuna
     import torch
+
+    from somlab.stop import Stopped, StopRequest
 
     if threads:
         torch.set_num_threads(threads)
+    stop = stop if stop is not None else StopRequest()
     jobs = {j.key: j for j in plan(profile)}
     storage = queue.open_storage(
         storage_url,
@@ -461,6 +474,14 @@ def work(
         from tqdm.auto import tqdm
 
         bar = tqdm(total=0, unit="ep", unit_scale=True, dynamic_ncols=True, leave=False)
+    current: list[str] = []  # the job being run, for the stop's message
+
+    def interrupted(raising: bool = True) -> None:
+        # The trial ends FAIL (a restart puts it first); Optuna's warning of that would
+        # print the interrupt's traceback.
+        optuna.logging.set_verbosity(optuna.logging.ERROR)
+        if raising:
+            raise KeyboardInterrupt("stop requested")
 
     def objective(trial) -> float:
         key = trial.user_attrs[JOB]
@@ -469,10 +490,14 @@ def work(
         # The key is the ticket's user attribute, not a param: a param's value space (every
         # key of the plan) could not change, and a later version's plan may add jobs.
         queue.mark_worker(trial)
+        if stop.is_set():  # asked during the last job, which ran to its end: this ticket
+            interrupted()  # goes to the restart (FAIL, first)
         job = jobs[key]
         if job.kind == "eval":  # wait for its training run if another worker has it
             while job.source not in finished_run_ids(study) and _in_progress(study, job.source):
-                time.sleep(5)
+                if stop.is_set():
+                    interrupted()
+                time.sleep(1)
             if job.source not in finished_run_ids(study):
                 # Its training run is still queued (e.g. re-queued after its worker died,
                 # behind this eval): waiting here could deadlock every worker.
@@ -480,19 +505,89 @@ def work(
                 raise HandBack(key)
         if bar is not None:
             bar.set_description(job.key)
+        current[:] = [key]
+        if on_job is not None:
+            on_job(True)
         try:
             run_id = run_job(job, finished_run_ids(study), bar, profile, stop)
         except ServerAway:  # checkpointed: queued again, a retry continues the run
             queue.retry(study, queue.stored(study, trial), JOB)
             raise
+        except KeyboardInterrupt:
+            interrupted(raising=False)
+            raise
+        finally:
+            if on_job is not None:
+                on_job(False)
         trial.set_user_attr("run_id", run_id)
+        current.clear()
         return 0.0
 
     try:
         return queue.drain(study, objective, JOB, "://" in storage_url, catch=(HandBack,))
+    except KeyboardInterrupt:
+        optuna.logging.set_verbosity(optuna.logging.WARNING)
+        what = f"{current[0]} stopped (a restart continues it)" if current else "no job running"
+        raise Stopped(f"worker stopped: {what}") from None
     finally:
         if bar is not None:
             bar.close()
+
+
+STOPPED_EXIT = 130
+"""The exit status of a worker process that a stop ended (128 + SIGINT, as a shell's)."""
+
+
+def _worker_process(profile: str, storage_url: str, threads: int) -> None:
+    """A worker process of ``reproduce --workers N``: :func:`work` with its own stop.
+
+    It starts with SIGINT ignored (the parent ignores it while starting its workers), so a
+    terminal's Ctrl-C, which reaches the whole process group, is the parent's to handle:
+    the parent sends each worker one SIGTERM. The first SIGTERM stops a training job after
+    its current batch (checkpointed), an evaluation or a yardstick after it ends (seconds),
+    and a worker waiting for a ticket at once; a second stops at once. The worker gets
+    SIGTERM too when its parent dies (Linux), so none outlives it. A stop prints nothing:
+    the parent says what was saved."""
+    import signal
+    import sys
+
+    from somlab.stop import StopRequest
+
+    _die_with_parent()
+    stop = StopRequest()
+    state = {"signals": 0, "in_job": False}
+
+    def on_term(signum: int, frame: Any) -> None:
+        state["signals"] += 1
+        if state["signals"] == 1 and stop.request():
+            return  # a trainer stops after its current batch
+        if state["signals"] == 1 and state["in_job"]:
+            stop.set()  # the job ends (or its trainer's first batch does), then the worker
+            return
+        raise KeyboardInterrupt(f"signal {signum}")
+
+    signal.signal(signal.SIGTERM, on_term)
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+
+    def progress(flag: bool) -> None:
+        state["in_job"] = flag
+
+    try:
+        work(profile, storage_url, threads, False, stop=stop, on_job=progress)
+    except KeyboardInterrupt:  # Stopped included: the parent reads what was saved
+        sys.exit(STOPPED_EXIT)
+
+
+def _die_with_parent() -> None:
+    """Asks Linux to send this process SIGTERM when its parent dies (prctl
+    PR_SET_PDEATHSIG); elsewhere nothing."""
+    import ctypes
+    import signal
+
+    try:
+        ctypes.CDLL("libc.so.6", use_errno=True).prctl(1, int(signal.SIGTERM), 0, 0, 0)
+    except (OSError, AttributeError):
+        pass
 
 
 def job_episodes(job: Job) -> int:
@@ -555,12 +650,90 @@ def describe(
 @dataclass
 class Throughput:
     """What the ETA stands on: episodes per second per (game, model) for one worker, the
-    largest share of the CPUs other processes took while probing, and the measured slowdown
-    of a worker when ``workers`` of them run at once (1.0 = none)."""
+    largest share of the CPUs other processes took while probing, the measured slowdown
+    of a worker when ``workers`` of them run at once (1.0 = none or not measured), and
+    where each rate came from: ``read`` (finished runs), ``probed``, ``short`` (probed with
+    fewer batches than :data:`PROBE_BATCHES`, the budget spent) and ``assumed``
+    (:data:`REFERENCE_RATES`, no time left to probe)."""
 
     rates: dict[tuple[str, str], float]
     busy: float = 0.0
     side_by_side: float = 1.0
+    read: list[tuple[str, str]] = field(default_factory=list)
+    probed: list[tuple[str, str]] = field(default_factory=list)
+    short: list[tuple[str, str]] = field(default_factory=list)
+    assumed: list[tuple[str, str]] = field(default_factory=list)
+    side_by_side_measured: bool = False
+    seconds: float = 0.0
+    budget_s: float = 0.0
+
+    def notes(self, workers: int) -> list[str]:
+        """The lines under the ETA that say what it stands on."""
+        from somlab.cpu import BUSY_LIMIT
+
+        if not self.rates:
+            return ["(no throughput measured: assuming 100 episodes/s)"]
+        lines = [
+            f"(rates: {len(self.read)} from finished runs, {len(self.probed)} probed in "
+            f"{self.seconds:.0f} s, {len(self.assumed)} assumed)"
+        ]
+        if self.short:
+            lines.append(
+                f"the {self.budget_s:.0f} s probe budget left {len(self.short)} probe(s) with "
+                f"fewer than {PROBE_BATCHES} timed batches"
+            )
+        if self.assumed:
+            names = ", ".join(f"{g} {m}" for g, m in self.assumed)
+            lines.append(
+                f"over the {self.budget_s:.0f} s probe budget, not probed: {names}; these take "
+                "the overnight run's rates on a 2-core machine (REFERENCE_RATES)"
+            )
+        if workers > 1 and self.probed:
+            if self.side_by_side_measured:
+                lines.append(
+                    f"({workers} workers side by side measured at {self.side_by_side:.2f}x "
+                    "the speed of one)"
+                )
+            else:
+                lines.append(
+                    f"({workers} workers side by side not measured (probe budget spent): "
+                    "the probed rates are those of one worker alone, so the ETA is short)"
+                )
+        if self.probed and self.busy > BUSY_LIMIT:
+            lines.append(
+                f"warning: other processes took {100 * self.busy:.0f}% of the CPUs "
+                "while the throughput was measured; the ETA is long by up to that share"
+            )
+        elif self.probed:
+            lines.append(f"(measured with other processes at {100 * self.busy:.0f}% of the CPUs)")
+        return lines
+
+
+PROBE_BUDGET_S = 60.0
+"""The throughput probe's time budget (``somlab reproduce --probe-budget``): past it, a
+probe stops after its current timed batch, and runs not yet probed take
+:data:`REFERENCE_RATES`."""
+
+REFERENCE_RATES: dict[tuple[str, str], float] = {
+    ("coin", "ipp"): 901,
+    ("coin", "nom"): 923,
+    ("coin", "som"): 596,
+    ("coin", "spp"): 453,
+    ("coin", "tog"): 951,
+    ("recipe", "ipp"): 402,
+    ("recipe", "nom"): 294,
+    ("recipe", "som"): 314,
+    ("recipe", "spp"): 198,
+    ("recipe", "tog"): 199,
+    ("door", "ipp"): 149,
+    ("door", "nom"): 253,
+    ("door", "som"): 93,
+    ("door", "spp"): 117,
+    ("door", "tog"): 210,
+}
+"""Episodes per second of the overnight reproduction's main runs (docs/results/overnight,
+its export: each run's median interval rate, the median over a model's runs), two workers
+of one thread on a 2-core machine: the rate of a (game, model) the probe had no time for."""
 
 
 PROBE_BATCHES = 3
@@ -583,12 +756,15 @@ def probe_config(job: Job) -> RunConfig:
     return apply_overrides(config, over)
 
 
-def probe_rate(config: RunConfig, threads: int, retries: int = 1) -> tuple[float, float]:
+def probe_rate(
+    config: RunConfig, threads: int, retries: int = 1, deadline: float | None = None
+) -> tuple[float, float, int]:
     """Episodes per second of ``config``'s batches after the first (which warms up): the
-    median batch's, on ``threads`` torch threads; and the CPU share other processes took
-    meanwhile. A probe
-    during which that share exceeds :data:`~somlab.cpu.BUSY_LIMIT` is repeated up to
-    ``retries`` times, keeping the fastest."""
+    median batch's, on ``threads`` torch threads; the CPU share other processes took
+    meanwhile; and the number of timed batches. A probe during which that share exceeds
+    :data:`~somlab.cpu.BUSY_LIMIT` is repeated up to ``retries`` times, keeping the
+    fastest. Past ``deadline`` (``time.monotonic()``) a probe stops after its current batch
+    once one batch is timed, and is not repeated; 0.0 when none was timed by then."""
     import torch
 
     from somlab.cpu import BUSY_LIMIT, CpuMonitor
@@ -596,24 +772,38 @@ def probe_rate(config: RunConfig, threads: int, retries: int = 1) -> tuple[float
 
     threads_before = torch.get_num_threads()
     torch.set_num_threads(threads)
-    best, share = 0.0, 1.0
+    best, share, timed = 0.0, 1.0, 0
     try:
         for _ in range(1 + retries):
             stamps: list[float] = []
             monitor = CpuMonitor()
-            Trainer(config, log=partial(_stamp, stamps)).run()
+            try:
+                Trainer(config, log=partial(_stamp, stamps, deadline)).run()
+            except _ProbeOver:
+                pass
             share = monitor.other_share()
-            seconds = statistics.median(b - a for a, b in itertools.pairwise(stamps))
-            best = max(best, config.batch_size / max(seconds, 1e-9))
-            if share <= BUSY_LIMIT:
+            if len(stamps) >= 2:
+                seconds = statistics.median(b - a for a, b in itertools.pairwise(stamps))
+                best = max(best, config.batch_size / max(seconds, 1e-9))
+                timed = max(timed, len(stamps) - 1)
+            over = deadline is not None and time.monotonic() >= deadline
+            if share <= BUSY_LIMIT or over:
                 break
     finally:
         torch.set_num_threads(threads_before)
-    return best, share
+    return best, share, timed
+
+
+class _ProbeOver(Exception):
+    """Raised from a probe's log call once its deadline has passed."""
 
 
 def measure_throughput(
-    jobs: list[Job], workers: int = 1, threads: int = 1, read_runs: bool = True
+    jobs: list[Job],
+    workers: int = 1,
+    threads: int = 1,
+    read_runs: bool = True,
+    budget_s: float = PROBE_BUDGET_S,
 ) -> Throughput:
     """The rates of every (game, model) of ``jobs``: the median over finished runs of each
     run's rate (:func:`~somlab.tracking.training_rate`; runs at a main run's cost,
@@ -621,9 +811,15 @@ def measure_throughput(
     (``read_runs``), else a probe (:func:`probe_rate`)
     on ``threads`` threads. With several workers, the heaviest probed run is also timed
     ``workers`` times at once in as many processes, and the probed rates are scaled by the
-    slowdown this shows (workers share memory bandwidth and caches even with a core each)."""
+    slowdown this shows (workers share memory bandwidth and caches even with a core each).
+
+    The probes share ``budget_s`` seconds: past it, a probe stops after its current batch,
+    a (game, model) not probed yet takes :data:`REFERENCE_RATES`, and the side-by-side
+    timing is left out; :meth:`Throughput.notes` says so."""
     from somlab import tracking
 
+    begin = time.monotonic()
+    deadline = begin + budget_s
     rates: dict[tuple[str, str], float] = {}
     for game in ("coin", "recipe", "door") if read_runs else ():
         frame = tracking.runs_frame(game)
@@ -636,25 +832,53 @@ def measure_throughput(
         frame = frame.assign(rate=frame.run_id.map(per_run)).dropna(subset=["rate"])
         for model, value in frame.groupby("params.model")["rate"]:
             rates[(game, model)] = float(value.median())
-    out = Throughput(rates)
+    out = Throughput(rates, read=list(rates), budget_s=budget_s)
     probed: dict[tuple[str, str], RunConfig] = {}
     for job in jobs:
         pair = (job.game, job.model)
         if pair in rates or job.kind != "train" or job.config().is_scripted:
             continue
-        probed[pair] = probe_config(job)
-        rates[pair], share = probe_rate(probed[pair], threads)
-        out.busy = max(out.busy, share)
-    if workers > 1 and probed:
+        rate = 0.0
+        if time.monotonic() < deadline:
+            config = probe_config(job)
+            rate, share, timed = probe_rate(config, threads, deadline=deadline)
+            if rate > 0:
+                probed[pair] = config
+                out.probed.append(pair)
+                out.busy = max(out.busy, share)
+                if timed < PROBE_BATCHES:
+                    out.short.append(pair)
+        if rate <= 0:
+            rate = REFERENCE_RATES.get(pair, 100.0)
+            out.assumed.append(pair)
+        rates[pair] = rate
+    if workers > 1 and probed and deadline - time.monotonic() >= 10:
         import multiprocessing as mp
 
         heaviest = min(probed, key=lambda pair: rates[pair])
-        with mp.get_context("spawn").Pool(workers) as pool:
-            together = pool.starmap(probe_rate, [(probed[heaviest], threads)] * workers)
-        out.side_by_side = min(1.0, sum(r for r, _ in together) / workers / rates[heaviest])
-        for pair in probed:
-            rates[pair] *= out.side_by_side
+        left = deadline - time.monotonic()
+        with mp.get_context("spawn").Pool(workers, initializer=_ignore_sigint) as pool:
+            args = [(probed[heaviest], threads, 0, time.monotonic() + left)] * workers
+            pending = pool.starmap_async(probe_rate, args)
+            try:
+                # the pool's processes start (imports) within the budget's slack
+                together = pending.get(timeout=left + 30)
+            except mp.TimeoutError:
+                together = None
+        if together and all(r > 0 for r, _, _ in together):
+            out.side_by_side = min(1.0, sum(r for r, _, _ in together) / workers / rates[heaviest])
+            out.side_by_side_measured = True
+            for pair in probed:
+                rates[pair] *= out.side_by_side
+    out.seconds = time.monotonic() - begin
     return out
+
+
+def _ignore_sigint() -> None:
+    """A probe pool process leaves Ctrl-C to its parent (which ends the pool)."""
+    import signal
+
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
 
 
 def _costs_as_main_run(frame, game: str):
@@ -680,8 +904,12 @@ def _costs_as_main_run(frame, game: str):
     )
 
 
-def _stamp(stamps: list[float], metrics: dict[str, float], step: int) -> None:
+def _stamp(
+    stamps: list[float], deadline: float | None, metrics: dict[str, float], step: int
+) -> None:
     stamps.append(time.perf_counter())
+    if deadline is not None and len(stamps) >= 2 and time.monotonic() >= deadline:
+        raise _ProbeOver
 
 
 def figures_home(profile: str) -> str:
@@ -699,88 +927,107 @@ def reproduce(
     figures_dir: str | None = None,
     stop: Any = None,
     games: tuple[str, ...] = (),
+    probe_budget_s: float | None = None,
 ) -> dict[str, Any]:
     """Prints the plan (``games``: only those games' jobs) and ETA and drains the queue
     with ``workers`` processes (0: only queues the jobs, for ``somlab worker`` processes
     started elsewhere). Returns the
     finished runs (``{job key: run id}``), the plan's params and ``figures_dir`` (default
     :func:`figures_home`), from which the CLI draws the figures and the report. Re-running
-    continues where it stopped."""
-    from somlab import tracking
-    from somlab.cpu import BUSY_LIMIT
+    continues where it stopped.
 
-    if not dry_run:
-        tracking.setup()
+    The first screen comes before anything slow: the plan, where the figures go and the
+    MLflow UI's address, what a restart continues, then the throughput probe, bounded by
+    ``probe_budget_s`` (default :data:`PROBE_BUDGET_S`), and the ETA. A signal (``stop``,
+    set by the CLI's handler) stops every worker after its current batch and raises
+    :class:`~somlab.stop.Stopped`, whose message says what was saved."""
+    from somlab import tracking
+    from somlab.stop import Stopped, StopRequest
+
+    stop = stop if stop is not None else StopRequest()
     storage_url = storage_url or queue.default_storage()
     figures_dir = figures_dir or figures_home(profile)
     jobs = plan(profile, games)
-    if dry_run:  # reads the queue and the store where they exist; writes nothing
-        study, state = None, _queue_state(storage_url, profile)
-    else:
-        study = _job_study(queue.open_storage(storage_url), profile)
-        state = sync_queue(study, jobs)
-    cpus = len(os.sched_getaffinity(0))
-    threads = max(1, cpus // max(1, workers))
-    if profile == "smoke":
-        measured = Throughput({})
-    else:
-        measured = measure_throughput(jobs, workers, threads, read_runs=_store_exists())
-    table, left_s = describe(jobs, state, measured.rates)
     part = f" of {', '.join(games)}" if games else ""
-    print(f"profile {profile}: {len(jobs)} runs{part}, {len(left_s)} left; queue {storage_url}")
-    print(table)
-    eta = makespan(left_s, workers)
-    print(
-        f"ETA on this machine: {eta / 3600:.1f} h with {max(1, workers)} worker(s) of {threads} "
-        f"thread(s) ({sum(left_s) / 3600:.1f} worker-hours)"
+    trains = sum(j.kind == "train" for j in jobs)
+    say(
+        f"profile {profile}: {len(jobs)} runs{part} ({trains} training, "
+        f"{len(jobs) - trains} evaluations); queue {_shown(storage_url)}"
     )
-    needed = workers_for(left_s, 24)
+    say(f"figures and REPORT.md: {figures_dir}")
+    say(f"watch: MLflow UI at {ui_hint()}")
+    try:
+        if not dry_run:
+            tracking.setup()
+        if dry_run:  # reads the queue and the store where they exist; writes nothing
+            study, state = None, _queue_state(storage_url, profile)
+        else:
+            study = _job_study(queue.open_storage(storage_url), profile)
+            state = sync_queue(study, jobs)
+        fractions = _resumed(profile, jobs, state) if _store_exists() else {}
+        say(continues_line(jobs, state, fractions))
+        cpus = len(os.sched_getaffinity(0))
+        threads = max(1, cpus // max(1, workers))
+        if profile == "smoke":
+            measured = Throughput({})
+        else:
+            budget = PROBE_BUDGET_S if probe_budget_s is None else probe_budget_s
+            say(f"measuring throughput (up to {budget:.0f} s)...")
+            measured = measure_throughput(
+                jobs, workers, threads, read_runs=_store_exists(), budget_s=budget
+            )
+    except KeyboardInterrupt:
+        if dry_run:
+            raise Stopped("stopped: a dry run writes nothing, and nothing was written") from None
+        raise Stopped(
+            "stopped before any run started; the queue is saved, the same command starts it"
+        ) from None
+    table, _ = describe(jobs, state, measured.rates)
+    remaining = remaining_seconds(jobs, state, fractions, measured.rates)
+    say(table)
+    eta = makespan(remaining, workers)
+    say(
+        f"ETA on this machine: {eta / 3600:.1f} h with {max(1, workers)} worker(s) of {threads} "
+        f"thread(s) ({sum(remaining) / 3600:.1f} worker-hours left); the progress bar "
+        "counts it down as runs finish and log their episodes"
+    )
+    needed = workers_for(remaining, 24)
     if needed is None:
-        print(
+        say(
             f"  to finish in 24 h: not with workers like these; its longest run alone takes "
-            f"{max(left_s) / 3600:.1f} h (a faster worker, e.g. more threads or a GPU, is needed)"
+            f"{max(remaining) / 3600:.1f} h (a faster worker, e.g. more threads or a GPU, is "
+            "needed)"
         )
     else:
-        print(f"  to finish in 24 h: {needed} such workers")
-    if not measured.rates:
-        print("  (no throughput measured: assuming 100 episodes/s)")
-    else:
-        if workers > 1:
-            print(
-                f"  ({workers} workers side by side measured at {measured.side_by_side:.2f}x "
-                "the speed of one)"
-            )
-        if measured.busy > BUSY_LIMIT:
-            print(
-                f"  warning: other processes took {100 * measured.busy:.0f}% of the CPUs "
-                "while the throughput was measured; the ETA is long by up to that share"
-            )
-        else:
-            print(f"  (measured with other processes at {100 * measured.busy:.0f}% of the CPUs)")
-    print(f"watch: MLflow UI at {tracking.tracking_uri().split('?')[0]} (make ui)")
-    print(f"figures and REPORT.md: {figures_dir}")
+        say(f"  to finish in 24 h: {needed} such workers")
+    for line in measured.notes(workers):
+        say(f"  {line}")
     if dry_run:
-        return {"jobs": len(jobs), "left": len(left_s), "eta_s": eta, "busy": measured.busy}
+        return {"jobs": len(jobs), "left": len(remaining), "eta_s": eta, "busy": measured.busy}
     if workers == 0:
-        print(
+        say(
             f"queued; start workers with: somlab worker --profile {profile} --storage "
             f"{storage_url} (then run this command again for the figures)"
         )
-        return {"jobs": len(jobs), "left": len(left_s), "eta_s": eta, "queued": True}
+        return {"jobs": len(jobs), "left": len(remaining), "eta_s": eta, "queued": True}
+    since_ms = int(time.time() * 1000)
+    seconds = {j.key: job_seconds(j, measured.rates) for j in jobs}
     if workers == 1:
-        work(profile, storage_url, stop=stop)
+        try:
+            work(profile, storage_url, stop=stop)
+        except KeyboardInterrupt:
+            raise Stopped(stopped_line(profile, jobs, study, since_ms)) from None
     else:
-        import multiprocessing as mp
-
-        ctx = mp.get_context("spawn")
-        procs = [
-            ctx.Process(target=work, args=(profile, storage_url, threads, False))
-            for _ in range(workers)
-        ]
-        for p in procs:
-            p.start()
-        seconds = {j.key: job_seconds(j, measured.rates) for j in jobs}
-        _watch(study, jobs, procs, seconds, profile)
+        procs = _start_workers(profile, storage_url, threads, workers)
+        try:
+            with stop.watching():  # the CLI's handler asks (once) instead of interrupting
+                _watch(study, jobs, procs, seconds, profile, workers, stop)
+        except KeyboardInterrupt:  # a second signal: the workers stop now
+            _signal_workers(procs)
+            for p in procs:
+                p.join()
+        if stop.is_set() or any(p.exitcode == STOPPED_EXIT for p in procs):
+            raise Stopped(stopped_line(profile, jobs, study, since_ms))
         failed = [p.exitcode for p in procs if p.exitcode]
         if failed:
             raise RuntimeError(f"{len(failed)} worker(s) failed; re-run to retry their jobs")
@@ -797,6 +1044,140 @@ def reproduce(
         "plan": plan_params(profile, jobs),
         "figures_dir": figures_dir,
     }
+
+
+def say(line: str) -> None:
+    """A line of the first screen, shown at once (stdout may be a pipe)."""
+    print(line, flush=True)
+
+
+def _shown(url: str) -> str:
+    """A storage or store address as a message shows it: without its query string (a
+    busy timeout, a password option), which is how somlab opens it, not where it is."""
+    return url.split("?", 1)[0]
+
+
+def ui_hint() -> str:
+    """The MLflow UI's address for this project's runs, and the command that serves it.
+    ``make ui`` reads the store from ``SOMLAB_HOME`` (or ``MLFLOW_TRACKING_URI``), so the
+    command names this one."""
+    from somlab import tracking
+
+    view = "/#/experiments?workflowType=machine_learning"
+    uri = tracking.tracking_uri()
+    if uri.startswith(("http://", "https://")):
+        return f"{uri.rstrip('/')}{view} (the tracking server's own UI)"
+    default = f"sqlite:///{tracking.project_root() / 'mlflow.db'}"
+    if _shown(uri) == default:
+        command = f"SOMLAB_HOME={tracking.project_root()} make ui"
+    else:
+        command = f"MLFLOW_TRACKING_URI={_shown(uri)} make ui"
+    return f"http://127.0.0.1:5000{view} once `{command}` runs (in somlab's folder)"
+
+
+def _resumed(profile: str, jobs: list[Job], state: dict[str, str]) -> dict[str, float]:
+    """The unfinished jobs of ``jobs`` that continue from a checkpoint (their latest run
+    is KILLED, or RUNNING), with the share of their episodes played
+    (:func:`running_fractions`)."""
+    return {
+        key: f
+        for key, f in running_fractions(profile, jobs).items()
+        if state.get(key) != "COMPLETE"
+    }
+
+
+def continues_line(jobs: list[Job], state: dict[str, str], resumed: dict[str, float]) -> str:
+    """What this sitting continues: "9 finished, 2 resumed from their checkpoints, 78 to
+    go" (a first sitting: "nothing run yet, 89 to go")."""
+    finished = sum(state.get(j.key) == "COMPLETE" for j in jobs)
+    fresh = len(jobs) - finished - len(resumed)
+    if not finished and not resumed:
+        return f"nothing run yet: {fresh} to go"
+    return f"{finished} finished, {len(resumed)} resumed from their checkpoints, {fresh} to go"
+
+
+def remaining_seconds(
+    jobs: list[Job],
+    state: dict[str, str],
+    fractions: dict[str, float],
+    eps_per_s: dict[tuple[str, str], float],
+) -> list[float]:
+    """The seconds each job not yet complete still takes, in queue order: a resumed one
+    only the share of its episodes it has left. The first screen's ETA and the progress
+    bar's both come from here (:func:`makespan`), so they agree."""
+    return [
+        (1.0 - fractions.get(j.key, 0.0)) * job_seconds(j, eps_per_s)
+        for j in jobs
+        if state.get(j.key) != "COMPLETE"
+    ]
+
+
+def _start_workers(profile: str, storage_url: str, threads: int, workers: int) -> list:
+    """``workers`` processes of :func:`_worker_process`, started with SIGINT ignored (the
+    ignored disposition survives the spawn) so that a terminal's Ctrl-C reaches only this
+    process, which stops them (:func:`_signal_workers`)."""
+    import multiprocessing as mp
+    import signal
+
+    ctx = mp.get_context("spawn")
+    procs = [
+        ctx.Process(target=_worker_process, args=(profile, storage_url, threads))
+        for _ in range(workers)
+    ]
+    previous = signal.signal(signal.SIGINT, signal.SIG_IGN)
+    try:
+        for p in procs:
+            p.start()
+    finally:
+        signal.signal(signal.SIGINT, previous)
+    return procs
+
+
+def _signal_workers(procs) -> None:
+    """One SIGTERM to each live worker: the first stops it after its current batch, a
+    second at once (:func:`_worker_process`)."""
+    import signal
+
+    for p in procs:
+        if p.is_alive():
+            try:
+                os.kill(p.pid, signal.SIGTERM)
+            except ProcessLookupError:
+                pass
+
+
+def stopped_line(profile: str, jobs: list[Job], study: Any, since_ms: int) -> str:
+    """The one line a stopped sitting ends with: the runs it checkpointed (KILLED since
+    ``since_ms`` with the episodes of their checkpoint), how many are finished, how to
+    continue."""
+    import mlflow
+
+    from somlab import tracking
+
+    planned = {j.key: job_episodes(j) for j in jobs}
+    saved = []
+    try:
+        runs = mlflow.search_runs(
+            search_all_experiments=True,
+            filter_string=(
+                f"attributes.status = 'KILLED' and tags.`somlab.profile` = '{profile}' "
+                f"and attributes.end_time >= {since_ms}"
+            ),
+            output_format="list",
+        )
+        for run in sorted(runs, key=lambda r: r.data.tags.get("somlab.job", "")):
+            key = run.data.tags.get("somlab.job", run.info.run_id)
+            try:
+                state = tracking.load_checkpoint(run.info.run_id)[1]
+            except tracking.RunNotFound:
+                continue
+            played = sum(state["episodes_done"].values())
+            saved.append(f"{key} at {played:,} of {planned.get(key, 0):,} episodes")
+    except Exception as err:  # the line is no reason for a traceback
+        saved.append(f"(cannot read the runs: {tracking.first_line(err)})")
+    finished = len([k for k in finished_run_ids(study) if k in planned]) if study else 0
+    what = f"checkpointed {', '.join(saved)}" if saved else "no run was training"
+    return f"stopped: {what}; {finished} of {len(jobs)} runs finished. The same command continues"
 
 
 def _queue_state(storage_url: str, profile: str) -> dict[str, str]:
@@ -890,12 +1271,22 @@ def running_fractions(profile: str, jobs: list[Job]) -> dict[str, float]:
     }
 
 
-def _watch(study, jobs: list[Job], procs, seconds: dict[str, float], profile: str) -> None:
-    """A progress bar in worker-hours of the ETA, so that its rate and time left are those
-    of the whole queue, and the number of finished runs beside it. A finished job counts
-    its estimated seconds, an unfinished one the share of them its logged episodes make
-    (read once a minute); so a sitting that continues checkpointed runs does not count, as
-    done in it, the hours they had played before."""
+def _watch(
+    study,
+    jobs: list[Job],
+    procs,
+    seconds: dict[str, float],
+    profile: str,
+    workers: int = 1,
+    stop: Any = None,
+) -> None:
+    """A progress bar in worker-hours of the ETA, the number of finished runs beside it,
+    and the ETA left: :func:`makespan` of :func:`remaining_seconds` on ``workers``, the
+    first screen's ETA counted down (a finished job leaves it, an unfinished one by the
+    share of its episodes it has logged, read once a minute); so a sitting that continues
+    checkpointed runs does not count, as done in it, the hours they had played before.
+    Once ``stop`` is set (the CLI's handler) each worker gets one SIGTERM
+    (:func:`_signal_workers`); the bar ends when every worker has exited."""
     from tqdm.auto import tqdm
 
     from somlab.tracking import first_line
@@ -903,8 +1294,10 @@ def _watch(study, jobs: list[Job], procs, seconds: dict[str, float], profile: st
     fractions: dict[str, float] = {}
     polled = 0.0
     warned = False
+    forwarded = False
+    order = [j.key for j in jobs]
 
-    def done() -> tuple[float, int]:
+    def done() -> tuple[float, int, float]:
         nonlocal fractions, polled, warned
         finished = finished_run_ids(study)
         if time.monotonic() - polled >= 60:
@@ -919,17 +1312,22 @@ def _watch(study, jobs: list[Job], procs, seconds: dict[str, float], profile: st
         hours += (
             sum(f * seconds.get(k, 0.0) for k, f in fractions.items() if k not in finished) / 3600
         )
-        return hours, len(finished)
+        left = [
+            (1.0 - fractions.get(k, 0.0)) * seconds.get(k, 0.0) for k in order if k not in finished
+        ]
+        return hours, len(finished), makespan(left, workers)
 
-    start, _ = done()
+    def show(bar) -> None:
+        hours, runs, eta_s = done()
+        bar.update(max(0.0, hours - bar.n))
+        bar.set_postfix_str(f"{runs}/{len(jobs)} runs, ETA {eta_s / 3600:.1f} h")
+
+    start, _, _ = done()
     total = sum(seconds.values()) / 3600
-    fmt = (
-        "{desc}: {percentage:3.0f}%|{bar}| {n:.1f}/{total:.1f} worker-h "
-        "[{elapsed}<{remaining}{postfix}]"
-    )
-    # smoothing=0: the time left from the mean rate of the sitting. The default moving
-    # average jumps with each finished job (hours at once, after minutes of none) and then
-    # promised the rest of a night in twenty minutes.
+    # The time left is the plan's (the first screen's ETA, counted down), not tqdm's
+    # extrapolation of the sitting's mean rate, which jumps with each finished job (hours at
+    # once, after minutes of none) and disagreed with the first screen.
+    fmt = "{desc}: {percentage:3.0f}%|{bar}| {n:.1f}/{total:.1f} worker-h [{elapsed}{postfix}]"
     with tqdm(
         total=total,
         initial=start,
@@ -938,12 +1336,16 @@ def _watch(study, jobs: list[Job], procs, seconds: dict[str, float], profile: st
         dynamic_ncols=True,
         smoothing=0,
     ) as bar:
+        last = 0.0
         while any(p.is_alive() for p in procs):
-            hours, runs = done()
-            bar.update(max(0.0, hours - bar.n))
-            bar.set_postfix_str(f"{runs}/{len(jobs)} runs")
-            time.sleep(5)
+            if stop is not None and stop.is_set() and not forwarded:
+                forwarded = True
+                _signal_workers(procs)
+            if time.monotonic() - last >= 5:
+                last = time.monotonic()
+                show(bar)
+            time.sleep(0.2)
+        for p in procs:
+            p.join()
         polled = 0.0
-        hours, runs = done()
-        bar.update(max(0.0, hours - bar.n))
-        bar.set_postfix_str(f"{runs}/{len(jobs)} runs")
+        show(bar)

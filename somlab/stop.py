@@ -35,6 +35,11 @@ class StopRequest:
         self._event.set()
         return True
 
+    def set(self) -> None:
+        """Asks any trainer, running now or started later, to stop after its current batch
+        (a queue worker between two jobs: the next one stops after its first batch)."""
+        self._event.set()
+
     def is_set(self) -> bool:
         """Whether a stop was asked (the trainer checks this after each batch)."""
         return self._event.is_set()
@@ -50,3 +55,8 @@ class StopRequest:
             yield self
         finally:
             self._watchers -= 1
+
+
+class Stopped(KeyboardInterrupt):
+    """A command stopped by a signal that has saved what it could: its message is the one
+    line the CLI prints (what was saved, and how to continue)."""

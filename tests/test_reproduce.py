@@ -230,6 +230,16 @@ def test_the_dry_run_says_the_eta_where_to_watch_and_where_the_figures_go(tmp_pa
     assert "to finish in 24 h:" in text
     assert "MLflow UI" in text
     assert f"{tmp_path.resolve() / 'figures' / 'smoke'}" in text
+    lines = text.splitlines()
+    # the first screen: the plan, where the figures go, the UI's address and the command
+    # that serves it for this SOMLAB_HOME, what it continues; the ETA after the probe
+    assert lines[0].startswith("profile smoke: ") and "queue " in lines[0]
+    assert lines[1] == f"figures and REPORT.md: {tmp_path.resolve() / 'figures' / 'smoke'}"
+    assert lines[2].startswith("watch: MLflow UI at http://127.0.0.1:5000/#/experiments?")
+    assert f"`SOMLAB_HOME={tmp_path.resolve()} make ui`" in lines[2]
+    assert lines[3] == f"nothing run yet: {len(plan('smoke'))} to go"
+    assert lines.index(next(x for x in lines if x.startswith("ETA on this machine"))) > 3
+    assert "?timeout" not in text
     assert not (tmp_path / "figures").exists()  # a dry run draws nothing
     assert sorted(p.name for p in tmp_path.iterdir()) == [], "a dry run wrote files"
 
@@ -247,3 +257,41 @@ def test_the_throughput_probe_times_every_learned_run_and_workers_side_by_side(
     assert all(rate > 0 for rate in measured.rates.values())
     assert 0 < measured.side_by_side <= 1
     assert 0 <= measured.busy <= 1
+
+
+def test_a_probe_past_its_budget_takes_the_reference_rates_and_says_so(tmp_path, monkeypatch):
+    from somlab.reproduce import REFERENCE_RATES, measure_throughput
+
+    monkeypatch.setenv("SOMLAB_HOME", str(tmp_path))
+    monkeypatch.delenv("MLFLOW_TRACKING_URI", raising=False)
+    jobs = [j for j in plan("smoke") if j.kind == "train" and j.model in ("som", "nom")]
+    pairs = list(dict.fromkeys((j.game, j.model) for j in jobs))
+    spent = measure_throughput(jobs, workers=2, threads=1, budget_s=0)
+    assert spent.assumed == pairs and not spent.probed
+    assert spent.rates == {pair: REFERENCE_RATES[pair] for pair in pairs}
+    notes = " ".join(spent.notes(2))
+    assert "over the 0 s probe budget, not probed: coin som" in notes
+
+    # a budget that ends during the first probe (Coin's SOM at its own batch size: over a
+    # second a batch): it keeps its one timed batch, the rest are assumed, and the
+    # side-by-side timing is left out
+    jobs = [j for j in plan("overnight") if j.kind == "train" and j.game == "coin"]
+    jobs = [j for j in jobs if j.model in ("som", "nom")][:2]
+    pairs = [(j.game, j.model) for j in jobs]
+    short = measure_throughput(jobs, workers=2, threads=1, read_runs=False, budget_s=0.5)
+    assert short.probed == short.short == pairs[:1]
+    assert short.assumed == pairs[1:]
+    assert short.rates[pairs[0]] > 0 and not short.side_by_side_measured
+    assert "fewer than 3 timed batches" in " ".join(short.notes(2))
+
+
+def test_the_restart_line_counts_finished_resumed_and_fresh_jobs():
+    from somlab.reproduce import continues_line
+
+    jobs = plan("smoke")
+    state = {jobs[0].key: "COMPLETE", jobs[1].key: "COMPLETE", jobs[2].key: "WAITING"}
+    resumed = {jobs[2].key: 0.5}
+    assert continues_line(jobs, state, resumed) == (
+        f"2 finished, 1 resumed from their checkpoints, {len(jobs) - 3} to go"
+    )
+    assert continues_line(jobs, {}, {}) == f"nothing run yet: {len(jobs)} to go"
