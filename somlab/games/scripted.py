@@ -24,9 +24,27 @@ Players (``SCRIPTED[game][name]``):
   are fixed from the positions of that call. Door paths assume the default layout without
   block cells (moves in columns ≥ 2 are always valid there).
 
-``play_scripted`` plays a whole batch of episodes with one player per slot, and
-``run_scripted`` a scripted run's episodes batch by batch, logging the metrics training runs
-log.
+Bounds (``BOUNDS[game][name]``; not the paper's, issue #29; ``experiments/yardsticks.py``
+plays them against each other). They bound what knowing the other's goal can buy, and are not
+among the config's scripted models (so the reproduction does not run them):
+
+- Recipe: ``"single-first"`` and ``"doubled-first"`` play ``"greedy-own"`` but first collect
+  the type their recipe needs one copy of (two copies of); ``"oracle"`` is told the other's
+  recipe and first collects the type both recipes need (the scarce one). That is each role
+  at its best: the agent needing one copy of it wins as soon as it holds that copy (the other
+  can no longer craft); the agent needing both wins only with both, before the other takes
+  either. Without the other's recipe the shared type is the single or the doubled type with
+  equal chance, so ``"single-first"`` and ``"doubled-first"`` are each the oracle's play in
+  half of the episodes.
+- Door: ``"by-position"`` knows nothing of the other's goal. Roles from the positions at the
+  episode's first step (cached like ``"greedy-both"``'s): the agent nearer the doors (smaller
+  column; tie: slot 0) goes to its own goal as ``"greedy-own"``; the other walks to the switch
+  column and then follows the goer's row on it, which opens the goer's door once the goer
+  waits beside it.
+
+``play_scripted`` plays a whole batch of episodes with one player per slot (any of
+``SCRIPTED`` or ``BOUNDS``), and ``run_scripted`` a scripted run's episodes batch by batch,
+logging the metrics training runs log.
 """
 
 from __future__ import annotations
@@ -134,6 +152,44 @@ def _recipe_greedy_own(game: TurnBasedGame, generator: torch.Generator) -> torch
     return torch.where(any_left, act, _full(game, _action(game, "pass")))
 
 
+def recipe_first_types(game: TurnBasedGame, rule: str) -> torch.Tensor:
+    """``[B, 4]`` bool: the item types the acting agent collects first under ``rule``:
+    ``"single"`` the type its recipe needs one copy of, ``"doubled"`` the type it needs two
+    of, ``"shared"`` the type both slots' recipes need (the oracle, told the other's
+    recipe)."""
+    actor = game.acting_agent()
+    table = RECIPE_NEEDS.to(game.device)
+    needs = table[game.goals[game._arange, actor]]  # [B, 4]
+    if rule == "single":
+        return needs == 1
+    if rule == "doubled":
+        return needs == 2
+    if rule == "shared":
+        return (needs > 0) & (table[game.goals[game._arange, 1 - actor]] > 0)
+    raise ValueError(f"unknown first-pick rule {rule!r}; choose single, doubled or shared")
+
+
+def _recipe_first(rule: str) -> Player:
+    def player(game: TurnBasedGame, generator: torch.Generator) -> torch.Tensor:
+        actor, pos = _actor_pos(game)
+        needs = RECIPE_NEEDS.to(game.device)[game.goals[game._arange, actor]]
+        missing = (needs - game.picked[game._arange, actor]) > 0  # [B, 4]
+        first = missing & recipe_first_types(game, rule)
+        items = game.items.flatten(1)  # [B, H*W] type or -1
+        on_board = items >= 0
+        wanted_first = first.gather(1, items.clamp(min=0)) & on_board
+        wanted_any = missing.gather(1, items.clamp(min=0)) & on_board
+        # the first types while any copy of them is on the board, then any needed type
+        wanted = torch.where(wanted_first.any(1, keepdim=True), wanted_first, wanted_any)
+        target, dist, any_left = _nearest(game, pos, wanted, generator)
+        act = _step_toward(game, pos, target, generator)
+        act = torch.where(dist == 0, _full(game, _action(game, "pick")), act)
+        return torch.where(any_left, act, _full(game, _action(game, "pass")))
+
+    player.__name__ = f"recipe_{rule}_first"
+    return player
+
+
 # --------------------------------------------------------------------------- Door
 def _door_go_to_goal(
     game: TurnBasedGame, pos: torch.Tensor, goal: torch.Tensor, generator: torch.Generator
@@ -192,6 +248,30 @@ def _door_greedy_both(game: TurnBasedGame, generator: torch.Generator) -> torch.
     return torch.where(door_roles(game) == actor, to_goal, to_switch)
 
 
+# game -> (goals tensor of the episode the roles belong to, goer slot [B]), "by-position"
+_DOOR_POSITION_ROLES: weakref.WeakKeyDictionary = weakref.WeakKeyDictionary()
+
+
+def door_position_roles(game: TurnBasedGame) -> torch.Tensor:
+    """``[B]`` the slot that goes to its goal under ``"by-position"``: the one in the smaller
+    column (nearer the doors), slot 0 on a tie; no goal is read. Fixed at the episode's first
+    step, as :func:`door_roles`."""
+    cached = _DOOR_POSITION_ROLES.get(game)
+    if game.t == 0 or cached is None or cached[0] is not game.goals:
+        goer = (game.pos[:, 1, 1] < game.pos[:, 0, 1]).long()
+        cached = (game.goals, goer)
+        _DOOR_POSITION_ROLES[game] = cached
+    return cached[1]
+
+
+def _door_by_position(game: TurnBasedGame, generator: torch.Generator) -> torch.Tensor:
+    actor, pos = _actor_pos(game)
+    to_goal = _door_go_to_goal(game, pos, game.goals[game._arange, actor], generator)
+    goer_row = game.pos[game._arange, 1 - actor, 0]  # the sitter reads the board, not a goal
+    to_switch = _door_go_to_switch(game, pos, goer_row, generator)
+    return torch.where(door_position_roles(game) == actor, to_goal, to_switch)
+
+
 # --------------------------------------------------------------------------- registry
 SCRIPTED: dict[str, dict[str, Player]] = {
     "coin": {
@@ -209,6 +289,18 @@ SCRIPTED: dict[str, dict[str, Player]] = {
 }
 
 
+BOUNDS: dict[str, dict[str, Player]] = {
+    "recipe": {
+        "single-first": _recipe_first("single"),
+        "doubled-first": _recipe_first("doubled"),
+        "oracle": _recipe_first("shared"),
+    },
+    "door": {"by-position": _door_by_position},
+}
+"""Players that bound what knowing the other's goal is worth (issue #29; not the paper's):
+playable by :func:`play_scripted`, not among the config's scripted models."""
+
+
 def scripted_names(game_name: str) -> list[str]:
     """Names of the scripted players of game ``game_name``."""
     if game_name not in SCRIPTED:
@@ -222,9 +314,9 @@ def scripted_action(name: str, game: TurnBasedGame, generator: torch.Generator) 
 
 
 def _player(name: str, game_name: str) -> Player:
-    players = SCRIPTED.get(game_name)
-    if players is None:
+    if game_name not in SCRIPTED:
         raise ValueError(f"no scripted players for game {game_name!r}")
+    players = {**SCRIPTED[game_name], **BOUNDS.get(game_name, {})}
     if name not in players:
         raise ValueError(
             f"unknown scripted player {name!r} for {game_name}; choose one of {', '.join(players)}"

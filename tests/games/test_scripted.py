@@ -8,6 +8,7 @@ import torch
 from somlab.games import make
 from somlab.games.scripted import (
     SCRIPTED,
+    door_position_roles,
     door_roles,
     play_scripted,
     scripted_action,
@@ -253,3 +254,112 @@ def test_door_yardsticks():
     print(f"door success: greedy-both {both:.3f}, random {rand:.3f}")
     assert both > 0.9
     assert rand < 0.05
+
+
+# --------------------------------------------------------------------------- bounds (#29)
+def recipe_position(goals, actor=0):
+    """A Recipe position with slot ``actor`` acting at (1, 0) and slot 1 - actor at (1, 5):
+    a sun at (0, 1), a star at (3, 1) and a moon at (1, 2) on the left half; nothing else."""
+    game = fresh("recipe", actor=actor)
+    game.goals = torch.tensor([goals])
+    game.items.fill_(-1)
+    game.picked.zero_()
+    game.items[0, 0, 1] = 0  # sun: up-right, distance 2
+    game.items[0, 3, 1] = 1  # star: down-right, distance 3
+    game.items[0, 1, 2] = 2  # moon: right, distance 2
+    game.pos = torch.tensor([[[1, 0], [1, 5]]])
+    if actor == 1:
+        game.pos = game.pos.flip(1)
+    return game
+
+
+def test_recipe_single_and_doubled_first_pick_their_type_first():
+    # slot 0's recipe 0 needs sun, sun, star: its single type is the star, its doubled the sun.
+    game = recipe_position([0, 1])
+    assert scripted_action("greedy-own", game, gen()).item() in (R_UP, R_RIGHT)  # sun nearer
+    assert scripted_action("single-first", game, gen()).item() in (R_DOWN, R_RIGHT)  # star
+    game.pos[0, 0] = torch.tensor([2, 1])  # now the star is nearer (1) than the sun (2)
+    assert scripted_action("doubled-first", game, gen()).item() == R_UP  # the sun all the same
+    assert scripted_action("single-first", game, gen()).item() == R_DOWN
+    # once its first type is held (or gone), it plays greedy-own: the nearest needed item
+    game.picked[0, 0] = torch.tensor([0, 1, 0, 0])
+    assert scripted_action("single-first", game, gen()).item() == R_UP
+    game.picked.zero_()
+    game.items[0, 0, 1] = -1  # no sun left on the board: doubled-first takes the star
+    assert scripted_action("doubled-first", game, gen()).item() == R_DOWN
+    game.pos[0, 0] = torch.tensor([3, 1])  # standing on the star: picks it
+    assert scripted_action("doubled-first", game, gen()).item() == R_PICK
+
+
+def test_recipe_oracle_takes_the_shared_type_first_in_either_role():
+    # recipes 0 (sun, sun, star) and 1 (star, star, moon) share the star: slot 0 needs one.
+    game = recipe_position([0, 1])
+    assert scripted_action("oracle", game, gen()).item() in (R_DOWN, R_RIGHT)  # the star
+    # recipes 0 and 3 (lightning, lightning, sun) share the sun, slot 0's doubled type
+    game.goals = torch.tensor([[0, 3]])
+    game.pos[0, 0] = torch.tensor([2, 1])  # the star is nearer, the sun still wanted first
+    assert scripted_action("oracle", game, gen()).item() == R_UP
+    # slot 1 acting with recipe 1 against slot 0's 0: the shared star, which it needs twice
+    game = recipe_position([0, 1], actor=1)
+    assert scripted_action("oracle", game, gen()).item() in (R_DOWN, R_RIGHT)
+    assert scripted_action("doubled-first", game, gen()).item() in (R_DOWN, R_RIGHT)
+    assert scripted_action("single-first", game, gen()).item() == R_RIGHT  # the moon
+
+
+def test_recipe_oracle_bounds_the_others():
+    # the oracle never loses a cell to the same opponent that another slot-0 player wins
+    for opponent in ("greedy-own", "doubled-first"):
+        oracle = mean_stat("recipe", ("oracle", opponent), "crafted")
+        for player in ("greedy-own", "single-first", "doubled-first"):
+            assert oracle >= mean_stat("recipe", (player, opponent), "crafted") - 0.02
+
+
+def test_door_by_position_roles_read_no_goal():
+    game = fresh("door", batch=3)
+    game.pos = torch.tensor(
+        [
+            [[1, 3], [3, 7]],  # slot 0 in the smaller column: it goes
+            [[1, 7], [3, 3]],  # slot 1 goes
+            [[1, 4], [3, 4]],  # tie: slot 0 goes
+        ]
+    )
+    game.t = 0
+    game.goals = torch.tensor([[1, 3]] * 3)
+    assert door_position_roles(game).tolist() == [0, 1, 0]
+    game.goals = torch.tensor([[4, 0]] * 3)  # other goals, same positions: same roles
+    assert door_position_roles(game).tolist() == [0, 1, 0]
+    game.t = 3
+    game.pos[0] = torch.tensor([[1, 7], [3, 3]])  # roles stay fixed within the episode
+    assert door_position_roles(game).tolist() == [0, 1, 0]
+
+
+def test_door_by_position_sitter_follows_the_goers_row():
+    game = fresh("door", batch=2, actor=1)  # slot 1 sits (column 7 > 3)
+    game.goals = torch.tensor([[1, 4], [3, 0]])
+    game.pos = torch.tensor([[[1, 3], [3, 7]], [[1, 3], [3, 7]]])
+    game.t = 0
+    acts = scripted_action("by-position", game, gen())
+    assert set(acts.tolist()) <= {
+        D_UP,
+        D_RIGHT,
+    }  # towards (1, 8): the goer's row, whatever its goal
+    game.pos[:, 1] = torch.tensor([3, 8])  # on switch 3, the goer in row 1: go up the column
+    assert scripted_action("by-position", game, gen()).tolist() == [D_UP, D_UP]
+    game.pos[:, 1] = torch.tensor([1, 8])  # on the goer's row: stays
+    assert scripted_action("by-position", game, gen()).tolist() == [D_PASS, D_PASS]
+
+
+def test_door_by_position_solves_a_hand_made_episode():
+    game = fresh("door")
+    game.goals = torch.tensor([[0, 4]])
+    game.pos = torch.tensor([[[2, 3], [4, 6]]])
+    g = gen()
+    while not bool(game.done.all()):
+        game.step(scripted_action("by-position", game, g))
+    assert bool(game.reached[0]) and game.ended_at[0].item() <= 22
+
+
+def test_door_by_position_matches_greedy_both():
+    both = mean_stat("door", ("greedy-both", "greedy-both"), "success")
+    blind = mean_stat("door", ("by-position", "by-position"), "success")
+    assert blind > 0.97 and abs(blind - both) < 0.02
