@@ -320,9 +320,30 @@ class RunConfig:
 
     @property
     def run_name(self) -> str:
+        """The MLflow run's name, the one rule for every run (an evaluation adds ``-eval``,
+        a study's trial ``-<study>-t<n>``): the model (``-vs-<opponent>`` for a Recipe
+        pairing), then a part for each setting that sets the run apart from its neighbours
+        in an experiment, then the seed: ``som-s0``, ``som-ninf5-s0`` (SOM's inference
+        steps off the game's default), ``som-exact-s0`` (the exact posterior),
+        ``nom-absframe-endreward-s0`` (the ablation's paper frame and reward timing)."""
+        name = self.model
         if self.game == "recipe" and self.opponent_model != self.model:
-            return f"{self.model}-vs-{self.opponent_model}-s{self.seed}"
-        return f"{self.model}-s{self.seed}"
+            name += f"-vs-{self.opponent_model}"
+        parts = []
+        if "som" in (self.model, self.opponent_model):
+            if self.inference.method != "sgd":
+                parts.append(self.inference.method)
+            elif self.num_inference_steps != NUM_STEPS_DEFAULT[self.game]:
+                parts.append(f"ninf{self.num_inference_steps}")
+        options = GameConfig()
+        if self.game_options.frame != options.frame:
+            parts.append(f"{self.game_options.frame[:3]}frame")
+        timing = f"{self.game}_reward_timing"
+        if hasattr(options, timing) and getattr(self.game_options, timing) != getattr(
+            options, timing
+        ):
+            parts.append(f"{getattr(self.game_options, timing).replace('_', '')}reward")
+        return "-".join([name, *parts, f"s{self.seed}"])
 
     def validate(self) -> None:
         if self.game not in GAME_NAMES:
