@@ -55,21 +55,37 @@ def retry_outages(
     limit_s: float,
     clock: Callable[[], float] = time.monotonic,
     sleep: Callable[[float], None] = time.sleep,
+    what: str = "the tracking server",
 ) -> T:
     """``attempt()``'s result, calling it again after each outage (:func:`is_outage`) with
     the outbox's backoff (1 s, doubling to at most 60 s). For a call that must succeed
     before the caller can go on, such as making a run: unlike :class:`Outbox`, it blocks.
-    Any other error is raised at once, and an outage's error once ``limit_s`` has passed."""
-    deadline = clock() + limit_s
+    Any other error is raised at once. Once ``limit_s`` has passed (no wait goes beyond
+    it), :class:`ServerAway` says in one line for how long ``what`` has not answered, and
+    its last error."""
+    start = clock()
+    deadline = start + limit_s
     wait = FIRST_RETRY_S
     while True:
         try:
             return attempt()
         except Exception as err:
-            if not is_outage(err) or clock() > deadline:
+            if not is_outage(err):
                 raise
-        sleep(wait)
+            if clock() >= deadline:
+                raise ServerAway(
+                    f"{what} has not answered for {clock() - start:.0f} s "
+                    f"({one_line(err)}); the limit is {limit_s:g} s (SOMLAB_SERVER_OUTAGE_S)"
+                ) from None
+        sleep(max(0.0, min(wait, deadline - clock())))
         wait = min(2 * wait, MAX_RETRY_S)
+
+
+def one_line(err: BaseException, limit: int = 200) -> str:
+    """An error's first line, at most ``limit`` characters (its type's name if empty)."""
+    lines = str(err).strip().splitlines()
+    text = lines[0] if lines else type(err).__name__
+    return text if len(text) <= limit else text[: limit - 3] + "..."
 
 
 @dataclass
@@ -133,7 +149,7 @@ class Outbox:
             except Exception as err:
                 if not is_outage(err):
                     raise
-                self.last_error = str(err).splitlines()[0][:200] if str(err) else type(err).__name__
+                self.last_error = one_line(err)
                 now = self._clock()
                 if self._away_since is None:
                     self._away_since = now

@@ -93,11 +93,14 @@ def train_run(
             f"{run.run_id}` continues it from the last checkpoint the server holds"
         )
         raise away from None
-    except FloatingPointError as err:  # NaN/inf loss: the last good checkpoint stays
+    except (FloatingPointError, tracking.DiskFull) as err:  # the last good checkpoint stays
         status = "FAILED"
         import mlflow
 
-        mlflow.set_tag("somlab.failure", str(err))
+        try:
+            mlflow.set_tag(tracking.FAILURE_TAG, str(err))
+        except Exception:  # a store on the full disk too: the run still ends FAILED if it can
+            pass
         raise
     except Exception as err:  # a pruned Optuna trial is stopped, not failed
         status = "KILLED" if type(err).__name__ == "TrialPruned" else "FAILED"
@@ -184,6 +187,11 @@ def eval_run(
     seed = config.seed + 10_000 if seed is None else seed
     eval_config(config, seed)  # checked before the run exists
     tags = {"somlab.source_run": source_run_id, **(extra_tags or {})}
+    tracking.end_stale_runs(  # an earlier evaluation of it whose process was killed
+        config.game,
+        f"tags.`somlab.type` = 'eval' and tags.`somlab.source_run` = '{source_run_id}'",
+        "its process died before the evaluation ended; a later evaluation ended it",
+    )
     run = tracking.TrainingRun(
         config, run_type="eval", extra_tags=tags, run_name=f"{config.run_name}-eval"
     )

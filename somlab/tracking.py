@@ -12,9 +12,13 @@ read runs (analysis, many workers starting at once) skip its import time.
 
 from __future__ import annotations
 
+import errno
 import io
 import json
+import math
 import os
+import re
+import shutil
 import socket
 import subprocess
 import tempfile
@@ -47,6 +51,8 @@ CHECKPOINT_KEYS = {
     "run_id",
 }
 HEARTBEAT_TAG = "somlab.heartbeat"
+FAILURE_TAG = "somlab.failure"
+"""Why a FAILED run failed, in one line."""
 STALE_AFTER_S = 3600.0
 """A RUNNING run owned by another host (whose process cannot be asked) counts as stale once
 its heartbeat, renewed at every logged point, is older than this."""
@@ -71,13 +77,17 @@ def outage_limit_s() -> float:
 
 class _FailFast:
     """MLflow's client retries a failed request for minutes; while it does, training waits.
-    The outbox retries instead, so its deliveries fail at once and training goes on."""
-
-    SETTINGS = {"MLFLOW_HTTP_REQUEST_MAX_RETRIES": "0", "MLFLOW_HTTP_REQUEST_TIMEOUT": "30"}
+    The outbox and :func:`retry_outages` retry instead, so each request fails at once (and
+    waits at most 30 s, or the outage limit if shorter, for an answer)."""
 
     def __enter__(self) -> None:
-        self.before = {k: os.environ.get(k) for k in self.SETTINGS}
-        os.environ.update(self.SETTINGS)
+        timeout = max(1, int(min(30.0, outage_limit_s())))
+        self.settings = {
+            "MLFLOW_HTTP_REQUEST_MAX_RETRIES": "0",
+            "MLFLOW_HTTP_REQUEST_TIMEOUT": str(timeout),
+        }
+        self.before = {k: os.environ.get(k) for k in self.settings}
+        os.environ.update(self.settings)
 
     def __exit__(self, *exc: object) -> None:
         for key, value in self.before.items():
@@ -88,11 +98,78 @@ class _FailFast:
 
 
 def _fail_fast(call, *args, **kwargs):
-    def deliver() -> None:
+    def deliver():
         with _FailFast():
-            call(*args, **kwargs)
+            return call(*args, **kwargs)
 
     return deliver
+
+
+def is_server(uri: str) -> bool:
+    """Whether ``uri`` is a tracking server's (whose outages are waited out), not a store
+    on this machine (whose failures are not outages: read-only, full, corrupt)."""
+    return uri.startswith(("http://", "https://"))
+
+
+def store_path(uri: str) -> str:
+    """The file or folder a local store ``uri`` names (for messages)."""
+    if uri.startswith("sqlite:///"):
+        return uri.removeprefix("sqlite:///").split("?", 1)[0]
+    return unquote(urlparse(uri).path) if uri.startswith("file:") else uri
+
+
+_SQLITE_CAUSE = re.compile(r"\((?:sqlite3|sqlalchemy)\.[\w.]+\) ([^\n\[]+)")
+
+
+def broken_store(err: BaseException, uri: str) -> StoreError | None:
+    """A one-line :class:`StoreError` naming the path and the cause when ``err`` says a
+    store on this machine cannot be used (a read-only or full SQLite file or artifacts
+    folder, a corrupt database); None for any other error. MLflow reports SQLite's
+    failures as TEMPORARILY_UNAVAILABLE, which for a local file is no outage to wait out."""
+    if is_server(uri):
+        return None
+    if isinstance(err, OSError) and err.errno is not None:
+        path = err.filename or store_path(uri)
+        return StoreError(
+            f"cannot write the MLflow store at {path}: {err.strerror}; "
+            f"{_STORE_ADVICE.get(err.errno, _STORE_ADVICE[0])}"
+        )
+    text = str(err)
+    found = _SQLITE_CAUSE.search(text)
+    is_db_error = type(err).__module__.startswith("sqlalchemy") or (
+        isinstance(err, mlflow.exceptions.MlflowException)
+        and err.error_code == "TEMPORARILY_UNAVAILABLE"
+    )
+    if not is_db_error:
+        return None
+    cause = found.group(1).strip() if found else first_line(err)
+    advice = _STORE_ADVICE[errno.ENOSPC if "full" in cause else 0]
+    return StoreError(f"cannot use the MLflow store {store_path(uri)}: {cause}; {advice}")
+
+
+_STORE_ADVICE = {
+    0: "make it writable, or point SOMLAB_HOME or MLFLOW_TRACKING_URI at another store",
+    errno.ENOSPC: "free some space, or point SOMLAB_HOME or MLFLOW_TRACKING_URI elsewhere",
+}
+
+
+def store_call(call, *args, **kwargs):
+    """``call(*args, **kwargs)`` on the tracking store, under somlab's limits: on a tracking
+    server each request fails fast and outages are retried up to :func:`outage_limit_s`,
+    then :class:`~somlab.outbox.ServerAway` (one line); on a store on this machine once,
+    a broken store raising :func:`broken_store`'s :class:`StoreError`."""
+    uri = tracking_uri()
+    if is_server(uri):
+        return retry_outages(
+            _fail_fast(call, *args, **kwargs), outage_limit_s(), what=f"the tracking server {uri}"
+        )
+    try:
+        return call(*args, **kwargs)
+    except Exception as err:
+        broken = broken_store(err, uri)
+        if broken is None:
+            raise
+        raise broken from None
 
 
 CREATION_TAG = "somlab.creation"
@@ -132,7 +209,7 @@ def create_run(
         sent = True
         return client.create_run(experiment, run_name=run_name, tags=tags)
 
-    return retry_outages(attempt, outage_limit_s())
+    return store_call(attempt)
 
 
 class RunNotFound(LookupError):
@@ -180,9 +257,14 @@ def setup() -> str:
     import logging
 
     os.environ.setdefault("MLFLOW_ENABLE_ARTIFACTS_PROGRESS_BAR", "false")
-    for name in ("mlflow.store.db.utils", "alembic", "alembic.runtime.migration"):
+    for name in ("alembic", "alembic.runtime.migration"):
         logging.getLogger(name).setLevel(logging.WARNING)
+    # it logs each database error with its traceback before raising it; somlab's one line
+    # (StoreError, broken_store) says what failed
+    logging.getLogger("mlflow.store.db.utils").setLevel(logging.CRITICAL)
     uri = tracking_uri()
+    if is_server(uri):
+        _bound_client_retries(outage_limit_s())
     if os.environ.get("MLFLOW_TRACKING_URI") != uri:
         _SET_BY_US.add(uri)  # the variable mlflow is about to export is ours, not the user's
     mlflow.set_tracking_uri(uri)
@@ -196,6 +278,17 @@ def setup() -> str:
             ) from None
     _READY.add(uri)
     return uri
+
+
+def _bound_client_retries(limit_s: float) -> None:
+    """MLflow's own retries of a request (for the calls somlab does not wrap in
+    :func:`store_call`) within ``limit_s`` in all: backoffs of 1, 2, 4, ... s and a
+    request timeout of the limit's share, unless set in the environment already."""
+    retries = max(0, int(math.log2(limit_s / 2 + 1)) - 1)
+    os.environ.setdefault("MLFLOW_HTTP_REQUEST_MAX_RETRIES", str(retries))
+    os.environ.setdefault("MLFLOW_HTTP_REQUEST_BACKOFF_FACTOR", "1")
+    timeout = max(1, int(min(120.0, limit_s / (retries + 1))))
+    os.environ.setdefault("MLFLOW_HTTP_REQUEST_TIMEOUT", str(timeout))
 
 
 def _open_store(uri: str) -> None:
@@ -258,10 +351,12 @@ def experiment_id(name: str) -> str:
     with its description from :data:`EXPERIMENT_NOTES`)."""
     setup()
     client = MlflowClient()
-    exp = client.get_experiment_by_name(name)
+    exp = store_call(client.get_experiment_by_name, name)
     if exp is not None:
         if name in EXPERIMENT_NOTES and NOTE_TAG not in exp.tags:
-            client.set_experiment_tag(exp.experiment_id, NOTE_TAG, EXPERIMENT_NOTES[name])
+            store_call(
+                client.set_experiment_tag, exp.experiment_id, NOTE_TAG, EXPERIMENT_NOTES[name]
+            )
         return exp.experiment_id
     location = None
     if tracking_uri().startswith("sqlite:"):
@@ -279,7 +374,7 @@ def experiment_id(name: str) -> str:
                 return exp.experiment_id
             raise
 
-    return retry_outages(attempt, outage_limit_s())
+    return store_call(attempt)
 
 
 def log_artifacts(run_id: str, folder: Path, artifact_path: str) -> None:
@@ -393,6 +488,70 @@ def owner_description(run: Any) -> str:
     return f"pid {tags['somlab.pid']} on {tags.get('somlab.host', '?')}{ago}"
 
 
+class RunBusy(RuntimeError):
+    """Another process has claimed the run this one was to continue."""
+
+
+CLAIM_PREFIX = "somlab.resume."
+"""The params that claim a run for one writer: ``somlab.resume.<n>`` for its n-th
+continuation, valued ``host pid pid_started unix_time`` of the claiming process."""
+
+
+def claim_run(run_id: str) -> None:
+    """Claims ``run_id`` for this process before it continues the run, or raises
+    :class:`RunBusy` (one line) when another process holds it.
+
+    MLflow params cannot change once logged, and the store enforces that with its primary
+    key (SQLite, PostgreSQL, a tracking server on either): of the processes that log the
+    same ``somlab.resume.<n>`` with different values, exactly one succeeds. A process
+    resuming reads the claims so far; if the latest is held by a live process, the run is
+    busy; else it logs the next one, and loses when another did first."""
+    client = MlflowClient()
+    params = store_call(client.get_run, run_id).data.params
+    taken = sorted(int(k.removeprefix(CLAIM_PREFIX)) for k in params if _is_claim(k))
+    if taken:
+        holder = params[f"{CLAIM_PREFIX}{taken[-1]}"]
+        if _claim_alive(holder):
+            raise RunBusy(f"run {run_id} is being continued by {_claim_owner(holder)}")
+    key = f"{CLAIM_PREFIX}{taken[-1] + 1 if taken else 0}"
+    tags = owner_tags()
+    mine = (
+        f"{tags['somlab.host']} {tags['somlab.pid']} {tags['somlab.pid_started']} {time.time():.3f}"
+    )
+    try:
+        store_call(client.log_param, run_id, key, mine)
+    except mlflow.exceptions.MlflowException:
+        holder = store_call(client.get_run, run_id).data.params.get(key)
+        if holder == mine:  # our own write, whose answer was lost
+            return
+        if holder is None:
+            raise
+        raise RunBusy(
+            f"run {run_id} was claimed first by {_claim_owner(holder)}, which continues it"
+        ) from None
+
+
+def _is_claim(key: str) -> bool:
+    return key.startswith(CLAIM_PREFIX) and key.removeprefix(CLAIM_PREFIX).isdigit()
+
+
+def _claim_owner(value: str) -> str:
+    host, pid, *_ = value.split() + ["?", "?"]
+    return f"pid {pid} on {host}"
+
+
+def _claim_alive(value: str) -> bool:
+    """Whether the process of a claim still runs (this host), or claimed within
+    :data:`STALE_AFTER_S` (another host, whose processes cannot be asked)."""
+    try:
+        host, pid, started, at = value.split()
+    except ValueError:
+        return False
+    if host == socket.gethostname():
+        return _process_alive(int(pid), started)
+    return time.time() - float(at) < STALE_AFTER_S
+
+
 def local_artifact_dir(artifact_uri: str) -> Path | None:
     """The folder of a ``file:`` (or plain path) artifact URI; None for remote stores."""
     parsed = urlparse(artifact_uri)
@@ -403,32 +562,64 @@ def local_artifact_dir(artifact_uri: str) -> Path | None:
     return None
 
 
+class DiskFull(OSError):
+    """A checkpoint did not fit on its disk; the previous one is kept. One line: where, and
+    how much was needed."""
+
+    def __str__(self) -> str:
+        return str(self.strerror)
+
+
 def save_atomically(state: dict[str, Any], path: Path) -> None:
     """Writes ``torch.save(state)`` to ``path`` so that ``path`` always holds a complete
     checkpoint: the bytes go to a temporary file in the same folder, are flushed to disk,
     then renamed over ``path`` (atomic on POSIX), and the folder entry is flushed too.
     A failed write (full disk, signal) removes its temporary file and leaves ``path`` as it
-    was; a write killed outright leaves one behind, removed by the next write."""
+    was; a full disk raises :class:`DiskFull`. A write killed outright leaves its temporary
+    file behind, named with its process id; the next write removes those of processes
+    that are gone, never one that another live writer is still writing."""
     import torch
 
     path.parent.mkdir(parents=True, exist_ok=True)
     for leftover in path.parent.glob(f".{path.name}.*.tmp"):  # from a process killed mid-write
-        leftover.unlink(missing_ok=True)
-    tmp = path.with_name(f".{path.name}.{uuid.uuid4().hex}.tmp")
+        if _abandoned(leftover.name.removeprefix(f".{path.name}.").removesuffix(".tmp")):
+            leftover.unlink(missing_ok=True)
+    buffer = io.BytesIO()
+    torch.save(state, buffer)  # in memory first: its size is known before the disk is
+    data = buffer.getbuffer()
+    tmp = path.with_name(f".{path.name}.{os.getpid()}-{uuid.uuid4().hex}.tmp")
     try:
         with open(tmp, "xb") as f:
-            torch.save(state, f)
+            f.write(data)
             f.flush()
             os.fsync(f.fileno())
         os.replace(tmp, path)
-    except BaseException:
+    except BaseException as err:
         tmp.unlink(missing_ok=True)
+        if isinstance(err, OSError) and err.errno in (errno.ENOSPC, errno.EDQUOT):
+            free = shutil.disk_usage(path.parent).free
+            raise DiskFull(
+                err.errno,
+                f"no space left on {path.parent}: {len(data) / 1e6:.1f} MB needed, "
+                f"{free / 1e6:.1f} MB free; the previous checkpoint is kept",
+            ) from None
         raise
     folder = os.open(path.parent, os.O_RDONLY)
     try:
         os.fsync(folder)
     finally:
         os.close(folder)
+
+
+def _abandoned(writer: str) -> bool:
+    """Whether the temporary file of ``writer`` (``<pid>-<hex>``, or an older ``<hex>``
+    without a pid) is no live process's: its process is gone, or it is this one's."""
+    pid, sep, _ = writer.partition("-")
+    if not sep or not pid.isdigit():
+        return True
+    if int(pid) == os.getpid():
+        return True
+    return not _process_alive(int(pid), None)
 
 
 class TrainingRun:
@@ -460,9 +651,10 @@ class TrainingRun:
         remote = uri.startswith(("http://", "https://"))
         self.outbox = Outbox(outage_limit_s()) if remote else None
         if resume_run_id is not None:  # continue the same run: params and config are there
-            self.run = mlflow.start_run(run_id=resume_run_id)
+            claim_run(resume_run_id)  # before anything is written: one writer per run
+            self.run = store_call(mlflow.start_run, run_id=resume_run_id)
             self.run_id = resume_run_id
-            mlflow.set_tags(owner_tags())
+            self._first_writes(lambda: mlflow.set_tags(owner_tags()))
             return
         exp = experiment_id(config.game)
         tags = {
@@ -483,8 +675,27 @@ class TrainingRun:
         made = create_run(exp, run_name or config.run_name, tags, self.client)
         self.run = mlflow.start_run(run_id=made.info.run_id, nested=nested)
         self.run_id = self.run.info.run_id
-        mlflow.log_params({**config.flat(), **config.effective()})
-        mlflow.log_text(config.to_json(), CONFIG_PATH)
+
+        def first_writes() -> None:
+            mlflow.log_params({**config.flat(), **config.effective()})
+            mlflow.log_text(config.to_json(), CONFIG_PATH)
+
+        self._first_writes(first_writes)
+
+    def _first_writes(self, writes) -> None:
+        """``writes()`` through :func:`store_call`; if the store refuses them (a read-only
+        artifacts folder, a full disk), the run is ended FAILED where the store still takes
+        that, and the one-line error raised."""
+        try:
+            store_call(writes)
+        except BaseException as err:
+            try:
+                with _FailFast():
+                    mlflow.set_tag(FAILURE_TAG, first_line(err))
+                    mlflow.end_run(status="FAILED")
+            except Exception:  # the store takes nothing: its error below says why
+                pass
+            raise
 
     def log_metrics(self, metrics: dict[str, float], step: int) -> None:
         """The point ``metrics`` at ``step`` (NaN dropped) and a new heartbeat, in one write."""
@@ -497,7 +708,7 @@ class TrainingRun:
 
     def _send(self, call, *args, key: str | None = None, **kwargs) -> None:
         if self.outbox is None:
-            call(*args, **kwargs)
+            store_call(call, *args, **kwargs)
         else:
             self.outbox.send(_fail_fast(call, *args, **kwargs), key=key)
 
@@ -572,9 +783,10 @@ def get_run(run_id: str):
     """The MLflow run ``run_id``; :class:`RunNotFound` if the store has none."""
     setup()
     try:
-        return MlflowClient().get_run(run_id)
+        return store_call(MlflowClient().get_run, run_id)
     except mlflow.exceptions.MlflowException:
-        raise RunNotFound(f"no MLflow run with id {run_id!r} in {tracking_uri()}") from None
+        where = tracking_uri().split("?", 1)[0]  # not the busy timeout of the SQLite URI
+        raise RunNotFound(f"no MLflow run with id {run_id!r} in {where}") from None
 
 
 def load_checkpoint(run_id: str, device: str = "cpu") -> tuple[RunConfig, dict[str, Any]]:
@@ -591,14 +803,13 @@ def load_checkpoint(run_id: str, device: str = "cpu") -> tuple[RunConfig, dict[s
         model = run.data.params.get("model", "?")
         what = "a scripted player's run" if model in SCRIPTED_NAMES else "not a training run"
         raise RunNotFound(f"run {run_id} is {what} (model={model!r}); it has no networks")
+    download = mlflow.artifacts.download_artifacts
     try:
         with tempfile.TemporaryDirectory() as tmp:
-            cfg_path = mlflow.artifacts.download_artifacts(
-                run_id=run_id, artifact_path=CONFIG_PATH, dst_path=tmp
-            )
+            cfg_path = store_call(download, run_id=run_id, artifact_path=CONFIG_PATH, dst_path=tmp)
             config = RunConfig.from_dict(json.loads(Path(cfg_path).read_text()))
-            ckpt_path = mlflow.artifacts.download_artifacts(
-                run_id=run_id, artifact_path=CHECKPOINT_PATH, dst_path=tmp
+            ckpt_path = store_call(
+                download, run_id=run_id, artifact_path=CHECKPOINT_PATH, dst_path=tmp
             )
             data = Path(ckpt_path).read_bytes()
     except (OSError, ValueError, mlflow.exceptions.MlflowException) as err:
@@ -634,11 +845,49 @@ def _unpickle_checkpoint(data: bytes, run_id: str, device: str) -> dict[str, Any
 
 
 def load_run(run_id: str, device: str = "cpu") -> LoadedRun:
-    """The config and trained networks of ``run_id``."""
-    from somlab.factories import load_agents
+    """The config and trained networks of ``run_id``. A checkpoint that loads but does not
+    fit (no agents or not a list of them, a weight of the wrong shape, networks sized for
+    another game) raises :class:`RunNotFound` in one line, before anything is played."""
+    from somlab.factories import NetworkDims, build_game, load_agents, make_generator
 
     config, state = load_checkpoint(run_id, device)
-    return LoadedRun(run_id, config, load_agents(state, config), get_run(run_id).info)
+    try:
+        if not isinstance(state["agents"], list) or not state["agents"]:
+            raise ValueError("it holds no agents")
+        game = build_game(config, make_generator(config), batch_size=1)
+        needed = NetworkDims.of(game, config)
+        if "net_dims" in state and tuple(NetworkDims(**state["net_dims"])) != tuple(needed):
+            raise ValueError(f"its networks are sized {state['net_dims']}, its game needs {needed}")
+        agents = load_agents(state, config)
+    except (ValueError, TypeError, KeyError, IndexError, AttributeError, RuntimeError) as err:
+        raise RunNotFound(
+            f"run {run_id}: {CHECKPOINT_PATH} does not fit the run's config "
+            f"({first_line(err, 160)}); train it again"
+        ) from None
+    return LoadedRun(run_id, config, agents, get_run(run_id).info)
+
+
+def end_stale_runs(experiment: str, filter_string: str, why: str) -> list[str]:
+    """Ends as KILLED, tagged :data:`FAILURE_TAG` with ``why``, the RUNNING runs of
+    ``experiment`` matching ``filter_string`` whose owner is gone (:func:`run_liveness`):
+    what a killed evaluation leaves, which nothing would resume. Their ids."""
+    client = MlflowClient()
+    exp = store_call(client.get_experiment_by_name, experiment)
+    if exp is None:
+        return []
+    found = store_call(
+        client.search_runs,
+        [exp.experiment_id],
+        f"{filter_string} and attributes.status = 'RUNNING'",
+        max_results=1000,
+    )
+    ended = []
+    for run in found:
+        if run_liveness(run) == "stale":
+            store_call(client.set_tag, run.info.run_id, FAILURE_TAG, why)
+            store_call(client.set_terminated, run.info.run_id, "KILLED")
+            ended.append(run.info.run_id)
+    return ended
 
 
 # ----------------------------------------------------------------------------- reading back
@@ -679,9 +928,10 @@ def runs_frame(
 def last_steps(run_id: str) -> dict[str, int]:
     """The last logged step of every metric of a run."""
     client = MlflowClient()
-    run = client.get_run(run_id)
+    run = store_call(client.get_run, run_id)
     return {
-        key: max(m.step for m in client.get_metric_history(run_id, key)) for key in run.data.metrics
+        key: max(m.step for m in store_call(client.get_metric_history, run_id, key))
+        for key in run.data.metrics
     }
 
 

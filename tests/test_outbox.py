@@ -172,9 +172,9 @@ def test_retry_outages_waits_with_the_outbox_backoff_until_the_call_answers():
 def test_retry_outages_gives_up_with_the_outage_after_its_limit():
     clock = Clock()
     call = Flaky(clock, down=10**6)
-    with pytest.raises(ConnectionResetError):
+    with pytest.raises(ServerAway, match=r"has not answered for 300 s \(\[Errno 104\] Conn"):
         retry_outages(call, limit_s=300, clock=clock, sleep=clock.sleep)
-    assert 300 < call.at[-1] <= 300 + MAX_RETRY_S  # the last try is the first past the limit
+    assert call.at[-1] == 300  # no wait goes past the limit; the last try is at it
 
 
 def test_retry_outages_raises_a_refusal_at_once():
