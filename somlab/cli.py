@@ -80,9 +80,11 @@ def _trial_config(spec: str, storage: str | None) -> RunConfig:
     except ValueError as err:  # includes ConfigError: a trial config this version refuses
         _fail(str(err))
     except Exception as err:  # a storage Optuna cannot read (locked, not a journal, down)
+        from somlab.queue import default_storage
         from somlab.tracking import first_line
 
-        _fail(f"cannot read the Optuna storage {storage or 'optuna.journal'!r}: {first_line(err)}")
+        where = storage or default_storage()
+        _fail(f"cannot read the Optuna storage {where!r}: {first_line(err)}")
 
 
 class _Progress:
@@ -355,17 +357,42 @@ def _work(args: argparse.Namespace, storage: str, beat: dict[str, Any]) -> int:
 def cmd_figures(args: argparse.Namespace) -> int:
     import analysis
     from analysis.source import ExportError, ExportSource
+    from somlab import tracking
     from somlab.tracking import StoreError
 
+    out = args.out or str(tracking.project_root() / "figures")
     try:
         runs = ExportSource(args.runs) if args.runs else None
-        result = analysis.draw_all(args.out, log_to_mlflow=not args.no_mlflow, runs=runs)
+        _has_runs(runs)
+        result = analysis.draw_all(out, log_to_mlflow=not args.no_mlflow, runs=runs)
     except (ExportError, StoreError) as err:
         _fail(str(err))
     print(f"report: {result['report']}")
     if result["run_id"]:
         print(f"MLflow run: {result['run_id']} (experiment 'report')")
     return 0
+
+
+def _has_runs(runs: Any) -> None:
+    """Fails (one line, exit 2) when the figures would have no run to draw: an MLflow store
+    that does not exist yet (it is not created) or holds no finished training run, or an
+    export without one."""
+    from analysis.source import MlflowSource
+    from somlab import tracking
+
+    uri = tracking.tracking_uri()
+    if runs is not None:
+        where = f"the export {runs.folder}"
+    else:
+        where = f"the MLflow store {uri.split('?', 1)[0]}"
+    hint = "train runs first (somlab train, somlab reproduce) or give an export with --runs"
+    if runs is None:
+        path = uri.removeprefix("sqlite:///").split("?", 1)[0]
+        if uri.startswith("sqlite:///") and not os.path.exists(path):
+            _fail(f"no runs to draw: {where} does not exist; {hint}")
+        runs = MlflowSource()
+    if all(not len(runs.finished_runs(game, "train")) for game in GAME_NAMES):
+        _fail(f"no runs to draw: {where} holds no finished training run; {hint}")
 
 
 def cmd_export(args: argparse.Namespace) -> int:
@@ -424,7 +451,8 @@ def parser() -> argparse.ArgumentParser:
     p = _Parser(
         prog="somlab",
         description="Self Other-Modeling: train and evaluate the paper's models on its games; "
-        "every run is logged to MLflow (default store: ./mlflow.db).",
+        "every run is logged to MLflow (default store: $SOMLAB_HOME/mlflow.db; SOMLAB_HOME "
+        "is the current folder when unset).",
     )
     sub = p.add_subparsers(dest="command", required=True, parser_class=_Parser)
 
@@ -465,7 +493,9 @@ def parser() -> argparse.ArgumentParser:
         help="re-run the config of trial N of an Optuna study (see somlab study)",
     )
     t.add_argument(
-        "--storage", default=None, help="Optuna storage for --from-trial (default ./optuna.journal)"
+        "--storage",
+        default=None,
+        help="Optuna storage for --from-trial (default $SOMLAB_HOME/optuna.journal)",
     )
     t.add_argument(
         "--resume",
@@ -600,7 +630,7 @@ def parser() -> argparse.ArgumentParser:
         "them, --runs), write REPORT.md, and say which figure lacks which runs. Also "
         "`python -m analysis`.",
     )
-    f.add_argument("--out", default="figures", help="output folder (default figures/)")
+    f.add_argument("--out", default=None, help="output folder (default $SOMLAB_HOME/figures/)")
     f.add_argument(
         "--no-mlflow", action="store_true", help="do not log the figures as an MLflow run"
     )
@@ -658,7 +688,7 @@ def _queue_options(p: argparse.ArgumentParser, jobs: str) -> None:
         )
         p.add_argument("--workers", type=int, default=1, help=workers_help)
     storage_help = (
-        "the queue's Optuna storage: a journal file (default ./optuna.journal) or a "
+        "the queue's Optuna storage: a journal file (default $SOMLAB_HOME/optuna.journal) or a "
         "postgresql:// URL shared by several machines"
     )
     p.add_argument("--storage", default=None, help=storage_help)

@@ -425,7 +425,8 @@ def config_from_trial(spec: str, storage: str | None = None) -> RunConfig:
             study_name=study_name, storage=open_storage(storage or default_storage())
         )
     except KeyError:
-        raise ValueError(f"no study named {study_name!r} in the storage") from None
+        where = (storage or default_storage()).split("?", 1)[0]
+        raise ValueError(f"no study named {study_name!r} in {where}") from None
     trials = {t.number: t for t in study.get_trials(deepcopy=False)}
     if int(number) not in trials or "config" not in trials[int(number)].user_attrs:
         raise ValueError(f"study {study_name!r} has no trial {number} with a config")
