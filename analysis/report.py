@@ -46,26 +46,25 @@ from analysis.claims.base import (
     FINAL_TEXT,
     GAIN_SLACK,
     LEVEL_FRACTION,
+    MIN_SEEDS,
+    PAPER_BUDGET,
     PAPER_GAIN_1_5,
     PAPER_GAIN_10_20,
     PAPER_SETTING,
     RANGE_SLACK,
+    STILL_MOVING,
     TIE,
     WITHIN_5_TARGET,
     Claim,
     Derived,
     Measurements,
+    Movement,
     main_steps,
 )
-from analysis.plotting import DrawResult, result_missing, result_paths
-from analysis.runs import (
-    SCORE_KEY,
-    snapshot,
-)
-from analysis.stats import (
-    FINAL_FRACTION,
-    Final,
-)
+from analysis.plotting import GAME_TITLE, DrawResult, result_missing, result_paths
+from analysis.runs import GAMES, MODELS, SCORE_KEY, snapshot
+from analysis.source import current_source
+from analysis.stats import CONFIDENCE, FINAL_FRACTION, Final
 from somlab.config import NINF_STEPS
 
 # ----------------------------------------------------------------------------- writing
@@ -106,34 +105,99 @@ def _episodes(value: Final | Derived) -> str:
     return f"{lo:,}" if lo == hi else f"{lo:,}–{hi:,}"
 
 
+def _interval(value: Final | Derived, unit: str) -> str:
+    lo, hi = value.interval
+    if not (math.isfinite(lo) and math.isfinite(hi)):
+        return "—"
+    unit = "%" if unit == "+%" else unit
+    return f"[{_fmt(lo, unit)}, {_fmt(hi, unit)}]"
+
+
+def _change(mv: Movement) -> str:
+    """A quantity's change over its runs' last 20%, relative to its final value, as
+    REPORT.md shows it: the mean over seeds and its interval, or "n/a"."""
+    if not math.isfinite(mv.mean):
+        return "n/a (too few points)"
+    lo, hi = mv.interval
+    span = f" [{100 * lo:+.1f}, {100 * hi:+.1f}]" if math.isfinite(lo) else " (1 seed)"
+    return f"{100 * mv.mean:+.1f}%{span}" + (" moving" if mv.moving else "")
+
+
 def _value_rows(c: Claim) -> list[str]:
+    movement = c.movement()
     rows = [
-        "| quantity | paper | measured (mean ± std over seeds) | seeds | episodes |",
-        "| --- | --- | --- | --- | --- |",
+        f"| quantity | paper | measured (mean ± std over seeds) | {CONFIDENCE:.0%} interval "
+        "| change over the last 20% | seeds | episodes |",
+        "| --- | --- | --- | --- | --- | --- | --- |",
     ]
     for name, value in c.values.items():
         unit = c.units.get(name, "")
-        cells = (name, c.paper.get(name, "—"), _measured(value, unit))
-        name, paper, measured = (cell.replace("|", "\\|") for cell in cells)
-        rows.append(f"| {name} | {paper} | {measured} | {_seeds(value)} | {_episodes(value)} |")
+        change = _change(movement[name]) if name in movement else "—"
+        cells = (
+            name,
+            c.paper.get(name, "—"),
+            _measured(value, unit),
+            _interval(value, unit),
+            change,
+            _seeds(value),
+            _episodes(value),
+        )
+        rows.append("| " + " | ".join(cell.replace("|", "\\|") for cell in cells) + " |")
+    for name, value in c.deciding.items():
+        if name in c.values:
+            continue
+        cells = (
+            f"{name} (decides)",
+            "—",
+            _measured(value, "%" if "accuracy" in name else ""),
+            _interval(value, "%" if "accuracy" in name else ""),
+            _change(movement[name]) if name in movement else "—",
+            _seeds(value),
+            _episodes(value),
+        )
+        rows.append("| " + " | ".join(cell.replace("|", "\\|") for cell in cells) + " |")
     return rows
 
 
+def _moving_text(c: Claim) -> str:
+    """The summary's movement cell: the quantities still moving, with their change over the
+    last 20% of training, else the largest change among the deciding ones."""
+    movement = c.movement()
+    if not movement:
+        return "—"
+    moving = {k: mv for k, mv in movement.items() if mv.moving}
+    if moving:
+        return "; ".join(f"{k} {_change(mv)}" for k, mv in moving.items())
+    finite = {k: mv for k, mv in movement.items() if math.isfinite(mv.mean)}
+    if not finite:
+        return "—"
+    k, mv = max(finite.items(), key=lambda kv: abs(kv[1].mean))
+    return f"level (largest: {k} {100 * mv.mean:+.1f}%)"
+
+
 def _summary_row(c: Claim) -> str:
-    """One claim in the summary: its verdict, and each quantity's paper and measured values
-    (``<br>`` between them); the range of seed counts and of episodes over the quantities."""
-    values = "<br>".join(
-        f"{name}: *{c.paper.get(name, '—')}* → {_measured(value, c.units.get(name, ''))}"
+    """One claim in the summary: its verdict, each quantity's paper and measured values ("; "
+    between them: no HTML, so that the table reads the same in MLflow's viewer and on
+    GitHub), what still moves, the seed counts, the budget the claim is read at and the
+    paper's for its games."""
+
+    def shown(value: Final | Derived, unit: str) -> str:
+        text = _measured(value, unit)
+        if isinstance(value, Derived) and math.isfinite(value.interval[0]):
+            text += f", {CONFIDENCE:.0%} interval {_interval(value, unit)}"
+        return text
+
+    values = "; ".join(
+        f"{name}: *{c.paper.get(name, '—')}* → {shown(value, c.units.get(name, ''))}"
         for name, value in c.values.items()
     )
     counts = sorted({len(v.seeds) for v in c.values.values()})
     seeds = "—" if not counts else "–".join(str(n) for n in dict.fromkeys((counts[0], counts[-1])))
-    episodes = [e for v in c.values.values() for e in v.episodes]
-    span = "—"
-    if episodes:
-        lo, hi = min(episodes), max(episodes)
-        span = f"{lo:,}" if lo == hi else f"{lo:,}–{hi:,}"
-    cells = [c.claim, c.verdict, values or "—", seeds, span]
+    games = [g for g in GAMES if any(name.startswith(f"{g}/") for name in c.values)]
+    games = games or [g for g in GAMES if c.claim.lower().startswith(g)] or list(GAMES)
+    paper_budget = "; ".join(f"{GAME_TITLE[g]} {PAPER_BUDGET[g]}" for g in games)
+    budget = c.budget_text() if c.budget else "—"
+    cells = [c.claim, c.verdict, values or "—", _moving_text(c), seeds, budget, paper_budget]
     return "| " + " | ".join(cell.replace("|", "\\|") for cell in cells) + " |"
 
 
@@ -248,6 +312,38 @@ def _claim_lines(c: Claim) -> list[str]:
     return lines
 
 
+def _tally(claims: list[Claim]) -> list[str]:
+    """One line counting the verdicts."""
+    kinds = ("holds", "does not hold", "not reached", "not evidence", "no data")
+    counts = {k: sum(c.verdict.startswith(k) for c in claims) for k in kinds}
+    parts = [f"{n} {k}" for k, n in counts.items() if n]
+    return [f"**{len(claims)} claims: {', '.join(parts)}.**", ""]
+
+
+def _profile_lines() -> list[str]:
+    """What the report is drawn from: the reproduce profile(s) of its runs and the episodes
+    of each game's main runs."""
+    m = Measurements()
+    profiles: set[str] = set()
+    spans = []
+    for game in GAMES:
+        frame = current_source().finished_runs(game, "train")
+        if "tags.somlab.profile" in frame:
+            profiles |= set(frame["tags.somlab.profile"].dropna().astype(str)) - {""}
+        runs = m.runs[game]
+        runs = runs[runs["model"].isin(MODELS)]  # the learned models, not the yardsticks
+        if len(runs):
+            lo, hi = int(runs["episodes"].min()), int(runs["episodes"].max())
+            span = f"{lo:,}" if lo == hi else f"{lo:,}–{hi:,}"
+            spans.append(f"{GAME_TITLE[game]} {span}")
+    name = ", ".join(sorted(profiles)) or "none (runs not started by `somlab reproduce`)"
+    return [
+        f"**Profile: {name}.** Training budgets of the main runs: "
+        f"{'; '.join(spans) or 'no runs'} episodes (Recipe: after pre-training).",
+        "",
+    ]
+
+
 def write_report(
     out_dir: Path | str, results: dict[str, DrawResult], claims: list[Claim] | None = None
 ) -> Path:
@@ -268,16 +364,19 @@ def write_report(
         "",
         f"Drawn on {datetime.now(UTC):%Y-%m-%d}.",
         "",
+        *_profile_lines(),
         "## Summary",
         "",
         "Each quantity as *paper* → measured (mean ± std over seeds; how, in the next "
         "section); the claims' sections below give each quantity's seeds and episodes, and "
         "its checks.",
         "",
-        "| claim | verdict | paper → measured | seeds | episodes |",
-        "| --- | --- | --- | --- | --- |",
+        "| claim | verdict | paper → measured | still moving? (change over the last 20% of "
+        "training) | seeds | episodes read | the paper's episodes |",
+        "| --- | --- | --- | --- | --- | --- | --- |",
     ]
     lines += [_summary_row(c) for c in claims]
+    lines += ["", *_tally(claims)]
     lines += [
         "",
         "## How it is measured",
@@ -307,10 +406,22 @@ def write_report(
         f"{CLEAR_MARGIN * 100:.0f} points; the 6.9% gain within {GAIN_SLACK * 100:.0f} points; "
         f"'reaches its level' = stays above {LEVEL_FRACTION:.0%} of its rise; 'coincides' = "
         f"within {COINCIDE:.0%} of the training episodes.",
-        "- Verdicts: 'does not hold' if any check that could be made fails; 'no data' if the "
-        "checks made pass but runs are missing; 'holds' otherwise. Coin claims are measured "
-        f"again with {PAPER_SETTING} (section Ablation); notes under a claim say how its "
-        "checks fare there.",
+        "- Verdicts, in this order: 'no data' if no check could be made; 'not reached at N "
+        "episodes' if a curve that decides the claim still moves: its fitted change over the "
+        f"last 20% of its training, relative to its final value, is beyond {STILL_MOVING:.0%} "
+        f"as the mean over seeds, with a {CONFIDENCE:.0%} t interval over seeds that leaves "
+        "out 0 (on one seed, the change alone; a curve too short to fit counts as moving); "
+        "the verdict says how the checks fare so far; 'not evidence' if every deciding "
+        f"quantity rests on fewer than {MIN_SEEDS} seeds; 'does not hold' if a check fails; "
+        "'no data' if runs are missing; 'holds' otherwise. The deciding curves are the "
+        "claim's measured values, and for claims on evaluation traces or spreads SOM's "
+        "inference accuracy in training (rows marked 'decides'); the training-rate claim "
+        f"is not judged for movement. Coin claims are measured again with {PAPER_SETTING} "
+        "(section Ablation); notes under a claim say how its checks fare there.",
+        f"- Intervals: Student's t interval of the mean over seeds at {CONFIDENCE:.0%}, on the "
+        "per-seed values; for a derived quantity (a comparison), on its per-seed values, "
+        "paired by seed at the episodes both of a seed's runs reached. With 2–3 seeds a "
+        "bootstrap over seeds has 3–10 distinct resamples, so the t interval is used.",
         "",
         *_ablation_section(claims),
         *_exact_section(exact_rows),
@@ -348,6 +459,10 @@ def write_report(
             "gain_slack": GAIN_SLACK,
             "level_fraction": LEVEL_FRACTION,
             "coincide": COINCIDE,
+            "still_moving": STILL_MOVING,
+            "confidence": CONFIDENCE,
+            "min_seeds": MIN_SEEDS,
+            "paper_budget": PAPER_BUDGET,
             "ablation": ABLATION,
             "ninf_steps": list(NINF_STEPS),
             "score_keys": SCORE_KEY,

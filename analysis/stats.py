@@ -11,13 +11,20 @@ Pure functions of logged histories (:class:`RunCurve`); they read no run and dra
   (10%) of logged points of that metric (at least one point); over seeds (:func:`finals`), the
   mean and sample std of the finals. A rate is the median of all its points instead
   (:func:`median_value`).
+- **Still moving** (:func:`end_change`): a run's fitted change over the last
+  :data:`SLOPE_FRACTION` (20%) of its training episodes, relative to its final value; over
+  seeds, the mean with a t interval (:func:`interval`).
+- **Intervals over seeds** (:func:`interval`): Student's t interval of the mean, at
+  :data:`CONFIDENCE`. With the 2–5 seeds a reproduction has, a bootstrap over seeds has 3–126
+  distinct resamples and understates the spread; the t interval on the per-seed values (for
+  a comparison, the paired per-seed differences) is the usual small-sample choice.
 """
 
 from __future__ import annotations
 
 import math
 from collections.abc import Callable, Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
@@ -28,6 +35,8 @@ SLOPE_FRACTION = 0.2
 """The share of a run's training episodes at its end over which :func:`end_slope` fits."""
 SLOPE_PER = 100_000
 """Slopes are per this many episodes."""
+CONFIDENCE = 0.90
+"""The two-sided confidence of every interval over seeds."""
 
 
 @dataclass
@@ -68,6 +77,30 @@ def end_slope(curve: RunCurve, fraction: float = SLOPE_FRACTION) -> float:
         return math.nan
     x = curve.steps[keep].astype(float)
     return float(np.polyfit(x, curve.values[keep].astype(float), 1)[0] * SLOPE_PER)
+
+
+def end_change(curve: RunCurve, fraction: float = SLOPE_FRACTION) -> float:
+    """How much ``curve`` still moved at its end: its fitted change over the last ``fraction``
+    of its episodes (:func:`end_slope` times that span), relative to the magnitude of its
+    final value (:func:`final_value`). +0.10 = it rose by 10% of its final value over its
+    last 20% of training. NaN where the slope cannot be fitted or the final value is 0."""
+    slope = end_slope(curve, fraction)
+    final = abs(curve.final)
+    if not math.isfinite(slope) or not final:
+        return math.nan
+    return slope * fraction * curve.steps[-1] / SLOPE_PER / final
+
+
+def interval(values: Sequence[float], confidence: float = CONFIDENCE) -> tuple[float, float]:
+    """Student's t interval of the mean of ``values`` (one per seed) at ``confidence``; NaNs
+    are left out, and (nan, nan) with fewer than two values."""
+    from scipy import stats as sps
+
+    good = np.asarray([v for v in values if math.isfinite(v)], dtype=float)
+    if good.size < 2:
+        return math.nan, math.nan
+    half = sps.t.ppf(0.5 + confidence / 2, good.size - 1) * good.std(ddof=1) / math.sqrt(good.size)
+    return float(good.mean() - half), float(good.mean() + half)
 
 
 def levels_at(curve: RunCurve, tolerance: float, fraction: float = SLOPE_FRACTION) -> int:
@@ -128,6 +161,8 @@ class Final:
     run_ids: list[str]
     episodes: list[int]
     """Last logged episode count of each run (its training budget as reached)."""
+    curves: list[RunCurve] = field(default_factory=list)
+    """The runs' curves the values come from (seed order), where they are curves."""
 
     @property
     def mean(self) -> float:
@@ -137,10 +172,21 @@ class Final:
     def std(self) -> float:
         return float(self.values.std(ddof=1)) if self.values.size > 1 else 0.0
 
+    @property
+    def interval(self) -> tuple[float, float]:
+        """The t interval of the mean over seeds (:func:`interval`)."""
+        return interval(self.values.tolist())
+
+    def end_changes(self) -> list[float]:
+        """Each run's :func:`end_change` (empty where the values come from no curves)."""
+        return [end_change(c) for c in self.curves]
+
     def to_dict(self) -> dict[str, Any]:
         return {
             "mean": self.mean,
             "std": self.std,
+            "interval": list(self.interval),
+            "end_change": self.end_changes(),
             "n_seeds": int(self.values.size),
             "seeds": self.seeds,
             "per_run": [float(v) for v in self.values],
@@ -169,4 +215,5 @@ def finals(
         [c.seed for c in ordered],
         [c.run_id for c in ordered],
         [c.last_step for c in ordered],
+        list(ordered),
     )

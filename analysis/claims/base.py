@@ -15,6 +15,7 @@ import pandas as pd
 from analysis import inference_steps
 from analysis.plotting import GAME_TITLE
 from analysis.runs import (
+    GAMES,
     LABEL,
     MAIN_NUM_STEPS,
     RATE_KEY,
@@ -35,6 +36,7 @@ from analysis.stats import (
     RunCurve,
     final_value,
     finals,
+    interval,
 )
 
 ABOUT_EQUAL = 0.15
@@ -67,6 +69,22 @@ BASELINES = ("nom", "ipp", "spp")
 ABLATION = "paper-frame-timing"
 """The ablation of somlab/reproduce.py's ``ABLATIONS``: SOM and NOM on Coin with
 ``game_options.frame=absolute`` and ``game_options.coin_reward_timing=end``."""
+STILL_MOVING = 0.05
+"""A curve that decides a claim "still moves" when, over the last 20% of its training, its
+fitted change exceeds 5% of its final value (:func:`analysis.stats.end_change`), as the mean
+over seeds whose t interval (:data:`analysis.stats.CONFIDENCE`) leaves out 0: the claim is
+then "not reached" at its budget, whatever its checks say so far. (On one seed: the change
+alone.) 5% is a third of :data:`ABOUT_EQUAL`: a curve moving less would need more than the
+rest of a doubled budget to turn an "about as many" into a "clearly more"."""
+MIN_SEEDS = 2
+"""A claim whose deciding quantities all rest on fewer seeds is "not evidence": no interval
+over seeds can be given."""
+PAPER_BUDGET = {
+    "coin": "~2–3M (SOM parts Other from Neither at ~2M)",
+    "recipe": "not stated (100k untrained, then training)",
+    "door": "~10–20M",
+}
+"""The episodes the paper's text implies for each game's figures (SPEC §5); it states none."""
 PAPER_SETTING = "the paper's absolute frame and Coin reward paid at the end"
 DEFAULT_SETTING = "somlab's defaults (egocentric frame, incremental Coin reward)"
 
@@ -81,7 +99,8 @@ class Derived:
 
     value: float
     seeds: list[int]
-    """The seeds of the inputs (all of them)."""
+    """The seeds of the inputs (all of them). A Derived has no curves of its own: the claim
+    that shows it judges movement on its inputs (:attr:`Claim.deciding`)."""
     episodes: list[int]
     """The inputs' last logged episode counts (traces: the training budget of the runs)."""
     per_seed: dict[int, float] = field(default_factory=dict)
@@ -99,10 +118,17 @@ class Derived:
         good = [v for v in self.per_seed.values() if math.isfinite(v)]
         return float(np.std(good, ddof=1)) if len(good) > 1 else math.nan
 
+    @property
+    def interval(self) -> tuple[float, float]:
+        """The t interval over seeds of the per-seed values (for a comparison, the paired
+        differences); (nan, nan) with fewer than two seeds paired."""
+        return interval(list(self.per_seed.values()))
+
     def to_dict(self) -> dict[str, Any]:
         return {
             "mean": self.value,
             "std": self.std,
+            "interval": list(self.interval),
             "n_seeds": len(self.seeds),
             "seeds": list(self.seeds),
             "per_seed": {str(s): v for s, v in self.per_seed.items()},
@@ -112,12 +138,23 @@ class Derived:
 
 
 def derive(fn: Callable[..., float], *inputs: Final) -> Derived:
-    """``fn`` of the inputs' means; per seed where every input has one run per seed."""
+    """``fn`` of the inputs' means; per seed where every input has one run per seed. Paired
+    by seed at equal episodes: where the inputs carry their curves, each seed's inputs are
+    read up to the episodes that all of that seed's runs reached
+    (:func:`~analysis.stats.final_value` of each curve cut there)."""
     value = fn(*(x.mean for x in inputs))
     by_seed = [dict(zip(x.seeds, x.values.tolist(), strict=True)) for x in inputs]
     per_seed: dict[int, float] = {}
     if all(len(d) == len(x.seeds) for d, x in zip(by_seed, inputs, strict=True)):
         common = set.intersection(*(set(d) for d in by_seed))
+        if all(len(x.curves) == len(x.seeds) for x in inputs):
+            curves = [dict(zip(x.seeds, x.curves, strict=True)) for x in inputs]
+            for s in common:
+                upto = min(c[s].last_step for c in curves)
+                by_seed = [
+                    {**d, s: final_value(c[s].values[c[s].steps <= upto])}
+                    for d, c in zip(by_seed, curves, strict=True)
+                ]
         per_seed = {s: fn(*(d[s] for d in by_seed)) for s in sorted(common)}
     seeds = sorted(set().union(*(x.seeds for x in inputs)))
     episodes = [e for x in inputs for e in x.episodes]
@@ -183,15 +220,68 @@ class Claim:
     """The same claim measured on the ablation's runs (only where some check could be)."""
     table: list[dict[str, Any]] = field(default_factory=list)
     """The ablation's SOM-vs-NOM rows at equal episodes (one claim carries them)."""
+    deciding: dict[str, Final] = field(default_factory=dict)
+    """Learning curves that decide the claim without being among its values (SOM's inference
+    accuracy in training, for a claim on its evaluation traces)."""
+    judged: bool = True
+    """False where the claim's values are no learning curves (training rates): no movement
+    is judged."""
+    why: str = ""
+    """Where the claim does not hold: its most likely cause, and the experiment that shows it."""
 
     def add(self, name: str, value: Final | Derived, paper: str, unit: str = "") -> None:
         self.values[name] = value
         self.paper[name] = paper
         self.units[name] = unit
 
+    def curves_deciding(self) -> dict[str, Final]:
+        """The measured quantities whose curves decide the claim: its values that are
+        learning curves, and :attr:`deciding`."""
+        if not self.judged:
+            return {}
+        out = {k: v for k, v in self.values.items() if isinstance(v, Final) and v.curves}
+        return {**out, **self.deciding}
+
+    def movement(self) -> dict[str, Movement]:
+        """Each deciding quantity's change over the last 20% of its training, over seeds."""
+        return {k: Movement.of(v) for k, v in self.curves_deciding().items()}
+
+    @property
+    def budget(self) -> int:
+        """The episodes at which the claim is read: the fewest that a run of a still-moving
+        deciding quantity reached, else that any deciding run reached (0 when none)."""
+        deciding = self.curves_deciding()
+        movement = self.movement()
+        moving = [deciding[k] for k, mv in movement.items() if mv.moving]
+        steps = [e for v in moving or deciding.values() for e in v.episodes]
+        steps = steps or [e for v in self.values.values() for e in v.episodes]
+        return min(steps, default=0)
+
+    def budget_text(self) -> str:
+        """The episodes the claim is read at, per game where its deciding runs span games
+        (those of the still-moving quantities where some move): "Coin 700,416; Recipe
+        100,352"."""
+        deciding = self.curves_deciding()
+        movement = self.movement()
+        moving = {k: v for k, v in deciding.items() if movement[k].moving} or deciding
+        per_game: dict[str, int] = {}
+        for name, value in moving.items():
+            game = name.split("/")[0] if name.split("/")[0] in GAMES else ""
+            low = min(value.episodes, default=0)
+            per_game[game] = min(per_game.get(game, low), low)
+        if len(per_game) <= 1:
+            return f"{self.budget:,}"
+        return "; ".join(f"{GAME_TITLE[g]} {n:,}" for g, n in per_game.items() if g)
+
+    @property
+    def seeds(self) -> int:
+        """The most seeds any deciding quantity rests on (any value, where none decides)."""
+        quantities = list(self.curves_deciding().values()) or list(self.values.values())
+        return max((len(v.seeds) for v in quantities), default=0)
+
     @property
     def verdict(self) -> str:
-        return verdict(self.checks, self.missing)
+        return verdict(self.checks, self.missing, self.movement(), self.budget_text(), self.seeds)
 
     def to_dict(self) -> dict[str, Any]:
         out = {
@@ -204,7 +294,10 @@ class Claim:
             "checks": {name: bool(ok) for name, ok in self.checks.items()},
             "missing": list(self.missing),
             "notes": list(self.notes),
+            "movement": _jsonable({k: mv.to_dict() for k, mv in self.movement().items()}),
+            "budget": self.budget,
             "verdict": self.verdict,
+            "why": self.why,
         }
         if self.ablation is not None:
             a = self.ablation
@@ -223,11 +316,74 @@ def main_steps() -> str:
     return ", ".join(f"{GAME_TITLE[g]} {n}" for g, n in MAIN_NUM_STEPS.items())
 
 
-def verdict(checks: dict[str, bool], missing: list[str]) -> str:
+@dataclass
+class Movement:
+    """How much one deciding quantity still moved at the end of its runs: each seed's
+    :func:`~analysis.stats.end_change`, their mean and its t interval."""
+
+    changes: list[float]
+    mean: float
+    interval: tuple[float, float]
+
+    @classmethod
+    def of(cls, value: Final) -> Movement:
+        changes = value.end_changes()
+        good = [c for c in changes if math.isfinite(c)]
+        mean = float(np.mean(good)) if good else math.nan
+        return cls(changes, mean, interval(good))
+
+    @property
+    def moving(self) -> bool:
+        """Still moving (:data:`STILL_MOVING`): the mean change beyond the tolerance and,
+        over two seeds or more, its interval clear of 0. A curve too short to fit (fewer
+        than 3 points in its last 20%) counts as moving: it cannot show that it is level."""
+        if not math.isfinite(self.mean):
+            return True
+        if abs(self.mean) <= STILL_MOVING:
+            return False
+        lo, hi = self.interval
+        return not (math.isfinite(lo) and lo <= 0 <= hi)
+
+    @property
+    def seeds(self) -> int:
+        return len(self.changes)
+
+    def to_dict(self) -> dict[str, Any]:
+        return {
+            "per_seed": list(self.changes),
+            "mean": self.mean,
+            "interval": list(self.interval),
+            "moving": self.moving,
+        }
+
+
+def verdict(
+    checks: dict[str, bool],
+    missing: list[str],
+    movement: dict[str, Movement] | None = None,
+    budget: str = "",
+    seeds: int = MIN_SEEDS,
+) -> str:
+    """*holds*, *does not hold*, *not reached at N episodes* or *not evidence*, from the
+    checks and the movement of the deciding curves:
+
+    - no check could be made: "no data (missing: ...)";
+    - a deciding curve still moves (:attr:`Movement.moving`): "not reached at N episodes",
+      with how the checks fare so far;
+    - every deciding quantity rests on fewer than :data:`MIN_SEEDS` seeds: "not evidence";
+    - a check fails: "does not hold"; runs missing: "no data"; else "holds"."""
+    movement = movement or {}
+    if not checks:
+        return f"no data (missing: {'; '.join(missing) or 'everything'})"
+    so_far = "holds so far" if all(checks.values()) else "fails so far"
+    if any(mv.moving for mv in movement.values()):
+        return f"not reached at {budget} episodes ({so_far})"
+    if seeds < MIN_SEEDS:
+        return f"not evidence (1 seed; {so_far})"
     if not all(checks.values()):
         return "does not hold"
-    if missing or not checks:
-        return f"no data (missing: {'; '.join(missing) or 'everything'})"
+    if missing:
+        return f"no data (missing: {'; '.join(missing)})"
     return "holds"
 
 

@@ -63,6 +63,8 @@ def _door_margin_claim(m: Measurements) -> Claim:
     for game in GAMES:
         for b, (som, other) in scores[game].items():
             margins[game][b] = derive(rel_margin, som, other)
+            d.deciding[f"{game}/som vs {b}/som"] = som
+            d.deciding[f"{game}/som vs {b}/{b}"] = other
             text = paper[game] + (" and slight" if game == "door" and b == "spp" else "")
             d.add(f"{game}/margin over {b}", margins[game][b], text, "%")
     for b in ("ipp", "spp"):

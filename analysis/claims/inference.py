@@ -110,7 +110,13 @@ def inference_claims(m: Measurements) -> list[Claim]:
     if "coin/SOM" in acc:
         b.add("coin/SOM", acc["coin/SOM"], "∼75%", "%")
         b.checks["Coin ≈ 75%"] = in_range(acc["coin/SOM"].mean, 0.75, 0.75)
-    return [a, b, _spread_claim(curves, missing), *_trace_claims(m)]
+    deciding = {f"{k} inference accuracy in training": v for k, v in acc.items()}
+    spread = _spread_claim(curves, missing)
+    traces = _trace_claims(m)
+    for c in (spread, *traces):  # their values are no curves: SOM's accuracy in training
+        games = {name.split("/")[0] for name in c.values} or set(GAMES)
+        c.deciding = {k: v for k, v in deciding.items() if k.split("/")[0] in games}
+    return [a, b, spread, *traces]
 
 
 def _spread_claim(curves: dict[str, list[RunCurve]], missing: list[str]) -> Claim:

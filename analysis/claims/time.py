@@ -28,6 +28,7 @@ def time_claims(m: Measurements) -> list[Claim]:
         "CPUs, so rates are comparable only roughly.",
         quote="§5: “One limitation of SOM is that it requires a longer training time than the "
         "other baselines, since we back-propagate through the network at each step.”",
+        judged=False,  # rates, not learning curves
     )
     for game in GAMES:
         rates, lacking = finals_of(m, game, ("som", *BASELINES), RATE_KEY, median_value)

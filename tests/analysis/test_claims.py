@@ -16,7 +16,7 @@ import pytest
 from analysis import claims as groups
 from analysis import report
 from analysis.claims import ABLATION, Claim, Derived, Measurements, measure_claims
-from analysis.claims.base import derive
+from analysis.claims.base import derive, verdict
 from analysis.report import write_report
 from analysis.runs import MAIN_NUM_STEPS, MODELS, snapshot
 from analysis.stats import Final
@@ -68,6 +68,13 @@ class Logger:
         return log_run(self.logged, label, game, model, seed, full, opponent, num_steps, tags)
 
 
+def checks_verdict(c: Claim) -> str:
+    """The verdict of a claim's checks alone (before the movement of its curves and its seed
+    count, which tests/analysis/test_verdicts.py covers): these tests log one seed of short,
+    flat curves."""
+    return verdict(c.checks, c.missing)
+
+
 def claims_of(group=None, ablation: str | None = None) -> dict[str, Claim]:
     """The claims measured now: every claim (with the ablation's notes), or one group's."""
     if group is None:
@@ -88,7 +95,7 @@ def test_som_collects_fewer_other_than_self_and_baselines_more_self_than_other(r
         runs.log("coin", b, coin__self=2.0, coin__other=0.7, coin__neither=0.68)
     claims = claims_of(groups.coin_claims)
     som, base = claims["coin-som-other-neither"], claims["coin-baselines-other-neither"]
-    assert som.verdict == "holds" and base.verdict == "holds"
+    assert checks_verdict(som) == "holds" and checks_verdict(base) == "holds"
     assert som.values["som/(Self − Other) / larger"].value == pytest.approx(0.6 / 2.0)
     assert base.values["nom/(Self − Other) / larger"].value == pytest.approx(1.3 / 2.0)
 
@@ -98,10 +105,10 @@ def test_som_collects_fewer_other_than_self_and_baselines_more_self_than_other(r
     claims = claims_of(groups.coin_claims)
     som, base = claims["coin-som-other-neither"], claims["coin-baselines-other-neither"]
     assert som.checks == {"Other clearly > Neither": True, "Other clearly < Self": False}
-    assert som.verdict == "does not hold"
+    assert checks_verdict(som) == "does not hold"
     assert base.checks["NOM: Self clearly > Other"] is False
     assert base.checks["IPP: Self clearly > Other"] is True
-    assert base.verdict == "does not hold"
+    assert checks_verdict(base) == "does not hold"
 
 
 def test_prediction_accuracy_of_ipp_and_spp_is_about_half(runs):
@@ -109,14 +116,14 @@ def test_prediction_accuracy_of_ipp_and_spp_is_about_half(runs):
         for seed in (0, 1):
             runs.log("coin", model, seed, pred__action_acc=0.48 + 0.04 * seed)
     c = claims_of(groups.coin_claims)["coin-prediction-accuracy"]
-    assert c.verdict == "holds"
+    assert checks_verdict(c) == "holds"
     assert c.values["spp/action prediction accuracy"].mean == pytest.approx(0.50)
     assert c.values["spp/action prediction accuracy"].std == pytest.approx(0.04 / np.sqrt(2))
 
     runs.log("coin", "spp", 1, pred__action_acc=0.9)  # seed 1 again: SPP predicts too well
     c = claims_of(groups.coin_claims)["coin-prediction-accuracy"]
     assert c.checks == {"IPP ≈ 50%": True, "SPP ≈ 50%": False}
-    assert c.verdict == "does not hold"
+    assert checks_verdict(c) == "does not hold"
 
 
 def som_coin(runs: Logger, seed: int, acc: list[float], other: list[float]) -> None:
@@ -132,7 +139,7 @@ def test_accuracy_levels_when_other_coins_part_from_neither(runs):
     for seed in (0, 1):
         som_coin(runs, seed, rising, [0.62] * 5 + [1.4] * 6)  # clearly > 0.6 from 6000
     c = claims_of(groups.coin_claims)["coin-accuracy-with-separation"]
-    assert c.verdict == "holds", c.checks
+    assert checks_verdict(c) == "holds", c.checks
     assert c.values["som/episode accuracy levels"].value == 6 * STEP
     assert c.values["som/episode Other separates from Neither"].value == 6 * STEP
     assert c.values["som/episode accuracy levels"].per_seed == {0: 6 * STEP, 1: 6 * STEP}
@@ -145,14 +152,14 @@ def test_accuracy_levels_when_other_coins_part_from_neither(runs):
     assert c.values["som/episode Other separates from Neither"].value == STEP
     assert c.values["som/episode accuracy levels"].value == 10 * STEP
     assert c.checks == {"SOM separates Other from Neither": True, "the two coincide": False}
-    assert c.verdict == "does not hold"
+    assert checks_verdict(c) == "does not hold"
 
     # SOM never separates: Other stays about as many as Neither
     for seed in (0, 1):
         som_coin(runs, seed, rising, [0.65] * 11)
     c = claims_of(groups.coin_claims)["coin-accuracy-with-separation"]
     assert c.checks == {"SOM separates Other from Neither": False}
-    assert c.verdict == "does not hold"
+    assert checks_verdict(c) == "does not hold"
 
 
 # --------------------------------------------------------------------------- Recipe
@@ -162,26 +169,26 @@ def test_pretraining_crafts_at_least_about_ninety_percent(runs):
     for model in MODELS:
         runs.log("recipe", model, pretrain__recipe__win=0.92, pretrain__recipe__win_opponent=0.88)
     c = claims_of(groups.recipe_claims)["recipe-pretrain-crafting"]
-    assert c.verdict == "holds"
+    assert checks_verdict(c) == "holds"
     assert c.values["nom-vs-nom/pre-training crafting"].mean == pytest.approx(0.90)
 
     # crafting more often than the paper's agents is learning the simpler task too
     runs.log("recipe", "tog", pretrain__recipe__win=0.99, pretrain__recipe__win_opponent=0.98)
     c = claims_of(groups.recipe_claims)["recipe-pretrain-crafting"]
-    assert c.checks["TOG ≥ 85%"] is True and c.verdict == "holds"
+    assert c.checks["TOG ≥ 85%"] is True and checks_verdict(c) == "holds"
 
     runs.log("recipe", "ipp", pretrain__recipe__win=0.5, pretrain__recipe__win_opponent=0.6)
     c = claims_of(groups.recipe_claims)["recipe-pretrain-crafting"]
     assert c.checks["IPP ≥ 85%"] is False and c.checks["NOM ≥ 85%"] is True
-    assert c.verdict == "does not hold"
+    assert checks_verdict(c) == "does not hold"
 
 
 def test_baselines_win_fifteen_to_twenty_percent_against_som(runs):
     for b in BASELINES:
         runs.log("recipe", "som", opponent=b, recipe__win=0.78, recipe__win_opponent=0.18)
     claims = claims_of(groups.recipe_claims)
-    assert claims["recipe-baselines-win-little"].verdict == "holds"
-    assert claims["recipe-som-wins"].verdict == "holds"
+    assert checks_verdict(claims["recipe-baselines-win-little"]) == "holds"
+    assert checks_verdict(claims["recipe-som-wins"]) == "holds"
     assert claims["recipe-baselines-win-little"].values["som-vs-spp/spp"].mean == 0.18
 
     # IPP in slot 0 now (a later run of the pairing in the other slot order is pooled)
@@ -190,7 +197,7 @@ def test_baselines_win_fifteen_to_twenty_percent_against_som(runs):
     c = claims["recipe-baselines-win-little"]
     assert c.values["som-vs-ipp/ipp"].mean == pytest.approx((0.18 + 0.45) / 2)
     assert c.checks["IPP vs SOM in range"] is False
-    assert c.verdict == "does not hold"
+    assert checks_verdict(c) == "does not hold"
 
 
 # --------------------------------------------------------------------------- Door
@@ -209,7 +216,7 @@ def test_door_margin_is_smaller_than_in_coin_and_recipe_and_slight_over_spp(runs
     # NOM beats IPP and SPP on Door: no matter, the comparison is across games
     margins_store(runs, {"som": 0.8, "ipp": 0.7, "spp": 0.72, "nom": 0.79})
     c = claims_of(groups.door_claims)["door-smaller-margin"]
-    assert c.verdict == "holds", c.checks
+    assert checks_verdict(c) == "holds", c.checks
     assert c.values["door/margin over spp"].value == pytest.approx((0.8 - 0.72) / 0.8)
     assert c.values["coin/margin over ipp"].value == pytest.approx((12 - 8.5) / 12)
     assert c.values["recipe/margin over spp"].value == pytest.approx((0.77 - 0.2) / 0.77)
@@ -219,7 +226,7 @@ def test_door_margin_is_smaller_than_in_coin_and_recipe_and_slight_over_spp(runs
     assert c.checks["margin over IPP: Door < Coin"] is False
     assert c.checks["margin over IPP: Door < Recipe"] is False
     assert c.checks["Door: SOM beats SPP only slightly"] is True
-    assert c.verdict == "does not hold"
+    assert checks_verdict(c) == "does not hold"
 
     # IPP as before; SOM's Door margin over SPP below Coin's (now 0.5) but not slight
     runs.log("door", "ipp", door__success=0.7)
@@ -229,7 +236,7 @@ def test_door_margin_is_smaller_than_in_coin_and_recipe_and_slight_over_spp(runs
     assert c.values["door/margin over spp"].value == pytest.approx(0.25)
     assert c.checks["margin over SPP: Door < Coin"] is True  # Coin's is 0.5
     assert c.checks["Door: SOM beats SPP only slightly"] is False
-    assert c.verdict == "does not hold"
+    assert checks_verdict(c) == "does not hold"
 
 
 # --------------------------------------------------------------------------- inference
@@ -244,7 +251,7 @@ def test_door_accuracy_spreads_most_over_seeds(runs):
     runs.log("door", "som", 0, som__inference_acc=[0.2, 0.4, 0.6])
     runs.log("door", "som", 1, som__inference_acc=[0.5, 0.7, 0.8])
     c = claims_of(groups.inference_claims)["inference-door-spread"]
-    assert c.verdict == "holds", (c.checks, c.missing)
+    assert checks_verdict(c) == "holds", (c.checks, c.missing)
     spread = np.mean(np.std([[0.2, 0.4, 0.6], [0.5, 0.7, 0.8]], axis=0, ddof=1))
     assert c.values["door/SOM/spread"].value == pytest.approx(spread)
     assert c.values["coin/SOM/spread"].value == pytest.approx(0.02 / np.sqrt(2))
@@ -254,7 +261,7 @@ def test_door_accuracy_spreads_most_over_seeds(runs):
     runs.log("door", "som", 1, som__inference_acc=[0.2, 0.4, 0.605])  # the seeds agree
     c = claims_of(groups.inference_claims)["inference-door-spread"]
     assert c.checks == {"Door > coin/SOM": False, "Door > recipe/SOM vs NOM": False}
-    assert c.verdict == "does not hold"
+    assert checks_verdict(c) == "does not hold"
 
 
 def test_goals_are_inferred_in_seventy_to_eighty_percent_of_eval_episodes(runs):
@@ -266,7 +273,7 @@ def test_goals_are_inferred_in_seventy_to_eighty_percent_of_eval_episodes(runs):
     for game, source in sources.items():
         log_eval(runs.logged, game, source, game, [1, 2, 3, -1] * 5)  # 15 of 20: 75%
     c = claims_of(groups.inference_claims)["inference-inferred-fraction"]
-    assert c.verdict == "holds"
+    assert checks_verdict(c) == "holds"
     assert c.values["coin/inferred"].value == pytest.approx(0.75)
     assert c.values["coin/inferred"].detail["total"] == 20
 
@@ -275,7 +282,7 @@ def test_goals_are_inferred_in_seventy_to_eighty_percent_of_eval_episodes(runs):
     c = claims_of(groups.inference_claims)["inference-inferred-fraction"]
     assert c.values["coin/inferred"].value == pytest.approx(20 / 40)
     assert c.checks == {"coin in range": False, "recipe in range": True, "door in range": True}
-    assert c.verdict == "does not hold"
+    assert checks_verdict(c) == "does not hold"
 
 
 # --------------------------------------------------------------------------- inference steps
@@ -305,7 +312,7 @@ def sweep_store(runs: Logger, coin: dict[int, float], acc: float = 0.6, all_game
 def test_inference_steps_gain_the_papers_six_point_nine_and_under_point_45_percent(runs):
     sweep_store(runs, {1: 10.0, 5: 10.69, 10: 12.0, 20: 12.04}, all_games=False)
     c = claims_of(groups.ninf_claims)["ninf-threshold"]
-    assert c.verdict == "holds", c.checks
+    assert checks_verdict(c) == "holds", c.checks
     assert c.values["coin/gain/1-5"].value == pytest.approx(0.069)
     assert c.values["coin/gain/10-20"].value == pytest.approx(0.04 / 12)
 
@@ -313,21 +320,21 @@ def test_inference_steps_gain_the_papers_six_point_nine_and_under_point_45_perce
     runs.log("coin", "som", num_steps=20, tags=NINF, train__reward=12.2, som__inference_acc=0.8)
     c = claims_of(groups.ninf_claims)["ninf-threshold"]
     assert c.checks == {"Coin: gain 1→5 ≈ 6.9%": True, "Coin: gain 10→20 < 0.45%": False}
-    assert c.verdict == "does not hold"
+    assert checks_verdict(c) == "does not hold"
 
     # 10→20 as before; +20% from 1 to 5: the right sign, not the paper's size
     runs.log("coin", "som", num_steps=20, tags=NINF, train__reward=12.04, som__inference_acc=0.8)
     runs.log("coin", "som", num_steps=5, tags=NINF, train__reward=12.0, som__inference_acc=0.7)
     c = claims_of(groups.ninf_claims)["ninf-threshold"]
     assert c.checks == {"Coin: gain 1→5 ≈ 6.9%": False, "Coin: gain 10→20 < 0.45%": True}
-    assert c.verdict == "does not hold"
+    assert checks_verdict(c) == "does not hold"
 
 
 def test_score_and_accuracy_rise_with_the_inference_steps(runs):
     sweep_store(runs, {1: 10.0, 5: 10.69, 10: 12.0, 20: 12.04})
     claims = claims_of(groups.ninf_claims)
-    assert claims["ninf-score-rises"].verdict == "holds"
-    assert claims["ninf-accuracy-rises"].verdict == "holds"
+    assert checks_verdict(claims["ninf-score-rises"]) == "holds"
+    assert checks_verdict(claims["ninf-accuracy-rises"]) == "holds"
     assert claims["ninf-accuracy-rises"].values["door/accuracy/20"].mean == pytest.approx(0.8)
 
     # Door's accuracy at 20 steps below that at 1; Recipe's win falls at 10 and 20 steps
@@ -341,11 +348,11 @@ def test_score_and_accuracy_rise_with_the_inference_steps(runs):
     acc, score = claims["ninf-accuracy-rises"], claims["ninf-score-rises"]
     assert acc.checks["door: most steps > fewest"] is False
     assert acc.checks["coin: most steps > fewest"] is True
-    assert acc.verdict == "does not hold"
+    assert checks_verdict(acc) == "does not hold"
     assert score.checks["recipe/SOM vs NOM: most steps > fewest"] is False
     assert score.checks["recipe/SOM vs NOM: mostly rising"] is False
     assert score.checks["door: most steps > fewest"] is True
-    assert score.verdict == "does not hold"
+    assert checks_verdict(score) == "does not hold"
 
 
 # --------------------------------------------------------------------------- training time
@@ -356,14 +363,14 @@ def test_som_trains_slower_than_the_baselines(runs):
         for model in ("som", *BASELINES):
             runs.log(game, model, perf__wall_s=wall_s(10.0 if model == "som" else 50.0))
     c = claims_of(groups.time_claims)["som-slower"]
-    assert c.verdict == "holds"
+    assert checks_verdict(c) == "holds"
     assert len(c.checks) == 9
 
     runs.log("door", "som", perf__wall_s=wall_s(80.0))
     c = claims_of(groups.time_claims)["som-slower"]
     assert not c.checks["Door: SOM slower than NOM"]
     assert c.checks["Coin: SOM slower than NOM"]
-    assert c.verdict == "does not hold"
+    assert checks_verdict(c) == "does not hold"
     assert not any("Only the checks against SPP fail" in note for note in c.notes)
 
     runs.log("door", "som", perf__wall_s=wall_s(20.0))
@@ -405,7 +412,7 @@ def test_coin_needs_a_clear_margin_and_door_only_a_higher_mean(runs):
         "SOM clearly > SPP": True,
     }
     assert coin.values["margin over nom"].value == pytest.approx(0.5 / 10.5)
-    assert coin.verdict == "does not hold"
+    assert checks_verdict(coin) == "does not hold"
     door = claims_of(groups.door_claims)["door-som-beats-baselines"]
     assert door.checks == {"SOM > NOM": True, "SOM > IPP": True, "SOM > SPP": True}
 
@@ -440,7 +447,7 @@ def test_a_claim_that_holds_only_under_the_deviations_says_so(runs, tmp_path):
     assert rows[("paper", 1)]["som_minus_nom"] == pytest.approx(-3.0)
     assert any("with the defaults SOM > NOM on 2 of 2 seeds" in note for note in c.notes)
     assert any("SOM > NOM on 0 of 2 seeds" in note for note in c.notes)
-    assert c.verdict.startswith("no data")  # the main runs' verdict (IPP, SPP missing)
+    assert checks_verdict(c).startswith("no data")  # the main runs' verdict (IPP, SPP missing)
 
     text = write_report(tmp_path, {}, list(claims.values())).read_text()
     assert "## Ablation: Coin with the paper's frame and reward timing" in text
@@ -464,28 +471,38 @@ def test_every_claim_row_gives_paper_measured_std_seeds_and_episodes(runs, tmp_p
     text = write_report(tmp_path, {}, claims).read_text()
     rows = [line for line in text.splitlines() if line.startswith("| reward/")]
     assert rows, text
-    assert "| reward/som | highest of the four | 10.500 ± 0.707 | 2 (0, 1) | 3,000 |" in rows
+    # a 90% t interval over the 2 seeds: 10.5 ± t(0.95, 1) * 0.707 / sqrt(2)
+    assert (
+        "| reward/som | highest of the four | 10.500 ± 0.707 | [7.343, 13.657] "
+        "| n/a (too few points) | 2 (0, 1) | 3,000 |"
+    ) in rows
     for c in claims:
         for name, value in c.values.items():
             assert c.paper[name], (c.id, name)
             assert value.seeds and value.episodes, (c.id, name)
-    header = "| quantity | paper | measured (mean ± std over seeds) | seeds | episodes |"
+    header = (
+        "| quantity | paper | measured (mean ± std over seeds) | 90% interval "
+        "| change over the last 20% | seeds | episodes |"
+    )
     assert header in text
     table_rows = [line for line in text.splitlines() if line.startswith("| spp/")]
-    assert all(line.replace("\\|", "").count("|") == 6 for line in table_rows)
-    assert "| spp/\\|Other − Neither\\| / larger | 0 (“as many”) | 2.9% ± — |" in text
-    assert "| spp/self | > Other | 2.000 ± — | 1 (0) | 3,000 |" in table_rows
+    assert all(line.replace("\\|", "").count("|") == 8 for line in table_rows)
+    assert "| spp/\\|Other − Neither\\| / larger | 0 (“as many”) | 2.9% ± — | — | — |" in text
+    assert "| spp/self | > Other | 2.000 ± — | — | n/a (too few points) | 1 (0) | 3,000 |" in table_rows
     # the summary: one row per claim, with each quantity's paper and measured values
     summary = text.split("## Summary", 1)[1].split("\n## ", 1)[0]
     rows = [line for line in summary.splitlines() if line.startswith("| Coin: SOM earns")]
     assert len(rows) == 1, summary
-    assert "reward/som: *highest of the four* → 10.500 ± 0.707<br>" in rows[0]
-    assert rows[0].endswith("| 2 | 3,000 |")
+    assert "reward/som: *highest of the four* → 10.500 ± 0.707; " in rows[0]
+    assert "<br>" not in text  # no HTML: MLflow's viewer shows it literally
+    assert rows[0].endswith("| 2 | 3,000 | Coin ~2–3M (SOM parts Other from Neither at ~2M) |")
     c = Claim("x", "A claim.", "How.", checks={"a > b": True})
     c.add("a", Final(np.array([1.0, 3.0]), [0, 1], ["a0", "a1"], [10, 10]), "2", "")
     c.add("b", Final(np.array([0.5]), [0], ["b0"], [20]), "|x|", "%")
     assert report._summary_row(c) == (
-        "| A claim. | holds | a: *2* → 2.000 ± 1.414<br>b: *\\|x\\|* → 50.0% ± — | 1–2 | 10–20 |"
+        "| A claim. | holds | a: *2* → 2.000 ± 1.414; b: *\\|x\\|* → 50.0% ± — | — | 1–2 | 10 "
+        "| Coin ~2–3M (SOM parts Other from Neither at ~2M); "
+        "Recipe not stated (100k untrained, then training); Door ~10–20M |"
     )
     assert len([line for line in summary.splitlines() if line.startswith("| ")]) == len(claims) + 2
 

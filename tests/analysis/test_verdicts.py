@@ -1,0 +1,111 @@
+"""The verdict layer on hand-made curves: a claim whose deciding curves still move is "not
+reached at N episodes", one resting on a single seed is "not evidence", and comparisons are
+paired by seed at equal episodes with a t interval over seeds (analysis/claims/base.py,
+analysis/stats.py)."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+from scipy import stats as sps
+
+from analysis.claims.base import STILL_MOVING, Claim, Movement, derive, rel_margin, verdict
+from analysis.stats import RunCurve, end_change, end_slope, finals, interval
+
+STEPS = np.arange(1, 51) * 10_000  # 50 points to 500k episodes
+
+
+def curve(seed: int, slope_per_100k: float, level: float = 10.0, steps=STEPS) -> RunCurve:
+    """A straight line ending at ``level``."""
+    values = level + slope_per_100k * (steps - steps[-1]) / 100_000
+    return RunCurve(f"r{seed}", seed, steps, values.astype(float))
+
+
+def test_end_slope_and_change_fit_the_last_fifth_of_the_episodes():
+    c = curve(0, 2.0)
+    assert end_slope(c) == pytest.approx(2.0)
+    # 2 per 100k over the last 100k (20% of 500k) is 2.0, against the final value (the mean
+    # of the last 10% of points: 9.2, 9.4, 9.6, 9.8, 10.0)
+    assert c.final == pytest.approx(9.6)
+    assert end_change(c) == pytest.approx(2.0 / 9.6)
+    bent = RunCurve("b", 0, STEPS, np.where(STEPS < 400_000, STEPS / 40_000, 10.0))
+    assert end_slope(bent) == pytest.approx(0.0, abs=1e-9)  # level over its last 20%
+    few = RunCurve("f", 0, np.array([100, 200, 300]), np.array([1.0, 2.0, 3.0]))
+    assert math.isnan(end_slope(few)) and math.isnan(end_change(few))
+
+
+def test_the_interval_is_students_t_over_seeds():
+    lo, hi = interval([1.0, 2.0, 3.0])
+    half = sps.t.ppf(0.95, 2) * 1.0 / math.sqrt(3)
+    assert (lo, hi) == pytest.approx((2 - half, 2 + half))
+    assert all(math.isnan(x) for x in interval([1.0]))
+    assert interval([1.0, math.nan, 3.0]) == pytest.approx(interval([1.0, 3.0]))
+
+
+def claim_of(*curves_by_model: list[RunCurve], passes: bool = True) -> Claim:
+    c = Claim("x", "A claim.", "How.", checks={"check": passes})
+    for i, cs in enumerate(curves_by_model):
+        c.add(f"m{i}", finals(cs), "—")
+    return c
+
+
+def test_a_claim_whose_curve_still_climbs_on_every_seed_is_not_reached():
+    rising = [curve(s, 1.0 + 0.1 * s) for s in range(3)]  # +10-12% over the last 20%
+    level = [curve(s, 0.01 * (s - 1)) for s in range(3)]
+    c = claim_of(rising, level, passes=False)
+    assert c.movement()["m0"].moving and not c.movement()["m1"].moving
+    assert c.verdict == "not reached at 500,000 episodes (fails so far)"
+    assert claim_of(level, level, passes=False).verdict == "does not hold"
+    assert claim_of(level, level).verdict == "holds"
+    assert claim_of(rising, level).verdict == "not reached at 500,000 episodes (holds so far)"
+
+
+def test_a_change_below_the_tolerance_or_inconsistent_over_seeds_is_level():
+    small = [curve(s, STILL_MOVING * 10 * 0.8) for s in range(3)]  # 4% of the final: level
+    assert not Movement.of(finals(small)).moving
+    # one seed rises fast, the other falls: the mean change's interval holds 0
+    mixed = [curve(0, 4.0), curve(1, -3.0)]
+    mv = Movement.of(finals(mixed))
+    assert abs(mv.mean) > STILL_MOVING and mv.interval[0] < 0 < mv.interval[1]
+    assert not mv.moving
+
+
+def test_one_seed_is_not_evidence_and_a_short_curve_cannot_show_it_is_level():
+    one = [curve(0, 0.0)]
+    assert claim_of(one).verdict == "not evidence (1 seed; holds so far)"
+    assert claim_of(one, passes=False).verdict == "not evidence (1 seed; fails so far)"
+    assert claim_of([curve(0, 3.0)]).verdict.startswith("not reached at 500,000")  # 1 seed
+    short = [curve(s, 0.0, steps=np.array([1000, 2000, 3000])) for s in range(2)]
+    assert claim_of(short).verdict == "not reached at 3,000 episodes (holds so far)"
+
+
+def test_no_check_is_no_data_whatever_the_curves():
+    c = claim_of([curve(s, 5.0) for s in range(3)])
+    c.checks = {}
+    assert c.verdict.startswith("no data")
+    assert verdict({}, ["coin: no runs"]) == "no data (missing: coin: no runs)"
+
+
+def test_a_claim_that_is_no_learning_curve_is_not_judged_for_movement():
+    c = claim_of([curve(s, 5.0) for s in range(3)])
+    c.judged = False  # training rates
+    assert c.movement() == {} and c.verdict == "holds"
+
+
+def test_comparisons_pair_seeds_at_the_episodes_both_runs_reached():
+    """SOM to 500k against NOM to 250k on seed 0: the seed's margin is read at 250k."""
+    som = [curve(0, 2.0, level=12.0), curve(1, 2.0, level=12.0)]
+    half = STEPS[STEPS <= 250_000]
+    nom = [curve(0, 0.0, level=8.0, steps=half), curve(1, 0.0, level=8.0)]
+    d = derive(rel_margin, finals(som), finals(nom))
+    # seed 0: SOM's final over its points up to 250k (the last 10% of those 25: 230k-250k)
+    som_250k = 12.0 + 2.0 * (np.array([230_000, 240_000, 250_000]) - 500_000) / 100_000
+    assert d.per_seed[0] == pytest.approx(rel_margin(som_250k.mean(), 8.0))
+    # seed 1: both to 500k, the last 5 points of each
+    som_end = 12.0 + 2.0 * (STEPS[-5:] - 500_000) / 100_000
+    assert d.per_seed[1] == pytest.approx(rel_margin(som_end.mean(), 8.0))
+    lo, hi = d.interval
+    assert lo < np.mean(list(d.per_seed.values())) < hi
+    assert d.to_dict()["interval"] == [lo, hi]
