@@ -488,7 +488,8 @@ def test_every_claim_row_gives_paper_measured_std_seeds_and_episodes(runs, tmp_p
     table_rows = [line for line in text.splitlines() if line.startswith("| spp/")]
     assert all(line.replace("\\|", "").count("|") == 8 for line in table_rows)
     assert "| spp/\\|Other − Neither\\| / larger | 0 (“as many”) | 2.9% ± — | — | — |" in text
-    assert "| spp/self | > Other | 2.000 ± — | — | n/a (too few points) | 1 (0) | 3,000 |" in table_rows
+    spp_self = "| spp/self | > Other | 2.000 ± — | — | n/a (too few points) | 1 (0) | 3,000 |"
+    assert spp_self in table_rows
     # the summary: one row per claim, with each quantity's paper and measured values
     summary = text.split("## Summary", 1)[1].split("\n## ", 1)[0]
     rows = [line for line in summary.splitlines() if line.startswith("| Coin: SOM earns")]
