@@ -139,7 +139,8 @@ class ExportSource:
                 **_EXACT_FLOATS,
             )
             self._traces = _split_traces(traces, self.manifest.get("eval_traces", {}))
-        except (OSError, ValueError, KeyError) as err:  # gzip, CSV, dtype and kind errors
+        except (OSError, ValueError, KeyError, TypeError, AttributeError) as err:  # gzip,
+            # CSV, dtype and kind errors, and a manifest layout that does not fit the files
             raise ExportError(
                 f"{self.folder} is not a readable somlab export ({tracking.first_line(err)})"
             ) from None
@@ -204,7 +205,65 @@ def use_source(source: RunSource) -> Iterator[RunSource]:
 # ----------------------------------------------------------------------------- writing
 
 
-def export_runs(out_dir: Path | str) -> dict[str, Any]:
+PERSONAL_COLUMNS = (
+    "tags.mlflow.user",
+    "tags.somlab.host",
+    "tags.mlflow.source.name",
+    "tags.mlflow.source.git.repoURL",
+)
+"""Who ran a run and where: a user name, a host name, and the absolute paths of the code
+(whose folders name users too). Left out of an export unless asked for (``keep_personal``)."""
+PERSONAL_NOTE = (
+    "left out: user names, host names and absolute paths (tags mlflow.user, somlab.host, "
+    "mlflow.source.name, mlflow.source.git.repoURL, any path-valued param or tag, the "
+    "store's folders)"
+)
+
+
+def scrub_runs(runs: pd.DataFrame) -> pd.DataFrame:
+    """``runs`` without :data:`PERSONAL_COLUMNS`, and with any other param or tag that holds
+    an absolute path (``/...``, ``file:/...``) blanked, which reads back as absent."""
+    runs = runs.drop(columns=[c for c in PERSONAL_COLUMNS if c in runs])
+    for column in runs.columns:
+        if column.startswith(("params.", "tags.")):
+            values = runs[column]
+            is_path = values.map(lambda v: isinstance(v, str) and v.startswith(("/", "file:/")))
+            if is_path.any():
+                runs[column] = values.where(~is_path, None)
+    return runs
+
+
+def scrub_uri(uri: str) -> str:
+    """A tracking URI without its user, password, host name or folders: the scheme, the
+    store's file name or the server's port (``sqlite:///.../mlflow.db``, ``http://...:5000``)."""
+    parsed = urlparse(uri)
+    if parsed.scheme in ("http", "https"):
+        return f"{parsed.scheme}://...{f':{parsed.port}' if parsed.port else ''}"
+    name = Path(parsed.path.split("?", 1)[0]).name
+    return f"{parsed.scheme}:///.../{name}" if name else f"{parsed.scheme}:///..."
+
+
+def scrub_export(folder: Path | str) -> dict[str, Any]:
+    """Leaves the personal data out of an existing export in place (:func:`scrub_runs`,
+    :func:`scrub_uri`), every other cell as it was, and rewrites the manifest's sizes and
+    checksums: what the figures and REPORT.md draw from it is unchanged. Each file is
+    written beside and renamed over the old one. Returns the new manifest."""
+    folder = Path(folder)
+    manifest = _read_manifest(folder)
+    runs = pd.read_csv(folder / RUNS_FILE, dtype=str, **_STRINGS)
+    tmp = folder / f".{RUNS_FILE}.{os.getpid()}.tmp"
+    scrub_runs(runs).to_csv(tmp, index=False, compression=_GZIP, lineterminator="\n")
+    os.replace(tmp, folder / RUNS_FILE)
+    manifest["tracking_uri"] = scrub_uri(manifest["tracking_uri"])
+    manifest["personal"] = PERSONAL_NOTE
+    manifest["files"] = {name: _file_entry(folder / name) for name in DATA_FILES}
+    tmp = folder / f".{MANIFEST_FILE}.{os.getpid()}.tmp"
+    tmp.write_text(json.dumps(manifest, indent=2) + "\n")
+    os.replace(tmp, folder / MANIFEST_FILE)
+    return manifest
+
+
+def export_runs(out_dir: Path | str, keep_personal: bool = False) -> dict[str, Any]:
     """Writes the export of the current MLflow store (see the module docstring) to
     ``out_dir`` and returns its manifest.
 
@@ -213,7 +272,8 @@ def export_runs(out_dir: Path | str) -> dict[str, Any]:
     beside ``out_dir`` and renamed onto it, so a failure leaves ``out_dir`` as it was.
     :class:`ExportError` (one line) for such a folder, for a store that does not exist and
     for one without runs to export; :class:`somlab.tracking.StoreError` for one that cannot
-    be opened."""
+    be opened. User names, host names and absolute paths are left out (:func:`scrub_runs`,
+    :func:`scrub_uri`) unless ``keep_personal``."""
     out = Path(out_dir).absolute()
     _check_target(out)
     source = MlflowSource()
@@ -227,16 +287,21 @@ def export_runs(out_dir: Path | str) -> dict[str, Any]:
         )
     metrics = _collect_metrics(source, runs)
     traces, columns, kinds = _collect_traces(source, runs)
+    if not keep_personal:
+        runs = scrub_runs(runs)
     json_columns = sorted(c for c in traces.columns if _holds_lists(traces[c]))
     for column in json_columns:
         traces[column] = traces[column].map(_to_json)
 
-    tmp = out.with_name(f".{out.name}.{uuid.uuid4().hex[:8]}.tmp")
+    _sweep_leftovers(out)
+    tmp = out.with_name(f".{out.name}.{os.getpid()}-{uuid.uuid4().hex[:8]}.tmp")
     try:
         tmp.mkdir()
         for frame, name in ((runs, RUNS_FILE), (metrics, METRICS_FILE), (traces, TRACES_FILE)):
             frame.to_csv(tmp / name, index=False, compression=_GZIP, lineterminator="\n")
-        manifest = _manifest(tmp, uri, runs, metrics, traces)
+        shown = uri if keep_personal else scrub_uri(uri)
+        manifest = _manifest(tmp, shown, runs, metrics, traces)
+        manifest["personal"] = "kept" if keep_personal else PERSONAL_NOTE
         manifest["eval_traces"] = {
             "json_columns": json_columns,
             "columns": columns,
@@ -414,6 +479,32 @@ def _public_uri(uri: str) -> str:
     return uri
 
 
+def _sweep_leftovers(out: Path) -> None:
+    """Removes what a killed export of ``out`` left beside it: its half-written
+    ``.<out>.<pid>-<hex>.tmp`` folder (or an older ``.<out>.<hex>.tmp``) once that process is
+    gone, and an earlier export moved aside (``.old``) once ``out`` is in place again. Not
+    another live export's folder."""
+    for leftover in out.parent.glob(f".{out.name}.*.tmp"):
+        writer = leftover.name.removeprefix(f".{out.name}.").removesuffix(".tmp")
+        pid, sep, _ = writer.partition("-")
+        if sep and pid.isdigit() and int(pid) != os.getpid() and _pid_alive(int(pid)):
+            continue
+        shutil.rmtree(leftover, ignore_errors=True)
+    if out.is_dir():
+        for old in out.parent.glob(f".{out.name}.*.old"):
+            shutil.rmtree(old, ignore_errors=True)
+
+
+def _pid_alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:  # another user's
+        return True
+    return True
+
+
 def _replace(tmp: Path, out: Path) -> None:
     """Renames ``tmp`` onto ``out``; an earlier export there is moved aside first and
     removed once the new one is in place."""
@@ -453,8 +544,9 @@ def _read_manifest(folder: Path) -> dict[str, Any]:
             f"{folder} is a somlab export of version {manifest.get('version')!r}; this code "
             f"reads version {FORMAT_VERSION} (export the store again)"
         )
+    _check_manifest_types(manifest, path)
     for name in DATA_FILES:
-        expected = manifest.get("files", {}).get(name, {}).get("sha256")
+        expected = manifest["files"].get(name, {}).get("sha256")
         if not (folder / name).is_file():
             raise ExportError(f"{folder} lacks {name}; export the store again")
         if expected != _sha256(folder / name):
@@ -463,6 +555,40 @@ def _read_manifest(folder: Path) -> dict[str, Any]:
                 "export the store again"
             )
     return manifest
+
+
+_MANIFEST_TYPES = {
+    "files": (dict, dict),
+    "eval_traces": (dict, None),
+    "counts": (dict, None),
+}
+_TRACE_LAYOUT_TYPES = {"json_columns": list, "columns": dict, "kinds": dict}
+
+
+def _check_manifest_types(manifest: dict[str, Any], path: Path) -> None:
+    """A hand-edited manifest whose fields have the wrong types raises :class:`ExportError`
+    here, not an AttributeError or a TypeError somewhere later."""
+
+    def wrong(field: str, expected: str) -> ExportError:
+        return ExportError(f"{path}: {field} must be {expected}; export the store again")
+
+    for field, (kind, entries) in _MANIFEST_TYPES.items():
+        value = manifest.get(field, {})
+        if not isinstance(value, kind):
+            raise wrong(f'"{field}"', f"an object, not {type(value).__name__}")
+        if entries is not None and not all(isinstance(v, entries) for v in value.values()):
+            raise wrong(f'each entry of "{field}"', "an object")
+    for name, entry in manifest.get("files", {}).items():
+        if not isinstance(entry.get("sha256", ""), str):
+            raise wrong(f'"files"."{name}"."sha256"', "a string")
+    layout = manifest.get("eval_traces", {})
+    for field, kind in _TRACE_LAYOUT_TYPES.items():
+        if not isinstance(layout.get(field, kind()), kind):
+            raise wrong(f'"eval_traces"."{field}"', f"a {kind.__name__}")
+    for field in ("columns", "kinds"):
+        for run_id, value in layout.get(field, {}).items():
+            if not isinstance(value, list if field == "columns" else dict):
+                raise wrong(f'"eval_traces"."{field}"."{run_id}"', "a list or object")
 
 
 def _read_runs(path: Path) -> pd.DataFrame:
