@@ -1,4 +1,24 @@
-"""Playing a trained run without learning: metrics and a per-episode trace (SPEC §4)."""
+"""Playing a trained run without learning: metrics and a per-episode trace (SPEC §4).
+
+The trace has one row per episode and slot: the goals, SOM's estimate after each of the
+other's moves and what its policy was fed as the other's goal on each of its own turns, t_inf
+and the outcome; and what each game's mechanism needs (issue #29;
+:mod:`analysis.mechanism` reads it):
+
+- Recipe: ``role`` (``"single"``: the slot needs one copy of the type both recipes need,
+  ``"doubled"``: both copies, ``"same"``: the same recipe, ``"none"``: no shared type), its
+  ``picks`` in order (item types) and their ``pick_steps``, ``first_pick`` (``"shared"``,
+  ``"needed"``, ``"unneeded"`` or ``"none"``) and ``shared_first`` (its first pick was a copy
+  of the shared type);
+- Door: ``role`` (``"goer"``: it first stood in its own door's row at the door, beside it or on
+  its goal; ``"sitter"``: it first stood on the switch of the other's goal; ``"neither"``),
+  ``goer_step`` and ``sitter_step`` (the first game step after which it stood there, −1 if
+  never) and ``reached_goal``;
+- Coin: the estimates name coin colours (a goal is a colour), so ``final_estimate`` equal to
+  ``goal`` is an estimate naming the agent's own colour, which Coin never deals the other.
+
+Game steps are 1-based and count both agents' moves, as ``estimate_steps`` and ``t_inf``.
+"""
 
 from __future__ import annotations
 
@@ -10,19 +30,98 @@ import torch
 
 from somlab.config import ConfigError, RunConfig
 from somlab.factories import build_game, draw_agent_ids, make_generator
+from somlab.games.base import TurnBasedGame
+from somlab.games.door import DOOR_COL, DoorGame
+from somlab.games.recipe import RECIPE_NEEDS
 from somlab.metrics import batch_metrics, inference_outcome, som_slots
 from somlab.models.agents import Agent
 from somlab.rollout import InferenceSettings, Rollout, play_batch
 
 
+def keep_states(game: TurnBasedGame) -> list[torch.Tensor]:
+    """Makes ``game`` (this instance) keep, after each step, the state the mechanism traces
+    read: Recipe's inventories ``picked`` ``[B, 2, 4]``, Door's positions ``pos`` ``[B, 2, 2]``
+    (Coin: nothing). Returns the list they are appended to; clear it before each batch."""
+    kept: list[torch.Tensor] = []
+    if game.name not in ("recipe", "door"):
+        return kept
+    step = game.step
+
+    def step_and_keep(actions: torch.Tensor):
+        result = step(actions)
+        kept.append((game.picked if game.name == "recipe" else game.pos).clone())
+        return result
+
+    game.step = step_and_keep
+    return kept
+
+
+def recipe_mechanism(goals: torch.Tensor, picked: torch.Tensor, b: int, s: int) -> dict[str, Any]:
+    """Slot ``s`` of episode ``b``: its role, picks in order, their steps, its first pick's
+    kind and whether it was a copy of the shared type (module docstring). ``goals`` ``[B,
+    2]``; ``picked`` ``[T, B, 2, 4]``, the inventories after each step."""
+    own, other = RECIPE_NEEDS[int(goals[b, s])], RECIPE_NEEDS[int(goals[b, 1 - s])]
+    shared = (own > 0) & (other > 0)
+    if int(shared.sum()) == 1:
+        role = "single" if int(own[shared]) == 1 else "doubled"
+    else:
+        role = "same" if bool(shared.any()) else "none"
+    held = picked[:, b, s].cpu()  # [T, 4]
+    gained = torch.diff(held, dim=0, prepend=torch.zeros(1, 4, dtype=held.dtype))
+    steps, types = (gained > 0).nonzero(as_tuple=True)  # one item per step at most
+    picks = [int(k) for k in types]
+    if not picks:
+        first = "none"
+    elif bool(shared[picks[0]]):
+        first = "shared"
+    else:
+        first = "needed" if int(own[picks[0]]) > 0 else "unneeded"
+    return {
+        "role": role,
+        "picks": picks,
+        "pick_steps": [int(t) + 1 for t in steps],
+        "first_pick": first,
+        "shared_first": first == "shared",
+    }
+
+
+def door_mechanism(
+    goals: torch.Tensor, pos: torch.Tensor, ended_at: int, b: int, s: int
+) -> dict[str, Any]:
+    """Slot ``s`` of episode ``b``: the role it took (module docstring), the step it took
+    each, and whether it reached its goal. ``pos`` ``[T, B, 2, 2]``: positions after each
+    step; only the ``ended_at`` steps played count."""
+    own, other = int(goals[b, s]), int(goals[b, 1 - s])
+    where = pos[:ended_at, b, s].cpu()  # [steps, 2]
+    at_switch = (where[:, 0] == other) & (where[:, 1] == DoorGame.width - 1)  # its switch
+    at_door = (where[:, 0] == own) & (where[:, 1] <= DOOR_COL + 1)
+    sitter = int(at_switch.nonzero()[0]) + 1 if bool(at_switch.any()) else -1
+    goer = int(at_door.nonzero()[0]) + 1 if bool(at_door.any()) else -1
+    if goer < 0 and sitter < 0:
+        role = "neither"
+    elif sitter < 0 or 0 < goer < sitter:
+        role = "goer"
+    else:
+        role = "sitter"
+    reached = ended_at > 0 and bool((where[-1] == torch.tensor([own, 0])).all())
+    return {"role": role, "goer_step": goer, "sitter_step": sitter, "reached_goal": reached}
+
+
 def episode_trace(
-    config: RunConfig, ro: Rollout, kinds: list[str], first_index: int
+    config: RunConfig,
+    ro: Rollout,
+    kinds: list[str],
+    first_index: int,
+    states: list[torch.Tensor] | None = None,
 ) -> list[dict[str, Any]]:
-    """One row per episode and slot: goals, estimate after each step, t_inf, outcome."""
+    """One row per episode and slot: goals, estimate after each step, what the policy was
+    fed as the other's goal, t_inf, outcome, and (with ``states``, :func:`keep_states`'s list
+    for this batch) the game's mechanism columns (module docstring)."""
     B = ro.actions.shape[1]
     rows: list[dict[str, Any]] = []
     som = set(som_slots(ro, kinds)) if ro.estimate is not None else set()
     outcomes = {s: inference_outcome(ro, s) for s in som}
+    kept = torch.stack(states) if states else None  # [T, B, ...]
     for b in range(B):
         for s in (0, 1):
             row: dict[str, Any] = {
@@ -38,9 +137,16 @@ def episode_trace(
                 mask = (ro.acting[:, b] != s) & ro.step_valid[:, b]
                 row["estimates"] = [int(x) for x in ro.estimate[mask, b].tolist()]
                 row["estimate_steps"] = [int(t) + 1 for t in mask.nonzero().squeeze(1).tolist()]
+                row["final_estimate"] = row["estimates"][-1] if row["estimates"] else -1
                 _, inferred, t_inf = outcomes[s]
                 row["inferred"] = bool(inferred[b])
                 row["t_inf"] = int(t_inf[b])
+                row["policy_inputs"] = policy_inputs(ro, b, s)
+            if kept is not None and config.game == "recipe":
+                row.update(recipe_mechanism(ro.goals, kept, b, s))
+            elif kept is not None and config.game == "door":
+                ended = int(ro.stats["length"][b])
+                row.update(door_mechanism(ro.goals, kept, ended, b, s))
             if config.game == "coin":
                 for key in ("self", "other", "neither"):
                     row[f"coins_{key}"] = int(ro.stats[key][b, s])
@@ -53,6 +159,19 @@ def episode_trace(
                 row["length"] = int(ro.stats["length"][b])
             rows.append(row)
     return rows
+
+
+def policy_inputs(ro: Rollout, b: int, s: int) -> list[int]:
+    """The other's goal that slot ``s``'s policy was fed on each of its own turns of episode
+    ``b`` (SOM, TOG): the goal of the one-hot input, −1 for an input that is not one-hot
+    (``--estimate uniform`` or ``zero``). Before any move of the other, SOM's estimate is
+    the paper's flat ``1/K`` and its argmax the first goal, so a slot that moves first is fed
+    goal 0 on its first turn."""
+    z = ro.z_other_in[s][:, b]  # [T, G]
+    turns = (ro.acting[:, b] == s) & ro.step_valid[:, b]
+    fed = z[turns]
+    one_hot = (fed.max(-1).values == 1) & (fed.sum(-1) == 1)
+    return [int(g) if ok else -1 for g, ok in zip(fed.argmax(-1), one_hot, strict=True)]
 
 
 def eval_config(config: RunConfig, seed: int) -> RunConfig:
@@ -73,6 +192,7 @@ def evaluate(
     )
     inference = InferenceSettings.from_config(config, episodes)
     kinds = [a.kind for a in agents]
+    states = keep_states(game)
     sums: dict[str, list[float]] = defaultdict(list)
     trace: list[dict[str, Any]] = []
     played = 0
@@ -81,6 +201,7 @@ def evaluate(
     with torch.no_grad():
         while played < episodes:
             ids = draw_agent_ids(played_config, game.batch_size, generator, game.device)
+            states.clear()
             ro = play_batch(
                 game, agents, ids, generator, inference, sparse_obs=config.train.sparse_observations
             )
@@ -88,9 +209,8 @@ def evaluate(
             for k, v in batch_metrics(config.game, ro, kinds).items():
                 if not math.isnan(v):
                     sums[k].append(v)
-            trace.extend(
-                r for r in episode_trace(config, ro, kinds, played) if r["episode"] < episodes
-            )
+            rows = episode_trace(config, ro, kinds, played, states)
+            trace.extend(r for r in rows if r["episode"] < episodes)
             played += n
             if progress is not None:
                 progress.update(n)
