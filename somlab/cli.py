@@ -155,11 +155,15 @@ def cmd_train(args: argparse.Namespace) -> int:
 
 def _resumable(args: argparse.Namespace) -> tuple[RunConfig, tuple[str, dict[str, Any]]]:
     """The config and checkpoint of ``--resume RUN_ID``, if that run may be continued: not
-    finished, and not still running in a live process (two writers would corrupt it)."""
+    still running in a live process (two writers would corrupt it), and either unfinished
+    or finished and extended (``--episodes N`` above its budget: the same run trains on
+    from its last checkpoint to N, as if it had been given N from the start)."""
+    import dataclasses
+
     from somlab import tracking
 
     given = [f"--{k.replace('_', '-')}" for k in RESUME_CONFLICTS if getattr(args, k)]
-    given += [f"--{k}" for k in ("seed", "episodes") if getattr(args, k) is not None]
+    given += ["--seed"] if args.seed is not None else []
     if given:
         _fail(f"--resume continues a run with its own config; drop {' '.join(given)}")
     run_id = args.resume
@@ -168,14 +172,29 @@ def _resumable(args: argparse.Namespace) -> tuple[RunConfig, tuple[str, dict[str
         run = tracking.get_run(run_id)
     except (tracking.RunNotFound, tracking.StoreError) as err:
         _fail(str(err))
+    budget = tracking.run_budget(run)
     liveness = tracking.run_liveness(run)
-    if liveness == "finished":
-        _fail(f"run {run_id} has already finished; nothing to resume")
     if liveness == "alive":
         _fail(
             f"run {run_id} is still running ({tracking.owner_description(run)}); stop that "
             "process first (SIGTERM checkpoints it), then resume (a run on another host "
             f"counts as stale {tracking.STALE_AFTER_S / 60:.0f} min after its last heartbeat)"
+        )
+    if args.episodes is not None:
+        if args.episodes < budget:
+            _fail(
+                f"--episodes {args.episodes:,} is below run {run_id}'s budget of {budget:,}; "
+                "a run can be extended, not cut"
+            )
+        try:
+            config = dataclasses.replace(config, episodes=args.episodes)
+            config.validate()
+        except ConfigError as err:
+            _fail(str(err))
+    if liveness == "finished" and config.episodes <= budget:
+        _fail(
+            f"run {run_id} has already finished its {budget:,} episodes; nothing to resume "
+            f"(--episodes N above that extends it)"
         )
     return config, (run_id, state)
 
@@ -502,7 +521,8 @@ def parser() -> argparse.ArgumentParser:
         default="",
         metavar="RUN_ID",
         help="continue an unfinished (killed or crashed) run from its checkpoint, in the same "
-        "MLflow run",
+        "MLflow run; with --episodes N above its budget, extend a finished or unfinished run "
+        "to N (the same numbers as a run trained to N from the start)",
     )
     t.set_defaults(func=cmd_train)
 

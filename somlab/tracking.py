@@ -52,6 +52,10 @@ CHECKPOINT_KEYS = {
 }
 HEARTBEAT_TAG = "somlab.heartbeat"
 FAILURE_TAG = "somlab.failure"
+BUDGET_TAG = "somlab.episodes"
+"""The training budget of a run that was extended past the ``episodes`` it was created with
+(``somlab train --resume RUN --episodes N``): MLflow's params cannot change, so the budget it
+trains to now is this tag (:func:`run_budget`), and its config.json artifact is rewritten."""
 """Why a FAILED run failed, in one line."""
 STALE_AFTER_S = 3600.0
 """A RUNNING run owned by another host (whose process cannot be asked) counts as stale once
@@ -445,6 +449,13 @@ def owner_tags() -> dict[str, str]:
     }
 
 
+def run_budget(run: Any) -> int:
+    """The episodes ``run`` trains to (Recipe: of its adversarial phase): its
+    :data:`BUDGET_TAG` where it was extended, else its ``episodes`` param (0 when neither)."""
+    value = run.data.tags.get(BUDGET_TAG) or run.data.params.get("episodes") or 0
+    return int(value)
+
+
 def run_liveness(run: Any, stale_after_s: float = STALE_AFTER_S) -> str:
     """``"finished"``, ``"killed"``, ``"failed"`` (ended runs), ``"alive"`` or ``"stale"``.
 
@@ -654,7 +665,15 @@ class TrainingRun:
             claim_run(resume_run_id)  # before anything is written: one writer per run
             self.run = store_call(mlflow.start_run, run_id=resume_run_id)
             self.run_id = resume_run_id
-            self._first_writes(lambda: mlflow.set_tags(owner_tags()))
+            extended = config.episodes != run_budget(self.run)
+
+            def resumed_writes() -> None:
+                mlflow.set_tags(owner_tags())
+                if extended:  # trained past its budget: the new one, and the config with it
+                    mlflow.set_tag(BUDGET_TAG, str(config.episodes))
+                    mlflow.log_text(config.to_json(), CONFIG_PATH)
+
+            self._first_writes(resumed_writes)
             return
         exp = experiment_id(config.game)
         tags = {

@@ -227,10 +227,18 @@ class Trainer:
                 self.progress.update(game.batch_size)
                 if "train/reward" in metrics:
                     self.progress.set_postfix(phase=phase, reward=f"{metrics['train/reward']:.2f}")
-            if done >= next_log or done >= episodes:
+            end = done >= episodes
+            saved = False
+            if end and done < next_log and self.save is not None and learn:
+                # The budget ends between two log points: its checkpoint keeps the open
+                # interval, so that a run extended past it (train --resume RUN --episodes
+                # N) logs the points of a run trained to N from the start.
+                self.save(self.state_dict())
+                saved = True
+            if done >= next_log or end:
                 flush()
                 next_log += tc.log_every
-            if self.save is not None and learn and (done >= next_ckpt or done >= episodes):
+            if self.save is not None and learn and not saved and (done >= next_ckpt or end):
                 self.save(self.state_dict())
                 next_ckpt += tc.checkpoint_every
             if self.stop.is_set():  # a batch boundary: the caller checkpoints this state
