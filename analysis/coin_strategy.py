@@ -25,9 +25,11 @@ NAME = "coin_strategy"
 TITLE = "Figure 2 — Coin strategy: Self / Other / Neither coins vs training episodes"
 PANELS = ("tog", "som", "nom", "ipp", "spp")
 KINDS = {
-    "self": ("Self", "tab:blue"),
-    "other": ("Other", "tab:red"),
-    "neither": ("Neither", "tab:green"),
+    # (label, colour, line style, width): a model that takes every coin has Self on Other
+    # (TOG: both at ~2); the wide solid Self under the dashed Other shows through its gaps
+    "self": ("Self", "tab:blue", "-", 2.6),
+    "other": ("Other", "tab:red", (0, (4, 2)), 1.4),
+    "neither": ("Neither", "tab:green", (0, (1, 1.5)), 1.6),
 }
 KEYS = [f"coin/{kind}" for kind in KINDS]
 
@@ -43,8 +45,10 @@ def panel(runs: pd.DataFrame, model: str, cache: Histories) -> Panel:
             color,
             curves_of(rows, f"coin/{kind}", cache),
             missing_metric("coin", f"model {model}", f"coin/{kind}"),
+            ls,
+            lw,
         )
-        for kind, (label, color) in KINDS.items()
+        for kind, (label, color, ls, lw) in KINDS.items()
     ]
     return Panel(LABEL[model], lines)
 

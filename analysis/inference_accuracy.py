@@ -11,6 +11,7 @@ from analysis.plotting import (
     COLOR,
     DEFAULT_OUT,
     GAME_TITLE,
+    LINESTYLE,
     X_LABEL,
     X_LABEL_RECIPE,
     DrawResult,
@@ -55,6 +56,7 @@ def panel(game: str) -> Panel:
             series_color(label),
             curves_of(rows, KEY, histories(rows, [KEY])),
             missing_metric(game, label, KEY),
+            LINESTYLE[EXACT] if label == LABEL[EXACT] else "-",
         )
         for label, rows in groups.items()
     ]

@@ -8,6 +8,8 @@ from __future__ import annotations
 
 from pathlib import Path
 
+from matplotlib.lines import Line2D
+
 from analysis.plotting import (
     DEFAULT_OUT,
     GAME_TITLE,
@@ -15,6 +17,7 @@ from analysis.plotting import (
     DrawResult,
     Missing,
     finish,
+    keep_span,
     new_figure,
     no_data,
     save,
@@ -38,6 +41,11 @@ TITLE = "Figure 7 — Score and inference accuracy vs number of inference steps"
 ACC_KEY = "som/inference_acc"
 SCORE_COLOR, ACC_COLOR = "tab:blue", "tab:red"
 MARKERS = ("o", "s", "^", "D", "v")
+MIN_SPAN = {"coin": 0.5, "recipe": 0.2, "door": 0.2}
+"""The least range of each game's score axis: differences below a few points of a fraction
+(or a tenth of Coin's reward) are noise at these seeds, and a panel spanning only them
+(Recipe's 0.4775-0.4925) would draw them as a swing."""
+SCORE_BOUNDS = {"coin": (None, None), "recipe": (0.0, 1.0), "door": (0.0, 1.0)}
 
 Point = tuple[Final | None, Final | None]
 """(final score, final inference accuracy) of the runs with one number of steps."""
@@ -87,6 +95,7 @@ def draw(out_dir: Path | str = DEFAULT_OUT) -> DrawResult:
             continue
         twin = ax.twinx()
         several = len(data) > 1
+        hollow = False
         if game == "recipe" and not several:
             ax.set_title(f"{GAME_TITLE[game]} ({next(iter(data))})")
         for i, (label, points) in enumerate(data.items()):
@@ -109,12 +118,32 @@ def draw(out_dir: Path | str = DEFAULT_OUT) -> DrawResult:
                     lw=1.2,
                     label=what + suffix,
                 )
+                # a point of one seed has no error bar to show its noise: drawn hollow
+                single = [n for n in xs if len(points[n][index].values) == 1]
+                if single:
+                    axis.plot(
+                        single,
+                        [points[n][index].mean for n in single],
+                        ls="none",
+                        marker=marker,
+                        mfc="white",
+                        mec=color,
+                        mew=1.2,
+                        zorder=5,
+                    )
+                    hollow = True
         ax.set_xticks(list(NINF_STEPS))
         ax.set_ylabel(SCORE_LABEL[game], color=SCORE_COLOR)
+        keep_span(ax, MIN_SPAN[game], *SCORE_BOUNDS[game])
         twin.set_ylabel("inference accuracy", color=ACC_COLOR)
         twin.set_ylim(-0.02, 1.02)
         handles = ax.get_legend_handles_labels()
         twin_handles = twin.get_legend_handles_labels()
+        if hollow:
+            handles[0].append(
+                Line2D([], [], ls="none", marker="o", mfc="white", mec="0.3", mew=1.2)
+            )
+            handles[1].append("hollow: one seed")
         # below the axes: inside, a legend of one axes would cover the other's line
         ax.legend(
             handles[0] + twin_handles[0],

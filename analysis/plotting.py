@@ -36,8 +36,14 @@ COLOR = {
     "nom": "tab:red",
     "ipp": "m",
     "spp": "tab:orange",
-    "som-exact": "darkolivegreen",
+    "som-exact": "tab:brown",  # not a green: beside SOM's it must read as another model
 }
+LINESTYLE = {"som-exact": "--"}
+"""Models drawn dashed wherever their band is drawn: SOM-exact, so that it reads as a
+yardstick of SOM's inference even where its line lies on SOM's."""
+GRID_COLUMNS = 3
+"""Panels per row of a figure of many (Figures 2, 3, 5): six panels in one row were 3060
+pixels wide, unreadable at page width; two rows of three read at a glance."""
 GAME_COLOR = {"coin": "tab:blue", "recipe": "tab:red", "door": "tab:green"}
 GAME_TITLE = {"coin": "Coin", "recipe": "Recipe", "door": "Door"}
 X_LABEL = "training episodes"
@@ -89,22 +95,40 @@ def result_missing(result: DrawResult) -> list[str]:
 
 
 def new_figure(
-    panels: int = 1, width: float | None = None, height: float = 3.2, sharey: bool = False
+    panels: int = 1,
+    width: float | None = None,
+    height: float = 3.2,
+    sharey: bool = False,
+    columns: int | None = None,
 ) -> Figure:
-    """A figure with one row of ``panels`` axes (the paper's layout), drawn by the Agg
-    canvas: no display, no pyplot, and the caller's matplotlib backend left alone."""
-    width = width or (5.5 if panels == 1 else 3.4 * panels)
-    fig = Figure(figsize=(width, height), layout="constrained")
+    """A figure of ``panels`` axes, ``columns`` to a row (default: all in one row, the
+    paper's layout), ``height`` inches per row, drawn by the Agg canvas: no display, no
+    pyplot, and the caller's matplotlib backend left alone. ``fig.axes`` runs row by row;
+    the cells of the last row past ``panels`` are left out."""
+    columns = min(columns or panels, panels)
+    rows = -(-panels // columns)
+    width = width or (5.5 if panels == 1 else 3.4 * columns)
+    fig = Figure(figsize=(width, height * rows), layout="constrained")
     FigureCanvasAgg(fig)
-    fig.subplots(1, panels, squeeze=False, sharey=sharey)
+    grid = fig.subplots(rows, columns, squeeze=False, sharey=sharey)
+    for ax in grid.flat[panels:]:
+        fig.delaxes(ax)
     return fig
 
 
-def draw_band(ax: Axes, b: Band, label: str, color: str, ls: str = "-") -> None:
-    """The mean line and a shaded ± std band; the legend label says how many seeds."""
+def first_in_row(fig: Figure, ax: Axes) -> bool:
+    """Whether ``ax`` starts a row of ``fig``'s grid (where its y-axis label goes)."""
+    spec = ax.get_subplotspec()
+    return spec is None or spec.colspan.start == 0
+
+
+def draw_band(ax: Axes, b: Band, label: str, color: str, ls: Any = "-", lw: float = 1.5) -> None:
+    """The mean line and a shaded ± std band; the legend label says how many seeds, and a
+    single seed's line is marked (dots at its points: no band, one run's noise)."""
     n = len(b.seeds)
     text = f"{label} ({n} seed{'s' if n != 1 else ''})"
-    ax.plot(b.grid, b.mean, color=color, lw=1.5, ls=ls, label=text)
+    marks = {"marker": ".", "markevery": max(1, len(b.grid) // 12), "ms": 4} if n == 1 else {}
+    ax.plot(b.grid, b.mean, color=color, lw=lw, ls=ls, label=text, **marks)
     if n > 1:
         ax.fill_between(b.grid, b.mean - b.std, b.mean + b.std, color=color, alpha=0.2, lw=0)
 
@@ -142,6 +166,22 @@ def episode_axis(ax: Axes, label: str = X_LABEL) -> None:
     """x-axis in real units: training episodes, ticks like 500k, 2M."""
     ax.set_xlabel(label)
     ax.xaxis.set_major_formatter(FuncFormatter(_episodes))
+
+
+def keep_span(ax: Axes, span: float, lo: float | None = None, hi: float | None = None) -> None:
+    """Widens ``ax``'s y-range to at least ``span`` about its middle, within ``[lo, hi]``, so
+    that points a noise apart (a win fraction of 0.48 against 0.49) do not fill the panel
+    as if they were a swing."""
+    bottom, top = ax.get_ylim()
+    if top - bottom >= span:
+        return
+    middle = (bottom + top) / 2
+    bottom, top = middle - span / 2, middle + span / 2
+    if lo is not None and bottom < lo:
+        bottom, top = lo, lo + span
+    if hi is not None and top > hi:
+        bottom, top = hi - span, hi
+    ax.set_ylim(bottom, top)
 
 
 def no_data(ax: Axes, text: str = "no runs") -> None:
@@ -188,7 +228,7 @@ def draw_model_curves(
     fig = new_figure(1, width=6.0, height=4.0)
     ax = fig.axes[0]
     for model, runs in curves.items():
-        draw_band(ax, band(runs), LABEL[model], COLOR[model])
+        draw_band(ax, band(runs), LABEL[model], COLOR[model], LINESTYLE.get(model, "-"))
     draw_yardsticks(ax, ys)
     episode_axis(ax)
     ax.set_ylabel(SCORE_LABEL[game])
@@ -212,6 +252,10 @@ class Line:
     color: str
     curves: list[RunCurve]
     missing: str
+    ls: Any = "-"
+    lw: float = 1.5
+    """Line style and width: lines that may lie on one another (Coin strategy's Self and
+    Other of a model that takes every coin) differ in both, so the one below still shows."""
 
 
 @dataclass
@@ -234,11 +278,11 @@ def draw_panels(
     no_lines: str,
     ylim: tuple[float, float] | None = None,
 ) -> DrawResult:
-    """One row of panels sharing the y-axis, each line a band (Figures 2 and 5). A panel
-    without runs says "no runs", one whose runs log none of its lines says ``no_lines``; what
-    is missing is reported panel by panel, line by line. Nothing is saved when no panel has a
-    line to draw."""
-    fig = new_figure(len(panels), height=3.0, sharey=True)
+    """Panels sharing the y-axis, :data:`GRID_COLUMNS` to a row, each line a band (Figures 2
+    and 5). A panel without runs says "no runs", one whose runs log none of its lines says
+    ``no_lines``; what is missing is reported panel by panel, line by line. Nothing is saved
+    when no panel has a line to draw."""
+    fig = new_figure(len(panels), height=3.0, sharey=True, columns=GRID_COLUMNS)
     missing: list[str] = []
     drawn = 0
     for ax, panel in zip(fig.axes, panels, strict=True):
@@ -253,7 +297,7 @@ def draw_panels(
             if not line.curves:
                 missing.append(line.missing)
                 continue
-            draw_band(ax, band(line.curves), line.label, line.color)
+            draw_band(ax, band(line.curves), line.label, line.color, line.ls, line.lw)
             found = True
         drawn += found
         if found:
@@ -262,7 +306,9 @@ def draw_panels(
             no_data(ax, no_lines)
     if not drawn:
         return Missing(name, missing)
-    fig.axes[0].set_ylabel(ylabel)
+    for ax in fig.axes:
+        if first_in_row(fig, ax):
+            ax.set_ylabel(ylabel)
     if ylim is not None:
         fig.axes[0].set_ylim(*ylim)
     return finish(name, save(fig, name, out_dir), missing)

@@ -15,6 +15,7 @@ import pandas as pd
 from analysis.plotting import (
     COLOR,
     DEFAULT_OUT,
+    GRID_COLUMNS,
     X_LABEL_RECIPE,
     DrawResult,
     Missing,
@@ -22,6 +23,7 @@ from analysis.plotting import (
     draw_yardsticks,
     episode_axis,
     finish,
+    first_in_row,
     new_figure,
     no_data,
     save,
@@ -45,6 +47,14 @@ PAIRS = RECIPE_PAIRS
 SAME_TYPE = MODELS
 KEYS = ("recipe/win", "recipe/win_opponent")
 YARDSTICKS = ("random", "greedy-own")
+SAME_TYPE_STYLES = (
+    ("-", 3.0),
+    ((0, (5, 2)), 2.2),
+    ((0, (3, 1, 1, 1)), 1.8),
+    (":", 1.8),
+    ("-", 0.9),
+)
+"""Line style and width of each same-type pair's line, so that one under another shows."""
 
 
 def pair_rows(runs: pd.DataFrame, a: str, b: str) -> pd.DataFrame:
@@ -58,7 +68,7 @@ def draw(out_dir: Path | str = DEFAULT_OUT) -> DrawResult:
     runs = train_runs("recipe")
     cache = histories(runs, KEYS)
     ys, missing = yardsticks("recipe", "recipe/win", YARDSTICKS)
-    fig = new_figure(len(PAIRS) + 1, height=3.0, sharey=True)
+    fig = new_figure(len(PAIRS) + 1, height=3.0, sharey=True, columns=GRID_COLUMNS)
     drawn = 0
     used: list[pd.DataFrame] = []
     for ax, (a, b) in zip(fig.axes, PAIRS, strict=False):
@@ -75,13 +85,16 @@ def draw(out_dir: Path | str = DEFAULT_OUT) -> DrawResult:
     same = fig.axes[-1]
     same.set_title("same-type pairs")
     found = False
-    for model in SAME_TYPE:
+    for i, model in enumerate(SAME_TYPE):
         wins, _ = pair_curves(runs, model, model, cache)
         if not wins:
             missing.append(missing_pair(model, model))
             continue
         used.append(pair_rows(runs, model, model))
-        draw_band(same, band(wins), f"{LABEL[model]}–{LABEL[model]}", COLOR[model])
+        # the pairs sit near 0.5 on one another: each its own dashes, the first widest
+        label = f"{LABEL[model]}–{LABEL[model]}"
+        ls, lw = SAME_TYPE_STYLES[i % len(SAME_TYPE_STYLES)]
+        draw_band(same, band(wins), label, COLOR[model], ls, lw)
         found = True
     if not found:
         no_data(same)
@@ -106,6 +119,8 @@ def draw(out_dir: Path | str = DEFAULT_OUT) -> DrawResult:
         ax.set_ylim(-0.02, 1.02)
         if ax.get_legend_handles_labels()[0]:
             ax.legend(fontsize=7, loc="upper left")
-    fig.axes[0].set_ylabel("win fraction")
+    for ax in fig.axes:
+        if first_in_row(fig, ax):
+            ax.set_ylabel("win fraction")
     fig.supxlabel(X_LABEL_RECIPE, fontsize=10)
     return finish(NAME, save(fig, NAME, out_dir), missing)
