@@ -27,6 +27,10 @@ RECIPE_PAIRS = (("som", "nom"), ("som", "ipp"), ("som", "spp"), ("som", "tog"), 
 against itself."""
 NINF_STEPS = (1, 5, 10, 20)
 """SOM's inference-step counts of the paper's Figure 7 (the ``ninf`` sweep)."""
+POLICY_ESTIMATES = ("inferred", "true", "wrong", "uniform", "zero", "uniform-start")
+"""What SOM's policy may be fed as the other's goal (:func:`somlab.rollout.som_goal_input`):
+only "inferred" is the paper's; the others are evaluation-time ablations (issue #29,
+``somlab eval --estimate``)."""
 HIDDEN_DEFAULT = {"coin": 64, "recipe": 64, "door": 128}  # paper §4 "Training Details"
 NUM_STEPS_DEFAULT = {"coin": 10, "recipe": 5, "door": 10}
 """SOM's inference steps when ``inference.num_steps`` is 0: the paper's 10 (§4 "Training

@@ -51,6 +51,8 @@ from somlab.rollout import (
     initial_estimate,
     learner_sequences,
     prediction_accuracy,
+    som_goal_input,
+    wrong_goals,
 )
 
 # ----------------------------------------------------------------------------- rollout
@@ -98,6 +100,7 @@ def play_batch(
     other_h, other_c = other.clone(), other.clone()
     z_est = initial_estimate(B, K, inference, dev)  # each slot's estimate; paper: 1/K
     goal = F.one_hot(game.goals, K).float()  # [B, 2, K]
+    wrong_goal = F.one_hot(wrong_goals(game.name, game.goals, K), K).float()  # ablation
     kinds = [agent.kind for agent in agents]
     played = [kinds[i] for i in agent_ids.unique().tolist()]
     z_other_slots = [s for s in (0, 1) if kinds[int(agent_ids[0, s])] in ("som", "tog")]
@@ -133,8 +136,14 @@ def play_batch(
             slot = acting[rows]
             z_self = goal[rows, slot]
             z_b = None  # f_self's second goal input
-            if agent.kind == "som":
-                z_b = F.one_hot(z_est[rows, slot].argmax(-1), K).float()
+            if agent.kind == "som":  # the paper's unless an evaluation ablates it
+                z_b = som_goal_input(
+                    inference.policy_estimate,
+                    z_est[rows, slot],
+                    goal[rows, 1 - slot],
+                    wrong_goal[rows, slot],
+                    before_evidence=t == 0,
+                )
             elif agent.kind == "tog":
                 z_b = goal[rows, 1 - slot]
             elif agent.kind == "spp":  # the opponent network's hidden state is z_b

@@ -552,10 +552,12 @@ def write_replays(
     out: Path | None = None,
     log_to: str | None = None,
     batch_width: int | None = None,
+    log: bool = True,
 ) -> tuple[Path, list[Path]]:
     """Records ``episodes`` of ``loaded``'s run (seed default: the run's seed + 10000, as
     ``somlab eval``), writes them into ``out`` (default :func:`default_folder` of ``log_to``)
     and logs them to the MLflow run ``log_to`` (default the trained run) under ``replays/``.
+    ``log=False`` logs nothing (agents from a file, no store).
     Everything is drawn in a temporary folder first, so a failure leaves ``out`` as it was.
     Returns the folder and the files."""
     config = loaded.config
@@ -565,7 +567,8 @@ def write_replays(
     recorded = record_episodes(config, loaded.agents, episodes, seed, batch_width)
     with tempfile.TemporaryDirectory() as tmp:
         names = [p.name for ep in recorded for p in write_episode(ep, Path(tmp), formats)]
-        tracking.log_artifacts(log_to, Path(tmp), ARTIFACT_DIR)
+        if log:
+            tracking.log_artifacts(log_to, Path(tmp), ARTIFACT_DIR)
         out.mkdir(parents=True, exist_ok=True)
         for name in names:
             shutil.copyfile(Path(tmp) / name, out / name)

@@ -27,7 +27,7 @@ from typing import NamedTuple
 import torch
 import torch.nn.functional as F
 
-from somlab.config import RunConfig
+from somlab.config import POLICY_ESTIMATES, RunConfig
 from somlab.games.base import TurnBasedGame
 from somlab.models import pool
 from somlab.models.agents import Agent
@@ -42,13 +42,24 @@ class InferenceSettings:
     """SOM's inference (:class:`~somlab.config.InferenceConfig`): the method ("sgd", the
     paper's iterations, or "exact", the posterior over the goals), the SGD iterations'
     settings and whether each iteration runs as a compiled kernel (``train.compile``;
-    :mod:`somlab.models.kernels`)."""
+    :mod:`somlab.models.kernels`). ``policy_estimate`` (one of :data:`POLICY_ESTIMATES`) is
+    what SOM's policy is fed as the other's goal: "inferred" (the paper's, the default)
+    unless an evaluation ablates it (``somlab eval --estimate``); inference runs the same
+    either way."""
 
     num_steps: int = 10
     lr: float = 0.1
     temperature: float = 1.0
     compiled: bool = False
     method: str = "sgd"
+    policy_estimate: str = "inferred"
+
+    def __post_init__(self) -> None:
+        if self.policy_estimate not in POLICY_ESTIMATES:
+            raise ValueError(
+                f"policy_estimate must be one of {', '.join(POLICY_ESTIMATES)}, "
+                f"got {self.policy_estimate!r}"
+            )
 
     @property
     def exact(self) -> bool:
@@ -75,6 +86,53 @@ def initial_estimate(
     softmax gives 1/K and argmax the first goal."""
     value = -math.log(num_goals) if inference.exact else 1.0 / num_goals
     return torch.full((batch, 2, num_goals), value, device=device)
+
+
+def wrong_goals(game_name: str, goals: torch.Tensor, num_goals: int) -> torch.Tensor:
+    """``[B, 2]``: for each slot, a goal the other could have been dealt and was not (the
+    ``"wrong"`` input of :func:`som_goal_input`). Coin: the colour neither holds; Recipe: the
+    other recipe that shares one type with the slot's own (``own + 1`` when the two hold the
+    same recipe); Door: the other's goal + 1 (mod 5). ``goals`` ``[B, 2]``."""
+    own, other = goals, goals.flip(1)
+    if game_name == "coin":
+        return 3 - own - other
+    if game_name == "recipe":
+        mirror = (2 * own - other) % num_goals
+        return torch.where(mirror == other, (own + 1) % num_goals, mirror)
+    return (other + 1) % num_goals
+
+
+def som_goal_input(
+    mode: str,
+    estimate: torch.Tensor,
+    true_goal: torch.Tensor,
+    wrong_goal: torch.Tensor,
+    before_evidence: bool,
+) -> torch.Tensor:
+    """What SOM's ``f_self`` is fed as the other's goal, ``[N, K]``, from its estimate
+    ``[N, K]`` (SGD's logits or the log posterior) and the one-hots of the other's true and a
+    wrong goal ``[N, K]``. ``mode`` (:data:`POLICY_ESTIMATES`):
+
+    - "inferred": the one-hot of the estimate's argmax (Algorithm 1, the paper's). Before any
+      move of the other the estimate is flat and its argmax is goal 0, so the first mover's
+      first turn is fed goal 0 whatever the other's goal;
+    - "true": the other's true goal (what TOG is fed); "wrong": a wrong one (:func:`wrong_goals`);
+    - "uniform": ``1/K`` in every entry; "zero": all zeros;
+    - "uniform-start": as "inferred", but ``1/K`` before any evidence (``before_evidence``:
+      the step is the episode's first, where the first mover has seen no move).
+    """
+    K = estimate.shape[-1]
+    if mode == "inferred" or (mode == "uniform-start" and not before_evidence):
+        return F.one_hot(estimate.argmax(-1), K).float()
+    if mode == "true":
+        return true_goal
+    if mode == "wrong":
+        return wrong_goal
+    if mode in ("uniform", "uniform-start"):
+        return torch.full_like(true_goal, 1.0 / K)
+    if mode == "zero":
+        return torch.zeros_like(true_goal)
+    raise ValueError(f"unknown policy estimate {mode!r}; choose one of {POLICY_ESTIMATES}")
 
 
 class Sequences(NamedTuple):
@@ -214,6 +272,7 @@ def play_batch(
     opp_h, opp_c = zeros.clone(), zeros.clone()
     z_est = initial_estimate(B, K_goals, inference, dev)
     goal_onehot = F.one_hot(game.goals, K_goals).float()  # [B, 2, G]
+    wrong_onehot = F.one_hot(wrong_goals(game.name, game.goals, K_goals), K_goals).float()
     logits = torch.zeros(B, game.num_actions, device=dev)  # the acting rows' policy logits
     values = torch.zeros(B, device=dev)
 
@@ -258,7 +317,13 @@ def play_batch(
             z_b = None  # [N, ·] in row order
             z_b_g = None  # [P, M, ·] per agent
             if stack.kind == "som":
-                z_b = F.one_hot(z_est[rows, slot].argmax(-1), K_goals).float()
+                z_b = som_goal_input(
+                    inference.policy_estimate,
+                    z_est[rows, slot],
+                    goal_onehot[rows, 1 - slot],
+                    wrong_onehot[rows, slot],
+                    before_evidence=t == 0,
+                )
             elif stack.kind == "tog":
                 z_b = goal_onehot[rows, 1 - slot]
             elif stack.kind == "spp":
