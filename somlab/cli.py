@@ -15,7 +15,13 @@ import sys
 from pathlib import Path
 from typing import Any, NoReturn
 
-from somlab.config import GAME_NAMES, ConfigError, RunConfig, apply_overrides
+from somlab.config import (
+    GAME_NAMES,
+    POLICY_ESTIMATES,
+    ConfigError,
+    RunConfig,
+    apply_overrides,
+)
 from somlab.outbox import ServerAway
 from somlab.stop import Stopped, StopRequest
 
@@ -207,6 +213,10 @@ def cmd_eval(args: argparse.Namespace) -> int:
         _fail(f"--episodes must be >= 1, got {args.episodes}")
     if not 0 <= args.replays <= args.episodes:
         _fail(f"--replays must be in [0, --episodes={args.episodes}], got {args.replays}")
+    if _is_agents_file(args.run_id) or args.estimate != "inferred":
+        return _eval_without_store(args)
+    if args.out:
+        _fail("--out is for an agents file or an --estimate ablation; a run's eval is logged")
     try:
         with _Progress(f"eval {args.run_id[:8]}") as bar:
             run_id, metrics = eval_run(args.run_id, args.episodes, args.seed, progress=bar)
@@ -239,8 +249,9 @@ def cmd_replay(args: argparse.Namespace) -> int:
     out = Path(args.out) if args.out else None
     if out is not None and out.exists() and not out.is_dir():
         _fail(f"--out {args.out!r} is a file; give a folder (new or existing)")
+    from_file = _is_agents_file(args.run_id)
     try:
-        loaded = tracking.load_run(args.run_id)
+        loaded = _played_agents(args.run_id)
         if args.seed is not None:
             eval_config(loaded.config, args.seed)
     except (tracking.RunNotFound, tracking.StoreError, ConfigError) as err:
@@ -248,10 +259,93 @@ def cmd_replay(args: argparse.Namespace) -> int:
     from somlab.replay import write_replays
 
     formats = ("gif", "html") if args.format == "both" else (args.format,)
-    out, files = write_replays(loaded, args.episodes, args.seed, formats, out)
+    if from_file and out is None:
+        out = tracking.project_root() / "replays" / Path(args.run_id).stem
+    out, files = write_replays(loaded, args.episodes, args.seed, formats, out, log=not from_file)
     for path in files:
         print(path)
-    print(f"logged to run {args.run_id} under replays/")
+    print(
+        "not logged: no MLflow store"
+        if from_file
+        else f"logged to run {args.run_id} under replays/"
+    )
+    return 0
+
+
+def _is_agents_file(run: str) -> bool:
+    """``run`` names a file (``somlab save-agents``), not an MLflow run id."""
+    return Path(run).is_file()
+
+
+def _played_agents(run: str):
+    """The config and networks to play: of a file written by ``somlab save-agents`` (no
+    MLflow store is opened), or of the MLflow run ``run``."""
+    from somlab import tracking
+
+    if not _is_agents_file(run):
+        return tracking.load_run(run)
+    from somlab.evaluate import load_agents_file
+
+    config, agents, source_run = load_agents_file(Path(run))
+    return tracking.LoadedRun(source_run, config, agents, None)
+
+
+def _eval_without_store(args: argparse.Namespace) -> int:
+    """``somlab eval`` of an agents file, or with an ``--estimate`` ablation: no MLflow run;
+    the metrics are printed and written, with the trace, to ``--out`` (default
+    ``$SOMLAB_HOME/evals/<name>/``). An ablation is kept out of the store so that the figures
+    and the report, which read every eval run of a SOM run, never mix it in."""
+    from somlab import tracking
+    from somlab.evaluate import eval_config, evaluate, write_eval
+
+    if args.replays and args.estimate != "inferred":
+        _fail("--replays draw the paper's input (--estimate inferred); drop one of the two")
+    try:
+        loaded = _played_agents(args.run_id)
+        seed = loaded.config.seed + 10_000 if args.seed is None else args.seed
+        eval_config(loaded.config, seed)
+    except (tracking.RunNotFound, tracking.StoreError, ConfigError) as err:
+        _fail(str(err))
+    from_file = _is_agents_file(args.run_id)
+    name = Path(args.run_id).stem if from_file else args.run_id
+    name += f"-s{seed}" + ("" if args.estimate == "inferred" else f"-estimate-{args.estimate}")
+    out = Path(args.out) if args.out else tracking.project_root() / "evals" / name
+    with _Progress(f"eval {name[:24]}") as bar:
+        metrics, trace = evaluate(
+            loaded.config, loaded.agents, args.episodes, seed, bar, args.estimate
+        )
+    for k, v in metrics.items():
+        print(f"{k}: {v:.4f}")
+    write_eval(out, metrics, trace)
+    print(f"estimate: {args.estimate}; metrics.json and eval_trace.json in {out}/ (no MLflow run)")
+    if args.replays:
+        from somlab.replay import write_replays
+
+        width = min(loaded.config.batch_size, args.episodes)  # the eval's first batch
+        _, files = write_replays(
+            loaded, args.replays, seed, out=out, batch_width=width, log=not from_file
+        )
+        print(f"{len(files)} replay files of {args.replays} episodes in {out}/")
+    return 0
+
+
+def cmd_save_agents(args: argparse.Namespace) -> int:
+    from somlab import tracking
+    from somlab.evaluate import save_agents
+
+    out = Path(args.out)
+    if out.is_dir():
+        _fail(f"--out {args.out!r} is a folder; give a file name (e.g. som-coin-s0.pt)")
+    try:
+        config, state = tracking.load_checkpoint(args.run_id)
+        size = save_agents(out, state, config, args.run_id, args.dtype)
+    except (tracking.RunNotFound, tracking.StoreError, ConfigError) as err:
+        _fail(str(err))
+    kinds = ", ".join(state["agent_kinds"])
+    print(
+        f"{out}: {size} bytes, {args.dtype} weights of {kinds} ({config.run_name}) and its config"
+    )
+    print(f"play it with no store: somlab eval {out}  /  somlab replay {out}")
     return 0
 
 
@@ -542,7 +636,35 @@ def parser() -> argparse.ArgumentParser:
         help="also log the first N episodes as replays (GIF and HTML, see somlab replay) to "
         "the eval run under replays/ (default 0)",
     )
+    e.add_argument(
+        "--estimate",
+        choices=POLICY_ESTIMATES,
+        default="inferred",
+        help="what SOM's policy is fed as the other's goal: inferred (the paper's, default), "
+        "or an ablation, not the paper's: true, wrong, uniform, zero, uniform-start (1/K "
+        "before any evidence); an ablation is written to --out, not logged to the store",
+    )
+    e.add_argument(
+        "--out",
+        default="",
+        help="for an agents file or an --estimate ablation: the folder for metrics.json and "
+        "eval_trace.json (default $SOMLAB_HOME/evals/<name>/)",
+    )
     e.set_defaults(func=cmd_eval)
+
+    sa = sub.add_parser(
+        "save-agents",
+        help="write a trained run's final networks to one small file",
+        description="Write a trained run's final networks (weights only, float16 by default) "
+        "and its config into one file, which `somlab eval FILE` and `somlab replay FILE` "
+        "play with no MLflow store.",
+    )
+    sa.add_argument("run_id", help="MLflow run id of a training run")
+    sa.add_argument("--out", required=True, metavar="FILE", help="the file to write")
+    sa.add_argument(
+        "--dtype", choices=("float16", "float32"), default="float16", help="default float16"
+    )
+    sa.set_defaults(func=cmd_save_agents)
 
     rp = sub.add_parser(
         "replay",
@@ -694,7 +816,9 @@ def _set_option(p: argparse.ArgumentParser, what: str) -> None:
 
 def _played_run_options(p: argparse.ArgumentParser, episodes: int, what: str) -> None:
     """A trained run and the episodes it plays without learning (eval, replay)."""
-    p.add_argument("run_id", help="MLflow run id of a training run")
+    p.add_argument(
+        "run_id", help="MLflow run id of a training run, or a file from somlab save-agents"
+    )
     p.add_argument("--episodes", type=int, default=episodes, help=f"{what} (default {episodes})")
     seed_help = "evaluation seed (default: the run's seed + 10000)"
     p.add_argument("--seed", type=int, default=None, help=seed_help)

@@ -18,18 +18,32 @@ and the outcome; and what each game's mechanism needs (issue #29;
   ``goal`` is an estimate naming the agent's own colour, which Coin never deals the other.
 
 Game steps are 1-based and count both agents' moves, as ``estimate_steps`` and ``t_inf``.
+
+``estimate`` (``somlab eval --estimate``; :data:`~somlab.config.POLICY_ESTIMATES`) replaces
+what SOM's policy is fed as the other's goal: "inferred" is the paper's and the default, the
+others are ablations (not the paper's). Inference runs and is scored the same either way.
+
+Shipped agents (issue #31): :func:`save_agents` writes a run's final networks, weights only
+(float16 by default) with its config, into one file that ``somlab eval FILE`` and ``somlab
+replay FILE`` play with no MLflow store (:func:`load_agents_file`, ``torch.load`` with
+``weights_only=True``); :func:`write_eval` writes such an evaluation's metrics and trace.
 """
 
 from __future__ import annotations
 
+import dataclasses
+import io
+import json
 import math
+import os
 from collections import defaultdict
+from pathlib import Path
 from typing import Any
 
 import torch
 
 from somlab.config import ConfigError, RunConfig
-from somlab.factories import build_game, draw_agent_ids, make_generator
+from somlab.factories import NetworkDims, build_agents, build_game, draw_agent_ids, make_generator
 from somlab.games.base import TurnBasedGame
 from somlab.games.door import DOOR_COL, DoorGame
 from somlab.games.recipe import RECIPE_NEEDS
@@ -182,15 +196,26 @@ def eval_config(config: RunConfig, seed: int) -> RunConfig:
 
 
 def evaluate(
-    config: RunConfig, agents: list[Agent], episodes: int, seed: int, progress: Any = None
+    config: RunConfig,
+    agents: list[Agent],
+    episodes: int,
+    seed: int,
+    progress: Any = None,
+    estimate: str = "inferred",
 ) -> tuple[dict[str, float], list[dict[str, Any]]]:
-    """Plays ``episodes`` (sampling actions, no learning); returns means and the trace."""
+    """Plays ``episodes`` (sampling actions, no learning); returns means and the trace.
+    ``estimate``: what SOM's policy is fed as the other's goal (module docstring)."""
     played_config = eval_config(config, seed)
     generator = make_generator(played_config)
     game = build_game(
         played_config, generator, overlap=True, batch_size=min(config.batch_size, episodes)
     )
-    inference = InferenceSettings.from_config(config, episodes)
+    try:
+        inference = dataclasses.replace(
+            InferenceSettings.from_config(config, episodes), policy_estimate=estimate
+        )
+    except ValueError as err:
+        raise ConfigError(f"--estimate: {err}") from None
     kinds = [a.kind for a in agents]
     states = keep_states(game)
     sums: dict[str, list[float]] = defaultdict(list)
@@ -221,3 +246,82 @@ def evaluate(
         metrics["eval/t_inf_median"] = float(t_infs[len(t_infs) // 2])
         metrics["eval/t_inf_within_5"] = sum(t <= 5 for t in t_infs) / len(t_infs)
     return metrics, trace
+
+
+# ----------------------------------------------------------------------------- shipped agents
+AGENTS_FORMAT = "somlab-agents/1"
+"""The ``format`` entry of a file written by :func:`save_agents`."""
+AGENTS_KEYS = {"format", "config", "agent_kinds", "net_dims", "agents", "source_run", "dtype"}
+SHIP_DTYPES = {"float16": torch.float16, "float32": torch.float32}
+
+
+def save_agents(
+    path: Path, state: dict[str, Any], config: RunConfig, source_run: str, dtype: str = "float16"
+) -> int:
+    """Writes the networks of checkpoint ``state`` (a trainer's, :func:`somlab.train.Trainer.
+    state_dict`) with ``config`` into ``path``: weights only, as ``dtype`` (float16 halves
+    float32's bytes; played back as float32), no optimiser, generator or metric state. The
+    file is a dict of tensors, strings and lists, so ``torch.load(weights_only=True)`` reads
+    it. Written atomically. Returns its size in bytes."""
+    if dtype not in SHIP_DTYPES:
+        raise ConfigError(f"dtype must be one of {', '.join(SHIP_DTYPES)}, got {dtype!r}")
+    cast = SHIP_DTYPES[dtype]
+    agents = [
+        {k: v.detach().to("cpu", cast if v.is_floating_point() else v.dtype) for k, v in sd.items()}
+        for sd in state["agents"]
+    ]
+    shipped = {
+        "format": AGENTS_FORMAT,
+        "config": config.to_json(),
+        "agent_kinds": list(state["agent_kinds"]),
+        "net_dims": dict(state["net_dims"]),
+        "agents": agents,
+        "source_run": source_run,
+        "dtype": dtype,
+        "episodes_done": {str(k): int(v) for k, v in state.get("episodes_done", {}).items()},
+    }
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    buffer = io.BytesIO()
+    torch.save(shipped, buffer)
+    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
+    tmp.write_bytes(buffer.getvalue())
+    os.replace(tmp, path)
+    return path.stat().st_size
+
+
+def load_agents_file(path: Path, device: str = "cpu") -> tuple[RunConfig, list[Agent], str]:
+    """The config, the agents (float32, on ``device``) and the source run id of a file
+    written by :func:`save_agents`; ConfigError (one line) for a file that is not one."""
+    try:
+        shipped = torch.load(Path(path), map_location=device, weights_only=True)
+    except Exception as err:  # torch raises many types on bad bytes (pickle, zip, EOF)
+        raise ConfigError(
+            f"{path} is not a somlab agents file ({type(err).__name__}); write one with "
+            "`somlab save-agents RUN_ID --out FILE`"
+        ) from None
+    missing = AGENTS_KEYS - set(shipped) if isinstance(shipped, dict) else AGENTS_KEYS
+    if missing or shipped["format"] != AGENTS_FORMAT:
+        what = f"no {sorted(missing)[0]}" if missing else f"format {shipped['format']!r}"
+        raise ConfigError(f"{path} is not a {AGENTS_FORMAT} file ({what})")
+    config = RunConfig.from_dict(json.loads(shipped["config"]))
+    config.train.device = device
+    dims = NetworkDims(**shipped["net_dims"])
+    agents = build_agents(config, dims, list(shipped["agent_kinds"]))
+    for agent, sd in zip(agents, shipped["agents"], strict=True):
+        agent.load_state_dict(sd)  # copied into the float32 parameters
+    return config, agents, str(shipped["source_run"])
+
+
+def write_eval(folder: Path, metrics: dict[str, float], trace: list[dict[str, Any]]) -> Path:
+    """Writes an evaluation made without a store into ``folder``: ``metrics.json`` and
+    ``eval_trace.json`` (the columns and rows, as MLflow's ``log_table`` writes them)."""
+    folder = Path(folder)
+    folder.mkdir(parents=True, exist_ok=True)
+    columns: list[str] = []
+    for row in trace:
+        columns.extend(k for k in row if k not in columns)
+    table = {"columns": columns, "data": [[row.get(c) for c in columns] for row in trace]}
+    (folder / "eval_trace.json").write_text(json.dumps(table) + "\n")
+    (folder / "metrics.json").write_text(json.dumps(metrics, indent=2) + "\n")
+    return folder
