@@ -319,8 +319,11 @@ def sync_queue(study, jobs: list[Job]) -> dict[str, str]:
     """Enqueues every job that is neither complete, waiting nor running, and marks trials of
     dead local workers FAILED. Returns ``{job key: state}`` after syncing.
 
-    Jobs that were started and did not finish (a FAILED or dead trial: killed, crashed, or
-    stopped with the sitting) go to the front of the queue, so that the runs with a
+    A job whose trial completed at a smaller budget than the plan's (the profile's budget
+    rose since; :func:`_short`) is to be extended, its run continued from its last
+    checkpoint to the new budget; its evaluation is then made again. Jobs that were started
+    and did not finish (a FAILED or dead trial: killed, crashed, or stopped with the
+    sitting), and jobs to extend, go to the front of the queue, so that the runs with a
     checkpoint continue before new ones start. Optuna hands out waiting trials oldest first,
     so the waiting tickets behind them are failed and enqueued again in the plan's order.
     Run it before this command's workers start; workers elsewhere may take a ticket meanwhile
@@ -330,9 +333,13 @@ def sync_queue(study, jobs: list[Job]) -> dict[str, str]:
     state: dict[str, str] = {}
     started: set[str] = set()
     waiting = []
+    planned = {j.key: j for j in jobs}
     for t in study.get_trials(deepcopy=False):
         key = t.user_attrs.get(JOB)
         if key is None:
+            continue
+        if t.state == TrialState.COMPLETE and key in planned and _short(t, planned):
+            started.add(key)  # finished at a smaller budget: its run trains on from there
             continue
         if t.state == TrialState.RUNNING and not queue.worker_alive(t):
             queue.set_state(study, t, TrialState.FAIL)
@@ -376,10 +383,32 @@ def run_job(
             job.config(),
             progress=progress,
             extra_tags=tags,
-            resume=_unfinished_run(job),
+            resume=_unfinished_run(job) or _short_run(job),
             stop=stop,
         )
     return run_id
+
+
+def _short_run(job: Job) -> tuple[str, dict[str, Any]] | None:
+    """The latest FINISHED run of ``job`` when its budget is below the job's (the profile's
+    budget rose): continued from its last checkpoint, it trains on to the new budget as if
+    given it from the start (``somlab train --resume RUN --episodes N``)."""
+    from somlab import tracking
+
+    if job.config().is_scripted:
+        return None
+    frame = tracking.runs_frame(
+        job.game,
+        run_type="train",
+        status="FINISHED",
+        extra_filter=f"tags.`somlab.job` = '{job.key}'",
+    )
+    if not len(frame):
+        return None
+    run_id = frame.sort_values("start_time").run_id.iloc[-1]
+    if tracking.run_budget(tracking.get_run(run_id)) >= job.episodes:
+        return None
+    return run_id, tracking.load_checkpoint(run_id)[1]
 
 
 def _unfinished_run(job: Job) -> tuple[str, dict[str, Any]] | None:
@@ -421,14 +450,56 @@ def _in_progress(study, key: str) -> bool:
     )
 
 
-def finished_run_ids(study) -> dict[str, str]:
+def finished_run_ids(study, jobs: list[Job] | None = None) -> dict[str, str]:
+    """``{job key: run id}`` of the complete trials; with ``jobs``, only of those complete
+    at the budget the plan gives them now (not :func:`_short`)."""
     from optuna.trial import TrialState
 
+    planned = {j.key: j for j in jobs or []}
     return {
         t.user_attrs[JOB]: t.user_attrs["run_id"]
         for t in study.get_trials(deepcopy=False, states=(TrialState.COMPLETE,))
-        if "run_id" in t.user_attrs and JOB in t.user_attrs
+        if "run_id" in t.user_attrs
+        and JOB in t.user_attrs
+        and not (jobs is not None and _short(t, planned))
     }
+
+
+BUDGET_ATTR = "episodes"
+"""User attribute of a complete training ticket: the budget its run was trained to."""
+SOURCE_BUDGET_ATTR = "source_episodes"
+"""User attribute of a complete evaluation ticket: the budget of the run it evaluated."""
+_budgets: dict[tuple[str, str], int] = {}  # run id and attribute -> a budget read from MLflow
+
+
+def _short(trial, planned: dict[str, Job]) -> bool:
+    """Whether a complete ticket falls short of its job's budget in ``planned``: a training
+    run trained to fewer episodes, or an evaluation of a run that has been trained on since.
+    Tickets completed before the budgets were recorded on them read them from MLflow (the
+    run's budget; an evaluation's source at the budget it was created with)."""
+    job = planned.get(trial.user_attrs.get(JOB))
+    if job is None or job.config().is_scripted:
+        return False
+    if job.kind == "train":
+        return _ticket_budget(trial, BUDGET_ATTR) < job.episodes
+    source = planned.get(job.source)
+    return source is not None and _ticket_budget(trial, SOURCE_BUDGET_ATTR) < source.episodes
+
+
+def _ticket_budget(trial, attr: str) -> int:
+    if attr in trial.user_attrs:
+        return int(trial.user_attrs[attr])
+    from somlab import tracking
+
+    run_id = trial.user_attrs.get("run_id", "")
+    if (run_id, attr) not in _budgets:
+        run = tracking.get_run(run_id)
+        if attr == BUDGET_ATTR:
+            _budgets[(run_id, attr)] = tracking.run_budget(run)
+        else:  # made before runs could be extended: its source at its first budget
+            source = tracking.get_run(run.data.params.get("eval.source_run", ""))
+            _budgets[(run_id, attr)] = int(source.data.params.get("episodes", 0))
+    return _budgets[(run_id, attr)]
 
 
 def work(
@@ -460,7 +531,8 @@ def work(
     if threads:
         torch.set_num_threads(threads)
     stop = stop if stop is not None else StopRequest()
-    jobs = {j.key: j for j in plan(profile)}
+    plan_jobs = plan(profile)
+    jobs = {j.key: j for j in plan_jobs}
     storage = queue.open_storage(
         storage_url,
         heartbeat_interval,
@@ -494,11 +566,13 @@ def work(
             interrupted()  # goes to the restart (FAIL, first)
         job = jobs[key]
         if job.kind == "eval":  # wait for its training run if another worker has it
-            while job.source not in finished_run_ids(study) and _in_progress(study, job.source):
+            while job.source not in finished_run_ids(study, plan_jobs) and _in_progress(
+                study, job.source
+            ):
                 if stop.is_set():
                     interrupted()
                 time.sleep(1)
-            if job.source not in finished_run_ids(study):
+            if job.source not in finished_run_ids(study, plan_jobs):
                 # Its training run is still queued (e.g. re-queued after its worker died,
                 # behind this eval): waiting here could deadlock every worker.
                 study.enqueue_trial({JOB: key}, user_attrs={JOB: key})
@@ -520,6 +594,10 @@ def work(
             if on_job is not None:
                 on_job(False)
         trial.set_user_attr("run_id", run_id)
+        if job.kind == "train":
+            trial.set_user_attr(BUDGET_ATTR, job.episodes)
+        elif job.source in jobs:
+            trial.set_user_attr(SOURCE_BUDGET_ATTR, jobs[job.source].episodes)
         current.clear()
         return 0.0
 
@@ -960,7 +1038,7 @@ def reproduce(
         if not dry_run:
             tracking.setup()
         if dry_run:  # reads the queue and the store where they exist; writes nothing
-            study, state = None, _queue_state(storage_url, profile)
+            study, state = None, _queue_state(storage_url, profile, jobs)
         else:
             study = _job_study(queue.open_storage(storage_url), profile)
             state = sync_queue(study, jobs)
@@ -1031,7 +1109,7 @@ def reproduce(
         failed = [p.exitcode for p in procs if p.exitcode]
         if failed:
             raise RuntimeError(f"{len(failed)} worker(s) failed; re-run to retry their jobs")
-    done = finished_run_ids(study)
+    done = finished_run_ids(study, jobs)
     missing = [j.key for j in jobs if j.key not in done]
     if missing:
         raise RuntimeError(
@@ -1175,13 +1253,14 @@ def stopped_line(profile: str, jobs: list[Job], study: Any, since_ms: int) -> st
             saved.append(f"{key} at {played:,} of {planned.get(key, 0):,} episodes")
     except Exception as err:  # the line is no reason for a traceback
         saved.append(f"(cannot read the runs: {tracking.first_line(err)})")
-    finished = len([k for k in finished_run_ids(study) if k in planned]) if study else 0
+    finished = len([k for k in finished_run_ids(study, jobs) if k in planned]) if study else 0
     what = f"checkpointed {', '.join(saved)}" if saved else "no run was training"
     return f"stopped: {what}; {finished} of {len(jobs)} runs finished. The same command continues"
 
 
-def _queue_state(storage_url: str, profile: str) -> dict[str, str]:
-    """``{job key: state}`` of an existing queue, without creating or changing one."""
+def _queue_state(storage_url: str, profile: str, jobs: list[Job] = ()) -> dict[str, str]:
+    """``{job key: state}`` of an existing queue, without creating or changing one; a job
+    of ``jobs`` complete at a smaller budget than its own (to be extended) is not COMPLETE."""
     import optuna
     from optuna.trial import TrialState
 
@@ -1194,11 +1273,15 @@ def _queue_state(storage_url: str, profile: str) -> dict[str, str]:
         )
     except KeyError:
         return {}
+    planned = {j.key: j for j in jobs}
     state: dict[str, str] = {}
     for t in study.get_trials(deepcopy=False):
         key = t.user_attrs.get(JOB)
-        if key is not None and state.get(key) != "COMPLETE" and t.state != TrialState.FAIL:
-            state[key] = t.state.name
+        if key is None or state.get(key) == "COMPLETE" or t.state == TrialState.FAIL:
+            continue
+        if t.state == TrialState.COMPLETE and _short(t, planned):
+            continue
+        state[key] = t.state.name
     return state
 
 
@@ -1246,14 +1329,17 @@ def played_episodes(run_id: str) -> int:
 
 def running_fractions(profile: str, jobs: list[Job]) -> dict[str, float]:
     """For each training job of ``jobs`` whose latest run of ``profile`` is unfinished
-    (RUNNING, or KILLED and to be continued), the fraction of its episodes played so far (at
-    most 1). Only the latest run of a job counts: one started again from nothing leaves
-    its earlier run behind, and the new one's episodes are what the job has."""
+    (RUNNING, or KILLED and to be continued) or finished short of the job's budget (to be
+    extended), the fraction of its episodes played so far (at most 1). Only the latest run
+    of a job counts: one started again from nothing leaves its earlier run behind, and the
+    new one's episodes are what the job has."""
     import mlflow
+
+    from somlab import tracking
 
     planned = {j.key: job_episodes(j) for j in jobs if j.kind == "train"}
     latest: dict[str, Any] = {}
-    for status in ("RUNNING", "KILLED"):  # MLflow's search takes a list (IN) only for run_id
+    for status in ("RUNNING", "KILLED", "FINISHED"):  # MLflow's search: IN only for run_id
         runs = mlflow.search_runs(
             search_all_experiments=True,
             filter_string=f"attributes.status = '{status}' and tags.`somlab.profile` = '{profile}'",
@@ -1265,9 +1351,12 @@ def running_fractions(profile: str, jobs: list[Job]) -> dict[str, float]:
                 key not in latest or run.info.start_time > latest[key].info.start_time
             ):
                 latest[key] = run
+    budgets = {j.key: j.episodes for j in jobs if j.kind == "train"}
     return {
         key: min(1.0, played_episodes(run.info.run_id) / max(1, planned[key]))
         for key, run in latest.items()
+        # a finished run counts only when it is to be extended (trained to a smaller budget)
+        if run.info.status != "FINISHED" or tracking.run_budget(run) < budgets[key]
     }
 
 
@@ -1299,7 +1388,7 @@ def _watch(
 
     def done() -> tuple[float, int, float]:
         nonlocal fractions, polled, warned
-        finished = finished_run_ids(study)
+        finished = finished_run_ids(study, jobs)
         if time.monotonic() - polled >= 60:
             polled = time.monotonic()
             try:
