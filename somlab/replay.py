@@ -44,7 +44,9 @@ from somlab.rollout import InferenceSettings
 FORMATS = ("gif", "html")
 ARTIFACT_DIR = "replays"
 FPS = 2
-DPI = 80
+DPI = 100
+TITLE_PT, TEXT_PT, TICK_PT = 11, 10, 9
+"""Text sizes of a frame (points): read at the GIF's own size, 960 x 540 pixels."""
 SLOT_COLOURS = ("tab:blue", "tab:orange")
 COIN_COLOURS = ("tab:red", "tab:green", "tab:purple")
 COIN_COLOUR_NAMES = ("red", "green", "purple")
@@ -218,6 +220,36 @@ def _goal_names(game: str, num_goals: int) -> list[str]:
     return [f"goal {k}" for k in range(num_goals)]
 
 
+def goal_colour(game: str, goal: int, owner: int) -> str:
+    """The colour the grid draws goal ``goal`` in, so its bar in a belief panel matches: a
+    Coin goal's coin colour, a Recipe goal's doubled item (recipe k is item k twice and item
+    k + 1), a Door goal's owner's colour (the grid writes each slot's goal door in it)."""
+    if game == "coin":
+        return COIN_COLOURS[goal]
+    if game == "recipe":
+        return ITEM_COLOURS[goal]
+    return SLOT_COLOURS[owner]
+
+
+def som_status(
+    names: list[str], values: np.ndarray, true: int, t_inf: int, t: int, last: bool
+) -> str:
+    """The second line of a SOM panel's title at game step ``t`` (0-based): the argmax and
+    whether it is right, then ``t_inf`` only once it has happened (``t_inf`` is the 1-based
+    step from which the estimate stays right to the end, -1 if it never does: a frame
+    before then cannot know it), and on the last frame that there is none."""
+    if float(values.max() - values.min()) == 0.0:  # the paper's 1/K start
+        head = "uniform: no move of the other seen yet"
+    else:
+        guess = int(np.argmax(values))
+        head = f"argmax {names[guess]} {'✓' if guess == true else '✗'}"
+    if 0 < t_inf <= t + 1:
+        return f"{head}; t_inf = step {t_inf}"
+    if last:
+        return f"{head}; no t_inf (the final estimate is wrong)"
+    return head
+
+
 def _draw_agents(ax, pos: np.ndarray, acting: int, labels: tuple[str, str]) -> None:
     import matplotlib.patches as mpatches
 
@@ -339,7 +371,7 @@ def _draw_door(ax, ep: Episode, step: Step) -> str:
                 mpatches.Rectangle((0.55, k - 0.45), 0.9, 0.9, color="saddlebrown", zorder=2)
             )
         ax.add_patch(mpatches.Rectangle((W - 1.4, k - 0.4), 0.8, 0.8, color="khaki", zorder=1))
-        ax.text(W - 1, k + 0.3, f"s{k}", ha="center", va="center", fontsize=7, zorder=2)
+        ax.text(W - 1, k + 0.3, f"s{k}", ha="center", va="center", fontsize=TICK_PT, zorder=2)
     _draw_agents(ax, step.state["pos"], step.acting, ("0", "1"))
     doors = " ".join(f"{k}:{'open' if opened[k] else 'shut'}" for k in range(H))
     lines = [f"agent {s}: pool #{ep.agent_ids[s]}, goal G{ep.goals[s]}" for s in (0, 1)] + [
@@ -358,9 +390,9 @@ def _draw_belief(ax, ep: Episode, step: Step, s: int) -> None:
     title = f"agent {s} ({kind.upper()})"
     bold = "bold" if s != step.acting else "normal"  # the observer is the one updated
     ax.set_ylim(0, 1.05)
-    ax.tick_params(labelsize=7)
+    ax.tick_params(labelsize=TICK_PT)
     if kind == "nom":
-        ax.set_title(f"{title}: no model of the other", fontsize=8)
+        ax.set_title(f"{title}: no model of the other", fontsize=TEXT_PT)
         ax.text(
             0.5,
             0.5,
@@ -368,7 +400,7 @@ def _draw_belief(ax, ep: Episode, step: Step, s: int) -> None:
             ha="center",
             va="center",
             transform=ax.transAxes,
-            fontsize=9,
+            fontsize=TEXT_PT,
             color="grey",
         )
         ax.set_xticks([])
@@ -378,35 +410,27 @@ def _draw_belief(ax, ep: Episode, step: Step, s: int) -> None:
         names = _goal_names(ep.game, ep.num_goals)
         true = ep.goals[other]
         colours = ["lightgrey"] * len(names)
-        colours[true] = SLOT_COLOURS[other]
+        colours[true] = goal_colour(ep.game, true, other)
         if kind == "som":
             guess = int(np.argmax(values))
-            t_inf = ep.t_inf.get(s, -1)
-            mark = "✓" if guess == true else "✗"
-            if t_inf > 0:
-                final = f"t_inf = step {t_inf}" + (" (settled)" if t_inf <= step.t + 1 else "")
-            else:
-                final = "final estimate wrong: no t_inf"
+            last = step is ep.steps[-1]
+            status = som_status(names, values, true, ep.t_inf.get(s, -1), step.t, last)
             head = f"{title}: belief on agent {other}'s goal\n"
-            if float(values.max() - values.min()) == 0.0:  # the paper's 1/K start
-                head += "uniform: no move of the other seen yet; "
-            else:
-                head += f"argmax {names[guess]} {mark}; "
-            ax.set_title(head + final, fontsize=8, fontweight=bold)
+            ax.set_title(head + status, fontsize=TEXT_PT, fontweight=bold)
         else:
             guess = true
-            ax.set_title(f"{title}: given agent {other}'s true goal", fontsize=8)
+            ax.set_title(f"{title}: given agent {other}'s true goal", fontsize=TEXT_PT)
         bars = ax.bar(range(len(names)), values, color=colours)
         if float(values.max() - values.min()) > 0.0:  # the argmax, once there is one
             bars[guess].set_edgecolor("black")
             bars[guess].set_linewidth(2.0)
         ax.set_xticks(range(len(names)), names, rotation=20 if ep.game == "recipe" else 0)
-        ax.text(true, min(float(values[true]) + 0.03, 0.95), "true", ha="center", fontsize=7)
+        ax.text(true, min(float(values[true]) + 0.03, 0.95), "true", ha="center", fontsize=TICK_PT)
         return
     names = list(ep.action_names)
     ax.set_xticks(range(len(names)), names)
     if values is None:
-        ax.set_title(f"{title}: no prediction yet", fontsize=8)
+        ax.set_title(f"{title}: no prediction yet", fontsize=TEXT_PT)
         return
     bars = ax.bar(range(len(names)), values, color="lightgrey")
     bars[int(np.argmax(values))].set_edgecolor("black")
@@ -414,8 +438,16 @@ def _draw_belief(ax, ep: Episode, step: Step, s: int) -> None:
     target = step.targets[s]
     if target is not None:
         bars[target].set_color(SLOT_COLOURS[other])
-        ax.text(target, min(float(values[target]) + 0.03, 0.95), "actual", ha="center", fontsize=7)
-    ax.set_title(f"{title}: predicted next action of agent {other}", fontsize=8, fontweight=bold)
+        ax.text(
+            target,
+            min(float(values[target]) + 0.03, 0.95),
+            "actual",
+            ha="center",
+            fontsize=TICK_PT,
+        )
+    ax.set_title(
+        f"{title}: predicted next action of agent {other}", fontsize=TEXT_PT, fontweight=bold
+    )
 
 
 def _frames(ep: Episode, fig) -> Any:
@@ -429,16 +461,16 @@ def _frames(ep: Episode, fig) -> Any:
     gs = fig.add_gridspec(2, 2, width_ratios=(1.35, 1), hspace=0.75, wspace=0.15)
     grid = fig.add_subplot(gs[:, 0])
     panels = [fig.add_subplot(gs[s, 1]) for s in (0, 1)]
-    fig.suptitle(f"{who}; {ep.outcome}", fontsize=8, y=0.995)
+    fig.suptitle(f"{who}; episode outcome: {ep.outcome}", fontsize=TEXT_PT, y=0.995)
     for i, step in enumerate(ep.steps):
         for ax in (grid, *panels):
             _clear(ax)
         caption = DRAW_GRID[ep.game](grid, ep, step)
-        grid.set_xlabel(caption, fontsize=7, loc="left")
+        grid.set_xlabel(caption, fontsize=TICK_PT, loc="left")
         grid.set_title(
             f"{ep.game.capitalize()} episode {ep.index}, step {step.t + 1} ({i + 1}/{T}): "
             f"agent {step.acting} chose {ep.action_names[step.action]}",
-            fontsize=9,
+            fontsize=TITLE_PT,
         )
         for s in (0, 1):
             _draw_belief(panels[s], ep, step, s)
