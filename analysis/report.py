@@ -197,7 +197,8 @@ def _summary_row(c: Claim) -> str:
     games = games or [g for g in GAMES if c.claim.lower().startswith(g)] or list(GAMES)
     paper_budget = "; ".join(f"{GAME_TITLE[g]} {PAPER_BUDGET[g]}" for g in games)
     budget = c.budget_text() if c.budget else "—"
-    cells = [c.claim, c.verdict, values or "—", _moving_text(c), seeds, budget, paper_budget]
+    cause = c.why.split(":", 1)[0] if c.why else "—"
+    cells = [c.claim, c.verdict, cause, values or "—", _moving_text(c), seeds, budget, paper_budget]
     return "| " + " | ".join(cell.replace("|", "\\|") for cell in cells) + " |"
 
 
@@ -307,6 +308,8 @@ def _claim_lines(c: Claim) -> list[str]:
             lines += [*_value_rows(a), ""]
         lines += [f"- {'✓' if ok else '✗'} {name}" for name, ok in a.checks.items()]
         lines.append("")
+    if c.why:
+        lines += [f"**Why.** {c.why}", ""]
     if c.notes:
         lines += ["**Notes.**", "", *(f"- {note}" for note in c.notes), ""]
     return lines
@@ -371,9 +374,9 @@ def write_report(
         "section); the claims' sections below give each quantity's seeds and episodes, and "
         "its checks.",
         "",
-        "| claim | verdict | paper → measured | still moving? (change over the last 20% of "
-        "training) | seeds | episodes read | the paper's episodes |",
-        "| --- | --- | --- | --- | --- | --- | --- |",
+        "| claim | verdict | most likely cause | paper → measured | still moving? (change over "
+        "the last 20% of training) | seeds | episodes read | the paper's episodes |",
+        "| --- | --- | --- | --- | --- | --- | --- | --- |",
     ]
     lines += [_summary_row(c) for c in claims]
     lines += ["", *_tally(claims)]

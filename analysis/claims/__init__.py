@@ -18,6 +18,7 @@ from analysis.claims.inference import inference_claims
 from analysis.claims.ninf import ninf_claims
 from analysis.claims.recipe import recipe_claims
 from analysis.claims.time import time_claims
+from analysis.claims.why import explain
 from analysis.runs import snapshot
 
 CLAIMS: tuple[Callable[[Measurements], list[Claim]], ...] = (
@@ -37,6 +38,8 @@ def measure_claims() -> list[Claim]:
         m = Measurements()
         claims = [claim for group in CLAIMS for claim in group(m)]
         attach_ablation(claims, m, Measurements(ablation=ABLATION), CLAIMS)
+        for claim in claims:
+            explain(claim)
     return claims
 
 

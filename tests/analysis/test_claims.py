@@ -501,7 +501,7 @@ def test_every_claim_row_gives_paper_measured_std_seeds_and_episodes(runs, tmp_p
     c.add("a", Final(np.array([1.0, 3.0]), [0, 1], ["a0", "a1"], [10, 10]), "2", "")
     c.add("b", Final(np.array([0.5]), [0], ["b0"], [20]), "|x|", "%")
     assert report._summary_row(c) == (
-        "| A claim. | holds | a: *2* → 2.000 ± 1.414; b: *\\|x\\|* → 50.0% ± — | — | 1–2 | 10 "
+        "| A claim. | holds | — | a: *2* → 2.000 ± 1.414; b: *\\|x\\|* → 50.0% ± — | — | 1–2 | 10 "
         "| Coin ~2–3M (SOM parts Other from Neither at ~2M); "
         "Recipe not stated (100k untrained, then training); Door ~10–20M |"
     )

@@ -109,3 +109,23 @@ def test_comparisons_pair_seeds_at_the_episodes_both_runs_reached():
     lo, hi = d.interval
     assert lo < np.mean(list(d.per_seed.values())) < hi
     assert d.to_dict()["interval"] == [lo, hi]
+
+
+def test_every_claim_that_does_not_hold_says_its_most_likely_cause():
+    from analysis.claims.why import CAUSES, explain
+
+    moving = claim_of([curve(s, 1.0 + 0.1 * s) for s in range(3)], passes=False)
+    explain(moving)
+    assert moving.why == "the budget: m0 still moves over the last 20% of training."
+    level = [curve(s, 0.0) for s in range(3)]
+    door = claim_of(level, passes=False)
+    door.id = "door-som-beats-baselines"
+    explain(door)
+    assert door.why.startswith("the game's structure: the board gives the other's goal away")
+    assert door.why.split(": ", 1)[1] == CAUSES[door.id][1]
+    unknown = claim_of(level, passes=False)
+    explain(unknown)
+    assert unknown.why == "not measured yet."
+    held = claim_of(level)
+    explain(held)
+    assert held.why == ""
