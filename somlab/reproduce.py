@@ -105,7 +105,7 @@ PROFILES: dict[str, Profile] = {
         model_seeds={"coin": {"ipp": 2, "spp": 2}},
         model_episodes={"coin": {"tog": 1_000_000}},
         ninf_seeds={"coin": 1, "recipe": 1, "door": 1},
-        ninf_episodes={"coin": 2_000_000},
+        ninf_episodes={"coin": 1_000_000, "door": 250_000},
         ablation_seeds=2,  # issue #16: SOM and NOM, 2 seeds, the paper's frame and timing
         ablation_episodes=700_000,
         exact_seeds=2,
@@ -1035,14 +1035,17 @@ def reproduce(
     say(f"figures and REPORT.md: {figures_dir}")
     say(f"watch: MLflow UI at {ui_hint()}")
     try:
-        if not dry_run:
-            tracking.setup()
         if dry_run:  # reads the queue and the store where they exist; writes nothing
             study, state = None, _queue_state(storage_url, profile, jobs)
         else:
             study = _job_study(queue.open_storage(storage_url), profile)
             state = sync_queue(study, jobs)
-        fractions = _resumed(profile, jobs, state) if _store_exists() else {}
+        # a store that does not exist yet holds no run to continue: creating it (MLflow's
+        # migrations, 10 s and more on a busy machine) waits until after the probe
+        fractions: dict[str, float] = {}
+        if _store_exists():
+            tracking.setup()  # MLflow's searches read this store, whatever the cwd
+            fractions = _resumed(profile, jobs, state)
         say(continues_line(jobs, state, fractions))
         cpus = len(os.sched_getaffinity(0))
         threads = max(1, cpus // max(1, workers))
@@ -1054,6 +1057,8 @@ def reproduce(
             measured = measure_throughput(
                 jobs, workers, threads, read_runs=_store_exists(), budget_s=budget
             )
+        if not dry_run:
+            tracking.setup()
     except KeyboardInterrupt:
         if dry_run:
             raise Stopped("stopped: a dry run writes nothing, and nothing was written") from None
