@@ -8,9 +8,9 @@ PORT    := 5000
 DASHBOARD_PORT := 8080
 PG_PORT := 5433
 PG_ALLOW :=
-# make reproduce-paper: the overnight profile (ETA 11.5 h here with 2 workers; its run to
-# the end took 13.1 h, docs/results/overnight); PROFILE=paper is the paper's scale (its dry
-# run says how many workers finish it in 24 h)
+# make reproduce-paper: the overnight profile, Coin to the paper's 3M (32.6 worker-hours,
+# ~16 h here with 2 workers, over sittings; docs/DECISIONS.md); PROFILE=paper is the
+# paper's scale (its dry run says how many workers finish it in 24 h)
 PROFILE ?= overnight
 WORKERS ?= 2
 # make test: test processes (pytest-xdist; tests/conftest.py keeps a module on one of them)
