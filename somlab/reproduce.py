@@ -1058,8 +1058,6 @@ def reproduce(
             measured = measure_throughput(
                 jobs, workers, threads, read_runs=_store_exists(), budget_s=budget
             )
-        if not dry_run:
-            tracking.setup()
     except KeyboardInterrupt:
         if dry_run:
             raise Stopped("stopped: a dry run writes nothing, and nothing was written") from None
@@ -1088,6 +1086,12 @@ def reproduce(
         say(f"  {line}")
     if dry_run:
         return {"jobs": len(jobs), "left": len(remaining), "eta_s": eta, "busy": measured.busy}
+    try:
+        tracking.setup()  # after the first screen: a new store's migrations take seconds
+    except KeyboardInterrupt:
+        raise Stopped(
+            "stopped before any run started; the queue is saved, the same command starts it"
+        ) from None
     if workers == 0:
         say(
             f"queued; start workers with: somlab worker --profile {profile} --storage "
@@ -1102,9 +1106,10 @@ def reproduce(
         except KeyboardInterrupt:
             raise Stopped(stopped_line(profile, jobs, study, since_ms)) from None
     else:
-        procs = _start_workers(profile, storage_url, threads, workers)
+        procs: list = []  # a worker started before an interrupt here dies with this process
         try:
             with stop.watching():  # the CLI's handler asks (once) instead of interrupting
+                procs = _start_workers(profile, storage_url, threads, workers)
                 _watch(study, jobs, procs, seconds, profile, workers, stop)
         except KeyboardInterrupt:  # a second signal: the workers stop now
             _signal_workers(procs)
