@@ -73,6 +73,12 @@ def build_config(args: argparse.Namespace) -> RunConfig:
 
         if not torch.cuda.is_available():
             _fail("--device cuda was given but torch sees no CUDA device; use --device cpu")
+    from somlab.memory import check_fits
+
+    try:
+        check_fits(config)  # before the store is opened: nothing is written
+    except ConfigError as err:
+        _fail(str(err))
     return config
 
 

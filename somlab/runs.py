@@ -136,11 +136,14 @@ def build_trainer(
     stop: StopRequest | None = None,
 ) -> Trainer:
     """The :class:`~somlab.train.Trainer` of ``config``, continued from ``resume``'s
-    checkpoint if given. Raises ConfigError (one line) when torch refuses the config (an
+    checkpoint if given. Raises ConfigError (one line) when the config's estimated memory
+    exceeds what the machine has (:func:`somlab.memory.check_fits`), torch refuses it (an
     Adam beta outside [0, 1), a seed too large for a generator) or the checkpoint does not
     fit it; no MLflow run exists yet then."""
+    from somlab.memory import check_fits
     from somlab.train import Trainer
 
+    check_fits(config)  # before a network is allocated: one line, not an OOM kill
     try:
         trainer = Trainer(config, log=log, checkpoint=checkpoint, progress=progress, stop=stop)
         if resume is not None:

@@ -365,7 +365,9 @@ def run_study(
 
     module = load_module(name)
     settings = TrialSettings(game, model, episodes, overrides=overrides or {})
-    trial_config(module, settings, {})  # validates before anything is written
+    from somlab.memory import check_fits
+
+    check_fits(trial_config(module, settings, {}))  # validates before anything is written
     if not 0 < heartbeat_interval < grace_period:
         raise ValueError(
             f"the heartbeat interval ({heartbeat_interval} s) must be > 0 and shorter than "
