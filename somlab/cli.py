@@ -146,6 +146,10 @@ def cmd_train(args: argparse.Namespace) -> int:
             )
     except ConfigError as err:  # found before the run was created or resumed
         _fail(str(err))
+    except Stopped:
+        raise
+    except KeyboardInterrupt:  # train_run has checkpointed and ended the run it made
+        raise Stopped(_train_stopped(config, started[0] if started else None, resume)) from None
     except FloatingPointError as err:
         print(
             f"somlab: run {started[0]} failed: {err}; its last good checkpoint is kept "
@@ -163,6 +167,23 @@ def cmd_train(args: argparse.Namespace) -> int:
     print(f"final: {summary}")
     print(f"run id: {run_id}")
     return 0
+
+
+def _train_stopped(config: RunConfig, run_id: str | None, resume: tuple[str, Any] | None) -> str:
+    """The line a stopped ``train`` ends with: what it saved and how to go on."""
+    if run_id is None and resume is not None:
+        return (
+            f"stopped before run {resume[0]} was continued; it is as it was "
+            f"(somlab train --resume {resume[0]})"
+        )
+    if run_id is None:
+        return "stopped before the run was made: nothing was trained or checkpointed"
+    if config.is_scripted:
+        return f"stopped: run {run_id} (a scripted player, no checkpoint) was marked KILLED"
+    return (
+        f"stopped: run {run_id} was checkpointed and marked KILLED "
+        f"(somlab train --resume {run_id} continues it)"
+    )
 
 
 def _resumable(args: argparse.Namespace) -> tuple[RunConfig, tuple[str, dict[str, Any]]]:
@@ -235,9 +256,15 @@ def cmd_eval(args: argparse.Namespace) -> int:
 
         loaded = tracking.load_run(args.run_id)
         width = min(loaded.config.batch_size, args.episodes)  # the eval's first batch
-        out, files = write_replays(
-            loaded, args.replays, args.seed, log_to=run_id, batch_width=width
-        )
+        try:
+            out, files = write_replays(
+                loaded, args.replays, args.seed, log_to=run_id, batch_width=width
+            )
+        except KeyboardInterrupt:
+            raise Stopped(
+                f"stopped: the evaluation run {run_id} is FINISHED, without its replays "
+                f"(somlab replay {args.run_id} --episodes {args.replays} draws them)"
+            ) from None
         print(
             f"{len(files)} replay files of {args.replays} episodes in {out}/, logged to run "
             f"{run_id} under replays/"
@@ -875,12 +902,35 @@ def _stop_handler(stop: StopRequest):
     return handle
 
 
+def _interrupted(args: argparse.Namespace) -> str:
+    """The line for an interrupt that no command turned into :class:`Stopped` (one outside
+    any run: a run stopped while it exists says itself what it saved): what it leaves."""
+    if args.command == "reproduce" and args.dry_run:
+        return "stopped: a dry run writes nothing, and nothing was written"
+    lines = {
+        "train": "stopped before the run was made: nothing was trained or checkpointed",
+        "eval": "stopped before the evaluation run was made: nothing was written",
+        "replay": "stopped: the replays are written once all are drawn; none or only some "
+        "were written, run it again",
+        "save-agents": f"stopped: {getattr(args, 'out', '')} was not written",
+        "reproduce": "stopped before any run started or after all finished; the runs and "
+        "the queue are kept, the same command continues",
+        "study": "stopped; a trial that was training is checkpointed and queued again, the "
+        "same command continues the study",
+        "worker": "worker stopped; a trial that was training is checkpointed and queued again",
+        "export": "stopped: the export folder is as it was (a leftover .tmp folder beside it "
+        "is removed by the next export)",
+        "figures": "stopped: the figures and REPORT.md may be partly redrawn; run it again",
+    }
+    return lines.get(args.command, f"{args.command} stopped before it finished; run it again")
+
+
 def main(argv: list[str] | None = None) -> int:
     import signal
 
     args: Any = parser().parse_args(argv)
     args.stop = StopRequest()  # the command's trainers watch it; the handler sets it
-    # a stopped run is checkpointed and marked KILLED; the caller's handlers come back after
+    # a command says what a stop saved (Stopped); the caller's handlers come back after
     handler = _stop_handler(args.stop)
     previous = {s: signal.signal(s, handler) for s in (signal.SIGTERM, signal.SIGINT)}
     from somlab.tracking import RunBusy, StoreError
@@ -896,7 +946,7 @@ def main(argv: list[str] | None = None) -> int:
         print(f"somlab: {stopped}", file=sys.stderr)
         return 130
     except KeyboardInterrupt:
-        print("somlab: interrupted; the run was checkpointed and marked KILLED", file=sys.stderr)
+        print(f"somlab: {_interrupted(args)}", file=sys.stderr)
         return 130
     finally:
         for sig, old in previous.items():

@@ -14,9 +14,9 @@ from typing import TYPE_CHECKING, Any
 from somlab import tracking
 from somlab.config import ConfigError, RunConfig
 from somlab.outbox import ServerAway
+from somlab.stop import Stopped, StopRequest
 
 if TYPE_CHECKING:
-    from somlab.stop import StopRequest
     from somlab.train import Trainer
 
 
@@ -180,7 +180,9 @@ def eval_run(
     per-episode trace ``eval_trace.json``). Returns ``(eval_run_id, metrics)``.
 
     A source without readable networks raises :class:`~somlab.tracking.RunNotFound` and a
-    bad seed ConfigError, both before the eval run is created."""
+    bad seed ConfigError, both before the eval run is created. Interrupted (SIGINT, or
+    SIGTERM through the CLI's handler), the eval run ends KILLED and
+    :class:`~somlab.stop.Stopped` says so (an evaluation has no checkpoint)."""
     import mlflow
 
     from somlab.evaluate import eval_config, evaluate
@@ -209,6 +211,12 @@ def eval_run(
         run.log_metrics(metrics, step=episodes)
         run.log_table(trace, "eval_trace.json")
         status = "FINISHED"
+    except KeyboardInterrupt:  # SIGINT, or SIGTERM through the CLI's handler
+        status = "KILLED"
+        raise Stopped(
+            f"stopped: the evaluation run {run.run_id} was marked KILLED; nothing to resume, "
+            f"run it again (somlab eval {source_run_id})"
+        ) from None
     finally:
         run.end(status)
     return run.run_id, metrics
