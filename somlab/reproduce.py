@@ -655,6 +655,12 @@ def _worker_process(profile: str, storage_url: str, threads: int) -> None:
         work(profile, storage_url, threads, False, stop=stop, on_job=progress)
     except KeyboardInterrupt:  # Stopped included: the parent reads what was saved
         sys.exit(STOPPED_EXIT)
+    except Exception:
+        # An interrupt inside a library's call (a storage or store request between two
+        # jobs) can surface as that library's own error; once stopped, it is the stop's.
+        if state["signals"]:
+            sys.exit(STOPPED_EXIT)
+        raise
 
 
 def _die_with_parent() -> None:
@@ -1065,7 +1071,9 @@ def reproduce(
             "stopped before any run started; the queue is saved, the same command starts it"
         ) from None
     table, _ = describe(jobs, state, measured.rates)
-    remaining = remaining_seconds(jobs, state, fractions, measured.rates)
+    seconds = {j.key: job_seconds(j, measured.rates) for j in jobs}
+    complete = {k for k, v in state.items() if v == "COMPLETE"}
+    remaining = remaining_seconds([j.key for j in jobs], complete, fractions, seconds)
     say(table)
     eta = makespan(remaining, workers)
     say(
@@ -1099,7 +1107,6 @@ def reproduce(
         )
         return {"jobs": len(jobs), "left": len(remaining), "eta_s": eta, "queued": True}
     since_ms = int(time.time() * 1000)
-    seconds = {j.key: job_seconds(j, measured.rates) for j in jobs}
     if workers == 1:
         try:
             work(profile, storage_url, stop=stop)
@@ -1186,19 +1193,16 @@ def continues_line(jobs: list[Job], state: dict[str, str], resumed: dict[str, fl
 
 
 def remaining_seconds(
-    jobs: list[Job],
-    state: dict[str, str],
+    keys: list[str],
+    finished: Any,
     fractions: dict[str, float],
-    eps_per_s: dict[tuple[str, str], float],
+    seconds: dict[str, float],
 ) -> list[float]:
-    """The seconds each job not yet complete still takes, in queue order: a resumed one
-    only the share of its episodes it has left. The first screen's ETA and the progress
-    bar's both come from here (:func:`makespan`), so they agree."""
-    return [
-        (1.0 - fractions.get(j.key, 0.0)) * job_seconds(j, eps_per_s)
-        for j in jobs
-        if state.get(j.key) != "COMPLETE"
-    ]
+    """The seconds each job of ``keys`` (in queue order) not in ``finished`` still takes:
+    its ``seconds`` (:func:`job_seconds`), a resumed one only the share of its episodes it
+    has left. The first screen's ETA and the progress bar's both come from here
+    (:func:`makespan`), so they agree."""
+    return [(1.0 - fractions.get(k, 0.0)) * seconds[k] for k in keys if k not in finished]
 
 
 def _start_workers(profile: str, storage_url: str, threads: int, workers: int) -> list:
@@ -1412,9 +1416,7 @@ def _watch(
         hours += (
             sum(f * seconds.get(k, 0.0) for k, f in fractions.items() if k not in finished) / 3600
         )
-        left = [
-            (1.0 - fractions.get(k, 0.0)) * seconds.get(k, 0.0) for k in order if k not in finished
-        ]
+        left = remaining_seconds(order, finished, fractions, seconds)
         return hours, len(finished), makespan(left, workers)
 
     def show(bar) -> None:

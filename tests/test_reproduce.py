@@ -295,3 +295,12 @@ def test_the_restart_line_counts_finished_resumed_and_fresh_jobs():
         f"2 finished, 1 resumed from their checkpoints, {len(jobs) - 3} to go"
     )
     assert continues_line(jobs, {}, {}) == f"nothing run yet: {len(jobs)} to go"
+
+
+def test_the_eta_left_counts_only_what_unfinished_jobs_have_left():
+    from somlab.reproduce import makespan, remaining_seconds
+
+    seconds = {"a": 100.0, "b": 200.0, "c": 300.0, "d": 50.0}
+    left = remaining_seconds(["a", "b", "c", "d"], {"a"}, {"b": 0.25, "a": 0.5}, seconds)
+    assert left == [150.0, 300.0, 50.0]  # a finished; b three quarters to go
+    assert makespan(left, 2) == 300.0  # b then d on one worker (200), c on the other

@@ -65,8 +65,10 @@ def test_a_signal_to_the_parent_stops_every_worker_and_leaves_no_process(
             parent.wait()
 
     assert parent.returncode == 130, err[-3000:]
-    survivors = [c.pid for c in children if c.is_running() and c.status() != "zombie"]
-    assert survivors == [], f"processes left behind: {survivors}"
+    # a child may still be exiting as the parent returns (multiprocessing's resource
+    # tracker ends once the last pipe to it closes): a few seconds to be gone, not minutes
+    _, survivors = psutil.wait_procs(children, timeout=10)
+    assert survivors == [], f"left behind: {[(c.pid, c.status()) for c in survivors]}"
     assert "Traceback" not in err, err[-3000:]
     assert "failed with" not in err and "SpawnProcess" not in err, err[-3000:]
     lines = [line for line in err.replace("\r", "\n").splitlines() if line.strip()]
