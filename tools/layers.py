@@ -7,8 +7,9 @@ Imports run one way, from a layer to the layers below it (docs/ARCHITECTURE.md):
 
     config, cpu, stop
     games, models                     the rules and the networks
-    rollout, losses, metrics, reference, learner, optim, factories
-                                      playing a batch, the losses, the two backends, building
+    rollout, losses, metrics, reference, learner, optim, factories, memory
+                                      playing a batch, the losses, the two backends, building,
+                                      a run's memory estimate
     train, evaluate                   the backends' interface, the trainer, evaluation
     outbox, tracking, runs            MLflow, one run as an MLflow run
     queue                             the queue that studies and the protocol share
@@ -42,6 +43,7 @@ LAYERS: list[tuple[str, ...]] = [
         "somlab.backend",
         "somlab.optim",
         "somlab.factories",
+        "somlab.memory",
     ),
     ("somlab.train", "somlab.evaluate"),
     ("somlab.outbox", "somlab.tracking", "somlab.runs"),

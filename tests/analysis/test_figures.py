@@ -33,8 +33,9 @@ from mlflow.tracking import MlflowClient
 
 import analysis
 from analysis import FIGURES, draw_all
+from analysis.claims import measure_claims
+from analysis.claims.base import verdict
 from analysis.plotting import Missing, result_missing, result_paths
-from analysis.report import measure_claims
 from analysis.runs import MAIN_NUM_STEPS
 from somlab import tracking
 from somlab.config import InferenceConfig, RunConfig
@@ -381,7 +382,20 @@ def test_every_figure_is_drawn_as_png_and_pdf_when_all_runs_exist(full):
 def test_all_claims_hold_on_data_made_to_satisfy_them(full):
     claims = claims_by_id(full[2]["report_json"])
     assert len(claims) == 25
-    assert {k: c["verdict"] for k, c in claims.items()} == {k: "holds" for k in claims}
+    # every check passes; the verdicts themselves say that these few short runs decide nothing
+    checked = {k: verdict(c["checks"], c["missing"]) for k, c in claims.items()}
+    assert checked == {k: "holds" for k in claims}
+    undecided = ("not reached", "not evidence")
+    against = {
+        k: c["verdict"]
+        for k, c in claims.items()
+        if c["verdict"] != "holds"
+        and not (c["verdict"].startswith(undecided) and "holds so far" in c["verdict"])
+    }
+    assert against == {}
+    # the claims on the longer, two-seed curves are decided; the rest are short or one seed
+    assert claims["inference-accuracy-coin"]["verdict"] == "holds"
+    assert claims["coin-som-beats-baselines"]["verdict"].startswith("not reached")
 
 
 def test_report_numbers_equal_those_recomputed_from_the_logged_values(full):
@@ -609,7 +623,7 @@ def test_som_exact_runs_are_a_model_of_their_own_beside_som(store):
 def test_verdicts_follow_the_data(store):
     logged = Logged()
     coin_runs(logged, {"som": 7.0, "tog": 12.0, "nom": 9.0, "ipp": 8.0})
-    verdicts = {c.id: c.verdict for c in measure_claims()}
+    verdicts = {c.id: verdict(c.checks, c.missing) for c in measure_claims()}
     # SOM < NOM fails a check even though SPP is missing
     assert verdicts["coin-som-beats-baselines"] == "does not hold"
     assert verdicts["coin-tog-upper-bound"] == (
@@ -621,14 +635,14 @@ def test_verdicts_follow_the_data(store):
 
     # a rerun of SOM seed 0 (started later) replaces the first; SPP arrives
     coin_runs(logged, {"som": 11.0, "spp": 8.5})
-    verdicts = {c.id: c.verdict for c in measure_claims()}
+    verdicts = {c.id: verdict(c.checks, c.missing) for c in measure_claims()}
     assert verdicts["coin-som-beats-baselines"] == "holds"
     assert verdicts["coin-tog-upper-bound"] == "holds"
 
     # a second seed where SOM is far worse pulls its mean below NOM's
     som_run = coin_runs(logged, {"som": 2.0, "nom": 9.0}, seed=1)["som"]
     claims = {c.id: c for c in measure_claims()}
-    assert claims["coin-som-beats-baselines"].verdict == "does not hold"
+    assert verdict(claims["coin-som-beats-baselines"].checks, []) == "does not hold"
     assert claims["coin-som-beats-baselines"].checks == {
         "SOM clearly > NOM": False,
         "SOM clearly > IPP": False,
@@ -639,13 +653,15 @@ def test_verdicts_follow_the_data(store):
     # traces: SOM on Coin infers late, then (a later evaluation of the same run) early
     log_eval(logged, "slow", som_run, "coin", [6, 8, 3, 9, -1])
     claim = {c.id: c for c in measure_claims()}["inference-within-5"]
-    assert claim.verdict == "does not hold"
+    assert verdict(claim.checks, claim.missing) == "does not hold"
     assert claim.values["coin/within_5"].value == pytest.approx(0.25)
     log_eval(logged, "fast", som_run, "coin", [1, 2, 2, 3, 1, 2, 4, 1, 2, 3, 1, 2])
     claim = {c.id: c for c in measure_claims()}["inference-within-5"]
     assert claim.values["coin/within_5"].value == pytest.approx(13 / 16)  # both evals pooled
     assert claim.checks == {"coin within 5 steps": True}
-    assert claim.verdict.startswith("no data (missing: recipe: no finished runs of model som")
+    assert verdict(claim.checks, claim.missing).startswith(
+        "no data (missing: recipe: no finished runs of model som"
+    )
 
 
 def test_draw_all_without_runs_reports_every_figure_missing(store, capsys):
