@@ -29,6 +29,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from typing import NamedTuple
 
 import torch
 import torch.nn.functional as F
@@ -254,41 +255,47 @@ class _BagSum(torch.autograd.Function):
 
     @staticmethod
     def backward(ctx, grad: torch.Tensor):
-        # grad_w[r] = sum of val * grad[bag] over the entries (bag, r): group the entries by
-        # row (a stable sort of their indices, so the order of summation is fixed) and sum
-        # each group's rows of ``grad`` with one embedding_bag over ``grad``.
         idx, val = ctx.saved_tensors
-        rows = ctx.rows
-        width = idx.shape[1]
-        keys = idx.reshape(-1)
-        if rows <= 2**15:  # narrower keys sort faster on CPU: int16 1.1 ms, int32 2.0,
-            keys = keys.to(torch.int16)  # int64 3.9 for Coin's 163840 entries
-        elif rows <= 2**31:
-            keys = keys.to(torch.int32)
-        keys, order = torch.sort(keys, stable=True)
-        counts = torch.bincount(keys, minlength=rows)
-        grad_w = F.embedding_bag(
-            order.div(width, rounding_mode="floor"),
-            grad.contiguous().to(val.dtype),
-            offsets=counts.cumsum(0) - counts,
-            per_sample_weights=val.reshape(-1)[order],
-            mode="sum",
-        )
-        return grad_w, None, None
+        return _sum_by_row(_entries_by_row(idx, val, ctx.rows), grad), None, None
 
 
-class _ZeroGradientOf(torch.autograd.Function):
-    """The identity on ``w`` ``[P, D, O]`` whose backward zeroes the rows ``~keep`` ``[P, D]``."""
+class _EntriesByRow(NamedTuple):
+    """The entries of bags ``idx``/``val`` ``[bags, F]`` grouped by the weight row they read:
+    in a stable order (by row, then by position), each entry's bag, the offset of each row's
+    group and the entries' values (:func:`_entries_by_row`)."""
 
-    @staticmethod
-    def forward(ctx, w: torch.Tensor, keep: torch.Tensor) -> torch.Tensor:
-        ctx.save_for_backward(keep)
-        return w.view_as(w)
+    bags: torch.Tensor
+    offsets: torch.Tensor
+    values: torch.Tensor
 
-    @staticmethod
-    def backward(ctx, grad: torch.Tensor):
-        (keep,) = ctx.saved_tensors
-        return torch.where(keep[..., None], grad, torch.zeros_like(grad)), None
+
+def _entries_by_row(idx: torch.Tensor, val: torch.Tensor, rows: int) -> _EntriesByRow:
+    """Groups the entries by row (a stable sort of their indices, so the order of summation
+    is fixed) for :func:`_sum_by_row`; ``rows``: the weight's rows."""
+    width = idx.shape[1]
+    keys = idx.reshape(-1)
+    if rows <= 2**15:  # narrower keys sort faster on CPU: int16 1.1 ms, int32 2.0,
+        keys = keys.to(torch.int16)  # int64 3.9 for Coin's 163840 entries
+    elif rows <= 2**31:
+        keys = keys.to(torch.int32)
+    keys, order = torch.sort(keys, stable=True)
+    counts = torch.bincount(keys, minlength=rows)
+    return _EntriesByRow(
+        order.div(width, rounding_mode="floor"), counts.cumsum(0) - counts, val.reshape(-1)[order]
+    )
+
+
+def _sum_by_row(entries: _EntriesByRow, grad: torch.Tensor) -> torch.Tensor:
+    """The weight gradient of a bag sum from the output gradient ``grad`` ``[bags, O]``:
+    ``grad_w[r]`` = the sum of ``val · grad[bag]`` over the entries ``(bag, r)``, each row's
+    group of ``grad`` rows summed by one ``embedding_bag`` -> ``[rows, O]`` (a new tensor)."""
+    return F.embedding_bag(
+        entries.bags,
+        grad.contiguous().to(entries.values.dtype),
+        offsets=entries.offsets,
+        per_sample_weights=entries.values,
+        mode="sum",
+    )
 
 
 def _features_present(x: SparseRows, P: int, D: int) -> torch.Tensor:
@@ -328,6 +335,67 @@ def _basis_rows(basis: torch.Tensor) -> SparseRows:
     rows = sparse_rows(basis)
     _BASIS_ROWS[:] = [(basis, basis._version, rows), *_BASIS_ROWS[:3]]
     return rows
+
+
+_TABLE_ENTRIES: list[tuple[torch.Tensor, int, tuple, tuple]] = []
+
+
+def _table_entries(
+    basis: torch.Tensor, P: int, D: int, dtype: torch.dtype
+) -> tuple[torch.Tensor, torch.Tensor, _EntriesByRow]:
+    """The bags of :func:`basis_table` over a ``[P * D, O]`` weight (``idx``, ``val``
+    ``[P * nb, F]``) and their entries by row, for the learner's :class:`_LearnerBag`: the
+    same tensors every call for a run's basis, so they are kept for the last few."""
+    key = (P, D, dtype)
+    for seen, version, k, entries in _TABLE_ENTRIES:
+        if seen is basis and version == basis._version and k == key:
+            return entries
+    rows = _basis_rows(basis)
+    idx = rows.idx + torch.arange(P, device=basis.device).view(P, 1, 1) * D  # [P, nb, F]
+    val = rows.val.to(dtype).expand(P, -1, -1)
+    idx, val = idx.flatten(0, 1), val.flatten(0, 1)
+    entries = (idx, val, _entries_by_row(idx, val, P * D))
+    _TABLE_ENTRIES[:] = [(basis, basis._version, key, entries), *_TABLE_ENTRIES[:3]]
+    return entries
+
+
+class _LearnerBag(torch.autograd.Function):
+    """:func:`bag_weight` of ``w`` ``[P, D, O]``, a basis and ``biases`` for a learner:
+    differentiable in ``w`` and the biases, and ``w``'s gradient zeroed on the rows ``~keep``
+    ``[P, D]`` (:func:`_features_present`).
+
+    The same values and gradients as ``bag_weight`` over ``w`` with such a zeroing identity
+    before it, in one node: ``w``'s two gradients (through its own rows and through the
+    basis table) are summed in place into the table's new gradient tensor and the rows
+    zeroed in place, where autograd made a new ``[P, D, O]`` tensor for the sum, a zero one
+    and another for the zeroing (Door's is 31 MB). ``table``: :func:`_table_entries`."""
+
+    @staticmethod
+    def forward(ctx, w, keep, table, *biases):
+        P, D, O = w.shape
+        idx, val, entries = table
+        flat = w.reshape(P * D, O)
+        parts = [flat, F.embedding_bag(idx, flat, per_sample_weights=val, mode="sum")]
+        parts += [b.reshape(P, O) for b in biases]
+        ctx.save_for_backward(keep)
+        ctx.entries, ctx.table_rows = entries, idx.shape[0]
+        ctx.bias_shapes = [b.shape for b in biases]
+        return torch.cat(parts)
+
+    @staticmethod
+    @torch.autograd.function.once_differentiable
+    def backward(ctx, grad):
+        (keep,) = ctx.saved_tensors
+        rows = keep.numel()  # P * D
+        start = rows + ctx.table_rows
+        grad_w = _sum_by_row(ctx.entries, grad[rows:start])  # through the table: new
+        grad_w.add_(grad[:rows])  # + through w's own rows
+        grad_w.masked_fill_(~keep.reshape(rows, 1), 0.0)
+        grad_b = []
+        for i, shape in enumerate(ctx.bias_shapes):
+            part = grad[start + i * shape[0] : start + (i + 1) * shape[0]]
+            grad_b.append(part.reshape(shape) if ctx.needs_input_grad[3 + i] else None)
+        return grad_w.view(keep.shape + grad.shape[-1:]), None, None, *grad_b
 
 
 def basis_table(basis: torch.Tensor, w: torch.Tensor) -> torch.Tensor:
@@ -415,8 +483,10 @@ def sparse_matmul(
     values += [values[0].new_ones(P, n, 1)] * (len(columns) - 1)
     if bag is None:
         if x.base is not None and w.requires_grad and torch.is_grad_enabled():
-            w = _ZeroGradientOf.apply(w, _features_present(x, P, D))
-        bag = bag_weight(w, x.basis, biases)
+            table = _table_entries(x.basis, P, D, w.dtype)
+            bag = _LearnerBag.apply(w, _features_present(x, P, D), table, *biases)
+        else:
+            bag = bag_weight(w, x.basis, biases)
     elif bag.shape != (start, O):
         raise ValueError(f"a bag weight {tuple(bag.shape)} does not fit {(start, O)}")
     out = _BagSum.apply(
