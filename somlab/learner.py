@@ -33,7 +33,7 @@ from somlab.models.pool import (
     unroll,
     write_back,
 )
-from somlab.models.sparse import as_sparse, cat_observations
+from somlab.models.sparse import as_sparse, cat_observations, take_columns
 from somlab.optim import StackedAdam
 from somlab.rollout import Rollout, Sequences, play_batch, slot_sequences
 
@@ -119,8 +119,9 @@ def clip_grad_norm_per_agent_(grads: list[torch.Tensor], max_norm: float) -> tor
 
 
 def _take(x: torch.Tensor, cols: torch.Tensor) -> torch.Tensor:
-    """Columns ``cols`` ``[P, M]`` of each agent: ``[K, P, N, ...]`` -> ``[K, P, M, ...]``."""
-    return x[:, torch.arange(cols.shape[0], device=cols.device)[:, None], cols]
+    """Columns ``cols`` ``[P, M]`` of each agent: ``[K, P, N, ...]`` -> ``[K, P, M, ...]``
+    (:func:`~somlab.models.sparse.take_columns`)."""
+    return take_columns(x, cols)
 
 
 def _columns(seq: Sequences, cols: torch.Tensor, mask: torch.Tensor) -> Sequences:

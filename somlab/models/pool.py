@@ -41,7 +41,13 @@ import torch.nn.functional as F
 from somlab.models import kernels
 from somlab.models.agents import Agent
 from somlab.models.network import LSTMState, NetOutput, lstm_update
-from somlab.models.sparse import SparseRows, append_columns, bag_weight, sparse_matmul
+from somlab.models.sparse import (
+    SparseRows,
+    append_columns,
+    bag_weight,
+    sparse_matmul,
+    take_rows,
+)
 
 # ----------------------------------------------------------------------------- rows
 
@@ -59,12 +65,12 @@ class RowGroups(NamedTuple):
     flat: torch.Tensor
 
     def gather(self, x: torch.Tensor) -> torch.Tensor:
-        """``[N, ...]`` -> ``[P, M, ...]``."""
-        return x[self.index]
+        """``[N, ...]`` -> ``[P, M, ...]`` (dense rows or SparseRows)."""
+        return take_rows(x, self.index)
 
     def scatter(self, y: torch.Tensor) -> torch.Tensor:
         """``[P, M, ...]`` -> ``[N, ...]`` (padding dropped)."""
-        return y.flatten(0, 1)[self.flat]
+        return y.flatten(0, 1).index_select(0, self.flat)
 
 
 def group_rows(member: torch.Tensor, size: int) -> RowGroups:

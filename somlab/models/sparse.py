@@ -93,6 +93,37 @@ def cat_rows(parts: list[SparseRows], dim: int) -> SparseRows:
     )
 
 
+def take_rows(x: torch.Tensor | SparseRows, index: torch.Tensor) -> torch.Tensor | SparseRows:
+    """``x[index]`` for a long ``index`` of any shape into the first dimension, of dense rows
+    or :class:`SparseRows`: the same rows, gathered with ``index_select`` (several times
+    faster than indexing with ``[]`` on the CPU)."""
+
+    def take(t: torch.Tensor) -> torch.Tensor:
+        return t.index_select(0, index.reshape(-1)).view(*index.shape, *t.shape[1:])
+
+    if isinstance(x, SparseRows):
+        base = take(x.base) if x.base is not None else None
+        return x._with(take(x.idx), take(x.val), base)
+    return take(x)
+
+
+def take_columns(x: torch.Tensor | SparseRows, cols: torch.Tensor) -> torch.Tensor | SparseRows:
+    """``x[:, arange(P)[:, None], cols]`` of ``[K, P, N, ...]`` dense rows or
+    :class:`SparseRows` (``cols`` ``[P, M]``) -> ``[K, P, M, ...]``, as one ``index_select``
+    over the flattened ``P * N`` columns: the same entries, gathered faster."""
+    P, M = cols.shape
+    N = x.shape[2]
+    flat = (cols + torch.arange(P, device=cols.device)[:, None] * N).reshape(-1)
+
+    def take(t: torch.Tensor) -> torch.Tensor:
+        return t.flatten(1, 2).index_select(1, flat).view(t.shape[0], P, M, *t.shape[3:])
+
+    if isinstance(x, SparseRows):
+        base = take(x.base) if x.base is not None else None
+        return x._with(take(x.idx), take(x.val), base)
+    return take(x)
+
+
 Observations = torch.Tensor | SparseRows
 """Observation rows ``[..., D]``, dense or as their non-zeros. Both kinds index and
 transpose alike, :func:`cat_observations` concatenates either, :func:`as_sparse` gives the
@@ -281,7 +312,9 @@ def _entries_by_row(idx: torch.Tensor, val: torch.Tensor, rows: int) -> _Entries
     keys, order = torch.sort(keys, stable=True)
     counts = torch.bincount(keys, minlength=rows)
     return _EntriesByRow(
-        order.div(width, rounding_mode="floor"), counts.cumsum(0) - counts, val.reshape(-1)[order]
+        order.div(width, rounding_mode="floor"),
+        counts.cumsum(0) - counts,
+        val.reshape(-1).index_select(0, order),  # a gather: index_select is ~5x faster than []
     )
 
 
@@ -315,7 +348,8 @@ def _features_present(x: SparseRows, P: int, D: int) -> torch.Tensor:
     count[:, :d] = rows_per_base @ (x.basis != 0).float()
     idx = x.idx.reshape(P, -1, x.idx.shape[-1])
     inside = idx < d
-    before = x.basis.reshape(-1)[base[..., None] * d + idx.clamp(max=d - 1)] * inside
+    cell = base[..., None] * d + idx.clamp(max=d - 1)
+    before = x.basis.reshape(-1).index_select(0, cell.reshape(-1)).view(cell.shape) * inside
     after = before + x.val.reshape(idx.shape).to(before.dtype)
     change = ((after != 0).float() - (before != 0).float()) * inside
     flat = idx + torch.arange(P, device=dev).view(P, 1, 1) * D
