@@ -174,7 +174,7 @@ def coin_config() -> RunConfig:
 # --------------------------------------------------------------------------- (a) train
 @pytest.mark.slow
 def test_train_run_is_finished_named_tagged(coin_som):
-    _, run = finished_run(coin_som, "som-s0", "coin")
+    _, run = finished_run(coin_som, "som-ninf2-s0", "coin")  # its 2 inference steps
     tags = run.data.tags
     assert tags["game"] == "coin"
     assert tags["model"] == "som"
@@ -248,7 +248,7 @@ def test_train_logs_config_and_checkpoint_artifacts(coin_som):
 @pytest.mark.slow
 def test_eval_creates_a_linked_run(coin_som, coin_eval):
     assert coin_eval.run_id != coin_som.run_id
-    c, run = finished_run(coin_eval, "som-s0-eval", "coin")
+    c, run = finished_run(coin_eval, "som-ninf2-s0-eval", "coin")
     assert run.data.tags["somlab.source_run"] == coin_som.run_id
     assert run.data.tags["somlab.type"] == "eval"
     assert run.data.params["eval.episodes"] == "20"
@@ -367,7 +367,7 @@ def test_eval_of_a_scripted_run_is_a_one_line_error(greedy):
 @pytest.mark.slow
 def test_recipe_pairing_pretrains_then_plays(jobs):
     t = _trained(jobs["recipe"])
-    c, run = finished_run(t, "som-vs-nom-s0", "recipe")
+    c, run = finished_run(t, "som-vs-nom-ninf1-s0", "recipe")  # its 1 inference step
     assert run.data.tags["opponent"] == "nom"
     assert run.data.params["opponent"] == "nom"
     metrics = set(run.data.metrics)

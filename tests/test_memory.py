@@ -17,8 +17,9 @@ from somlab.config import GAME_NAMES, LEARNED_MODELS, ConfigError, RunConfig, ap
 from tests.cli_helpers import assert_one_line_error, run_somlab
 
 MEASURE = """
-import json, resource, sys, tempfile
+import json, sys, tempfile, threading, time
 from pathlib import Path
+import psutil
 from somlab import memory, tracking
 from somlab.config import RunConfig, apply_overrides
 from somlab.train import Trainer
@@ -31,14 +32,25 @@ config = apply_overrides(config, {"episodes": 2 * batch, "train.recipe_pretrain_
                                   "train.log_every": batch, "train.checkpoint_every": batch})
 folder = Path(tempfile.mkdtemp())
 save = lambda state: tracking.save_atomically(state, folder / "latest.pt")
-before = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
+process = psutil.Process()
+before = process.memory_info().rss
+peak = [before]
+running = [True]
+def sample():
+    while running[0]:
+        peak[0] = max(peak[0], process.memory_info().rss)
+        time.sleep(0.005)
+watcher = threading.Thread(target=sample)
+watcher.start()
 Trainer(config, checkpoint=save).run()
-after = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
-print(json.dumps({"measured": (after - before) * 1024, "estimated": memory.estimate(config).total}))
+running[0] = False
+watcher.join()
+print(json.dumps({"measured": peak[0] - before, "estimated": memory.estimate(config).total}))
 """
 """Two batches of ``config`` (compile off, a checkpoint after each) in a fresh process:
-its peak resident memory's growth from before the trainer is built (``ru_maxrss``, KiB
-on Linux), beside the estimate."""
+its peak resident memory while training (sampled every 5 ms) above its resident memory
+just before the trainer is built, beside the estimate. Not ``ru_maxrss``: a transient
+peak before the trainer exists (imports) would hide the trainer's own."""
 
 SIZES = {
     "coin-nom-h512-b64": {"game": "coin", "model": "nom", "net.hidden_size": 512,

@@ -65,7 +65,9 @@ def test_smoke_profile_end_to_end(tmp_path):
     assert sorted(keys) == sorted(j.key for j in plan("smoke") if j.kind == "train")
     again = somlab(tmp_path, "reproduce", "--profile", "smoke", "--figures-dir", "figs")
     assert again.returncode == 0, again.stderr[-3000:]
-    assert ", 0 left" in again.stdout
+    assert (
+        f"{len(plan('smoke'))} finished, 0 resumed from their checkpoints, 0 to go" in again.stdout
+    )
     runs_after = client.search_runs(exps, "tags.`somlab.type` = 'train'", max_results=10_000)
     assert len(runs_after) == len(runs)
 

@@ -21,7 +21,8 @@ from mlflow.tracking import MlflowClient
 
 from analysis import FIGURES, Missing, draw_all
 from analysis.__main__ import main as analysis_main
-from analysis.report import ABLATION
+from analysis.claims import ABLATION
+from analysis.claims.base import verdict
 from analysis.runs import eval_traces, train_runs
 from analysis.source import (
     DATA_FILES,
@@ -103,7 +104,7 @@ def stores(tmp_path_factory: pytest.TempPathFactory, template_db: Path):
     with _fresh_store(tmp_path_factory, "export", template_db) as (home, mp):
         log_everything(logged)
         extras = log_extras(logged)
-        assert somlab_main(["export", "--out", str(home / "export")]) == 0
+        assert somlab_main(["export", "--out", str(home / "export"), "--keep-personal"]) == 0
         from_store = draw_all(home / "from_store", log_to_mlflow=False)
         _point_at(mp, bare)  # no mlflow.db here, and none may appear
         argv = ["figures", "--runs", str(home / "export"), "--out", str(bare / "figures")]
@@ -233,7 +234,8 @@ def test_figures_and_report_from_the_export_equal_those_from_the_store(stores):
     assert undated(export_out / "REPORT.md") == undated(store_out / "REPORT.md")
     report = json.loads((export_out / "report.json").read_text())
     assert report == json.loads((store_out / "report.json").read_text())
-    assert {c["verdict"] for c in report["claims"]} == {"holds"}
+    # every check passes on the data (the verdicts of these short runs are 'not reached')
+    assert {verdict(c["checks"], c["missing"]) for c in report["claims"]} == {"holds"}
     assert any("ablation" in c for c in report["claims"])  # the ablation's runs were read
 
 
