@@ -380,55 +380,60 @@ def run_job(
             raise RuntimeError(f"{job.key}: its training run {job.source} has no finished run")
         run_id, _ = eval_run(source, job.episodes, progress=progress, extra_tags=tags)
     else:
+        runs = _job_runs(job)
         run_id, _ = train_run(
             job.config(),
             progress=progress,
             extra_tags=tags,
-            resume=_unfinished_run(job) or _short_run(job),
+            resume=_unfinished_run(job, runs) or _short_run(job, runs),
             stop=stop,
         )
     return run_id
 
 
-def _short_run(job: Job) -> tuple[str, dict[str, Any]] | None:
-    """The latest FINISHED run of ``job`` when its budget is below the job's (the profile's
-    budget rose): continued from its last checkpoint, it trains on to the new budget as if
-    given it from the start (``somlab train --resume RUN --episodes N``)."""
+def _job_runs(job: Job):
+    """The training runs of ``job`` in the store, whatever their status, oldest first (one
+    query for :func:`_unfinished_run` and :func:`_short_run`); None for a scripted job,
+    which is never continued, or none in the store."""
     from somlab import tracking
 
-    if job.config().is_scripted:
+    if job.model not in MODELS:
         return None
     frame = tracking.runs_frame(
-        job.game,
-        run_type="train",
-        status="FINISHED",
-        extra_filter=f"tags.`somlab.job` = '{job.key}'",
+        job.game, run_type="train", status=None, extra_filter=f"tags.`somlab.job` = '{job.key}'"
     )
-    if not len(frame):
+    return frame.sort_values("start_time") if len(frame) else None
+
+
+def _short_run(job: Job, runs) -> tuple[str, dict[str, Any]] | None:
+    """The latest FINISHED run of ``job`` (``runs``: :func:`_job_runs`) when its budget is
+    below the job's (the profile's budget rose): continued from its last checkpoint, it
+    trains on to the new budget as if given it from the start (``somlab train --resume RUN
+    --episodes N``)."""
+    from somlab import tracking
+
+    finished = None if runs is None else runs[runs.status == "FINISHED"]
+    if finished is None or not len(finished):
         return None
-    run_id = frame.sort_values("start_time").run_id.iloc[-1]
+    run_id = finished.run_id.iloc[-1]
     if tracking.run_budget(tracking.get_run(run_id)) >= job.episodes:
         return None
     return run_id, tracking.load_checkpoint(run_id)[1]
 
 
-def _unfinished_run(job: Job) -> tuple[str, dict[str, Any]] | None:
-    """The latest run of ``job`` left KILLED or stale RUNNING (its worker died) with
-    a checkpoint, to continue rather than start again; runs still alive are left alone.
+def _unfinished_run(job: Job, runs) -> tuple[str, dict[str, Any]] | None:
+    """The latest run of ``job`` (``runs``: :func:`_job_runs`) left KILLED or stale RUNNING
+    (its worker died) with a checkpoint, to continue rather than start again; runs still
+    alive are left alone.
     A stale RUNNING run without a checkpoint (its worker died before the first) is marked
     KILLED, so that the job's new run is the only one shown as running."""
     from mlflow.tracking import MlflowClient
 
     from somlab import tracking
 
-    if job.config().is_scripted:
+    if runs is None:
         return None
-    frame = tracking.runs_frame(
-        job.game, run_type="train", status=None, extra_filter=f"tags.`somlab.job` = '{job.key}'"
-    )
-    if not len(frame):
-        return None
-    frame = frame[frame.status.isin(["KILLED", "RUNNING"])].sort_values("start_time")
+    frame = runs[runs.status.isin(["KILLED", "RUNNING"])]
     for run_id in reversed(list(frame.run_id)):
         if tracking.run_liveness(tracking.get_run(run_id)) == "alive":
             continue  # another worker is still training it
@@ -479,7 +484,7 @@ def _short(trial, planned: dict[str, Job]) -> bool:
     Tickets completed before the budgets were recorded on them read them from MLflow (the
     run's budget; an evaluation's source at the budget it was created with)."""
     job = planned.get(trial.user_attrs.get(JOB))
-    if job is None or job.config().is_scripted:
+    if job is None or job.model not in MODELS:  # a scripted yardstick is never extended
         return False
     if job.kind == "train":
         return _ticket_budget(trial, BUDGET_ATTR) < job.episodes

@@ -74,7 +74,7 @@ def test_a_dead_workers_run_without_a_checkpoint_is_marked_killed_not_continued(
     client = MlflowClient(tracking.setup())
     client.set_tag(run.run_id, "somlab.pid", str(2**22 + 12345))  # its worker is gone
     run.abandon()  # this process lets go of it, as a killed worker's did
-    assert reproduce._unfinished_run(job) is None
+    assert reproduce._unfinished_run(job, reproduce._job_runs(job)) is None
     assert client.get_run(run.run_id).info.status == "KILLED"
 
 
