@@ -219,9 +219,8 @@ def _resumable(args: argparse.Namespace) -> tuple[RunConfig, tuple[str, dict[str
                 f"--episodes {args.episodes:,} is below run {run_id}'s budget of {budget:,}; "
                 "a run can be extended, not cut"
             )
-        try:
+        try:  # the new config validates itself (RunConfig.__post_init__)
             config = dataclasses.replace(config, episodes=args.episodes)
-            config.validate()
         except ConfigError as err:
             _fail(str(err))
     if liveness == "finished" and config.episodes <= budget:
