@@ -457,6 +457,16 @@ def parse(argv: list[str] | None = None) -> argparse.Namespace:
         args.batches = 1
     if args.ref_episodes is None:
         args.ref_episodes = 3 if args.quick else 10
+    for flag, value, least in (
+        ("--repeats", args.repeats, 1),
+        ("--batches", args.batches, 0),
+        ("--warmup", args.warmup, 0),
+        ("--ref-episodes", args.ref_episodes, 1),
+        ("--ref-threads", args.ref_threads, 0),
+        ("--threads", args.threads, 0),
+    ):
+        if value < least:
+            p.error(f"{flag} must be at least {least} (got {value})")
     return args
 
 

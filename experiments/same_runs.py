@@ -1,5 +1,6 @@
-"""Are two training runs the same? Their metric histories (every key but ``perf/*``, which
-are timings) and the tensors of their final checkpoints, compared exactly.
+"""Are two training runs the same? Their metric histories (every key but the timings,
+``perf/*`` and a phase's ``pretrain/perf/*``) and the tensors of their final checkpoints,
+compared exactly.
 
     .venv/bin/python experiments/same_runs.py STORE_A RUN_A STORE_B RUN_B
 
@@ -26,8 +27,13 @@ def client_of(store: str) -> MlflowClient:
     return MlflowClient(f"sqlite:///{Path(store).resolve() / 'mlflow.db'}")
 
 
+def is_timing(key: str) -> bool:
+    """``perf/...`` or a phase's ``pretrain/perf/...``: a timing, not a result."""
+    return "perf" in key.split("/")[:-1]
+
+
 def histories(client: MlflowClient, run_id: str) -> dict[str, list[tuple[int, float]]]:
-    keys = [k for k in client.get_run(run_id).data.metrics if not k.startswith("perf/")]
+    keys = [k for k in client.get_run(run_id).data.metrics if not is_timing(k)]
     return {
         k: [
             (m.step, m.value)

@@ -7,11 +7,10 @@ the queue, so ``--workers N`` on one machine (journal file) or workers on severa
 COMPLETE is never run again; a FAILED job, or one left RUNNING by a dead process on this
 host, is enqueued again when the command is re-run. The figures and the report follow.
 
-Profiles: ``overnight`` (the default: every figure and claim, Coin to the paper's 3M; ~16
-hours on 2 cores, over sittings),
-``paper`` (the paper's protocol and budgets), ``quick`` (about an hour; Coin learns) and
-``smoke`` (minutes; used by a test). docs/DECISIONS.md gives the budgets and the curves
-behind them.
+Profiles: ``overnight`` (the default: every figure and claim, Coin to the paper's 3M; 11 h
+on 2 idle cores by its dry run, over sittings), ``paper`` (the paper's protocol and
+budgets), ``quick`` (about an hour; Coin learns) and ``smoke`` (minutes; used by a test).
+docs/DECISIONS.md gives the budgets and the curves behind them.
 """
 
 from __future__ import annotations
