@@ -20,6 +20,17 @@ if TYPE_CHECKING:
     from somlab.train import Trainer
 
 
+def start_bar(progress: Any, total: int, done: int) -> None:
+    """Sets a tqdm bar (or the CLI's lazy wrapper of one) to ``total`` episodes with ``done``
+    of them behind it: a run continued from its checkpoint shows where it stands (2.12M of
+    3M), not 0, and its rate and ETA count only the episodes this process trains."""
+    progress.reset(total=total)
+    if done:
+        bar = getattr(progress, "bar", None) or progress  # the CLI's _Progress holds one
+        bar.n = bar.last_print_n = bar.initial = done
+        bar.refresh()
+
+
 def train_run(
     config: RunConfig,
     progress: Any = None,
@@ -76,7 +87,10 @@ def train_run(
         if on_start is not None:
             on_start(run.run_id)
         if progress is not None:
-            progress.reset(total=config.episodes if trainer is None else trainer.total_episodes())
+            if trainer is None:
+                progress.reset(total=config.episodes)
+            else:
+                start_bar(progress, trainer.total_episodes(), sum(trainer.episodes_done.values()))
         metrics = _run_scripted(config, log, progress) if trainer is None else trainer.run()
         status = "FINISHED"
     except KeyboardInterrupt:  # SIGINT, or SIGTERM through the CLI's handler

@@ -106,3 +106,22 @@ def test_extending_refuses_a_cut_and_a_finished_run_without_more_episodes(somlab
     assert "is below run" in capsys.readouterr().err
     assert main_exit(["train", "--resume", run_id, "--episodes", "16"]) == 2
     assert tracking.run_budget(tracking.get_run(run_id)) == 16  # nothing was written
+
+
+def test_a_continued_run_s_bar_starts_at_its_checkpoint():
+    import io
+
+    from tqdm import tqdm
+
+    from somlab.runs import start_bar
+
+    out = io.StringIO()
+    bar = tqdm(total=0, file=out, unit="ep", unit_scale=True, mininterval=0)
+    start_bar(bar, 3_000_000, 2_119_680)
+    bar.update(1024)
+    assert bar.n == 2_119_680 + 1024 and bar.total == 3_000_000
+    assert "2.12M/3.00M" in out.getvalue()
+    assert bar.format_dict["initial"] == 2_119_680  # the rate counts this process's episodes
+    start_bar(bar, 96, 0)
+    assert bar.n == 0 and bar.total == 96
+    bar.close()
