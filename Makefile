@@ -15,7 +15,7 @@ PROFILE ?= overnight
 WORKERS ?= 2
 # make test: test processes (pytest-xdist; tests/conftest.py keeps a module on one of them)
 TEST_WORKERS ?= 2
-# the stores somlab writes by default: $SOMLAB_HOME, else this folder (somlab/tracking.py)
+# the stores somlab writes by default: $SOMLAB_HOME, else this folder (somlab/tracking/store.py)
 HOME_DIR = $${SOMLAB_HOME:-$(CURDIR)}
 
 .PHONY: install test lint format ui dashboard servers reproduce-paper reproduce-quick bench clean

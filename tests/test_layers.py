@@ -37,6 +37,8 @@ def test_every_module_has_a_layer():
         ({"somlab.games.coin": {"somlab.tracking"}}, "layer 1 imports layer 4"),
         ({"somlab.runs": {"analysis"}}, "only the CLI draws figures"),
         ({"analysis.runs": {"somlab.train"}}, "analysis reads runs only"),
+        ({"analysis.runs": {"somlab.runs"}}, "analysis reads runs only"),
+        ({"analysis.runs": {"somlab.trackingx"}}, "analysis reads runs only"),
         ({"studies.ninf": {"somlab.train"}}, "a study's definition imports only the config"),
     ],
 )
@@ -49,7 +51,7 @@ def test_downward_and_package_imports_are_allowed():
     graph = {
         "somlab.train": {"somlab.rollout", "somlab.models.pool", "somlab.config"},
         "somlab.cli": {"analysis", "somlab.runs"},
-        "analysis.source": {"somlab", "somlab.tracking"},
+        "analysis.source": {"somlab", "somlab.tracking", "somlab.tracking.rates"},
         "somlab.games": {"somlab.games.coin"},
     }
     assert layers.violations(graph) == []

@@ -95,7 +95,7 @@ def test_every_torch_load_passes_weights_only_true():
             )
             if not ok:  # missing, False, or hidden in **kwargs
                 offenders.append(where(path, call))
-    assert calls >= 1, "expected at least the checkpoint load in somlab/tracking.py"
+    assert calls >= 1, "expected at least the checkpoint load in somlab/tracking/checkpoints.py"
     assert not offenders, f"torch.load without weights_only=True at {offenders}"
 
 

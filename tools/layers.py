@@ -17,9 +17,10 @@ Imports run one way, from a layer to the layers below it (docs/ARCHITECTURE.md):
     cli, somlab                       the command line and the package's public names
 
 ``analysis`` reads runs only: it may import ``somlab`` (the package), ``somlab.config`` and
-``somlab.tracking``, and only the CLI imports it. A module of the ``studies`` package is a
-study's definition and imports at most ``somlab.config``. Imports inside functions count
-like any other: the graph is what Python may load, not only what loads at start-up.
+``somlab.tracking`` (the package and its modules), and only the CLI imports it. A module of
+the ``studies`` package is a study's definition and imports at most ``somlab.config``.
+Imports inside functions count like any other: the graph is what Python may load, not only
+what loads at start-up.
 """
 
 from __future__ import annotations
@@ -51,9 +52,19 @@ LAYERS: list[tuple[str, ...]] = [
     ("somlab.reproduce", "somlab.study", "studies"),
     ("somlab.cli", "somlab", "analysis.__main__"),
 ]
-ANALYSIS_MAY_IMPORT = ("somlab", "somlab.config", "somlab.tracking")
+ANALYSIS_MAY_IMPORT = ("somlab", "somlab.config", "somlab.tracking", "somlab.tracking.*")
+"""What a module of ``analysis`` may import besides ``analysis``; ``P.*`` is any module of
+the package ``P`` (``somlab`` alone is the package's public names, not its modules)."""
 IMPORTS_ANALYSIS = ("somlab.cli",)
 ENTRY_POINTS = ("analysis.__main__",)  # `python -m analysis` is `somlab figures`
+
+
+def listed(module: str, patterns: tuple[str, ...]) -> bool:
+    """Whether ``module`` is one of ``patterns``, where ``P.*`` names every module of ``P``."""
+    return any(
+        module == p or (p.endswith(".*") and module.startswith(p.removesuffix("*")))
+        for p in patterns
+    )
 
 
 def module_name(path: Path) -> str:
@@ -107,7 +118,7 @@ def violations(graph: dict[str, set[str]]) -> list[tuple[str, str, str]]:
             if dep == mod or dep.startswith(mod + "."):
                 continue  # a package importing its own modules
             if mod.split(".")[0] == "analysis" and mod not in ENTRY_POINTS:
-                if dep.split(".")[0] != "analysis" and dep not in ANALYSIS_MAY_IMPORT:
+                if dep.split(".")[0] != "analysis" and not listed(dep, ANALYSIS_MAY_IMPORT):
                     out.append((mod, dep, "analysis reads runs only"))
                 continue
             if dep.split(".")[0] == "analysis":
