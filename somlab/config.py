@@ -22,6 +22,30 @@ SCRIPTED_MODELS = {
     "recipe": ("random", "greedy-own"),
     "door": ("random", "greedy-own", "greedy-both"),
 }
+BOUND_MODELS = {
+    "recipe": ("single-first", "doubled-first", "oracle"),
+    "door": ("by-position",),
+}
+"""Scripted players that bound what knowing the other's goal is worth (issue #29; not the
+paper's; :data:`somlab.games.scripted.BOUNDS`): scripted models like those of
+``SCRIPTED_MODELS``, which are the paper's yardsticks, but kept apart from them."""
+BOUND_PAIRS = {
+    "recipe": (
+        ("oracle", "greedy-own"),
+        ("oracle", "single-first"),
+        ("oracle", "doubled-first"),
+        ("single-first", "greedy-own"),
+        ("doubled-first", "greedy-own"),
+        ("single-first", "doubled-first"),
+        ("single-first", "single-first"),
+        ("doubled-first", "doubled-first"),
+    ),
+    "door": (("by-position", "by-position"),),
+}
+"""The scripted runs of the bounds (slot 0, slot 1): on Recipe the oracle, told the other's
+recipe, against each opponent that is not (greedy-own, single-first, doubled-first), and those
+players against one another (greedy-own against itself is a yardstick), so that the best
+player not told is known against each; on Door the by-position pair."""
 RECIPE_PAIRS = (("som", "nom"), ("som", "ipp"), ("som", "spp"), ("som", "tog"), ("nom", "spp"))
 """The Recipe pairings of the paper's Figure 4 (slot 0 against slot 1), beside every model
 against itself."""
@@ -352,7 +376,7 @@ class RunConfig:
     def validate(self) -> None:
         if self.game not in GAME_NAMES:
             raise ConfigError(f"unknown game {self.game!r}; choose one of {', '.join(GAME_NAMES)}")
-        valid = LEARNED_MODELS + SCRIPTED_MODELS[self.game]
+        valid = LEARNED_MODELS + SCRIPTED_MODELS[self.game] + BOUND_MODELS.get(self.game, ())
         for role, name in (("model", self.model), ("opponent", self.opponent_model)):
             if name not in valid:
                 raise ConfigError(

@@ -26,6 +26,7 @@ from typing import Any
 
 from somlab import queue
 from somlab.config import (
+    BOUND_PAIRS,
     LEARNED_MODELS,
     NINF_STEPS,
     NUM_STEPS_DEFAULT,
@@ -38,6 +39,7 @@ from somlab.outbox import ServerAway
 
 MODELS = LEARNED_MODELS
 YARDSTICKS = SCRIPTED_MODELS  # every scripted player of a game is run as a yardstick
+BOUNDS = BOUND_PAIRS  # and every pair of the bounds (issue #29; not the paper's), tagged apart
 ABLATIONS = {
     # SOM and NOM on Coin under the paper's frame and reward timing, beside the defaults
     "paper-frame-timing": (
@@ -215,6 +217,9 @@ def plan(profile_name: str, games: tuple[str, ...] = ()) -> list[Job]:
     for game in ("coin", "recipe", "door"):
         for name in YARDSTICKS[game]:
             add_train(game, name, "", 0, learned=False, tags=(("somlab.protocol", "yardstick"),))
+        for model, opponent in BOUNDS.get(game, ()):
+            opponent = "" if opponent == model else opponent
+            add_train(game, model, opponent, 0, learned=False, tags=(("somlab.protocol", "bound"),))
     ninf_tag = (("somlab.sweep", "ninf"),)
     # The queue's order: the longest runs first, so that the night does not end on one long
     # run with a worker idle: Coin's main runs (SOM and NOM seed by seed, so that each seed's

@@ -25,8 +25,9 @@ Players (``SCRIPTED[game][name]``):
   block cells (moves in columns ≥ 2 are always valid there).
 
 Bounds (``BOUNDS[game][name]``; not the paper's, issue #29; ``experiments/yardsticks.py``
-plays them against each other). They bound what knowing the other's goal can buy, and are not
-among the config's scripted models (so the reproduction does not run them):
+plays them against each other). They bound what knowing the other's goal can buy; the config
+accepts them as scripted models (``somlab.config.BOUND_MODELS``, apart from the paper's
+yardsticks) and the reproduction runs the pairs of ``somlab.config.BOUND_PAIRS``:
 
 - Recipe: ``"single-first"`` and ``"doubled-first"`` play ``"greedy-own"`` but first collect
   the type their recipe needs one copy of (two copies of); ``"oracle"`` is told the other's
@@ -298,7 +299,8 @@ BOUNDS: dict[str, dict[str, Player]] = {
     "door": {"by-position": _door_by_position},
 }
 """Players that bound what knowing the other's goal is worth (issue #29; not the paper's):
-playable by :func:`play_scripted`, not among the config's scripted models."""
+playable by :func:`play_scripted`; the config's ``BOUND_MODELS``, run as the pairs of its
+``BOUND_PAIRS`` by the reproduction."""
 
 
 def scripted_names(game_name: str) -> list[str]:
