@@ -36,6 +36,7 @@ def test_every_module_has_a_layer():
         ({"somlab.models.network": {"somlab.train"}}, "layer 1 imports layer 3"),
         ({"somlab.games.coin": {"somlab.tracking"}}, "layer 1 imports layer 4"),
         ({"somlab.runs": {"analysis"}}, "only the CLI draws figures"),
+        ({"somlab.clix": {"analysis"}}, "only the CLI draws figures"),
         ({"analysis.runs": {"somlab.train"}}, "analysis reads runs only"),
         ({"analysis.runs": {"somlab.runs"}}, "analysis reads runs only"),
         ({"analysis.runs": {"somlab.trackingx"}}, "analysis reads runs only"),
@@ -51,6 +52,7 @@ def test_downward_and_package_imports_are_allowed():
     graph = {
         "somlab.train": {"somlab.rollout", "somlab.models.pool", "somlab.config"},
         "somlab.cli": {"analysis", "somlab.runs"},
+        "somlab.cli.figures": {"analysis", "analysis.source"},
         "analysis.source": {"somlab", "somlab.tracking", "somlab.tracking.rates"},
         "somlab.games": {"somlab.games.coin"},
     }

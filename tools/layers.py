@@ -55,7 +55,7 @@ LAYERS: list[tuple[str, ...]] = [
 ANALYSIS_MAY_IMPORT = ("somlab", "somlab.config", "somlab.tracking", "somlab.tracking.*")
 """What a module of ``analysis`` may import besides ``analysis``; ``P.*`` is any module of
 the package ``P`` (``somlab`` alone is the package's public names, not its modules)."""
-IMPORTS_ANALYSIS = ("somlab.cli",)
+IMPORTS_ANALYSIS = ("somlab.cli", "somlab.cli.*")
 ENTRY_POINTS = ("analysis.__main__",)  # `python -m analysis` is `somlab figures`
 
 
@@ -122,7 +122,7 @@ def violations(graph: dict[str, set[str]]) -> list[tuple[str, str, str]]:
                     out.append((mod, dep, "analysis reads runs only"))
                 continue
             if dep.split(".")[0] == "analysis":
-                if mod not in IMPORTS_ANALYSIS:
+                if not listed(mod, IMPORTS_ANALYSIS):
                     out.append((mod, dep, "only the CLI draws figures"))
                 continue
             if mod.split(".")[0] == "studies" and dep != "somlab.config":
