@@ -243,6 +243,11 @@ class TrainConfig:
     gives no number; NOM crafts 90% by ~113k, docs/DECISIONS.md)."""
     recipe_frozen_episodes: int = 0
     """Recipe: adversarial episodes played without learning first (paper's figure: 100k)."""
+    opponent_learns: bool = True
+    """Recipe: does the opponent (slot 1) learn in the adversarial phases? True is the
+    paper's (both learn). False freezes its network from the end of pre-training on, so that
+    slot 0 learns against the opponent pre-training made (issue #29; not the paper's). For a
+    learned opponent only: a scripted one (``--opponent doubled-first``) never learns."""
 
     def validate(self) -> None:
         if self.backend not in ("pooled", "reference"):
@@ -353,11 +358,14 @@ class RunConfig:
         pairing), then a part for each setting that sets the run apart from its neighbours
         in an experiment, then the seed: ``som-s0``, ``som-ninf5-s0`` (SOM's inference
         steps off the game's default), ``som-exact-s0`` (the exact posterior),
-        ``nom-absframe-endreward-s0`` (the ablation's paper frame and reward timing)."""
+        ``nom-absframe-endreward-s0`` (the ablation's paper frame and reward timing),
+        ``som-vs-doubled-first-s0`` (a scripted opponent), ``nom-vs-nom-frozenopp-s0`` (an
+        opponent frozen after pre-training, ``train.opponent_learns`` false)."""
         name = self.model
-        if self.game == "recipe" and self.opponent_model != self.model:
+        frozen_opponent = not self.train.opponent_learns
+        if self.game == "recipe" and (self.opponent_model != self.model or frozen_opponent):
             name += f"-vs-{self.opponent_model}"
-        parts = []
+        parts = ["frozenopp"] if frozen_opponent else []
         if "som" in (self.model, self.opponent_model):
             if self.inference.method != "sgd":
                 parts.append(self.inference.method)
@@ -387,14 +395,28 @@ class RunConfig:
                 "--opponent is only for Recipe pairings; Coin plays two agents "
                 "of one model and Door a pool of one model"
             )
-        if (self.model in LEARNED_MODELS) != (self.opponent_model in LEARNED_MODELS):
-            raise ConfigError("a learned model cannot be paired with a scripted player")
+        if self.is_scripted and self.opponent_model in LEARNED_MODELS:
+            raise ConfigError(
+                "a scripted player cannot be paired with a learned opponent; put the learned "
+                "model in --model and the scripted player in --opponent"
+            )
         if not 0 <= self.seed < 2**63:
             raise ConfigError(f"seed must be in [0, 2**63), got {self.seed}")
         if self.episodes < 1:
             raise ConfigError(f"episodes must be >= 1, got {self.episodes}")
         for section in (self.game_options, self.net, self.inference, self.train):
             section.validate()
+        if not self.train.opponent_learns:
+            if self.game != "recipe":
+                raise ConfigError(
+                    "train.opponent_learns=false is for Recipe, whose slot 1 is an opponent; "
+                    f"{self.game} has none"
+                )
+            if self.opponent_model not in LEARNED_MODELS:
+                raise ConfigError(
+                    f"train.opponent_learns=false freezes a learned opponent; the scripted "
+                    f"{self.opponent_model!r} never learns: drop train.opponent_learns"
+                )
         if self.train.ppo_minibatches > self.batch_size:
             raise ConfigError(
                 f"train.ppo_minibatches ({self.train.ppo_minibatches}) cannot exceed "

@@ -8,14 +8,17 @@ played.
 
 from __future__ import annotations
 
+from functools import partial
 from typing import Any, NamedTuple
 
 import torch
 
-from somlab.config import RunConfig
+from somlab.config import LEARNED_MODELS, RunConfig
 from somlab.games import make
 from somlab.games.base import TurnBasedGame
+from somlab.games.scripted import Player, scripted_action
 from somlab.models.agents import Agent
+from somlab.rollout import SCRIPTED_ID
 
 
 class NetworkDims(NamedTuple):
@@ -82,11 +85,28 @@ def build_agents(
     ]
 
 
+def has_scripted_opponent(config: RunConfig) -> bool:
+    """Whether a learned model faces a scripted player in slot 1 (Recipe, ``--opponent
+    doubled-first``; not the paper's)."""
+    return not config.is_scripted and config.opponent_model not in LEARNED_MODELS
+
+
+def scripted_opponent(config: RunConfig) -> Player | None:
+    """The scripted player of slot 1 where a learned model faces one (it plays as agent id
+    :data:`~somlab.rollout.SCRIPTED_ID`), else None."""
+    if not has_scripted_opponent(config):
+        return None
+    return partial(scripted_action, config.opponent_model)
+
+
 def learner_kinds(config: RunConfig) -> list[str]:
-    """Coin: two agents of the model; Recipe: model vs opponent; Door: a pool of the model."""
+    """Coin: two agents of the model; Recipe: model vs opponent (the model alone against a
+    scripted opponent); Door: a pool of the model."""
     if config.game == "door":
         return [config.model] * config.game_options.door_pool_size
     if config.game == "recipe":
+        if has_scripted_opponent(config):
+            return [config.model]
         return [config.model, config.opponent_model]
     return [config.model, config.model]
 
@@ -94,9 +114,11 @@ def learner_kinds(config: RunConfig) -> list[str]:
 def draw_agent_ids(
     config: RunConfig, batch: int, generator: torch.Generator, device: torch.device
 ) -> torch.Tensor:
-    """``[B, 2]`` learner of each slot; Door draws two distinct pool members per episode."""
+    """``[B, 2]`` learner of each slot (:data:`~somlab.rollout.SCRIPTED_ID` for a scripted
+    opponent); Door draws two distinct pool members per episode."""
     if config.game != "door":
-        return torch.tensor([0, 1], device=device).expand(batch, 2).contiguous()
+        second = SCRIPTED_ID if has_scripted_opponent(config) else 1
+        return torch.tensor([0, second], device=device).expand(batch, 2).contiguous()
     P = config.game_options.door_pool_size
     first = torch.randint(P, (batch,), generator=generator, device=device)
     second = (first + 1 + torch.randint(P - 1, (batch,), generator=generator, device=device)) % P

@@ -35,7 +35,7 @@ from somlab.models.pool import (
 )
 from somlab.models.sparse import as_sparse, cat_observations, take_columns
 from somlab.optim import StackedAdam
-from somlab.rollout import Rollout, Sequences, play_batch, slot_sequences
+from somlab.rollout import SCRIPTED_ID, Rollout, Sequences, play_batch, slot_sequences
 
 
 class Minibatch(NamedTuple):
@@ -88,6 +88,7 @@ def pool_sequences(
     position = torch.full((max(int(learner.max()), *members) + 1,), -1, device=dev)
     position[torch.tensor(members, device=dev)] = torch.arange(len(members), device=dev)
     member = position[learner]  # each column's member position, -1 for other agents
+    member[learner == SCRIPTED_ID] = -1  # a scripted player's columns: no agent's
     cols = (member >= 0).nonzero().squeeze(1)
     rg = group_rows(member[cols], len(members))
     index = cols[rg.index]  # [P, N]
@@ -193,25 +194,34 @@ def update_pool(
 @dataclass
 class PoolLearner:
     """Learners of one kind updated together (:func:`update_pool`): Door's pool, Coin's
-    pair, one or two Recipe agents."""
+    pair, one or two Recipe agents. ``learns`` False: frozen agents, which keep their Adam
+    state here and take no update."""
 
     members: list[int]  # indices into the list of agents
     optimizer: StackedAdam
+    learns: bool = True
 
 
 def build_learners(
-    agents: list[Agent], config: RunConfig, optimizer_states: OptimizerStates
+    agents: list[Agent],
+    config: RunConfig,
+    optimizer_states: OptimizerStates,
+    frozen: frozenset[int] = frozenset(),
 ) -> list[PoolLearner]:
     """One :class:`PoolLearner` per group of same-kind agents (:func:`group_by_kind`), its
     Adam state from ``optimizer_states`` (per agent, ``torch.optim.Adam`` format; ``None``:
-    fresh)."""
+    fresh); the ``frozen`` agents of a group apart, in one that does not learn."""
     learners = []
-    for members in group_by_kind(agents):
-        optimizer = StackedAdam(len(members), config)
-        for j, i in enumerate(members):
-            if optimizer_states[i] is not None:
-                optimizer.load_agent_state_dict(j, agents[i], optimizer_states[i])
-        learners.append(PoolLearner(members, optimizer))
+    for group in group_by_kind(agents):
+        for learns in (True, False):
+            members = [i for i in group if (i not in frozen) == learns]
+            if not members:
+                continue
+            optimizer = StackedAdam(len(members), config)
+            for j, i in enumerate(members):
+                if optimizer_states[i] is not None:
+                    optimizer.load_agent_state_dict(j, agents[i], optimizer_states[i])
+            learners.append(PoolLearner(members, optimizer, learns))
     return learners
 
 
@@ -237,14 +247,21 @@ def update_learners(
 
     Each group of same-kind learners (Door: the whole pool) is updated at once by
     :func:`update_pool`. Minibatches are drawn learner by learner, in learner order, exactly
-    as :func:`~somlab.reference.update_agent` draws them; learners without episodes draw
-    nothing and do not step.
+    as :func:`~somlab.reference.update_agent` draws them; learners without episodes, and
+    frozen agents (a :class:`PoolLearner` that does not learn), draw nothing and do not step.
     """
     stats: dict[str, float] = defaultdict(float)
     device = ro.actions.device
-    counts = torch.bincount(ro.agent_ids.flatten(), minlength=len(agents)).tolist()
-    plans = [draw_minibatches(n, config, generator, device) if n else [] for n in counts]
+    ids = ro.agent_ids.flatten()
+    counts = torch.bincount(ids[ids != SCRIPTED_ID], minlength=len(agents)).tolist()
+    learning = {i for learner in learners if learner.learns for i in learner.members}
+    plans = [
+        draw_minibatches(n, config, generator, device) if n and i in learning else []
+        for i, n in enumerate(counts)
+    ]
     for learner in learners:
+        if not learner.learns:
+            continue
         members = learner.members
         minibatches = pool_minibatches([plans[i] for i in members])
         if not minibatches:
@@ -254,7 +271,7 @@ def update_learners(
         terms = update_pool(group, learner.optimizer, seq, minibatches, config)
         played = torch.tensor([counts[i] > 0 for i in members], device=device)
         for k, v in terms.items():
-            stats[k] += v[played].sum().item() / len(agents)
+            stats[k] += v[played].sum().item() / len(learning)
     return dict(stats)
 
 
@@ -267,7 +284,7 @@ class PooledBackend(Backend):
         return partial(play_batch, sparse_obs=self.config.train.sparse_observations)
 
     def restore(self, optimizer_states: OptimizerStates) -> None:
-        self.learners = build_learners(self.agents, self.config, optimizer_states)
+        self.learners = build_learners(self.agents, self.config, optimizer_states, self.frozen)
 
     def learn(self, ro: Rollout, num_goals: int, generator: torch.Generator) -> dict[str, float]:
         return update_learners(self.agents, self.learners, ro, num_goals, self.config, generator)

@@ -171,8 +171,10 @@ def _learners(config: RunConfig) -> dict[str, int]:
     without listing a pool of any size)."""
     if config.game == "door":
         return {config.model: config.game_options.door_pool_size}
+    from somlab.factories import learner_kinds
+
     kinds: dict[str, int] = {}
-    for kind in (config.model, config.opponent_model):
+    for kind in learner_kinds(config):  # a scripted opponent is none
         kinds[kind] = kinds.get(kind, 0) + 1
     return kinds
 

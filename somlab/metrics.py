@@ -37,8 +37,10 @@ def inference_outcome(
 
 
 def som_slots(ro: Rollout, kinds: list[str]) -> list[int]:
-    """Slots played by a SOM agent in this batch (its kinds are the same in all episodes)."""
-    return [s for s in (0, 1) if kinds[int(ro.agent_ids[0, s])] == "som"]
+    """Slots played by a SOM agent in this batch (its kinds are the same in all episodes; a
+    scripted slot, agent id -1, is no agent's)."""
+    ids = [int(ro.agent_ids[0, s]) for s in (0, 1)]
+    return [s for s in (0, 1) if ids[s] >= 0 and kinds[ids[s]] == "som"]
 
 
 def batch_metrics(game: str, ro: Rollout, kinds: list[str]) -> dict[str, float]:

@@ -19,7 +19,10 @@ Random numbers are drawn as the pooled backend draws them, so that one seed give
 on either: per step, one ``multinomial`` over the batch for the actions, then one
 ``[num_steps, N, K]`` uniform draw over the N rows whose observer is a SOM agent (each
 observer takes its rows; none for exact inference); per update, each learner's
-minibatches, learner by learner.
+minibatches, learner by learner. A slot played by a scripted player (agent id
+:data:`~somlab.rollout.SCRIPTED_ID`) takes its move from it, drawn after the actions; an
+agent the trainer freezes (``frozen``: Recipe's opponent with ``train.opponent_learns``
+false) plays and takes no update.
 """
 
 from __future__ import annotations
@@ -35,6 +38,7 @@ import torch.nn.functional as F
 from somlab.backend import Backend, OptimizerStates
 from somlab.config import RunConfig
 from somlab.games.base import TurnBasedGame
+from somlab.games.scripted import Player
 from somlab.losses import actor_critic_loss, advantages, draw_minibatches, model_outputs
 from somlab.models.agents import Agent
 from somlab.models.inference import (
@@ -45,12 +49,15 @@ from somlab.models.inference import (
 )
 from somlab.models.network import LSTMState
 from somlab.rollout import (
+    SCRIPTED_ID,
     InferenceSettings,
     Rollout,
     Sequences,
     initial_estimate,
     learner_sequences,
     prediction_accuracy,
+    scripted_move,
+    scripted_rows,
     som_goal_input,
     wrong_goals,
 )
@@ -83,9 +90,11 @@ def play_batch(
     inference: InferenceSettings,
     greedy: bool = False,
     recorder: Callable[[StepRecord], None] | None = None,
+    scripted: Player | None = None,
 ) -> Rollout:
     """Plays B episodes of ``game`` (reset here) with ``agents``; ``agent_ids`` ``[B, 2]``
-    maps each episode's slots to agents. The same signature and :class:`Rollout` as
+    maps each episode's slots to agents, or to the ``scripted`` player where it is
+    :data:`~somlab.rollout.SCRIPTED_ID`. The same signature and :class:`Rollout` as
     :func:`somlab.rollout.play_batch` (observations recorded dense, ``ro.obs``).
     ``recorder``, if given, sees a :class:`StepRecord` after every step (it draws no
     random numbers and changes nothing of the rollout)."""
@@ -101,7 +110,9 @@ def play_batch(
     z_est = initial_estimate(B, K, inference, dev)  # each slot's estimate; paper: 1/K
     goal = F.one_hot(game.goals, K).float()  # [B, 2, K]
     wrong_goal = F.one_hot(wrong_goals(game.name, game.goals, K), K).float()  # ablation
-    kinds = [agent.kind for agent in agents]
+    by_script = scripted_rows(agent_ids, scripted)
+    # the kind of each agent id; a scripted slot's is its own, no model's
+    kinds = {i: agent.kind for i, agent in enumerate(agents)} | {SCRIPTED_ID: "scripted"}
     played = [kinds[i] for i in agent_ids.unique().tolist()]
     z_other_slots = [s for s in (0, 1) if kinds[int(agent_ids[0, s])] in ("som", "tog")]
     ro = Rollout(
@@ -169,6 +180,10 @@ def play_batch(
             actions = torch.multinomial(probs, 1, generator=generator).squeeze(1)
         ro.logp[t] = F.log_softmax(logits, -1).gather(1, actions[:, None]).squeeze(1)
         ro.values[t] = values
+        if by_script is not None:  # the scripted player's move where it is the mover
+            actions, mover = scripted_move(game, by_script, scripted, actions, generator)
+            ro.logp[t, mover] = 0.0
+            ro.values[t, mover] = 0.0
         # Inference: every SOM observer on the mover's action, from the mover's view.
         inferring = torch.tensor(
             [kinds[i] == "som" for i in agent_ids[everyone, observer].tolist()], device=dev
@@ -306,15 +321,16 @@ class ReferenceBackend(Backend):
                 optimizer.load_state_dict(state)
 
     def learn(self, ro: Rollout, num_goals: int, generator: torch.Generator) -> dict[str, float]:
-        """One update of every learner on the episodes it played, in learner order; the loss
-        terms averaged over the learners (one that played nothing adds nothing)."""
+        """One update of every learner (each agent not ``frozen``) on the episodes it played,
+        in learner order; the loss terms averaged over the learners (one that played nothing
+        adds nothing)."""
         stats: dict[str, float] = defaultdict(float)
         for i, (agent, optimizer) in enumerate(zip(self.agents, self.optimizers, strict=True)):
-            seq = learner_sequences(ro, i, num_goals)
+            seq = learner_sequences(ro, i, num_goals) if i not in self.frozen else None
             if seq is None:
                 continue
             for k, v in update_agent(agent, optimizer, seq, self.config, generator).items():
-                stats[k] += v / len(self.agents)
+                stats[k] += v / self.num_learners
         return dict(stats)
 
     def optimizer_state_dicts(self) -> list[dict[str, Any]]:

@@ -16,6 +16,11 @@ together (:mod:`somlab.models.pool`), their weights stacked once per batch, each
 grouped per agent and every layer one batched matrix product, so Door's pool of 5 costs one
 pass per step, not five. :func:`somlab.reference.play_batch` is its per-agent twin (the
 same signature and :class:`Rollout`).
+
+A slot may be played by a scripted player instead of an agent (Recipe's ``--opponent
+doubled-first``): its agent id is :data:`SCRIPTED_ID`, and ``play_batch(..., scripted=player)``
+takes its moves from ``player`` (:mod:`somlab.games.scripted`). A SOM agent facing it infers
+its goal as it infers an agent's, from its view and its actions.
 """
 
 from __future__ import annotations
@@ -29,12 +34,17 @@ import torch.nn.functional as F
 
 from somlab.config import POLICY_ESTIMATES, RunConfig
 from somlab.games.base import TurnBasedGame
+from somlab.games.scripted import Player
 from somlab.models import pool
 from somlab.models.agents import Agent
 from somlab.models.inference import update_log_posterior
 from somlab.models.network import LSTMState
 from somlab.models.pool import RowGroups, StackedAgent, group_by_kind, group_rows, stack_agents
 from somlab.models.sparse import Observations, SparseObserver, SparseRows, stack_rows
+
+SCRIPTED_ID = -1
+"""The agent id (``agent_ids``, ``Rollout.agent_ids``) of a slot that a scripted player plays:
+no agent acts, infers or learns there."""
 
 
 @dataclass
@@ -179,6 +189,33 @@ def _sample(logits: torch.Tensor, generator: torch.Generator) -> torch.Tensor:
     return torch.multinomial(probs, 1, generator=generator).squeeze(1)
 
 
+def scripted_rows(agent_ids: torch.Tensor, scripted: Player | None) -> torch.Tensor | None:
+    """``[B, 2]`` bool: the slots a scripted player plays (agent id :data:`SCRIPTED_ID`), or
+    None where there are none. ValueError when there are and no ``scripted`` player is given."""
+    by_script = agent_ids == SCRIPTED_ID
+    if not bool(by_script.any()):
+        return None
+    if scripted is None:
+        raise ValueError(
+            f"agent_ids holds scripted slots ({SCRIPTED_ID}) but no scripted player was given"
+        )
+    return by_script
+
+
+def scripted_move(
+    game: TurnBasedGame,
+    by_script: torch.Tensor,
+    scripted: Player,
+    actions: torch.Tensor,
+    generator: torch.Generator,
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """The actions ``[B]`` with the scripted player's move where it is the mover (its
+    ``[B, 2]`` slots ``by_script``), and those rows ``[B]``. The player draws its tie-breaks
+    from ``generator`` after the agents' actions are drawn (both backends alike)."""
+    mover = by_script[game._arange, game.acting_agent()]
+    return torch.where(mover, scripted(game, generator), actions), mover
+
+
 class _Groups:
     """The agents of one batch grouped by kind (:func:`group_by_kind`), each group's weights
     stacked once for the batch: Door's pool and Coin's pair are one group, Recipe may pair
@@ -186,8 +223,13 @@ class _Groups:
     its position in it."""
 
     def __init__(
-        self, agents: list[Agent], device: torch.device, basis: torch.Tensor | None = None
+        self,
+        agents: list[Agent],
+        device: torch.device,
+        basis: torch.Tensor | None = None,
+        scripted: bool = False,
     ) -> None:
+        self.scripted = scripted  # some ids are SCRIPTED_ID: rows of no group
         self.members = group_by_kind(agents)
         self.stacks = [stack_agents([agents[i] for i in m], basis) for m in self.members]
         group_of, member_of = [0] * len(agents), [0] * len(agents)
@@ -212,8 +254,13 @@ class _Groups:
     def _rows(self, ids: torch.Tensor) -> list[tuple[StackedAgent, torch.Tensor, RowGroups]]:
         out = []
         for g, stack in enumerate(self.stacks):
-            if len(self.stacks) == 1:
+            if len(self.stacks) == 1 and not self.scripted:
                 rows = torch.arange(ids.shape[0], device=ids.device)
+            elif self.scripted:
+                mine = (ids != SCRIPTED_ID) & (self.group_of[ids.clamp(min=0)] == g)
+                rows = mine.nonzero().squeeze(1)
+                if rows.numel() == 0:
+                    continue
             else:
                 rows = (self.group_of[ids] == g).nonzero().squeeze(1)
                 if rows.numel() == 0:
@@ -245,9 +292,12 @@ def play_batch(
     inference: InferenceSettings,
     greedy: bool = False,
     sparse_obs: bool = True,
+    scripted: Player | None = None,
 ) -> Rollout:
     """Plays B episodes of ``game`` (reset here) with ``agents``; ``agent_ids`` ``[B, 2]``
-    maps each episode's slots to agents (Coin/Recipe: slot s -> agent s; Door: the pool).
+    maps each episode's slots to agents (Coin/Recipe: slot s -> agent s; Door: the pool),
+    or to the ``scripted`` player where it is :data:`SCRIPTED_ID` (:func:`scripted_move`;
+    its rows' ``logp`` and ``values`` are 0).
 
     The agents of one kind act (and infer) together on stacked weights
     (:mod:`somlab.models.pool`). Random numbers per step: one ``multinomial`` over the B
@@ -288,15 +338,18 @@ def play_batch(
         goals=game.goals.clone(),
         agent_ids=agent_ids.clone(),
     )
+    by_script = scripted_rows(agent_ids, scripted)
     sparse = SparseObserver(game) if sparse_obs else None
-    groups = _Groups(agents, dev, sparse.basis if sparse else None)
-    kinds = {agents[int(i)].kind for i in agent_ids.unique()}
+    groups = _Groups(agents, dev, sparse.basis if sparse else None, by_script is not None)
+    kinds = {agents[int(i)].kind for i in agent_ids.unique() if i != SCRIPTED_ID}
     has_som = "som" in kinds
     if has_som:
         ro.estimate = torch.full((T, B), -1, dtype=torch.long, device=dev)
     pred_next = torch.full((T, B), -1, dtype=torch.long, device=dev)
     z_other_slots = [
-        s for s in (0, 1) if agents[int(agent_ids[0, s])].kind in ("som", "tog")
+        s
+        for s in (0, 1)
+        if agent_ids[0, s] != SCRIPTED_ID and agents[int(agent_ids[0, s])].kind in ("som", "tog")
     ]  # the kind of a slot is the same in every episode of a batch
     z_other_in = torch.zeros(2, T, B, K_goals, device=dev) if z_other_slots else None
     obs_rows: list[SparseRows] = []
@@ -346,6 +399,10 @@ def play_batch(
         actions = logits.argmax(-1) if greedy else _sample(logits, generator)
         ro.logp[t] = F.log_softmax(logits, -1).gather(1, actions[:, None]).squeeze(1)
         ro.values[t] = values
+        if by_script is not None:
+            actions, mover = scripted_move(game, by_script, scripted, actions, generator)
+            ro.logp[t, mover] = 0.0
+            ro.values[t, mover] = 0.0
         # SOM observers infer the acting agent's goal from its action (Algorithm 1, l.13-18;
         # or exactly, the posterior over the goals: inference.method).
         if has_som:
@@ -456,7 +513,8 @@ def exact_estimates(
         log_post = F.log_softmax(log_post.masked_fill(goal_onehot.bool(), -math.inf), -1)
     estimate = torch.full((T, B), -1, dtype=torch.long, device=dev)
     basis = ro.obs_rows.basis if ro.obs_rows is not None else None
-    groups, exact = _Groups(agents, dev, basis), InferenceSettings(method="exact")
+    scripted = bool((ro.agent_ids == SCRIPTED_ID).any())
+    groups, exact = _Groups(agents, dev, basis, scripted), InferenceSettings(method="exact")
     with torch.no_grad():
         for t in range(T):
             observer = 1 - ro.acting[t]

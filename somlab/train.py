@@ -8,6 +8,11 @@ give the same numbers (tests/test_backends.py). The loss terms are the paper's
 (:mod:`somlab.losses`); ``train.algorithm`` chooses one gradient step per batch ("a2c") or
 the clipped PPO objective over several epochs ("ppo"); both are applied to every model
 alike. The game, the agents and the generator are built by :mod:`somlab.factories`.
+
+On Recipe the opponent in slot 1 may leave the learning to slot 0 (issue #29, not the
+paper's, which has both learn): a scripted player (``--opponent doubled-first``), which
+the backends play in its slot, or its own network frozen from the end of pre-training on
+(``train.opponent_learns = false``; :meth:`Trainer.frozen_agents`).
 """
 
 from __future__ import annotations
@@ -15,7 +20,7 @@ from __future__ import annotations
 import math
 import time
 from collections import defaultdict
-from collections.abc import Callable
+from collections.abc import Callable, Collection
 from typing import Any
 
 import torch
@@ -49,10 +54,14 @@ BACKENDS: dict[str, Callable[..., Backend]] = {
 
 
 def make_backend(
-    agents: list[Agent], config: RunConfig, optimizer_states: OptimizerStates | None = None
+    agents: list[Agent],
+    config: RunConfig,
+    optimizer_states: OptimizerStates | None = None,
+    frozen: Collection[int] = (),
 ) -> Backend:
-    """The backend ``train.backend`` names, for ``agents``."""
-    return BACKENDS[config.train.backend](agents, config, optimizer_states)
+    """The backend ``train.backend`` names, for ``agents``, of which ``frozen`` (indices)
+    play without learning."""
+    return BACKENDS[config.train.backend](agents, config, optimizer_states, frozen)
 
 
 def play_training_batch(
@@ -80,7 +89,8 @@ class Trainer:
     """Runs the phases of one training run and reports metrics through ``log``.
 
     Phases: Recipe ``pretrain`` (no-overlap variant; SOM pre-trains as NOM), ``frozen``
-    (adversarial episodes without learning) and ``train``; other games only ``train``.
+    (adversarial episodes without learning) and ``train``; other games only ``train``. An
+    agent of :meth:`frozen_agents` plays a phase without learning.
     ``checkpoint(state)`` receives :meth:`state_dict` every ``train.checkpoint_every``
     episodes; once ``stop`` is requested (the CLI's SIGINT/SIGTERM handler), :meth:`run`
     raises KeyboardInterrupt after the current batch, which the caller checkpoints.
@@ -135,12 +145,21 @@ class Trainer:
             return out
         return [("train", self.config.episodes, True, True)]
 
+    def frozen_agents(self, phase: str) -> tuple[int, ...]:
+        """The agents that play ``phase`` without learning: the opponent's (slot 1) in
+        Recipe's adversarial phases when ``train.opponent_learns`` is false, so that it
+        plays as pre-training left it; none otherwise."""
+        if phase == "pretrain" or self.config.train.opponent_learns:
+            return ()
+        return (1,)
+
     def total_episodes(self) -> int:
         """The episodes of all phases (:attr:`RunConfig.played_episodes`)."""
         return self.config.played_episodes
 
-    def _enter_adversarial(self) -> None:
-        """After pre-training: SOM agents start from their pre-trained NOM networks."""
+    def _enter_adversarial(self, frozen: Collection[int]) -> None:
+        """After pre-training: SOM agents start from their pre-trained NOM networks (the
+        backend rebuilt with the ``frozen`` agents of the phase)."""
         optimizer_states: list[dict[str, Any] | None] = list(self.optimizer_state_dicts())
         for i, kind in enumerate(self.kinds):
             if kind != self.agents[i].kind:
@@ -148,7 +167,7 @@ class Trainer:
                 som.load_from_nom(self.agents[i])
                 self.agents[i] = som
                 optimizer_states[i] = None  # a fresh Adam; the other learners keep theirs
-        self.backend = make_backend(self.agents, self.config, optimizer_states)
+        self.backend = make_backend(self.agents, self.config, optimizer_states, frozen)
 
     def run(self) -> dict[str, float]:
         """Runs every phase; returns the last logged metrics. Once ``stop`` is requested it
@@ -164,10 +183,14 @@ class Trainer:
                 break
             if self.episodes_done.get(name, 0) >= episodes:
                 continue  # finished before a resume
+            frozen = self.frozen_agents(name)
             if name != "pretrain" and any(
                 a.kind != k for a, k in zip(self.agents, self.kinds, strict=True)
             ):
-                self._enter_adversarial()
+                self._enter_adversarial(frozen)
+            elif self.backend.frozen != frozenset(frozen):  # the opponent stops learning
+                states = self.optimizer_state_dicts()
+                self.backend = make_backend(self.agents, self.config, states, frozen)
             game = build_game(self.config, self.generator, overlap=overlap)
             namespace = "pretrain/" if name == "pretrain" else ""
             offset = frozen_offset if name == "train" else 0

@@ -179,12 +179,7 @@ INVALID = [
     ),
     pytest.param({"game": "coin", "opponent": "nom"}, ["--opponent", "Recipe"], id="opp-coin"),
     pytest.param({"game": "door", "opponent": "nom"}, ["--opponent", "Recipe"], id="opp-door"),
-    pytest.param(
-        {"game": "recipe", "model": "som", "opponent": "greedy-own"},
-        ["learned", "scripted"],
-        id="learned-vs-scripted",
-    ),
-    pytest.param(
+    pytest.param(  # a learned model may face a scripted opponent (tests/test_frozen_opponents.py)
         {"game": "recipe", "model": "random", "opponent": "nom"},
         ["learned", "scripted"],
         id="scripted-vs-learned",
