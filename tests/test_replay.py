@@ -20,7 +20,8 @@ from somlab.evaluate import eval_config
 from somlab.factories import build_game, draw_agent_ids, make_generator
 from somlab.metrics import inference_outcome
 from somlab.models import pool
-from somlab.replay import record_episodes, write_episode
+from somlab.replay.files import write_episode
+from somlab.replay.record import record_episodes
 from tests.cli_helpers import assert_one_line_error, main_exit, somlab_home_at
 
 TINY = [

@@ -8,17 +8,16 @@ import pytest
 from matplotlib.colors import to_rgba
 from matplotlib.figure import Figure
 
-from somlab.replay import (
+from somlab.replay.frames import (
     COIN_COLOURS,
     ITEM_COLOURS,
     SLOT_COLOURS,
     TEXT_PT,
-    Episode,
-    Step,
     _draw_belief,
     goal_colour,
     som_status,
 )
+from somlab.replay.record import Episode, Step
 
 NAMES = ["red", "green", "purple"]
 

@@ -11,7 +11,7 @@ Imports run one way, from a layer to the layers below it (docs/ARCHITECTURE.md):
                                       playing a batch, the losses, the two backends, building,
                                       a run's memory estimate
     train, evaluate                   the backends' interface, the trainer, evaluation
-    outbox, tracking, runs            MLflow, one run as an MLflow run
+    outbox, tracking, runs, replay    MLflow, one run as an MLflow run, a run's replays
     queue                             the queue that studies and the protocol share
     reproduce, study, studies         the paper's protocol and the Optuna studies on it
     cli, somlab                       the command line and the package's public names
@@ -47,7 +47,7 @@ LAYERS: list[tuple[str, ...]] = [
         "somlab.memory",
     ),
     ("somlab.train", "somlab.evaluate"),
-    ("somlab.outbox", "somlab.tracking", "somlab.runs"),
+    ("somlab.outbox", "somlab.tracking", "somlab.runs", "somlab.replay"),
     ("somlab.queue",),
     ("somlab.reproduce", "somlab.study", "studies"),
     ("somlab.cli", "somlab", "analysis.__main__"),

@@ -1,0 +1,103 @@
+"""A recorded episode written as an animated GIF and a self-contained HTML page.
+
+Each frame is drawn once (:func:`somlab.replay.frames.draw_frames`) and serves both: the
+GIF's writer hands back the image it grabbed, which the page inlines as a base64 PNG under
+a step slider (no network needed to view it).
+"""
+
+from __future__ import annotations
+
+import base64
+import html
+import io
+from pathlib import Path
+from typing import Any
+
+from somlab.replay.frames import draw_frames
+from somlab.replay.record import Episode
+
+FORMATS = ("gif", "html")
+FPS = 2
+DPI = 100
+
+
+def _frame_writer():
+    """matplotlib's PillowWriter, handing back each frame it grabs: one draw per frame
+    serves both the GIF and the HTML page."""
+    from matplotlib.animation import PillowWriter
+
+    class FrameWriter(PillowWriter):
+        def grab_frame(self, **savefig_kwargs: Any) -> Any:
+            super().grab_frame(**savefig_kwargs)
+            return self._frames[-1]
+
+    return FrameWriter(fps=FPS)
+
+
+def write_episode(ep: Episode, folder: Path, formats: tuple[str, ...] = FORMATS) -> list[Path]:
+    """Writes ``ep`` as ``<game>-episode-NNN.gif`` and/or ``.html`` in ``folder``; returns
+    the paths written."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    stem = folder / f"{ep.game}-episode-{ep.index:03d}"
+    gif = stem.with_suffix(".gif" if "gif" in formats else ".frames.gif")
+    fig = plt.figure(figsize=(9.6, 5.4))
+    pngs: list[str] = []
+    try:
+        writer = _frame_writer()
+        with writer.saving(fig, str(gif), DPI):
+            for _ in draw_frames(ep, fig):
+                image = writer.grab_frame()
+                if "html" in formats:
+                    buf = io.BytesIO()
+                    image.save(buf, format="png")
+                    pngs.append(base64.b64encode(buf.getvalue()).decode("ascii"))
+    finally:
+        plt.close(fig)
+    written = [gif] if "gif" in formats else []
+    if "gif" not in formats:
+        gif.unlink()
+    if "html" in formats:
+        page = stem.with_suffix(".html")
+        page.write_text(_html(ep, pngs))
+        written.append(page)
+    return written
+
+
+def _html(ep: Episode, pngs: list[str]) -> str:
+    """A page with every frame inline (base64 PNG), a step slider and a little JS."""
+    title = html.escape(f"somlab replay: {ep.game} episode {ep.index} ({ep.outcome})")
+    frames = ",\n".join(f'"data:image/png;base64,{p}"' for p in pngs)
+    return f"""<!doctype html>
+<html><head><meta charset="utf-8"><title>{title}</title>
+<style>body{{font-family:sans-serif;margin:1em}} input[type=range]{{width:640px}}</style>
+</head><body>
+<h3>{title}</h3>
+<div><button id="play">play</button>
+<input type="range" id="step" min="0" max="{len(pngs) - 1}" value="0">
+<span id="label"></span></div>
+<img id="frame" alt="step frame">
+<script>
+const frames = [
+{frames}
+];
+const slider = document.getElementById("step"), img = document.getElementById("frame");
+const label = document.getElementById("label");
+function show(i) {{ img.src = frames[i]; slider.value = i;
+  label.textContent = "frame " + (Number(i) + 1) + " / " + frames.length; }}
+slider.addEventListener("input", () => show(slider.value));
+let timer = null;
+document.getElementById("play").addEventListener("click", () => {{
+  if (timer) {{ clearInterval(timer); timer = null; return; }}
+  timer = setInterval(() => show((Number(slider.value) + 1) % frames.length), {1000 // FPS});
+}});
+document.addEventListener("keydown", (e) => {{
+  if (e.key === "ArrowRight") show(Math.min(frames.length - 1, Number(slider.value) + 1));
+  if (e.key === "ArrowLeft") show(Math.max(0, Number(slider.value) - 1));
+}});
+show(0);
+</script></body></html>
+"""
