@@ -24,6 +24,7 @@ from analysis.runs import (
     SCORE_KEY,
     model_curves,
     runs_of,
+    scripted_pair,
     train_runs,
     yardsticks,
 )
@@ -133,25 +134,78 @@ def draw_band(ax: Axes, b: Band, label: str, color: str, ls: Any = "-", lw: floa
         ax.fill_between(b.grid, b.mean - b.std, b.mean + b.std, color=color, alpha=0.2, lw=0)
 
 
-def draw_yardsticks(ax: Axes, values: dict[str, float]) -> None:
-    """Horizontal dashed grey lines, each labelled with its player's name at the right;
-    players at the same value (to two decimals) share one label instead of overprinting."""
+BOUND_LINES = {
+    "recipe": (("oracle", "greedy-own"), ("oracle", "single-first"), ("oracle", "doubled-first")),
+    "door": (("by-position", "by-position"),),
+}
+"""The scripted bounds (issue #29, not the paper's) drawn on the Recipe and Door figures: the
+oracle, told the other's recipe, against each opponent not told it; the Door pair told
+nothing of the other's goal. The report's bounds section gives them all."""
+
+
+def bound_lines(game: str) -> dict[str, float]:
+    """``{label: value}`` of ``game``'s :data:`BOUND_LINES` that have runs
+    (:func:`analysis.runs.scripted_pair`). A bound without runs is left out and not reported
+    missing by the figure (it is not the paper's; the report says what is missing)."""
+    out = {}
+    for a, b in BOUND_LINES.get(game, ()):
+        value = scripted_pair(game, a, b)
+        if value is not None:
+            out[a if a == b else f"{a} vs {b}"] = value
+    return out
+
+
+BOUND_COLOR = "tab:cyan"
+"""The scripted bounds' lines (issue #29, not the paper's): a colour no model has, so that
+they read apart from the paper's yardsticks (grey)."""
+LABEL_GAP = 0.045
+"""Two line labels closer than this fraction of the panel's y-range are moved apart."""
+
+
+def draw_yardsticks(
+    ax: Axes, values: dict[str, float], bounds: dict[str, float] | None = None
+) -> None:
+    """Horizontal lines, each labelled at the right: the paper's yardsticks (``values``)
+    dashed grey, players at the same value (to two decimals) sharing one label; the bounds
+    (``bounds``, :mod:`analysis.claims.bounds`; not the paper's) dotted in
+    :data:`BOUND_COLOR`, named "bound: ...". A label that would overprint the one below it
+    (closer than :data:`LABEL_GAP` of the y-range) is moved up."""
     styles = ("--", "-.", ":", (0, (5, 1)))
     groups: dict[str, list[str]] = {}
     for i, (name, value) in enumerate(values.items()):
         ax.axhline(value, color="0.45", lw=1.0, ls=styles[i % len(styles)], zorder=1)
         groups.setdefault(f"{value:.2f}", []).append(LABEL.get(name, name))
-    for shown, names in groups.items():
+    labels = [
+        (float(shown), f"{' = '.join(names)} ({shown})", "0.35") for shown, names in groups.items()
+    ]
+    for name, value in (bounds or {}).items():
+        ax.axhline(value, color=BOUND_COLOR, lw=1.2, ls=":", zorder=1)
+        labels.append((value, f"bound: {name} ({value:.2f})", BOUND_COLOR))
+    bottom, top = ax.get_ylim()
+    gap = LABEL_GAP * (top - bottom)
+    # labels sit above their lines, moved up off the one below; those near the top of the
+    # panel sit under their lines instead, moved down off the one above
+    high = [label for label in labels if label[0] > top - gap]
+    placed: list[tuple[float, str, str, bool]] = []
+    limit = -float("inf")
+    for value, text, color in sorted((x for x in labels if x not in high), key=lambda x: x[0]):
+        limit = max(value, limit + gap)
+        placed.append((limit, text, color, True))
+    limit = float("inf")
+    for value, text, color in sorted(high, key=lambda x: -x[0]):
+        limit = min(value, limit - gap)
+        placed.append((limit, text, color, False))
+    for y, text, color, above in placed:
         ax.annotate(
-            f"{' = '.join(names)} ({shown})",
-            xy=(1.0, float(shown)),
+            text,
+            xy=(1.0, y),
             xycoords=("axes fraction", "data"),
-            xytext=(-2, 2),
+            xytext=(-2, 2 if above else -2),
             textcoords="offset points",
             ha="right",
-            va="bottom",
+            va="bottom" if above else "top",
             fontsize=7,
-            color="0.35",
+            color=color,
         )
 
 
@@ -212,11 +266,16 @@ Coin and Door have)."""
 
 
 def draw_model_curves(
-    name: str, game: str, out_dir: Path | str, ylim: tuple[float, float] | None = None
+    name: str,
+    game: str,
+    out_dir: Path | str,
+    ylim: tuple[float, float] | None = None,
+    bounds: dict[str, float] | None = None,
 ) -> DrawResult:
     """One panel: the game's score (:data:`analysis.runs.SCORE_KEY`, axis label
     :data:`SCORE_LABEL`) vs episodes for the five models, and SOM-exact where it ran (mean ±
-    std over seeds), with :data:`MODEL_CURVES_YARDSTICKS` as dashed lines (Figures 1 and 4)."""
+    std over seeds), with :data:`MODEL_CURVES_YARDSTICKS` as dashed lines and ``bounds``
+    (``{label: value}``, not the paper's) as dotted ones (Figures 1 and 4)."""
     key = SCORE_KEY[game]
     runs = train_runs(game)
     exact = [EXACT] if not runs_of(runs, EXACT).empty else []  # never reported missing
@@ -229,7 +288,9 @@ def draw_model_curves(
     ax = fig.axes[0]
     for model, runs in curves.items():
         draw_band(ax, band(runs), LABEL[model], COLOR[model], LINESTYLE.get(model, "-"))
-    draw_yardsticks(ax, ys)
+    if ylim is not None:
+        ax.set_ylim(*ylim)
+    draw_yardsticks(ax, ys, bounds)
     episode_axis(ax)
     ax.set_ylabel(SCORE_LABEL[game])
     if ylim is not None:

@@ -4,7 +4,10 @@ and a panel of same-type pairs (the win fraction of one player of each type).
 
 The x-axis counts episodes of the adversarial game (pre-training on the no-overlap variant is
 logged separately under ``pretrain/``); when runs played ``train.recipe_frozen_episodes``
-without learning first, a dotted line marks where training starts (the paper's 100k)."""
+without learning first, a dotted line marks where training starts (the paper's 100k). The
+yardsticks random and greedy-own are dashed grey lines; the scripted bounds (the oracle, told
+the other's recipe, against greedy-own, single-first and doubled-first; issue #29, not the
+paper's) dotted coloured ones, where their runs exist."""
 
 from __future__ import annotations
 
@@ -19,6 +22,7 @@ from analysis.plotting import (
     X_LABEL_RECIPE,
     DrawResult,
     Missing,
+    bound_lines,
     draw_band,
     draw_yardsticks,
     episode_axis,
@@ -102,8 +106,10 @@ def draw(out_dir: Path | str = DEFAULT_OUT) -> DrawResult:
     if not drawn:
         return Missing(NAME, missing)
     frozen = max((int(r["frozen"].max()) for r in used if not r.empty), default=0)
+    bounds = bound_lines("recipe")
     for i, ax in enumerate(fig.axes):
-        draw_yardsticks(ax, ys)
+        ax.set_ylim(-0.02, 1.02)
+        draw_yardsticks(ax, ys, bounds)
         if frozen > 0:
             ax.axvline(frozen, color="0.6", ls=":", lw=1)
             if i == 0:

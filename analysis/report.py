@@ -61,6 +61,15 @@ from analysis.claims.base import (
     Movement,
     main_steps,
 )
+from analysis.claims.bounds import (
+    DOOR_PAIRS,
+    RECIPE_OPPONENTS,
+    RECIPE_PLAYERS,
+    Bounds,
+    door_sentence,
+    read_bounds,
+    recipe_sentence,
+)
 from analysis.plotting import GAME_TITLE, DrawResult, result_missing, result_paths
 from analysis.runs import GAMES, MODELS, SCORE_KEY, snapshot
 from analysis.source import current_source
@@ -282,6 +291,60 @@ def _exact_section(rows: list[dict[str, Any]]) -> list[str]:
     return [*lines, ""]
 
 
+def _bounds_section(bounds: Bounds) -> list[str]:
+    """The scripted bounds' tables (:mod:`analysis.claims.bounds`) and what they say."""
+
+    def cell(x: float | None) -> str:
+        return "—" if x is None else f"{x:.3f}"
+
+    lines = [
+        "## Scripted bounds on what inference can buy (not the paper's)",
+        "",
+        "Scripted players, played with the games' own code (`somlab/games/scripted.py`, issue "
+        "#29) and run by `somlab reproduce` beside the yardsticks (tag `somlab.protocol` = "
+        "`bound`); each value is the mean over a pairing's runs of each run's mean over its "
+        "logged points, a Recipe pairing read from runs in either slot order. Recipe: "
+        "`single-first` and `doubled-first` play greedy-own but first collect the type their "
+        "recipe needs one copy (two copies) of; the `oracle` is told the other's recipe and "
+        "first collects the type both recipes need. Door: `by-position` is told nothing of "
+        "the other's goal: the agent nearer the doors goes to its goal, the other walks to "
+        "the switch column and follows the goer's row.",
+        "",
+        "Recipe: the win fraction of the row's player against the column's.",
+        "",
+        "| player \\ opponent | " + " | ".join(RECIPE_OPPONENTS) + " |",
+        "| --- " * (len(RECIPE_OPPONENTS) + 1) + "|",
+    ]
+    for a in RECIPE_PLAYERS:
+        cells = [cell(bounds.recipe.get((a, b))) for b in RECIPE_OPPONENTS]
+        lines.append(f"| {a} | " + " | ".join(cells) + " |")
+    worth = bounds.recipe_worth()
+    cells = [
+        f"{worth[b]['worth']:+.3f} (best not told: {worth[b]['best_uninformed']})"
+        if b in worth
+        else "—"
+        for b in RECIPE_OPPONENTS
+    ]
+    lines += [
+        "| knowing the other's recipe is worth (oracle − the best player not told) | "
+        + " | ".join(cells)
+        + " |",
+        "",
+        recipe_sentence(bounds),
+        "",
+        "Door: the success fraction of a pair of one scripted player.",
+        "",
+        "| pair | told the other's goal | success |",
+        "| --- | --- | --- |",
+    ]
+    for name, told in zip(DOOR_PAIRS, ("yes", "no"), strict=True):
+        lines.append(f"| {name} | {told} | {cell(bounds.door.get(name))} |")
+    lines += ["", door_sentence(bounds), ""]
+    if bounds.missing:
+        lines += ["Missing: " + "; ".join(bounds.missing), ""]
+    return lines
+
+
 def _title(name: str) -> str:
     try:
         return importlib.import_module(f"analysis.{name}").TITLE
@@ -310,6 +373,8 @@ def _claim_lines(c: Claim) -> list[str]:
         lines.append("")
     if c.why:
         lines += [f"**Why.** {c.why}", ""]
+    if c.mechanism:
+        lines += [f"**Mechanism (evaluation traces).** {c.mechanism}", ""]
     if c.notes:
         lines += ["**Notes.**", "", *(f"- {note}" for note in c.notes), ""]
     return lines
@@ -359,6 +424,7 @@ def write_report(
     with snapshot():  # one read of the store for the claims and the table
         claims = measure_claims() if claims is None else claims
         exact_rows = exact_vs_sgd(Measurements())
+        bounds = read_bounds()
     lines = [
         "# somlab: the paper's claims beside the measurements",
         "",
@@ -428,6 +494,7 @@ def write_report(
         "",
         *_ablation_section(claims),
         *_exact_section(exact_rows),
+        *_bounds_section(bounds),
         "## Claims",
         "",
     ]
@@ -472,6 +539,7 @@ def write_report(
         },
         "claims": [c.to_dict() for c in claims],
         "exact_vs_sgd": exact_rows,
+        "bounds": bounds.to_dict(),
         "figures": {
             name: {
                 "paths": [p.name for p in result_paths(r)],

@@ -13,7 +13,8 @@ or an export of it); nothing here trains or plays a game.
   ``som-exact`` (:data:`EXACT`), drawn beside SOM where they exist.
 - **Yardsticks** (:func:`yardsticks`): a scripted player's value is the mean over its runs of
   each run's mean over all its logged points (a scripted player does not learn, so every point
-  is a sample).
+  is a sample). The bounds (:func:`scripted_pair`; ``somlab.config.BOUND_PAIRS``, issue #29,
+  not the paper's) are read the same way, a Recipe pairing from runs in either slot order.
 """
 
 from __future__ import annotations
@@ -28,7 +29,7 @@ import pandas as pd
 from analysis.source import current_source
 from analysis.stats import RunCurve, mean_of_curves
 from somlab import tracking
-from somlab.config import LEARNED_MODELS, NUM_STEPS_DEFAULT
+from somlab.config import BOUND_MODELS, LEARNED_MODELS, NUM_STEPS_DEFAULT
 
 GAMES = ("coin", "recipe", "door")
 MODELS = LEARNED_MODELS
@@ -46,6 +47,7 @@ LABEL = {
     "greedy-own": "greedy-own",
     "greedy-both": "greedy-both",
     "greedy-all": "greedy-all",
+    **{name: name for names in BOUND_MODELS.values() for name in names},
 }
 NINF_SWEEP = "ninf"
 MAIN_NUM_STEPS = NUM_STEPS_DEFAULT
@@ -363,6 +365,26 @@ def yardsticks(game: str, key: str, names: Sequence[str]) -> tuple[dict[str, flo
     return values, missing
 
 
+def missing_bound(game: str, a: str, b: str) -> str:
+    what = a if a == b else f"{a}-vs-{b} (either slot order)"
+    return f"{game}: no finished runs of scripted pair {what} (bound)"
+
+
+def scripted_pair(game: str, a: str, b: str) -> float | None:
+    """A scripted pairing's score, read as :func:`yardsticks` reads a yardstick: on Recipe
+    the win fraction of player ``a`` against player ``b`` (from runs in either slot order;
+    ``a == b``: of one player of the pair), on Door (``a == b``) the pair's success; None
+    where no run of the pairing logged it."""
+    runs = train_runs(game)
+    if game == "recipe":
+        curves, _ = pair_curves(runs, a, b)
+    else:
+        curves = curves_of(runs_of(runs, a, b), SCORE_KEY[game]) if a == b else []
+    if not curves:
+        return None
+    return float(np.mean([c.values.mean() for c in curves]))
+
+
 # ----------------------------------------------------------------------------- eval traces
 
 
@@ -378,8 +400,10 @@ def eval_traces(game: str, model: str = "som") -> tuple[pd.DataFrame, list[str]]
     return rows.copy(), list(missing)
 
 
-def _eval_traces(game: str, model: str) -> tuple[pd.DataFrame, list[str]]:
-    columns = ["episode", "slot", "inferred", "t_inf", "eval_run", "source_run", "seed"]
+def _som_evals(game: str, model: str) -> tuple[list[tuple[str, str]], dict[str, int], list[str]]:
+    """The (eval run, training run) pairs of the evaluations of the game's main training
+    runs in which SOM (``model`` = :data:`EXACT`: SOM-exact) plays, each training run's
+    seed, and what is missing when there are no such training runs."""
     runs = train_runs(game)
     if model == EXACT:
         exact = runs_of(runs, EXACT)
@@ -387,7 +411,7 @@ def _eval_traces(game: str, model: str) -> tuple[pd.DataFrame, list[str]]:
     else:
         groups = list(som_runs(runs, game).values())
     if not groups:
-        return pd.DataFrame(columns=columns), [missing_model(game, model)]
+        return [], {}, [missing_model(game, model)]
     sources = pd.concat(groups)
     seed_of = dict(zip(sources["run_id"], sources["seed"], strict=True))
     evals = current_source().finished_runs(game, "eval")
@@ -396,6 +420,48 @@ def _eval_traces(game: str, model: str) -> tuple[pd.DataFrame, list[str]]:
         source = _column(evals, "tags.somlab.source_run")
         keep = source.isin(list(seed_of))
         pairs = list(zip(evals["run_id"][keep], source[keep], strict=True))
+    return pairs, seed_of, []
+
+
+def eval_tables(game: str) -> tuple[pd.DataFrame, list[str]]:
+    """Every slot's rows of the ``eval_trace.json`` tables of the evaluations of the game's
+    main SOM training runs (as :func:`eval_traces` finds them), with all their columns, for
+    :mod:`analysis.mechanism`; ``episode`` made unique across the tables (``<eval run>:<n>``),
+    and the columns eval_run, source_run, seed added. Returns ``(rows, missing)``; a run
+    without a readable table is left out, and no table at all gives an empty frame and a
+    line saying so, never an error."""
+    rows, missing = _remember(("eval_tables", game), lambda: _eval_tables(game))
+    return rows.copy(), list(missing)
+
+
+def _eval_tables(game: str) -> tuple[pd.DataFrame, list[str]]:
+    pairs, seed_of, missing = _som_evals(game, "som")
+    if missing:
+        return pd.DataFrame(), missing
+    parts = []
+    for eval_run, source_run in pairs:
+        table = current_source().eval_trace(eval_run)
+        if table is None or table.empty or not {"episode", "slot", "model"} <= set(table):
+            continue
+        table = table.assign(
+            episode=[f"{eval_run}:{int(e)}" for e in table["episode"]],
+            eval_run=eval_run,
+            source_run=source_run,
+            seed=int(seed_of[source_run]),
+        )
+        parts.append(table)
+    if not parts:
+        return pd.DataFrame(), [
+            f"{game}: no eval traces (eval_trace.json) of finished SOM training runs"
+        ]
+    return pd.concat(parts, ignore_index=True), []
+
+
+def _eval_traces(game: str, model: str) -> tuple[pd.DataFrame, list[str]]:
+    columns = ["episode", "slot", "inferred", "t_inf", "eval_run", "source_run", "seed"]
+    pairs, seed_of, missing = _som_evals(game, model)
+    if missing:
+        return pd.DataFrame(columns=columns), missing
     parts = []
     for eval_run, source_run in pairs:
         table = current_source().eval_trace(eval_run)  # None: the run has no table

@@ -12,13 +12,15 @@ from collections.abc import Callable
 
 from analysis.claims.ablation import attach_ablation, exact_vs_sgd
 from analysis.claims.base import ABLATION, Claim, Derived, Measurements
+from analysis.claims.bounds import read_bounds
 from analysis.claims.coin import coin_claims
 from analysis.claims.door import door_claims
 from analysis.claims.inference import inference_claims
 from analysis.claims.ninf import ninf_claims
 from analysis.claims.recipe import recipe_claims
 from analysis.claims.time import time_claims
-from analysis.claims.why import explain
+from analysis.claims.traces import Mechanisms
+from analysis.claims.why import attach_mechanism, explain
 from analysis.runs import snapshot
 
 CLAIMS: tuple[Callable[[Measurements], list[Claim]], ...] = (
@@ -38,8 +40,11 @@ def measure_claims() -> list[Claim]:
         m = Measurements()
         claims = [claim for group in CLAIMS for claim in group(m)]
         attach_ablation(claims, m, Measurements(ablation=ABLATION), CLAIMS)
+        bounds = read_bounds()
+        mechanisms = Mechanisms()
         for claim in claims:
-            explain(claim)
+            explain(claim, bounds)
+            attach_mechanism(claim, mechanisms)
     return claims
 
 

@@ -228,6 +228,11 @@ class Claim:
     is judged."""
     why: str = ""
     """Where the claim does not hold: its most likely cause, and the experiment that shows it."""
+    mechanism: str = ""
+    """Where its checks fail: what the evaluation traces show of its mechanism, one line of
+    numbers (:mod:`analysis.claims.traces`), or "no data: ..." and why."""
+    mechanism_values: dict[str, Any] = field(default_factory=dict)
+    """The numbers of :attr:`mechanism`, for report.json."""
 
     def add(self, name: str, value: Final | Derived, paper: str, unit: str = "") -> None:
         self.values[name] = value
@@ -298,6 +303,8 @@ class Claim:
             "budget": self.budget,
             "verdict": self.verdict,
             "why": self.why,
+            "mechanism": self.mechanism,
+            "mechanism_values": _jsonable(self.mechanism_values),
         }
         if self.ablation is not None:
             a = self.ablation

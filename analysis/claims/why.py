@@ -1,11 +1,16 @@
 """The most likely cause of each claim that does not hold, and the experiment that shows it
 (issue #29): one line under the claim in REPORT.md. A claim that is *not reached* has the
 budget for its cause, with the curves that still move; the causes below are for claims
-decided against the paper, each resting on a measurement this repository can rerun."""
+decided against the paper, each resting on a measurement this repository can rerun; on
+Recipe and Door the scripted bounds' runs (:mod:`analysis.claims.bounds`) give its numbers.
+:func:`attach_mechanism` adds, under each claim whose checks fail, what the evaluation
+traces show of its mechanism (:mod:`analysis.claims.traces`)."""
 
 from __future__ import annotations
 
 from analysis.claims.base import Claim
+from analysis.claims.bounds import Bounds, door_sentence, recipe_sentence
+from analysis.claims.traces import MECHANISM_OF, Mechanisms
 
 BUDGET = "the budget"
 STRUCTURE = "the game's structure"
@@ -16,21 +21,22 @@ RECIPE_RACE = (
     STRUCTURE,
     "the recipes decide the race: the agent that needs one copy of the shared type wins as "
     "soon as it picks either copy, and the trained one-copy agents win 0.92–0.95 whatever "
-    "their model. Knowing the other's recipe cannot turn a two-copy race against an "
-    "opponent that takes its copy first: a scripted oracle told the other's recipe wins "
-    "0.498 against single-first (which takes the scarce item first), 0.618 against "
-    "greedy-own and 1.000 only against doubled-first, which leaves it (docs/DECISIONS.md, "
-    "'Recipe and Door learn' and 'What knowing the other's goal is worth (scripted)'; "
-    "`experiments/yardsticks.py`).",
+    "their model (docs/DECISIONS.md, 'Recipe and Door learn'). Knowing the other's recipe "
+    "cannot turn a two-copy race against an opponent that takes its copy first.",
 )
 DOOR_BOARD = (
     STRUCTURE,
-    "the board gives the other's goal away: a scripted pair told nothing of it (roles by "
-    "position, the sitter following the goer's row) succeeds in 0.999 of the episodes, as "
-    "greedy-both, told the goal, does (0.997), so inferring it can add next to nothing "
-    "(`experiments/yardsticks.py`; docs/DECISIONS.md). Why SOM ends below NOM, and its two "
-    "seeds far apart, is not measured yet: `experiments/estimate_ablation.py` on the "
-    "trained Door SOM runs tells whether its policy uses its estimate.",
+    "the board gives the other's goal away: a goer must stand in its door's row to enter, "
+    "so a sitter can follow it without inferring anything.",
+)
+DOOR_OPEN = (
+    "not measured yet",
+    "the board does not give the other's goal away, so SOM's inference has room to help.",
+)
+DOOR_REST = (
+    "Why SOM ends below NOM, and its seeds far apart, is not measured yet: "
+    "`experiments/estimate_ablation.py` on the trained Door SOM runs tells whether its policy "
+    "uses its estimate."
 )
 CAUSES: dict[str, tuple[str, str]] = {
     "recipe-som-wins": RECIPE_RACE,
@@ -48,9 +54,12 @@ CAUSES: dict[str, tuple[str, str]] = {
 """Claim id → (cause, the line that says it, with the experiment that shows it)."""
 
 
-def explain(claim: Claim) -> None:
+def explain(claim: Claim, bounds: Bounds | None = None) -> None:
     """Sets ``claim.why`` where its verdict is not *holds*: the budget for a claim not
-    reached (with the curves still moving), else its cause in :data:`CAUSES`."""
+    reached (with the curves still moving), else its cause in :data:`CAUSES`, followed on
+    Recipe and Door by what the scripted bounds' runs say (``bounds``, read from the runs;
+    without it, the cause alone). On Door the bounds decide the cause: where the pair told
+    nothing of the goal does not match greedy-both, the board does not give it away."""
     verdict = claim.verdict
     if verdict == "holds":
         claim.why = ""
@@ -64,6 +73,24 @@ def explain(claim: Claim) -> None:
         claim.why = f"{SPREAD}: one seed, so no interval over seeds."
     elif claim.id in CAUSES:
         cause, text = CAUSES[claim.id]
+        if bounds is not None and claim.id.startswith("door-"):
+            if bounds.door_match() is False:
+                cause, text = DOOR_OPEN
+            text = f"{text} {door_sentence(bounds)} {DOOR_REST}"
+        elif bounds is not None and claim.id.startswith("recipe-"):
+            text = f"{text} {recipe_sentence(bounds)}"
+        elif claim.id.startswith("door-"):
+            text = f"{text} {DOOR_REST}"
         claim.why = f"{cause}: {text}"
     elif verdict == "does not hold":
         claim.why = "not measured yet."
+
+
+def attach_mechanism(claim: Claim, mechanisms: Mechanisms) -> None:
+    """Sets ``claim.mechanism`` (and its values) where some check of a claim whose mechanism
+    the traces show (:data:`~analysis.claims.traces.MECHANISM_OF`) fails."""
+    game = MECHANISM_OF.get(claim.id)
+    if game is None or not claim.checks or all(claim.checks.values()):
+        claim.mechanism, claim.mechanism_values = "", {}
+        return
+    claim.mechanism, claim.mechanism_values = mechanisms.of(game)

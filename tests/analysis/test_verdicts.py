@@ -122,7 +122,9 @@ def test_every_claim_that_does_not_hold_says_its_most_likely_cause():
     door.id = "door-som-beats-baselines"
     explain(door)
     assert door.why.startswith("the game's structure: the board gives the other's goal away")
-    assert door.why.split(": ", 1)[1] == CAUSES[door.id][1]
+    # without the bounds' runs, the cause alone (tests/analysis/test_bounds_and_traces.py
+    # gives the lines that read them)
+    assert door.why.split(": ", 1)[1].startswith(CAUSES[door.id][1])
     unknown = claim_of(level, passes=False)
     explain(unknown)
     assert unknown.why == "not measured yet."
