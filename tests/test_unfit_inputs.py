@@ -136,7 +136,7 @@ def test_a_killed_evals_run_is_ended_by_the_next_eval_of_its_source(somlab_home,
 def test_an_export_leaves_out_personal_data_unless_asked(somlab_home, capsys, tmp_path):
     import pandas as pd
 
-    from analysis.source import PERSONAL_COLUMNS, scrub_export
+    from analysis.export import PERSONAL_COLUMNS, scrub_export
 
     trained(capsys)
     user = tracking.runs_frame("coin")["tags.mlflow.user"].iloc[0]

@@ -17,7 +17,8 @@ from somlab.config import GAME_NAMES
 
 def cmd_figures(args: argparse.Namespace) -> int:
     import analysis
-    from analysis.source import ExportError, ExportSource
+    from analysis.export_format import ExportError
+    from analysis.source import ExportSource
     from somlab import tracking
     from somlab.tracking import StoreError
 
@@ -57,7 +58,8 @@ def _has_runs(runs: Any) -> None:
 
 
 def cmd_export(args: argparse.Namespace) -> int:
-    from analysis.source import ExportError, export_runs
+    from analysis.export import export_runs
+    from analysis.export_format import ExportError
     from somlab.tracking import StoreError
 
     try:

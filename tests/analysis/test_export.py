@@ -23,18 +23,16 @@ from analysis import FIGURES, Missing, draw_all
 from analysis.__main__ import main as analysis_main
 from analysis.claims import ABLATION
 from analysis.claims.base import verdict
-from analysis.runs import eval_traces, train_runs
-from analysis.source import (
+from analysis.export import _public_uri
+from analysis.export_format import (
     DATA_FILES,
     EXPORT_FILES,
     MANIFEST_FILE,
     METRICS_FILE,
     RUNS_FILE,
-    ExportSource,
-    MlflowSource,
-    _public_uri,
-    use_source,
 )
+from analysis.runs import eval_traces, train_runs
+from analysis.source import ExportSource, MlflowSource, use_source
 from somlab import tracking
 from somlab.cli import main as somlab_main
 from somlab.config import RunConfig
