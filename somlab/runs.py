@@ -26,7 +26,7 @@ def start_bar(progress: Any, total: int, done: int) -> None:
     3M), not 0, and its rate and ETA count only the episodes this process trains."""
     progress.reset(total=total)
     if done:
-        bar = getattr(progress, "bar", None) or progress  # the CLI's _Progress holds one
+        bar = getattr(progress, "bar", None) or progress  # the CLI's Progress holds one
         bar.n = bar.last_print_n = bar.initial = done
         bar.refresh()
 
