@@ -1,0 +1,329 @@
+r"""Does inference pay against Recipe opponents that leave room for it? (issue #29, item 3)
+
+SOM, TOG and NOM train in slot 0 against opponents in slot 1 that do not learn (not the
+paper's setting, where both learn), and against the paper's own for control:
+
+- ``doubled-first``: the scripted player that first collects the type its recipe needs two
+  copies of (``somlab.games.scripted.BOUNDS``), so that half the time it leaves the scarce
+  item to an agent that goes for it (``--opponent doubled-first``);
+- ``nom-frozen``: the NOM that pre-training made, frozen from then on
+  (``train.opponent_learns=false``; the paper's "first 100k episodes not trained", for the
+  whole run);
+- ``nom``: NOM learning too, the paper's setting (the control).
+
+Every run is an MLflow run in ``--home`` (its ``SOMLAB_HOME``), one ``somlab train``
+process at a time, with ``--set train.threads=1``, at the overnight profile's Recipe budget
+(``somlab.reproduce.PROFILES["overnight"]``: 50k adversarial episodes after 120k of
+pre-training) unless ``--episodes`` / ``--pretrain`` lower it. A run already FINISHED at
+this budget is skipped, a KILLED one continues from its checkpoint (``somlab train
+--resume``), so an interrupted experiment continues where it stopped. Then it prints slot
+0's final win rate (``recipe/win``, the mean of the last 10% of its points) per model and
+opponent with a t interval over the seeds, and SOM−NOM and TOG−NOM paired by seed.
+
+    .venv/bin/python experiments/frozen_opponents.py --home ~/somlab-frozen
+    .venv/bin/python experiments/frozen_opponents.py --home ~/somlab-frozen --report
+    .venv/bin/python experiments/frozen_opponents.py --home /tmp/fo --seeds 1 \
+        --episodes 2048 --pretrain 2048 --log-every 512
+    .venv/bin/python experiments/frozen_opponents.py --time 3
+
+``--report`` prints the table and trains nothing.
+
+Not a test: 9 configurations × 2 seeds of 170k episodes each. ``--time N`` trains nothing
+and writes nothing: it times N adversarial batches of each configuration at one thread (after
+two untimed ones, compiled as the full run would be) and says how busy the CPUs were.
+"""
+
+from __future__ import annotations
+
+import argparse
+import math
+import os
+import subprocess
+import sys
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+REPO = Path(__file__).resolve().parent.parent
+sys.path.insert(0, str(REPO))
+
+from analysis.stats import final_value, interval  # noqa: E402
+from somlab.config import RunConfig, apply_overrides  # noqa: E402
+from somlab.reproduce import PROFILES  # noqa: E402
+
+MODELS = ("som", "tog", "nom")
+OPPONENTS = {
+    "doubled-first": ("doubled-first", []),
+    "nom-frozen": ("nom", ["train.opponent_learns=false"]),
+    "nom": ("nom", []),
+}
+"""Each opponent's label: its ``--opponent`` and its ``--set`` overrides."""
+PROFILE = PROFILES["overnight"]
+KEYS = ("recipe/win", "recipe/win_opponent", "som/inference_acc")
+
+
+@dataclass(frozen=True)
+class Job:
+    model: str
+    opponent: str  # a label of OPPONENTS
+    seed: int
+
+    def sets(self, args: argparse.Namespace) -> list[str]:
+        return [
+            f"train.recipe_pretrain_episodes={args.pretrain}",
+            f"train.log_every={args.log_every}",
+            f"train.checkpoint_every={args.checkpoint_every}",
+            "train.threads=1",
+            *OPPONENTS[self.opponent][1],
+        ]
+
+    def config(self, args: argparse.Namespace) -> RunConfig:
+        base = RunConfig(
+            game="recipe",
+            model=self.model,
+            opponent=OPPONENTS[self.opponent][0],
+            seed=self.seed,
+            episodes=args.episodes,
+        )
+        return apply_overrides(base, self.sets(args))
+
+    def argv(self, args: argparse.Namespace) -> list[str]:
+        out = ["train", "--game", "recipe", "--model", self.model]
+        out += ["--opponent", OPPONENTS[self.opponent][0], "--seed", str(self.seed)]
+        out += ["--episodes", str(args.episodes)]
+        for item in self.sets(args):
+            out += ["--set", item]
+        return out
+
+
+def client_of(home: Path):
+    """A client of the store in ``home``, or None before its first run made it."""
+    from mlflow.tracking import MlflowClient
+
+    store = home.resolve() / "mlflow.db"
+    return MlflowClient(f"sqlite:///{store}") if store.exists() else None
+
+
+def latest_run(client, job: Job, args: argparse.Namespace):
+    """The newest training run of ``job`` at this budget in the store, or None."""
+    if client is None:
+        return None
+    experiment = client.get_experiment_by_name("recipe")
+    if experiment is None:
+        return None
+    config = job.config(args)
+    query = (
+        f"attributes.run_name = '{config.run_name}' and params.episodes = '{config.episodes}'"
+        f" and params.`train.recipe_pretrain_episodes` = '{args.pretrain}'"
+        " and tags.`somlab.type` = 'train'"
+    )
+    runs = client.search_runs(
+        [experiment.experiment_id], query, order_by=["attributes.start_time DESC"]
+    )
+    return runs[0] if runs else None
+
+
+def somlab(home: Path, argv: list[str], log: Path) -> int:
+    """``somlab argv`` as a child process in ``home``, its output appended to ``log``; its
+    exit status. Ctrl-C reaches the child too, which stops after its batch with a
+    checkpoint (KILLED: a rerun resumes it), so this waits for it rather than kill it."""
+    env = {k: v for k, v in os.environ.items() if k != "MLFLOW_TRACKING_URI"}
+    env.update(SOMLAB_HOME=str(home), OMP_NUM_THREADS="1")
+    with log.open("a") as out:
+        out.write(f"$ somlab {' '.join(argv)}\n")
+        out.flush()
+        child = subprocess.Popen(
+            [sys.executable, "-m", "somlab.cli", *argv], cwd=home, env=env, stdout=out, stderr=out
+        )
+        while True:
+            try:
+                return child.wait()
+            except KeyboardInterrupt:
+                print("(waiting for the run to checkpoint)", flush=True)
+
+
+def train_all(jobs: list[Job], args: argparse.Namespace) -> None:
+    home = args.home
+    logs = home / "logs" / "frozen_opponents"
+    logs.mkdir(parents=True, exist_ok=True)
+    for n, job in enumerate(jobs, 1):
+        name = job.config(args).run_name
+        run = latest_run(client_of(home), job, args)
+        status = run.info.status if run else None
+        head = f"[{n}/{len(jobs)}] {name}"
+        if status == "FINISHED":
+            print(f"{head}: finished before ({run.info.run_id}), skipped", flush=True)
+            continue
+        if status in ("KILLED", "RUNNING"):  # RUNNING: a process that died; the CLI checks
+            argv, what = ["train", "--resume", run.info.run_id], f"resuming {run.info.run_id}"
+        else:
+            argv, what = job.argv(args), "training"
+        print(f"{head}: {what} ...", flush=True, end=" ")
+        t0 = time.perf_counter()
+        code = somlab(home, argv, logs / f"{name}.log")
+        took = time.perf_counter() - t0
+        if code != 0:
+            print(f"exit {code} after {took:.0f} s (see {logs / (name + '.log')})", flush=True)
+            if code in (130, 143, -2, -15):  # interrupted: stop here, a rerun continues
+                raise SystemExit(code)
+            continue
+        print(f"done in {took:.0f} s", flush=True)
+
+
+def finals(client, jobs: list[Job], args: argparse.Namespace) -> dict[Job, dict[str, float]]:
+    """Each FINISHED job's final values of :data:`KEYS`."""
+    out: dict[Job, dict[str, float]] = {}
+    for job in jobs:
+        run = latest_run(client, job, args)
+        if run is None or run.info.status != "FINISHED":
+            continue
+        values = {}
+        for key in KEYS:
+            points = sorted(client.get_metric_history(run.info.run_id, key), key=lambda m: m.step)
+            values[key] = final_value([m.value for m in points])
+        out[job] = values
+    return out
+
+
+def cell(values: list[float]) -> str:
+    good = [v for v in values if math.isfinite(v)]
+    if not good:
+        return f"{'-':>8} {'':>17}"
+    low, high = interval(good)
+    band = f"[{low:.3f}, {high:.3f}]" if math.isfinite(low) else "(one seed)"
+    return f"{sum(good) / len(good):>8.3f} {band:>17}"
+
+
+def report(jobs: list[Job], args: argparse.Namespace) -> None:
+    got = finals(client_of(args.home), jobs, args)
+    seeds = sorted({j.seed for j in jobs})
+    models = sorted({j.model for j in jobs}, key=MODELS.index)
+    opponents = [o for o in OPPONENTS if any(j.opponent == o for j in jobs)]
+    print(
+        f"\nslot 0's final win rate (recipe/win, the mean of the last 10% of its points) after "
+        f"{args.episodes:,} adversarial episodes ({args.pretrain:,} of pre-training), "
+        f"{len(got)} of {len(jobs)} runs finished; the interval is the 95% t interval over seeds"
+    )
+    seed_cols = "".join(f"{'s' + str(s):>8}" for s in seeds)
+    print(
+        f"{'opponent':<15}{'model':<6}{seed_cols}{'mean':>9} {'interval':>17}"
+        "  opponent's win, SOM's inference accuracy (means)"
+    )
+    for opp in opponents:
+        for model in models:
+            vals = [got.get(Job(model, opp, s), {}).get("recipe/win", math.nan) for s in seeds]
+            per_seed = "".join(f"{v:>8.3f}" if math.isfinite(v) else f"{'-':>8}" for v in vals)
+            rest = [got.get(Job(model, opp, s)) for s in seeds]
+            opp_win = [r["recipe/win_opponent"] for r in rest if r]
+            acc = [
+                r["som/inference_acc"] for r in rest if r and math.isfinite(r["som/inference_acc"])
+            ]
+            extra = f"  {sum(opp_win) / len(opp_win):.3f}" if opp_win else "  -"
+            if acc:
+                extra += f", {sum(acc) / len(acc):.3f}"
+            print(f"{opp:<15}{model:<6}{per_seed}{cell(vals)}{extra}")
+    print("\npaired by seed (slot 0's win rate, model - NOM against the same opponent):")
+    print(f"{'opponent':<15}{'pair':<10}{seed_cols}{'mean':>9} {'interval':>17}")
+    for opp in opponents:
+        for model in [m for m in models if m != "nom"]:
+            diffs = []
+            for s in seeds:
+                a, b = got.get(Job(model, opp, s)), got.get(Job("nom", opp, s))
+                diffs.append(a["recipe/win"] - b["recipe/win"] if a and b else math.nan)
+            per_seed = "".join(f"{v:>+8.3f}" if math.isfinite(v) else f"{'-':>8}" for v in diffs)
+            print(f"{opp:<15}{model.upper() + '-NOM':<10}{per_seed}{cell(diffs)}")
+
+
+def time_batches(args: argparse.Namespace) -> None:
+    """Episodes/s of ``args.time`` adversarial batches of every configuration, one thread."""
+    import torch
+
+    sys.path.insert(0, str(REPO / "benchmarks"))
+    from throughput import TrainerBench, measure
+
+    from somlab.train import make_backend
+
+    torch.set_num_threads(1)
+    print(
+        f"adversarial batches at one thread ({args.time} timed after 2 untimed each; "
+        f"compiled as a run of {args.pretrain + args.episodes:,} episodes is); 'busy': the share "
+        "of the CPUs other processes used meanwhile"
+    )
+    print(f"{'opponent':<15}{'model':<6}{'batch':>6}{'s/batch':>9}{'episodes/s':>12}{'busy':>7}")
+    for opp, (opponent, sets) in OPPONENTS.items():
+        for model in MODELS:
+            over = [
+                f"opponent={opponent}",
+                f"episodes={args.episodes}",
+                f"train.recipe_pretrain_episodes={args.pretrain}",
+                "train.threads=1",
+                *sets,
+            ]
+            bench = TrainerBench("recipe", model, over)
+            if not bench.config.train.opponent_learns:  # as the Trainer plays the phase
+                bench.backend = make_backend(bench.agents, bench.config, None, (1,))
+            m = measure(bench, warmup=2, repeats=1, batches=args.time, retries=0)
+            seconds = m.batch_s()[0]
+            print(
+                f"{opp:<15}{model:<6}{bench.batch_size:>6}{seconds:>9.2f}"
+                f"{bench.batch_size / seconds:>12.0f}{max(m.busy):>7.0%}",
+                flush=True,
+            )
+
+
+def main() -> int:
+    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    p.add_argument("--home", type=Path, help="the SOMLAB_HOME of the runs (required unless --time)")
+    p.add_argument("--seeds", type=int, default=2, help="seeds 0..N-1 (default 2)")
+    p.add_argument(
+        "--models", default=",".join(MODELS), help="slot 0's models (default som,tog,nom)"
+    )
+    p.add_argument(
+        "--opponents", default=",".join(OPPONENTS), help=f"of {', '.join(OPPONENTS)} (default all)"
+    )
+    recipe = PROFILE.game_overrides["recipe"]
+    p.add_argument(
+        "--episodes",
+        type=int,
+        default=PROFILE.episodes_of("recipe"),
+        help="adversarial episodes per run (default: the overnight profile's)",
+    )
+    p.add_argument(
+        "--pretrain",
+        type=int,
+        default=recipe["train.recipe_pretrain_episodes"],
+        help="pre-training episodes (default: the overnight profile's)",
+    )
+    p.add_argument("--log-every", type=int, default=PROFILE.overrides["train.log_every"])
+    p.add_argument(
+        "--checkpoint-every", type=int, default=PROFILE.overrides["train.checkpoint_every"]
+    )
+    p.add_argument("--report", action="store_true", help="print the table; train nothing")
+    p.add_argument("--time", type=int, default=0, metavar="N", help="time N batches of each")
+    args = p.parse_args()
+    models = args.models.split(",")
+    opponents = args.opponents.split(",")
+    bad = [m for m in models if m not in MODELS] + [o for o in opponents if o not in OPPONENTS]
+    if bad:
+        p.error(f"unknown model or opponent {bad[0]!r}")
+    if (
+        min(args.seeds, args.episodes, args.log_every, args.checkpoint_every) < 1
+        or args.pretrain < 0
+    ):
+        p.error("--seeds, --episodes, --log-every and --checkpoint-every must be >= 1")
+    if args.time:
+        time_batches(args)
+        return 0
+    if args.home is None:
+        p.error("--home is required (the SOMLAB_HOME of the runs)")
+    args.home = args.home.expanduser().resolve()
+    args.home.mkdir(parents=True, exist_ok=True)
+    jobs = [Job(m, o, s) for s in range(args.seeds) for o in opponents for m in models]
+    if not args.report:
+        train_all(jobs, args)
+    report(jobs, args)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
