@@ -209,7 +209,8 @@ def _draw_belief(ax, ep: Episode, step: Step, s: int) -> None:
     values = step.beliefs[s]
     title = f"agent {s} ({kind.upper()})"
     bold = "bold" if s != step.acting else "normal"  # the observer is the one updated
-    ax.set_ylim(0, 1.05)
+    ax.set_ylim(0, 1.16)  # room above a bar at 1.0 for its "true" label
+    ax.set_yticks(np.linspace(0.0, 1.0, 6))
     ax.tick_params(labelsize=TICK_PT)
     if kind == "nom":
         ax.set_title(f"{title}: no model of the other", fontsize=TEXT_PT)
@@ -245,7 +246,9 @@ def _draw_belief(ax, ep: Episode, step: Step, s: int) -> None:
             bars[guess].set_edgecolor("black")
             bars[guess].set_linewidth(2.0)
         ax.set_xticks(range(len(names)), names, rotation=20 if ep.game == "recipe" else 0)
-        ax.text(true, min(float(values[true]) + 0.03, 0.95), "true", ha="center", fontsize=TICK_PT)
+        ax.text(
+            true, float(values[true]) + 0.02, "true", ha="center", va="bottom", fontsize=TICK_PT
+        )
         return
     names = list(ep.action_names)
     ax.set_xticks(range(len(names)), names)

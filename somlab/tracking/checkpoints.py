@@ -24,12 +24,17 @@ from urllib.parse import unquote, urlparse
 
 import mlflow
 
-from somlab.config import LEARNED_MODELS, SCRIPTED_MODELS, RunConfig
+from somlab.config import BOUND_MODELS, LEARNED_MODELS, SCRIPTED_MODELS, RunConfig
 from somlab.tracking.liveness import process_alive
 from somlab.tracking.store import RunNotFound, first_line, get_run, store_call
 
 CHECKPOINT_PATH = "checkpoints/latest.pt"
-SCRIPTED_NAMES = {name for names in SCRIPTED_MODELS.values() for name in names}
+SCRIPTED_NAMES = {
+    name
+    for registry in (SCRIPTED_MODELS, BOUND_MODELS)
+    for names in registry.values()
+    for name in names
+}
 CONFIG_PATH = "config.json"
 CHECKPOINT_KEYS = {
     "config",
