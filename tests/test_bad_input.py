@@ -228,9 +228,10 @@ NAMES = [
     ),
     pytest.param(["train", "--game", "door", "--model", "greedy-all"], "greedy-all", id="player"),
     pytest.param(
-        ["train", "--game", "recipe", "--model", "som", "--opponent", "random"],
+        # a learned model against a scripted opponent trains (issue #29); the reverse not
+        ["train", "--game", "recipe", "--model", "random", "--opponent", "som"],
         "scripted",
-        id="learned-vs-scripted",
+        id="scripted-vs-learned",
     ),
     pytest.param([*TRAIN, "--set", "train.nope=1"], "train.nope", id="field"),
     pytest.param([*TRAIN, "--set", "nope.lr=1"], "nope", id="section"),
