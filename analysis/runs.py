@@ -159,6 +159,7 @@ def _train_runs(game: str, sweep: str | None, ablation: str | None = None) -> pd
         return pd.DataFrame(columns=columns)
     frame = frame[_column(frame, "tags.somlab.study").fillna("").astype(str) == ""]
     frame = frame[_column(frame, "tags.somlab.ablation").fillna("").astype(str) == (ablation or "")]
+    frame = frame[~_against_a_still_opponent(frame)]
     sweep_tag = _column(frame, "tags.somlab.sweep").fillna("").astype(str)
     if sweep:
         frame = frame[sweep_tag == sweep]
@@ -188,6 +189,17 @@ def _train_runs(game: str, sweep: str | None, ablation: str | None = None) -> pd
         ["model", "opponent", "seed", "num_steps"], keep="last"
     )
     return out.sort_values(["model", "opponent", "num_steps", "seed"]).reset_index(drop=True)
+
+
+def _against_a_still_opponent(frame: pd.DataFrame) -> pd.Series:
+    """Runs of a learned model against an opponent that does not learn (a scripted player,
+    or a learned one frozen by ``train.opponent_learns``; issue #29, not the paper's): they
+    are ``experiments/frozen_opponents.py``'s, never the figures' pairings."""
+    model = _column(frame, "params.model").fillna("").astype(str)
+    opponent = _column(frame, "params.opponent").fillna("").astype(str)
+    scripted = model.isin(LEARNED_MODELS) & (opponent != "") & ~opponent.isin(LEARNED_MODELS)
+    learns = _column(frame, "params.train.opponent_learns").fillna("True").astype(str)
+    return scripted | (learns == "False")
 
 
 def _column(frame: pd.DataFrame, name: str) -> pd.Series:

@@ -692,3 +692,28 @@ def test_analysis_never_imports_the_trainer_or_the_games():
                 names = [node.module] + [f"{node.module}.{a.name}" for a in node.names]
             for name in names:
                 assert not name.startswith(banned), f"{path.name} imports {name}"
+
+
+def test_runs_against_an_opponent_that_does_not_learn_are_not_the_figures_pairings(store):
+    """experiments/frozen_opponents.py's runs (a scripted opponent, or the opponent frozen
+    by train.opponent_learns) share a store with the reproduction's without joining its
+    Recipe pairings: the figures read only the pairing where both learn."""
+    from analysis.runs import train_runs
+    from somlab.config import TrainConfig
+
+    logged = Logged()
+    both_learn = log_run(logged, "som-nom", "recipe", "som", 0, {"recipe/win": ramp(0.5, 0)}, "nom")
+    log_run(logged, "som-df", "recipe", "som", 0, {"recipe/win": ramp(0.1, 0)}, "doubled-first")
+    frozen = RunConfig(
+        game="recipe",
+        model="som",
+        opponent="nom",
+        episodes=POINTS * STEP,
+        train=TrainConfig(opponent_learns=False),
+    )
+    run = tracking.TrainingRun(frozen)
+    run.log_metrics({"recipe/win": 0.9}, STEP)
+    run.end()
+
+    runs = train_runs("recipe")
+    assert list(runs["run_id"]) == [both_learn]
