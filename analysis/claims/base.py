@@ -31,6 +31,7 @@ from analysis.runs import (
     train_runs,
 )
 from analysis.stats import (
+    CONFIDENCE,
     FINAL_FRACTION,
     Final,
     RunCurve,
@@ -213,6 +214,9 @@ class Claim:
     """How a quantity is shown: "" (a number), "%" (a fraction as a percentage), "+%" (a
     relative change), "ep" (episodes)."""
     checks: dict[str, bool] = field(default_factory=dict)
+    unsettled: dict[str, str] = field(default_factory=dict)
+    """Checks whose quantity's interval over seeds holds their threshold, so that the seeds
+    read both ways (:meth:`compare`): the interval, for the verdict."""
     missing: list[str] = field(default_factory=list)
     notes: list[str] = field(default_factory=list)
     """Lines under the claim (what the ablation says about it)."""
@@ -238,6 +242,15 @@ class Claim:
         self.values[name] = value
         self.paper[name] = paper
         self.units[name] = unit
+
+    def compare(self, check: str, value: Derived, threshold: float, above: bool = True) -> None:
+        """Checks ``value >= threshold`` (``above``) or ``value < threshold`` on its mean; where
+        its t interval over seeds (:attr:`Derived.interval`) holds the threshold, the seeds
+        do not decide it either way and the check is also :attr:`unsettled`."""
+        self.checks[check] = value.value >= threshold if above else value.value < threshold
+        lo, hi = value.interval
+        if math.isfinite(lo) and math.isfinite(hi) and lo < threshold < hi:
+            self.unsettled[check] = f"[{lo:.3g}, {hi:.3g}] holds {threshold:.3g}"
 
     def curves_deciding(self) -> dict[str, Final]:
         """The measured quantities whose curves decide the claim: its values that are
@@ -286,7 +299,14 @@ class Claim:
 
     @property
     def verdict(self) -> str:
-        return verdict(self.checks, self.missing, self.movement(), self.budget_text(), self.seeds)
+        return verdict(
+            self.checks,
+            self.missing,
+            self.movement(),
+            self.budget_text(),
+            self.seeds,
+            self.unsettled,
+        )
 
     def to_dict(self) -> dict[str, Any]:
         out = {
@@ -297,6 +317,7 @@ class Claim:
             "values": _jsonable(self.values),
             "paper": dict(self.paper),
             "checks": {name: bool(ok) for name, ok in self.checks.items()},
+            "unsettled": dict(self.unsettled),
             "missing": list(self.missing),
             "notes": list(self.notes),
             "movement": _jsonable({k: mv.to_dict() for k, mv in self.movement().items()}),
@@ -370,6 +391,7 @@ def verdict(
     movement: dict[str, Movement] | None = None,
     budget: str = "",
     seeds: int = MIN_SEEDS,
+    unsettled: dict[str, str] | None = None,
 ) -> str:
     """*holds*, *does not hold*, *not reached at N episodes* or *not evidence*, from the
     checks and the movement of the deciding curves:
@@ -378,6 +400,8 @@ def verdict(
     - a deciding curve still moves (:attr:`Movement.moving`): "not reached at N episodes",
       with how the checks fare so far;
     - every deciding quantity rests on fewer than :data:`MIN_SEEDS` seeds: "not evidence";
+    - a check's interval over seeds holds its threshold (``unsettled``, :meth:`Claim.compare`):
+      "not evidence" too, naming the check, since its seeds read both ways;
     - a check fails: "does not hold"; runs missing: "no data"; else "holds"."""
     movement = movement or {}
     if not checks:
@@ -387,6 +411,13 @@ def verdict(
         return f"not reached at {budget} episodes ({so_far})"
     if seeds < MIN_SEEDS:
         return f"not evidence (1 seed; {so_far})"
+    if unsettled:
+        name, text = next(iter(unsettled.items()))
+        more = f" and {len(unsettled) - 1} more" if len(unsettled) > 1 else ""
+        return (
+            f"not evidence ({seeds} seeds: {name}, its {CONFIDENCE:.0%} interval {text}"
+            f"{more}; {so_far})"
+        )
     if not all(checks.values()):
         return "does not hold"
     if missing:
@@ -549,7 +580,7 @@ def som_beats_baselines(m: Measurements, game: str) -> Claim:
             if margin:
                 over = derive(rel_margin, scores["som"], scores[b])
                 c.add(f"margin over {b}", over, f"≥ {margin:.0%} (“clearly”)", "%")
-                c.checks[f"SOM clearly > {LABEL[b]}"] = over.value >= margin
+                c.compare(f"SOM clearly > {LABEL[b]}", over, margin)
             else:
                 c.checks[f"SOM > {LABEL[b]}"] = scores["som"].mean > scores[b].mean
     return c

@@ -169,7 +169,7 @@ def _about_as_many(
     x, y = kinds
     diff = derive(rel_diff, counts[x], counts[y])
     c.add(f"{model}/|{x.title()} − {y.title()}| / larger", diff, paper, "%")
-    c.checks[check] = diff.value < ABOUT_EQUAL
+    c.compare(check, diff, ABOUT_EQUAL, above=False)
 
 
 def _clearly_more(
@@ -180,7 +180,7 @@ def _clearly_more(
     x, y = kinds
     margin = derive(rel_margin, counts[x], counts[y])
     c.add(f"{model}/({x.title()} − {y.title()}) / larger", margin, paper, "%")
-    c.checks[check] = margin.value >= ABOUT_EQUAL
+    c.compare(check, margin, ABOUT_EQUAL)
 
 
 def first_settled(steps: np.ndarray, ok: np.ndarray) -> float | None:

@@ -131,3 +131,34 @@ def test_every_claim_that_does_not_hold_says_its_most_likely_cause():
     held = claim_of(level)
     explain(held)
     assert held.why == ""
+
+
+def _margin_over_seeds(som_levels: list[float], nom_level: float = 10.0):
+    som = [curve(s, 0.0, level=v) for s, v in enumerate(som_levels)]
+    nom = [curve(s, 0.0, level=nom_level) for s in range(len(som_levels))]
+    return derive(rel_margin, finals(som), finals(nom))
+
+
+def test_a_comparison_whose_interval_holds_its_threshold_is_not_evidence():
+    """SOM 13.6% above NOM on average, one seed at 9%, one at 18%: the 90% interval over the
+    two seeds holds the 15% of "clearly", so the seeds read both ways and the claim is
+    neither held nor refuted; with the seeds close together it is decided by its mean."""
+    spread = _margin_over_seeds([11.0, 12.2])  # margins 9.1% and 18.0%
+    c = Claim("x", "SOM clearly above NOM", "margin >= 15%")
+    c.add("margin over nom", spread, "≥ 15%", "%")
+    c.compare("SOM clearly > NOM", spread, 0.15)
+    assert c.checks == {"SOM clearly > NOM": False}
+    assert "SOM clearly > NOM" in c.unsettled
+    assert c.verdict.startswith("not evidence (2 seeds: SOM clearly > NOM, its 90% interval")
+    assert c.verdict.endswith("fails so far)")
+    assert c.to_dict()["unsettled"] == c.unsettled
+
+    close = _margin_over_seeds([11.0, 11.1])  # 9.1% and 9.9%: clear of 15%
+    c = Claim("x", "SOM clearly above NOM", "margin >= 15%")
+    c.add("margin over nom", close, "≥ 15%", "%")
+    c.compare("SOM clearly > NOM", close, 0.15)
+    assert not c.unsettled and c.verdict == "does not hold"
+    c = Claim("x", "about as many", "|x - y| / larger < 15%")
+    c.add("|x - y| / larger", close, "< 15%", "%")
+    c.compare("x ≈ y", close, 0.15, above=False)
+    assert c.checks == {"x ≈ y": True} and c.verdict == "holds"
