@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import itertools
 import os
+import sys
 import statistics
 import time
 from collections.abc import Callable
@@ -370,6 +371,44 @@ def sync_queue(study, jobs: list[Job]) -> dict[str, str]:
     return state
 
 
+def sync_for_worker(study, jobs: list[Job], storage_url: str) -> int:
+    """:func:`sync_queue` as a worker starts, so that a bare ``somlab worker`` continues
+    the jobs stopped with the last sitting (their tickets FAIL) as ``reproduce`` does.
+    Returns how many stopped or dead jobs were queued again.
+
+    On a journal file the sync holds a lock beside it: workers started together queue a
+    stopped job once. On a database shared by machines no lock covers every worker, so
+    a worker leaves the queue as it is (``somlab reproduce --workers 0`` syncs it)."""
+    from optuna.trial import TrialState
+
+    if "://" in storage_url:
+        return 0
+    import fcntl
+
+    with open(f"{storage_url}.sync.lock", "a") as lock:
+        fcntl.flock(lock, fcntl.LOCK_EX)
+        try:
+            before = {
+                t.user_attrs[JOB]
+                for t in study.get_trials(deepcopy=False, states=(TrialState.WAITING,))
+                if JOB in t.user_attrs
+            }
+            state = sync_queue(study, jobs)
+            first = [j.key for j in jobs if state.get(j.key) == "WAITING"]
+            return sum(1 for key in first if key not in before and _was_started(study, key))
+        finally:
+            fcntl.flock(lock, fcntl.LOCK_UN)
+
+
+def _was_started(study, key: str) -> bool:
+    from optuna.trial import TrialState
+
+    return any(
+        t.user_attrs.get(JOB) == key and t.state in (TrialState.FAIL, TrialState.COMPLETE)
+        for t in study.get_trials(deepcopy=False)
+    )
+
+
 def run_job(
     job: Job, run_ids: dict[str, str], progress: Any = None, profile: str = "", stop: Any = None
 ) -> str:
@@ -551,6 +590,9 @@ def work(
         queue_only=True,
     )
     study = _job_study(storage, profile)
+    requeued = sync_for_worker(study, plan_jobs, storage_url)
+    if requeued and show_progress:
+        print(f"worker: {requeued} stopped jobs queued again, first", file=sys.stderr)
     bar = None
     if show_progress:
         from tqdm.auto import tqdm
@@ -575,6 +617,10 @@ def work(
         if stop.is_set():  # asked during the last job, which ran to its end: this ticket
             interrupted()  # goes to the restart (FAIL, first)
         job = jobs[key]
+        done = finished_run_ids(study, plan_jobs).get(key)
+        if done is not None:  # a second ticket of a finished job: nothing to run
+            trial.set_user_attr("run_id", done)
+            return 0.0
         if job.kind == "eval":  # wait for its training run if another worker has it
             while job.source not in finished_run_ids(study, plan_jobs) and _in_progress(
                 study, job.source

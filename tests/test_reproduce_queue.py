@@ -213,3 +213,61 @@ def test_the_eta_reads_a_models_rate_from_runs_at_its_main_runs_cost(somlab_home
     measured = reproduce.measure_throughput(jobs, workers=1, read_runs=True)
     assert measured.rates == {("coin", "som"): pytest.approx(100.0)}
     assert measured.busy == 0.0  # nothing was probed
+
+
+def test_a_worker_started_after_a_stop_queues_the_stopped_job_again_once(somlab_home):
+    """A bare ``somlab worker`` continues the job the last sitting stopped (its ticket
+    FAIL), first, as ``reproduce`` does (it used to skip it: the queue held only the
+    never-started jobs). Two workers starting together queue it once: the sync holds a lock
+    beside the journal."""
+    from optuna.trial import TrialState
+
+    jobs = [reproduce.Job(key, "train", "coin", "nom") for key in ("a", "b", "c")]
+    url = str(somlab_home / "optuna.journal")
+    study = reproduce._job_study(queue.open_storage(url), "unit")
+    reproduce.sync_queue(study, jobs)
+    pick = {"job": CategoricalDistribution(sorted(j.key for j in jobs))}
+    study.tell(study.ask(pick), state=TrialState.FAIL)  # "a", stopped with its sitting
+
+    counts: list[int] = []
+    starts = [
+        threading.Thread(
+            target=lambda: counts.append(
+                reproduce.sync_for_worker(
+                    reproduce._job_study(queue.open_storage(url), "unit"), jobs, url
+                )
+            )
+        )
+        for _ in range(2)
+    ]
+    for t in starts:
+        t.start()
+    for t in starts:
+        t.join()
+    assert sorted(counts) == [0, 1]
+    order = [study.ask(pick).params["job"] for _ in range(3)]
+    assert order == ["a", "b", "c"]
+    assert not study.get_trials(deepcopy=False, states=(TrialState.WAITING,))
+
+
+def test_a_second_ticket_of_a_finished_job_runs_nothing(somlab_home, monkeypatch):
+    """A job queued twice (a sync on a shared database, where no lock covers every worker)
+    runs once: the second ticket takes the first one's run."""
+    from mlflow.tracking import MlflowClient
+
+    from somlab import tracking
+
+    job = next(j for j in reproduce.plan("smoke") if j.model == "random")
+    monkeypatch.setattr(reproduce, "plan", lambda profile: [job])
+    url = str(somlab_home / "optuna.journal")
+    study = reproduce._job_study(queue.open_storage(url), "smoke")
+    reproduce.sync_queue(study, [job])
+    study.enqueue_trial({"job": job.key}, user_attrs={"job": job.key})
+    assert reproduce.work("smoke", url, 1, False) == 2
+    runs = MlflowClient(tracking.setup()).search_runs(
+        [e.experiment_id for e in MlflowClient(tracking.setup()).search_experiments()],
+        filter_string=f"tags.`somlab.job` = '{job.key}'",
+    )
+    assert len(runs) == 1
+    ids = {t.user_attrs["run_id"] for t in study.get_trials(deepcopy=False)}
+    assert ids == {runs[0].info.run_id}
