@@ -17,8 +17,8 @@ from __future__ import annotations
 
 import itertools
 import os
-import sys
 import statistics
+import sys
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
