@@ -63,6 +63,12 @@ BATCH_DEFAULT = {"coin": 1024, "recipe": 512, "door": 1024}
 """Episodes per batched update when ``train.batch_size`` is 0 (the paper, with A3C, has
 none): per game, the batch that reached the learning targets soonest in wall-clock time
 (docs/DECISIONS.md, "Training defaults" and "Recipe and Door learn")."""
+DEFAULT_THREADS = 1
+"""torch intra-op threads per training process unless told otherwise (``train.threads``,
+``--threads``): one thread is within 0.91-1.06x of its idle speed beside a busy process on
+every game, where two fall to 0.34-0.45x of one thread's (and gain only 1.2-1.7x when the
+machine is idle): docs/PERFORMANCE.md, "Threads". More cores are used by more processes
+(``--workers N``), not more threads."""
 COMPILE_MIN_BATCHES = 50
 """``train.compile = "auto"`` compiles the kernels for a job of at least this many batches:
 compiling costs seconds once per process and makes each SOM batch faster, so it pays only
@@ -229,8 +235,11 @@ class TrainConfig:
     once per process; a short run stays eager). Eager, with a warning, if compiling fails."""
     device: str = "cpu"
     """"cpu" or "cuda" (never required)."""
-    threads: int = 0
-    """torch intra-op threads; 0 = torch's default."""
+    threads: int = DEFAULT_THREADS
+    """torch intra-op threads of this process (:data:`DEFAULT_THREADS`); 0 = torch's own
+    choice, every core. An execution setting, like ``device``: the run's arithmetic is the
+    same up to float rounding whatever it is, and a run continued with another keeps its
+    logged value."""
     time_limit_s: float = 0.0
     """Stop training after this many seconds of wall clock (0 = no limit); the run ends
     normally with a final log point and checkpoint, and ``perf/stopped_early`` = 1."""
@@ -528,6 +537,12 @@ def _check_type(value: Any, current: Any, name: str) -> Any:
     if isinstance(value, bool) != (expected is bool) or not isinstance(value, expected):
         raise ConfigError(f"{name} expects a {expected.__name__}, got {value!r}")
     return value
+
+
+def on_threads(config: RunConfig, threads: int | None) -> RunConfig:
+    """``config`` trained on ``threads`` torch threads (a worker's ``--threads``, which wins
+    over the runs' own ``train.threads``: an execution setting); None leaves it as it is."""
+    return config if threads is None else apply_overrides(config, {"train.threads": threads})
 
 
 def apply_overrides(config: RunConfig, overrides: dict[str, Any] | list[str]) -> RunConfig:

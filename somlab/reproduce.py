@@ -28,6 +28,7 @@ from typing import Any
 from somlab import queue
 from somlab.config import (
     BOUND_PAIRS,
+    DEFAULT_THREADS,
     LEARNED_MODELS,
     NINF_STEPS,
     NUM_STEPS_DEFAULT,
@@ -35,6 +36,7 @@ from somlab.config import (
     SCRIPTED_MODELS,
     RunConfig,
     apply_overrides,
+    on_threads,
 )
 from somlab.outbox import ServerAway
 
@@ -410,8 +412,16 @@ def _was_started(study, key: str) -> bool:
 
 
 def run_job(
-    job: Job, run_ids: dict[str, str], progress: Any = None, profile: str = "", stop: Any = None
+    job: Job,
+    run_ids: dict[str, str],
+    progress: Any = None,
+    profile: str = "",
+    stop: Any = None,
+    threads: int | None = None,
 ) -> str:
+    """Runs ``job`` (a training run continued from its checkpoint if it has one, or an
+    evaluation of its finished source) and returns its run id; ``threads`` as
+    :func:`~somlab.config.on_threads`."""
     from somlab.runs import eval_run, train_run
 
     tags = dict(job.tags, **{"somlab.job": job.key})
@@ -425,7 +435,7 @@ def run_job(
     else:
         runs = _job_runs(job)
         run_id, _ = train_run(
-            job.config(),
+            on_threads(job.config(), threads),
             progress=progress,
             extra_tags=tags,
             resume=_unfinished_run(job, runs) or _short_run(job, runs),
@@ -554,7 +564,7 @@ def _ticket_budget(trial, attr: str) -> int:
 def work(
     profile: str,
     storage_url: str,
-    threads: int = 0,
+    threads: int | None = None,
     show_progress: bool = True,
     heartbeat_interval: int = 60,
     grace_period: int = 180,
@@ -571,14 +581,16 @@ def work(
     between jobs, it stops before the next one. Either way :class:`~somlab.stop.Stopped`
     is raised, saying which job it stopped, and Optuna's per-trial failure warning (with
     the KeyboardInterrupt's traceback) is not printed. ``on_job(True)`` is called as a
-    job starts and ``on_job(False)`` as it ends (a worker's signal handler reads it)."""
+    job starts and ``on_job(False)`` as it ends (a worker's signal handler reads it).
+    ``threads`` is every run's torch threads (:func:`~somlab.config.on_threads`); None
+    leaves each run its own ``train.threads``."""
     import optuna
     import torch
 
     from somlab.stop import Stopped, StopRequest
 
-    if threads:
-        torch.set_num_threads(threads)
+    if threads != 0:  # 0: torch's own choice; None: the runs' own (and one for the evals)
+        torch.set_num_threads(threads or DEFAULT_THREADS)
     stop = stop if stop is not None else StopRequest()
     plan_jobs = plan(profile)
     jobs = {j.key: j for j in plan_jobs}
@@ -639,7 +651,7 @@ def work(
         if on_job is not None:
             on_job(True)
         try:
-            run_id = run_job(job, finished_run_ids(study), bar, profile, stop)
+            run_id = run_job(job, finished_run_ids(study), bar, profile, stop, threads)
         except ServerAway:  # checkpointed: queued again, a retry continues the run
             queue.retry(study, queue.stored(study, trial), JOB)
             raise
@@ -1109,8 +1121,7 @@ def reproduce(
             tracking.setup()  # MLflow's searches read this store, whatever the cwd
             fractions = _resumed(profile, jobs, state)
         say(continues_line(jobs, state, fractions))
-        cpus = len(os.sched_getaffinity(0))
-        threads = max(1, cpus // max(1, workers))
+        threads = DEFAULT_THREADS  # what each worker process runs on, and the probe with it
         if profile == "smoke":
             measured = Throughput({})
         else:

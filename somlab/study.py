@@ -25,14 +25,13 @@ from __future__ import annotations
 import copy
 import importlib
 import itertools
-import os
 import uuid
 import warnings
 from dataclasses import asdict, dataclass, field
 from typing import Any
 
 from somlab import queue
-from somlab.config import RunConfig, apply_overrides
+from somlab.config import DEFAULT_THREADS, RunConfig, apply_overrides, on_threads
 from somlab.outbox import ServerAway
 from somlab.queue import default_storage, open_storage
 
@@ -203,7 +202,7 @@ def _resume_point(study, frozen) -> tuple[RunConfig, tuple[str, dict[str, Any]]]
     return config, (run_id, state)
 
 
-def _objective(study, module, parent: str, stop=None):
+def _objective(study, module, parent: str, stop=None, threads: int | None = None):
     import mlflow
     import optuna
 
@@ -216,6 +215,7 @@ def _objective(study, module, parent: str, stop=None):
         sampled = module.space(trial)
         resume = _resume_point(study, frozen)
         config = resume[0] if resume else trial_config(module, settings, sampled)
+        config = on_threads(config, threads)
         trial.set_user_attr("overrides", sampled)
         trial.set_user_attr("config", config.to_dict())
         tags = {
@@ -289,7 +289,7 @@ def _pruner(prune: bool = True):
 def work(
     study_name: str,
     storage_url: str,
-    threads: int = 0,
+    threads: int | None = None,
     heartbeat_interval: int = 60,
     grace_period: int = 180,
     stop: Any = None,
@@ -302,8 +302,8 @@ def work(
     import optuna
     import torch
 
-    if threads:
-        torch.set_num_threads(threads)
+    if threads != 0:  # 0: torch's own choice; None: the trials' own train.threads
+        torch.set_num_threads(threads or DEFAULT_THREADS)
     optuna.logging.set_verbosity(optuna.logging.WARNING)
     warnings.filterwarnings("ignore", category=optuna.exceptions.ExperimentalWarning)
     storage = open_storage(
@@ -318,7 +318,7 @@ def work(
         pruner=_pruner(attrs.get("prune", True)),
     )
     parent = attrs["mlflow_parent_run"]
-    objective = _objective(study, module, parent, stop)
+    objective = _objective(study, module, parent, stop, threads)
     finished = queue.drain(study, objective, TICKET, "://" in storage_url)
     _finish_parent(parent)  # the queue is empty: whichever worker sees it first closes it
     return finished
@@ -395,13 +395,12 @@ def run_study(
     if workers == 0:
         return study
     if workers == 1:
-        work(*args, 0, *beat, stop=stop)
+        work(*args, None, *beat, stop=stop)
     else:
         import multiprocessing as mp
 
         ctx = mp.get_context("spawn")
-        threads = max(1, (os.cpu_count() or 1) // workers)
-        procs = [ctx.Process(target=work, args=(*args, threads, *beat)) for _ in range(workers)]
+        procs = [ctx.Process(target=work, args=(*args, None, *beat)) for _ in range(workers)]
         for p in procs:
             p.start()
         for p in procs:

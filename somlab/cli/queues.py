@@ -19,7 +19,7 @@ from somlab.cli.common import (
     queue_options,
     set_option,
 )
-from somlab.config import GAME_NAMES, ConfigError
+from somlab.config import DEFAULT_THREADS, GAME_NAMES, ConfigError
 from somlab.outbox import ServerAway
 
 
@@ -100,7 +100,7 @@ def cmd_worker(args: argparse.Namespace) -> int:
         fail("give one queue to work on: --study NAME or --profile NAME")
     if args.heartbeat < 1 or args.grace <= args.heartbeat:
         fail(f"need 1 <= --heartbeat < --grace, got {args.heartbeat} and {args.grace}")
-    if args.threads < 0:
+    if args.threads is not None and args.threads < 0:
         fail(f"--threads must be >= 0, got {args.threads}")
     from somlab import reproduce
 
@@ -218,7 +218,12 @@ def add_parsers(sub: Any) -> None:
     queue_of.add_argument("--profile", default=None, metavar="NAME", help="a reproduce profile")
     queue_options(w, "")
     w.add_argument(
-        "--threads", type=int, default=0, help="torch threads (default 0: torch's own choice)"
+        "--threads",
+        type=int,
+        default=None,
+        help="torch threads of every run it trains (default: each run's train.threads, "
+        f"{DEFAULT_THREADS} unless set, what holds up beside other work, docs/PERFORMANCE.md; "
+        "0: torch's own choice, every core)",
     )
     heartbeat_options(w)
     w.set_defaults(func=cmd_worker)
