@@ -14,8 +14,10 @@ with its cost per env step relative to SOM's SGD inference.
 It also runs a per-episode reference of SOM on Coin (:mod:`benchmarks.reference`: batch
 1, plain inference loop, one A2C update per episode, as one A3C worker), and prints the
 batched/reference ratio, SOM's cost per env step relative to NOM's on each game and the
-peak resident memory; all of it is logged to the MLflow experiment ``bench``. The last
-line printed is ``som-coin speedup vs per-episode: <ratio>x``.
+peak resident memory, and SOM on Coin once more beside a process that keeps a core busy
+(its ratio to the same cell idle: the thread default's promise, flagged below
+:data:`BUSY_CLIFF`; ``--no-busy`` skips it); all of it is logged to the MLflow experiment
+``bench``. The last line printed is ``som-coin speedup vs per-episode: <ratio>x``.
 
 ``--profile`` instead profiles one training batch (torch.profiler and cProfile): SOM-Coin, or
 the first of ``--games`` and ``--models`` (``--exact``: SOM with exact goal inference).
@@ -41,6 +43,7 @@ if __package__ in (None, ""):  # run as a script: make the repository importable
 import torch  # noqa: E402
 
 from benchmarks.reference import check_inference, measure_reference  # noqa: E402
+from benchmarks.threads import beside_busy  # noqa: E402
 from benchmarks.throughput import (  # noqa: E402
     BUSY_LIMIT,
     Measurement,
@@ -49,7 +52,7 @@ from benchmarks.throughput import (  # noqa: E402
     set_deadline,
     wait_until_quiet,
 )
-from somlab.config import GAME_NAMES, LEARNED_MODELS  # noqa: E402
+from somlab.config import DEFAULT_THREADS, GAME_NAMES, LEARNED_MODELS  # noqa: E402
 
 GAMES = GAME_NAMES
 MODELS = LEARNED_MODELS
@@ -59,6 +62,9 @@ BATCHES = {"coin": 2, "recipe": 3, "door": 2}
 # SOM's rows with exact goal inference (inference.method), timed after the main table.
 EXACT = ["inference.method=exact"]
 # Coin variants of the default timed after the main table (label, model, overrides).
+BUSY_CLIFF = 0.7
+"""The least ratio, beside a busy process to idle, that SOM-Coin's row may show at the
+default threads (one thread: 1.00x measured; two threads: 0.34x)."""
 VARIANTS = (
     ("som dense projection", "som", ["train.sparse_observations=false"]),
     ("tog B=256", "tog", ["train.batch_size=256"]),
@@ -286,6 +292,18 @@ def run_bench(args: argparse.Namespace) -> None:
                 f"at the reference's update work (train.algorithm=a2c, one pass per batch; "
                 f"not the default): {a2c_speedup:.1f}x"
             )
+    if ("coin", "som") in results and not args.no_busy:
+        # the thread default's promise: a process beside other work keeps its speed (two
+        # threads fell to 0.34x of one on Coin); a fall below BUSY_CLIFF is a regression
+        row = beside_busy("coin", "som", args.threads or torch.get_num_threads(), 3, 30.0)
+        metrics["beside_busy/som_coin/steps_per_s"] = row["busy"]["steps_per_s"]
+        metrics["beside_busy/som_coin/ratio_to_idle"] = row["ratio"]
+        cliff = row["ratio"] < BUSY_CLIFF
+        say(
+            f"SOM-Coin beside a busy process: {row['busy']['steps_per_s']:.0f} steps/s, "
+            f"{row['ratio']:.2f}x of the same cell idle ({row['idle']['steps_per_s']:.0f})"
+            + (f"  REGRESSION: below {BUSY_CLIFF}x" if cliff else "")
+        )
     disturbed = [k for k, m in results.items() if m.contended]
     metrics["disturbed_figures"] = len(disturbed) + (max(ref.busy) > BUSY_LIMIT)
     if metrics["disturbed_figures"]:
@@ -415,7 +433,17 @@ def parse(argv: list[str] | None = None) -> argparse.Namespace:
         default=1,
         help="torch threads of the per-episode reference (1, as one A3C worker; 0 = default)",
     )
-    p.add_argument("--threads", type=int, default=0, help="torch threads (0 = torch default)")
+    p.add_argument(
+        "--threads",
+        type=int,
+        default=DEFAULT_THREADS,
+        help=f"torch threads (default {DEFAULT_THREADS}, training's default; 0 = torch's own)",
+    )
+    p.add_argument(
+        "--no-busy",
+        action="store_true",
+        help="skip the row of SOM on Coin beside a process that keeps a core busy",
+    )
     p.add_argument(
         "--no-variants",
         action="store_true",

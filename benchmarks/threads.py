@@ -60,6 +60,8 @@ def run_cell(game: str, model: str, threads: int, batches: int, cell_s: float) -
 
 
 def cell_in_subprocess(args: argparse.Namespace, game: str, threads: int, policy: str) -> dict:
+    """One cell (:func:`run_cell`) in a fresh process; ``args`` gives ``model``,
+    ``batches`` and ``cell_s``."""
     env = dict(os.environ)
     env.pop("OMP_WAIT_POLICY", None)
     if policy != "default":
@@ -87,6 +89,22 @@ def stop(processes: list[subprocess.Popen]) -> None:
         p.kill()
     for p in processes:
         p.wait()
+
+
+def beside_busy(game: str, model: str, threads: int, batches: int, cell_s: float) -> dict:
+    """``make bench``'s row beside a busy process: one cell idle, then one beside a process
+    spinning in a Python loop, each in a fresh process; ``{"idle": cell, "busy": cell,
+    "ratio": busy/idle}``. The default thread count keeps the ratio near 1 (0.91-1.06x on
+    every game, docs/PERFORMANCE.md "Threads"); two threads gave 0.34-0.45x of one."""
+    args = argparse.Namespace(model=model, batches=batches, cell_s=cell_s)
+    idle = cell_in_subprocess(args, game, threads, "default")
+    busy = spinners(1)
+    try:
+        time.sleep(0.5)
+        loaded = cell_in_subprocess(args, game, threads, "default")
+    finally:
+        stop(busy)
+    return {"idle": idle, "busy": loaded, "ratio": loaded["steps_per_s"] / idle["steps_per_s"]}
 
 
 def parse(argv: list[str] | None = None) -> argparse.Namespace:
