@@ -96,14 +96,12 @@ COIN_KEYS = (
 
 
 def curve(run_id: str, keys: tuple[str, ...] = COIN_KEYS) -> dict[int, dict[str, float]]:
-    """``{episodes: {metric: value}}`` of a run's logged points, for ``keys``."""
-    from mlflow.tracking import MlflowClient
-
-    client = MlflowClient()
+    """``{episodes: {metric: value}}`` of a run's logged points, for ``keys`` (read by
+    :func:`somlab.tracking.metric_history`)."""
+    frame = tracking.metric_history([run_id], list(keys))
     points: dict[int, dict[str, float]] = {}
-    for key in keys:
-        for m in client.get_metric_history(run_id, key):
-            points.setdefault(m.step, {})[key] = m.value
+    for step, key, value in zip(frame["step"], frame["key"], frame["value"], strict=True):
+        points.setdefault(int(step), {})[key] = float(value)
     return dict(sorted(points.items()))
 
 

@@ -28,18 +28,17 @@ import math
 import os
 import sys
 from concurrent.futures import ThreadPoolExecutor
-from pathlib import Path
 
 import torch
 
-sys.path.insert(0, str(Path(__file__).resolve().parent))
+# A script's own folder is first on sys.path (Python puts it there): the experiments next
+# to it import as modules, with no path of their own.
+from coin_learning import read_curves, runs_argument, train
 
-from coin_learning import read_curves, runs_argument, train  # noqa: E402
-
-from somlab import tracking  # noqa: E402
-from somlab.games import make  # noqa: E402
-from somlab.games.recipe import PICK, RECIPE_NEEDS  # noqa: E402
-from somlab.games.scripted import play_scripted  # noqa: E402
+from somlab import tracking
+from somlab.games import make
+from somlab.games.recipe import PICK, RECIPE_NEEDS
+from somlab.games.scripted import play_scripted
 
 KEYS = {
     "recipe": (

@@ -23,15 +23,14 @@ from __future__ import annotations
 import argparse
 import sys
 from concurrent.futures import ThreadPoolExecutor
-from pathlib import Path
 
-sys.path.insert(0, str(Path(__file__).resolve().parent))
+# A script's own folder is first on sys.path (Python puts it there): the experiments next
+# to it import as modules, with no path of their own.
+import coin_learning
+import learning
+from coin_learning import parse_runs, read_curves, train
 
-import coin_learning  # noqa: E402
-import learning  # noqa: E402
-from coin_learning import parse_runs, read_curves, train  # noqa: E402
-
-from somlab import tracking  # noqa: E402
+from somlab import tracking
 
 # game: (default model, metric, wall-clock metric, yardstick name, extra overrides)
 TARGETS = {
