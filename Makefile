@@ -30,9 +30,14 @@ $(STAMP): pyproject.toml
 	$(BIN)/pip install --quiet -e '.[dev]'
 	touch $(STAMP)
 
+# make lint: ruff, and the import layers (import-linter on importlinter.toml; its report only
+# when a contract is broken; docs/ARCHITECTURE.md, "The map of the house")
 lint: $(STAMP)
 	$(BIN)/ruff check somlab tests studies analysis benchmarks experiments tools
 	$(BIN)/ruff format --check somlab tests studies analysis benchmarks experiments tools
+	@if out=$$($(BIN)/lint-imports --no-cache --no-logo importlinter.toml 2>&1); then \
+		echo "import layers: $$(echo "$$out" | grep '^Contracts:')"; \
+	else echo "$$out"; echo "make lint: an import against the layers (importlinter.toml)"; exit 1; fi
 
 format: $(STAMP)
 	$(BIN)/ruff format somlab tests studies analysis benchmarks experiments tools

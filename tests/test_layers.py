@@ -1,68 +1,196 @@
-"""The import graph against the layers of docs/ARCHITECTURE.md (tools/layers.py)."""
+"""The layer check (import-linter on importlinter.toml, which `make lint` runs) fails on each
+kind of violation: each test plants one in a copy of the packages and runs the check there."""
 
 from __future__ import annotations
 
 import importlib.util
+import shutil
+import subprocess
+import sys
+import tomllib
 from pathlib import Path
 
 import pytest
 
-_spec = importlib.util.spec_from_file_location(
-    "layers", Path(__file__).resolve().parent.parent / "tools" / "layers.py"
-)
+ROOT = Path(__file__).resolve().parent.parent
+CONFIG = ROOT / "importlinter.toml"
+PACKAGES = ("somlab", "analysis", "studies")
+LINT_IMPORTS = Path(sys.executable).with_name("lint-imports")
+
+_spec = importlib.util.spec_from_file_location("layers", ROOT / "tools" / "layers.py")
 layers = importlib.util.module_from_spec(_spec)
 _spec.loader.exec_module(layers)
 
-KNOWN: set[tuple[str, str]] = set()
-"""Violations still to be removed. A new one fails the test, and so does one that is gone
-(take it off this list)."""
+
+def check(root: Path) -> tuple[int, str]:
+    """Runs the check on the packages in ``root`` (its own folder first on sys.path, so the
+    copy is what it reads, not the installed somlab); its exit status and output."""
+    out = subprocess.run(
+        [str(LINT_IMPORTS), "--no-cache", "--no-logo", str(CONFIG)],
+        cwd=root,
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
+    return out.returncode, out.stdout + out.stderr
 
 
-def test_no_import_runs_against_the_layers():
-    found = {(mod, dep) for mod, dep, _ in layers.violations(layers.graph())}
-    assert found - KNOWN == set(), "new imports against the layers"
-    assert KNOWN - found == set(), "fixed: take them off KNOWN"
+@pytest.fixture
+def tree(tmp_path: Path) -> Path:
+    """A copy of somlab, analysis and studies."""
+    for package in PACKAGES:
+        shutil.copytree(ROOT / package, tmp_path / package, ignore=shutil.ignore_patterns("*.pyc"))
+    return tmp_path
 
 
-def test_every_module_has_a_layer():
-    for mod in layers.graph():
-        if mod.split(".")[0] == "somlab":
-            assert layers.layer(mod) is not None, mod
+def plant(tree: Path, module: str, text: str) -> None:
+    """Appends ``text`` to the file of ``module`` (created when it does not exist)."""
+    path = tree.joinpath(*module.split("."))
+    path = path / "__init__.py" if path.is_dir() else path.with_suffix(".py")
+    old = path.read_text() if path.exists() else ""
+    path.write_text(old + "\n" + text + "\n")
 
 
-@pytest.mark.parametrize(
-    ("graph", "why"),
-    [
-        ({"somlab.models.network": {"somlab.train"}}, "layer 1 imports layer 3"),
-        ({"somlab.games.coin": {"somlab.tracking"}}, "layer 1 imports layer 4"),
-        ({"somlab.runs": {"analysis"}}, "only the CLI draws figures"),
-        ({"somlab.clix": {"analysis"}}, "only the CLI draws figures"),
-        ({"analysis.runs": {"somlab.train"}}, "analysis reads runs only"),
-        ({"analysis.runs": {"somlab.runs"}}, "analysis reads runs only"),
-        ({"analysis.runs": {"somlab.trackingx"}}, "analysis reads runs only"),
-        ({"studies.ninf": {"somlab.train"}}, "a study's definition imports only the config"),
-    ],
-)
-def test_the_checker_finds_each_kind_of_violation(graph, why):
-    ((mod, deps),) = graph.items()
-    assert layers.violations(graph) == [(mod, *deps, why)]
+def contracts() -> list[dict]:
+    return tomllib.loads(CONFIG.read_text())["contracts"]
 
 
-def test_downward_and_package_imports_are_allowed():
-    graph = {
-        "somlab.train": {"somlab.rollout", "somlab.models.pool", "somlab.config"},
-        "somlab.cli": {"analysis", "somlab.runs"},
-        "somlab.cli.figures": {"analysis", "analysis.source"},
-        "analysis.source": {"somlab", "somlab.tracking", "somlab.tracking.rates"},
-        "somlab.games": {"somlab.games.coin"},
-    }
-    assert layers.violations(graph) == []
+def broken(output: str) -> list[str]:
+    return [line.removesuffix(" BROKEN") for line in output.splitlines() if line.endswith("BROKEN")]
 
 
-def test_from_package_import_module_is_the_module(tmp_path):
-    path = tmp_path / "m.py"
-    path.write_text("from somlab import tracking\nfrom somlab.config import RunConfig\n")
-    assert layers.imports(path, {"somlab.tracking", "somlab.config"}) == {
-        "somlab.tracking",
-        "somlab.config",
-    }
+def test_the_tree_keeps_every_contract(tree):
+    code, output = check(tree)
+    assert code == 0, output
+    assert f"Contracts: {len(contracts())} kept, 0 broken." in output
+    assert "Analyzed" in output and "files" in output  # it read the copy's modules
+
+
+NAMES = {c["id"]: c["name"] for c in contracts()}
+
+PLANTED = [
+    pytest.param(
+        "somlab.scratch",
+        "from somlab.config import RunConfig",
+        "layers",
+        ["The following modules are not listed as layers:", "- somlab.scratch"],
+        id="unlisted-module",
+    ),
+    pytest.param(
+        "somlab.reference",
+        "from somlab.learner import PooledBackend",
+        "layers",
+        ["somlab.reference is not allowed to import somlab.learner:"],
+        id="reference-learner-cycle",
+    ),
+    pytest.param(
+        "somlab.train",
+        "from somlab.evaluate import evaluate",
+        "layers",
+        ["somlab.train is not allowed to import somlab.evaluate:", "- somlab.train -> "],
+        id="same-layer-independent",
+    ),
+    pytest.param(
+        "somlab.games.coin",
+        "def _model():\n    from somlab.models import agents\n\n    return agents",
+        "layers",
+        ["somlab.games is not allowed to import somlab.models:", "somlab.games.coin -> "],
+        id="same-layer-inside-a-function",
+    ),
+    pytest.param(
+        "somlab.models.network",
+        "def _trainer():\n    from somlab.train import Trainer\n\n    return Trainer",
+        "layers",
+        ["somlab.models is not allowed to import somlab.train:", "somlab.models.network -> "],
+        id="upward-inside-a-function",
+    ),
+    pytest.param(
+        "somlab.tracking.store",
+        "from somlab.runs import train_run",
+        "layers",
+        ["somlab.tracking is not allowed to import somlab.runs:"],
+        id="upward",
+    ),
+    pytest.param(
+        "analysis.stats",
+        "import somlab.train",
+        "analysis-reads-runs",
+        ["analysis is not allowed to import somlab.train:", "analysis.stats -> somlab.train"],
+        id="analysis-imports-train",
+    ),
+    pytest.param(
+        "analysis.claims.base",
+        "from somlab.runs import train_run",
+        "analysis-reads-runs",
+        ["analysis is not allowed to import somlab.runs:", "analysis.claims.base -> somlab.runs"],
+        id="analysis-imports-runs",
+    ),
+    pytest.param(
+        "somlab.runs",
+        "import analysis",
+        "cli-draws-figures",
+        ["Illegal imports of protected package analysis:", "somlab.runs -> analysis"],
+        id="not-the-cli-imports-analysis",
+    ),
+    pytest.param(
+        "studies.ninf",
+        "from somlab.train import Trainer",
+        "studies-are-configs",
+        ["studies is not allowed to import somlab:", "studies.ninf -> somlab.train"],
+        id="study-imports-train",
+    ),
+    pytest.param(
+        "somlab.queue",
+        "import studies",
+        "studies-on-the-queue",
+        ["Illegal imports of protected package studies:", "somlab.queue -> studies"],
+        id="queue-imports-studies",
+    ),
+    pytest.param(
+        "somlab.tracking.queries",
+        "import somlab",
+        "package",
+        ["somlab.tracking.queries -> somlab"],
+        id="module-imports-the-package",
+    ),
+]
+
+
+@pytest.mark.parametrize(("module", "text", "contract", "says"), PLANTED)
+def test_the_check_fails_on_a_planted_violation(tree, module, text, contract, says):
+    plant(tree, module, text)
+    code, output = check(tree)
+    print(output[output.find("Broken contracts") :])  # -s shows what each case printed
+    assert code == 1, output
+    assert broken(output) == [NAMES[contract]], output
+    for line in says:
+        assert line in output, output
+
+
+def test_a_subpackage_is_one_member(tree):
+    """A module split into a package keeps its place: its modules are the member's."""
+    (tree / "somlab" / "outbox.py").rename(tree / "somlab" / "outbox_.py")
+    (tree / "somlab" / "outbox").mkdir()
+    (tree / "somlab" / "outbox_.py").rename(tree / "somlab" / "outbox" / "__init__.py")
+    plant(tree, "somlab.outbox.parts", "from somlab.config import RunConfig")
+    code, output = check(tree)
+    assert code == 0, output
+
+
+def test_the_viewer_reads_the_contracts_layers():
+    rows = layers.layers()
+    (contract,) = [c for c in contracts() if c["type"] == "layers"]
+    assert len(rows) == len(contract["layers"])
+    assert rows[-1] == (("somlab.cli",), True)  # top last
+    assert layers.layer_of("somlab.tracking.store", rows) == layers.layer_of(
+        "somlab.tracking", rows
+    )
+    assert layers.layer_of("somlab.games.coin", rows) < layers.layer_of("somlab.train", rows)
+    assert layers.layer_of("analysis.runs", rows) is None
+
+
+def test_the_viewer_prints_every_module(capsys):
+    assert layers.main([]) == 0
+    out = capsys.readouterr().out
+    for mod in ("somlab.cli", "somlab.tracking.store", "analysis.runs", "studies.ninf"):
+        assert f"\n{mod} " in out
