@@ -35,7 +35,8 @@ ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 
 from somlab.config import SCRIPTED_MODELS  # noqa: E402
-from somlab.reproduce import JOB, _job_study, finished_run_ids, plan  # noqa: E402
+from somlab.reproduce import JOB, finished_run_ids, plan  # noqa: E402
+from somlab.reproduce.worker import _job_study  # noqa: E402
 
 
 def log_schedule(episodes: int, batch: int, log_every: int, offset: int = 0) -> list[int]:

@@ -11,6 +11,7 @@ import optuna
 import pytest
 
 from somlab import queue, reproduce, tracking
+from somlab.reproduce import command, worker
 
 
 def coin_som(profile: str) -> list[reproduce.Job]:
@@ -23,7 +24,7 @@ def coin_som(profile: str) -> list[reproduce.Job]:
 def test_a_risen_budget_extends_the_finished_run_and_evaluates_it_again(somlab_home, monkeypatch):
     tracking.setup()
     storage = queue.default_storage()
-    study = reproduce._job_study(queue.open_storage(storage), "smoke")
+    study = worker._job_study(queue.open_storage(storage), "smoke")
     first = coin_som("smoke")
     assert first[0].episodes == 32
     reproduce.sync_queue(study, first)
@@ -37,7 +38,7 @@ def test_a_risen_budget_extends_the_finished_run_and_evaluates_it_again(somlab_h
     second = coin_som("smoke")
     assert second[0].episodes == 64
     # the dry run's view: neither job is complete at the new budget, half of one is played
-    assert reproduce._queue_state(storage, "smoke", second) == {}
+    assert command._queue_state(storage, "smoke", second) == {}
     assert reproduce.running_fractions("smoke", second) == {"coin/som/s0": pytest.approx(0.5)}
     assert reproduce.finished_run_ids(study, second) == {}
     state = reproduce.sync_queue(study, second)
@@ -75,5 +76,5 @@ def test_a_ticket_completed_before_budgets_were_recorded_reads_them_from_mlflow(
         value=0.0,
         user_attrs={reproduce.JOB: job.key, "run_id": run_id},
     )
-    assert reproduce._short(legacy, {job.key: job})
-    assert not reproduce._short(legacy, {job.key: dataclasses.replace(job, episodes=16)})
+    assert worker._short(legacy, {job.key: job})
+    assert not worker._short(legacy, {job.key: dataclasses.replace(job, episodes=16)})

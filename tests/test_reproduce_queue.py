@@ -12,6 +12,7 @@ import pytest
 from optuna.distributions import CategoricalDistribution
 
 from somlab import queue, reproduce
+from somlab.reproduce import worker
 
 
 def test_an_eval_queued_ahead_of_its_training_does_not_block_the_worker(somlab_home, monkeypatch):
@@ -23,19 +24,19 @@ def test_an_eval_queued_ahead_of_its_training_does_not_block_the_worker(somlab_h
     jobs = reproduce.plan("smoke")
     ev = next(j for j in jobs if j.kind == "eval" and j.game == "coin")
     train = next(j for j in jobs if j.key == ev.source)
-    monkeypatch.setattr(reproduce, "plan", lambda profile: [train, ev])
+    monkeypatch.setattr(worker, "plan", lambda profile: [train, ev])
     url = str(somlab_home / "optuna.journal")
-    study = reproduce._job_study(queue.open_storage(url), "smoke")
+    study = worker._job_study(queue.open_storage(url), "smoke")
     study.enqueue_trial({"job": ev.key}, user_attrs={"job": ev.key})  # the eval first
     reproduce.sync_queue(study, [train, ev])  # then its training, behind it
 
     result: dict[str, int] = {}
-    worker = threading.Thread(
+    thread = threading.Thread(
         target=lambda: result.update(ran=reproduce.work("smoke", url, 1, False)), daemon=True
     )
-    worker.start()
-    worker.join(timeout=120)
-    assert not worker.is_alive(), "the worker is stuck waiting for a queued training run"
+    thread.start()
+    thread.join(timeout=120)
+    assert not thread.is_alive(), "the worker is stuck waiting for a queued training run"
     assert result["ran"] == 2
     done = reproduce.finished_run_ids(study)
     assert set(done) == {train.key, ev.key}
@@ -53,10 +54,10 @@ def test_a_plan_that_grows_after_its_queue_started_runs_the_new_jobs(somlab_home
     first, second = [j for j in reproduce.plan("smoke") if j.model == "random"][:2]
     url = str(somlab_home / "optuna.journal")
     for jobs in ([first], [first, second]):
-        monkeypatch.setattr(reproduce, "plan", lambda profile, jobs=jobs: jobs)
-        reproduce.sync_queue(reproduce._job_study(queue.open_storage(url), "smoke"), jobs)
+        monkeypatch.setattr(worker, "plan", lambda profile, jobs=jobs: jobs)
+        reproduce.sync_queue(worker._job_study(queue.open_storage(url), "smoke"), jobs)
         assert reproduce.work("smoke", url, 1, False) == 1
-    study = reproduce._job_study(queue.open_storage(url), "smoke")
+    study = worker._job_study(queue.open_storage(url), "smoke")
     complete = study.get_trials(deepcopy=False, states=(TrialState.COMPLETE,))
     assert sorted(t.user_attrs["job"] for t in complete) == sorted([first.key, second.key])
 
@@ -74,21 +75,21 @@ def test_a_dead_workers_run_without_a_checkpoint_is_marked_killed_not_continued(
     client = MlflowClient(tracking.setup())
     client.set_tag(run.run_id, "somlab.pid", str(2**22 + 12345))  # its worker is gone
     run.abandon()  # this process lets go of it, as a killed worker's did
-    assert reproduce._unfinished_run(job, reproduce._job_runs(job)) is None
+    assert worker._unfinished_run(job, worker._job_runs(job)) is None
     assert client.get_run(run.run_id).info.status == "KILLED"
 
 
 @pytest.mark.parametrize("state", ["live worker", "dead worker"])
 def test_in_progress_only_for_a_live_worker(somlab_home, state):
     url = str(somlab_home / "optuna.journal")
-    study = reproduce._job_study(queue.open_storage(url), "unit")
+    study = worker._job_study(queue.open_storage(url), "unit")
     study.enqueue_trial({"job": "a"}, user_attrs={"job": "a"})
-    assert not reproduce._in_progress(study, "a")  # waiting in the queue
+    assert not worker._in_progress(study, "a")  # waiting in the queue
     trial = study.ask({"job": CategoricalDistribution(["a"])})
     trial.set_user_attr("host", socket.gethostname())
     trial.set_user_attr("pid", os.getpid() if state == "live worker" else 2**22 + 12345)
-    assert reproduce._in_progress(study, "a") == (state == "live worker")
-    assert not reproduce._in_progress(study, "b")
+    assert worker._in_progress(study, "a") == (state == "live worker")
+    assert not worker._in_progress(study, "b")
 
 
 def test_a_restart_puts_the_interrupted_jobs_at_the_front_of_the_queue(somlab_home):
@@ -98,7 +99,7 @@ def test_a_restart_puts_the_interrupted_jobs_at_the_front_of_the_queue(somlab_ho
 
     jobs = [reproduce.Job(key, "train", "coin", "nom") for key in ("a", "b", "c", "d")]
     url = str(somlab_home / "optuna.journal")
-    study = reproduce._job_study(queue.open_storage(url), "unit")
+    study = worker._job_study(queue.open_storage(url), "unit")
     reproduce.sync_queue(study, jobs)
     pick = {"job": CategoricalDistribution(sorted(j.key for j in jobs))}
     first = study.ask(pick)  # "a": stopped with the sitting, its worker marked it FAILED
@@ -119,7 +120,7 @@ def test_a_restart_puts_the_interrupted_jobs_at_the_front_of_the_queue(somlab_ho
 def test_a_restart_without_interrupted_jobs_keeps_the_queue(somlab_home):
     jobs = [reproduce.Job(key, "train", "coin", "nom") for key in ("a", "b")]
     url = str(somlab_home / "optuna.journal")
-    study = reproduce._job_study(queue.open_storage(url), "unit")
+    study = worker._job_study(queue.open_storage(url), "unit")
     reproduce.sync_queue(study, jobs)
     before = [t.number for t in study.get_trials(deepcopy=False)]
     reproduce.sync_queue(study, jobs)
@@ -224,7 +225,7 @@ def test_a_worker_started_after_a_stop_queues_the_stopped_job_again_once(somlab_
 
     jobs = [reproduce.Job(key, "train", "coin", "nom") for key in ("a", "b", "c")]
     url = str(somlab_home / "optuna.journal")
-    study = reproduce._job_study(queue.open_storage(url), "unit")
+    study = worker._job_study(queue.open_storage(url), "unit")
     reproduce.sync_queue(study, jobs)
     pick = {"job": CategoricalDistribution(sorted(j.key for j in jobs))}
     study.tell(study.ask(pick), state=TrialState.FAIL)  # "a", stopped with its sitting
@@ -234,7 +235,7 @@ def test_a_worker_started_after_a_stop_queues_the_stopped_job_again_once(somlab_
         threading.Thread(
             target=lambda: counts.append(
                 reproduce.sync_for_worker(
-                    reproduce._job_study(queue.open_storage(url), "unit"), jobs, url
+                    worker._job_study(queue.open_storage(url), "unit"), jobs, url
                 )
             )
         )
@@ -258,9 +259,9 @@ def test_a_second_ticket_of_a_finished_job_runs_nothing(somlab_home, monkeypatch
     from somlab import tracking
 
     job = next(j for j in reproduce.plan("smoke") if j.model == "random")
-    monkeypatch.setattr(reproduce, "plan", lambda profile: [job])
+    monkeypatch.setattr(worker, "plan", lambda profile: [job])
     url = str(somlab_home / "optuna.journal")
-    study = reproduce._job_study(queue.open_storage(url), "smoke")
+    study = worker._job_study(queue.open_storage(url), "smoke")
     reproduce.sync_queue(study, [job])
     study.enqueue_trial({"job": job.key}, user_attrs={"job": job.key})
     assert reproduce.work("smoke", url, 1, False) == 2

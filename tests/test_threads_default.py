@@ -9,6 +9,7 @@ from mlflow.tracking import MlflowClient
 
 from somlab import queue, reproduce, tracking
 from somlab.config import DEFAULT_THREADS, RunConfig, on_threads
+from somlab.reproduce import worker
 from somlab.train import Trainer
 
 
@@ -39,13 +40,13 @@ def test_a_workers_threads_are_its_runs_logged_threads(somlab_home, monkeypatch)
     default, nor the run's under the worker's."""
     before = torch.get_num_threads()
     job = next(j for j in reproduce.plan("smoke") if j.kind == "train" and j.model == "nom")
-    monkeypatch.setattr(reproduce, "plan", lambda profile: [job])
+    monkeypatch.setattr(worker, "plan", lambda profile: [job])
     url = str(somlab_home / "optuna.journal")
-    job_study = reproduce._job_study
+    job_study = worker._job_study
     try:
         for threads, logged in ((2, "2"), (None, "1")):
             study = job_study(queue.open_storage(url), f"smoke-{threads}")
-            monkeypatch.setattr(reproduce, "_job_study", lambda storage, profile, s=study: s)
+            monkeypatch.setattr(worker, "_job_study", lambda storage, profile, s=study: s)
             reproduce.sync_queue(study, [job])
             assert reproduce.work("smoke", url, threads, False) == 1
             run_id = reproduce.finished_run_ids(study)[job.key]
