@@ -22,6 +22,8 @@ def coin_som(profile: str) -> list[reproduce.Job]:
 
 @pytest.mark.slow
 def test_a_risen_budget_extends_the_finished_run_and_evaluates_it_again(somlab_home, monkeypatch):
+    # the worker's plan is these two jobs (a worker syncs its whole plan as it starts)
+    monkeypatch.setattr(worker, "plan", coin_som)
     tracking.setup()
     storage = queue.default_storage()
     study = worker._job_study(queue.open_storage(storage), "smoke")
