@@ -68,7 +68,7 @@ COINCIDE = 0.2
 apart (the paper: both at about 2M episodes)."""
 BASELINES = ("nom", "ipp", "spp")
 ABLATION = "paper-frame-timing"
-"""The ablation of somlab/reproduce.py's ``ABLATIONS``: SOM and NOM on Coin with
+"""The ablation of ``somlab.reproduce.ABLATIONS``: SOM and NOM on Coin with
 ``game_options.frame=absolute`` and ``game_options.coin_reward_timing=end``."""
 STILL_MOVING = 0.05
 """A curve that decides a claim "still moves" when, over the last 20% of its training, its
