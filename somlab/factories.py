@@ -18,7 +18,10 @@ from somlab.games import make
 from somlab.games.base import TurnBasedGame
 from somlab.games.scripted import Player, scripted_action
 from somlab.models.agents import Agent
-from somlab.rollout import SCRIPTED_ID
+
+SCRIPTED_ID = -1
+"""The agent id (``agent_ids``, ``Rollout.agent_ids``) of a slot that a scripted player plays:
+no agent acts, infers or learns there (:func:`draw_agent_ids`, :func:`scripted_opponent`)."""
 
 
 class NetworkDims(NamedTuple):
@@ -93,10 +96,22 @@ def has_scripted_opponent(config: RunConfig) -> bool:
 
 def scripted_opponent(config: RunConfig) -> Player | None:
     """The scripted player of slot 1 where a learned model faces one (it plays as agent id
-    :data:`~somlab.rollout.SCRIPTED_ID`), else None."""
+    :data:`SCRIPTED_ID`), else None."""
     if not has_scripted_opponent(config):
         return None
     return partial(scripted_action, config.opponent_model)
+
+
+def player_kind(config: RunConfig, kinds: list[str], agent_id: int) -> str:
+    """The model that plays as ``agent_id`` (an entry of ``agent_ids``): ``kinds[agent_id]``
+    for an agent of the run (``kinds``, one per agent), the scripted opponent's name
+    (``config.opponent_model``, e.g. "doubled-first") for :data:`SCRIPTED_ID`, which indexes
+    no agent (``kinds[-1]`` would be the last agent's)."""
+    if agent_id == SCRIPTED_ID:
+        return config.opponent_model
+    if not 0 <= agent_id < len(kinds):
+        raise IndexError(f"agent id {agent_id} of a run with {len(kinds)} agents")
+    return kinds[agent_id]
 
 
 def learner_kinds(config: RunConfig) -> list[str]:
@@ -114,7 +129,7 @@ def learner_kinds(config: RunConfig) -> list[str]:
 def draw_agent_ids(
     config: RunConfig, batch: int, generator: torch.Generator, device: torch.device
 ) -> torch.Tensor:
-    """``[B, 2]`` learner of each slot (:data:`~somlab.rollout.SCRIPTED_ID` for a scripted
+    """``[B, 2]`` learner of each slot (:data:`SCRIPTED_ID` for a scripted
     opponent); Door draws two distinct pool members per episode."""
     if config.game != "door":
         second = SCRIPTED_ID if has_scripted_opponent(config) else 1

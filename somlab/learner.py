@@ -21,7 +21,9 @@ import torch
 from torch.nn.utils.rnn import pad_sequence
 
 from somlab.backend import Backend, OptimizerStates
+from somlab.backend.records import Rollout, Sequences, slot_sequences
 from somlab.config import RunConfig
+from somlab.factories import SCRIPTED_ID
 from somlab.losses import actor_critic_loss, advantages, draw_minibatches, model_outputs
 from somlab.models.agents import Agent
 from somlab.models.pool import (
@@ -35,7 +37,7 @@ from somlab.models.pool import (
 )
 from somlab.models.sparse import as_sparse, cat_observations, take_columns
 from somlab.optim import StackedAdam
-from somlab.rollout import SCRIPTED_ID, Rollout, Sequences, play_batch, slot_sequences
+from somlab.rollout import play_batch
 
 
 class Minibatch(NamedTuple):
@@ -71,7 +73,7 @@ def pool_sequences(
     """The own-turn sequences of the agents ``members`` (their indices in ``ro.agent_ids``),
     padded: every field ``[K, P, N, ...]`` (N = most sequences of any member; padding columns
     invalid), and the number of sequences of each member ``[P]``. Member p's columns are
-    those of :func:`~somlab.rollout.learner_sequences` for it, in the same order."""
+    those of :func:`~somlab.backend.records.learner_sequences` for it, in the same order."""
     per_slot = [slot_sequences(ro, slot, num_goals, sparse=True) for slot in (0, 1)]
     fields = []
     for a, b in zip(*per_slot, strict=True):
@@ -275,7 +277,7 @@ def update_learners(
     return dict(stats)
 
 
-class PooledBackend(Backend):
+class PooledBackend(Backend, name="pooled"):
     """``train.backend = "pooled"``: the agents of one kind act, infer and learn together on
     stacked weights (:func:`somlab.rollout.play_batch`, :func:`update_learners`)."""
 

@@ -2,9 +2,9 @@
 
 Policy gradient (A2C) or the clipped PPO surrogate, value loss 0.5, entropy 0.01, plus
 IPP/SPP's action-prediction cross-entropy, over own-turn sequences ``[K, N]``
-(:class:`~somlab.rollout.Sequences`). Every term is a masked mean over the valid turns:
-over all of them for one learner (the reference backend, :mod:`somlab.reference`), or one
-mean per agent with ``dim=(0, 2)`` over a pool's ``[K, P, N]`` sequences (the pooled
+(:class:`~somlab.backend.records.Sequences`). Every term is a masked mean over the valid
+turns: over all of them for one learner (the reference backend, :mod:`somlab.reference`),
+or one mean per agent with ``dim=(0, 2)`` over a pool's ``[K, P, N]`` sequences (the pooled
 backend, :mod:`somlab.learner`). :func:`draw_minibatches` is the update's plan of minibatches,
 drawn the same way by both.
 """
@@ -16,9 +16,9 @@ from collections.abc import Callable
 import torch
 import torch.nn.functional as F
 
+from somlab.backend.records import Sequences
 from somlab.config import RunConfig
 from somlab.models.network import NetOutput
-from somlab.rollout import Sequences
 
 
 def gae(

@@ -10,10 +10,10 @@ from typing import Any
 import torch
 from torch.optim.adam import adam
 
+from somlab.backend import make_optimizer
 from somlab.config import RunConfig
 from somlab.models.agents import Agent
 from somlab.models.pool import unstack
-from somlab.reference import make_optimizer
 
 
 class StackedAdam:

@@ -13,14 +13,17 @@ After the batch, each learner takes its update on its own turns with its own
 This is the method as the paper writes it, and the place to change it. The default
 ``"pooled"`` backend (:func:`somlab.rollout.play_batch`, :class:`somlab.learner.PooledBackend`)
 computes the same numbers with the agents of one kind stacked; tests/test_backends.py checks
-the two against each other through the interface both offer (:class:`ReferenceBackend`).
+the two against each other through the interface both offer (:class:`ReferenceBackend`,
+:class:`somlab.backend.Backend`). What both play with and record (the settings, the
+:class:`~somlab.backend.records.Rollout`, the parts of a step they play alike) is
+:mod:`somlab.backend.records`; this module imports nothing of the pooled backend.
 
 Random numbers are drawn as the pooled backend draws them, so that one seed gives one run
 on either: per step, one ``multinomial`` over the batch for the actions, then one
 ``[num_steps, N, K]`` uniform draw over the N rows whose observer is a SOM agent (each
 observer takes its rows; none for exact inference); per update, each learner's
 minibatches, learner by learner. A slot played by a scripted player (agent id
-:data:`~somlab.rollout.SCRIPTED_ID`) takes its move from it, drawn after the actions; an
+:data:`~somlab.factories.SCRIPTED_ID`) takes its move from it, drawn after the actions; an
 agent the trainer freezes (``frozen``: Recipe's opponent with ``train.opponent_learns``
 false) plays and takes no update.
 """
@@ -30,13 +33,28 @@ from __future__ import annotations
 import math
 from collections import defaultdict
 from collections.abc import Callable
-from typing import Any, NamedTuple
+from typing import Any
 
 import torch
 import torch.nn.functional as F
 
-from somlab.backend import Backend, OptimizerStates
+from somlab.backend import Backend, OptimizerStates, make_optimizer
+from somlab.backend.records import (
+    InferenceSettings,
+    Rollout,
+    Sequences,
+    StepRecord,
+    initial_estimate,
+    learner_sequences,
+    prediction_accuracy,
+    scripted_move,
+    scripted_rows,
+    som_goal_input,
+    step_record,
+    wrong_goals,
+)
 from somlab.config import RunConfig
+from somlab.factories import SCRIPTED_ID
 from somlab.games.base import TurnBasedGame
 from somlab.games.scripted import Player
 from somlab.losses import actor_critic_loss, advantages, draw_minibatches, model_outputs
@@ -48,37 +66,8 @@ from somlab.models.inference import (
     update_log_posterior,
 )
 from somlab.models.network import LSTMState
-from somlab.rollout import (
-    SCRIPTED_ID,
-    InferenceSettings,
-    Rollout,
-    Sequences,
-    initial_estimate,
-    learner_sequences,
-    prediction_accuracy,
-    scripted_move,
-    scripted_rows,
-    som_goal_input,
-    wrong_goals,
-)
 
 # ----------------------------------------------------------------------------- rollout
-
-
-class StepRecord(NamedTuple):
-    """What one step of :func:`play_batch` knew, for an optional recorder (the episode
-    replays of :mod:`somlab.replay`); all shapes ``[B, ...]``, read after the move."""
-
-    t: int
-    game: TurnBasedGame  # the state after the move of step t
-    acting: torch.Tensor  # [B] the slot that moved
-    actions: torch.Tensor  # [B] its action
-    live: torch.Tensor  # [B] bool: the episode was running at this step
-    policy: torch.Tensor  # [B, A] the mover's action distribution
-    predicted: torch.Tensor  # [B, A] IPP/SPP: the mover's predicted distribution of the
-    # other's next action; NaN in rows of other kinds
-    estimate_logits: torch.Tensor  # [B, 2, K] each slot's z̃_other after this step's inference
-    # (exact inference: the log-posterior; softmax of either is the belief shown)
 
 
 @torch.no_grad()
@@ -94,7 +83,7 @@ def play_batch(
 ) -> Rollout:
     """Plays B episodes of ``game`` (reset here) with ``agents``; ``agent_ids`` ``[B, 2]``
     maps each episode's slots to agents, or to the ``scripted`` player where it is
-    :data:`~somlab.rollout.SCRIPTED_ID`. The same signature and :class:`Rollout` as
+    :data:`~somlab.factories.SCRIPTED_ID`. The same signature and :class:`Rollout` as
     :func:`somlab.rollout.play_batch` (observations recorded dense, ``ro.obs``).
     ``recorder``, if given, sees a :class:`StepRecord` after every step (it draws no
     random numbers and changes nothing of the rollout)."""
@@ -180,6 +169,7 @@ def play_batch(
             actions = torch.multinomial(probs, 1, generator=generator).squeeze(1)
         ro.logp[t] = F.log_softmax(logits, -1).gather(1, actions[:, None]).squeeze(1)
         ro.values[t] = values
+        mover = None  # the rows a scripted player moves
         if by_script is not None:  # the scripted player's move where it is the mover
             actions, mover = scripted_move(game, by_script, scripted, actions, generator)
             ro.logp[t, mover] = 0.0
@@ -237,8 +227,7 @@ def play_batch(
         ro.step_valid[t] = live
         ro.rewards[t] = game.step(actions).rewards
         if recorder is not None:
-            policy, predicted = F.softmax(logits, -1), F.softmax(pred_logits, -1)
-            recorder(StepRecord(t, game, acting, actions, live, policy, predicted, z_est.clone()))
+            recorder(step_record(t, game, acting, actions, live, logits, pred_logits, z_est, mover))
 
     ro.z_other_in = {s: z_other_in[s] for s in z_other_slots}
     ro.pred_correct = prediction_accuracy(ro, pred_next)
@@ -248,19 +237,6 @@ def play_batch(
 
 
 # ----------------------------------------------------------------------------- update
-
-
-def make_optimizer(agent: Agent, config: RunConfig) -> torch.optim.Optimizer:
-    """The agent's Adam (``train.lr``, betas, eps, L2 weight decay); its state dict is the
-    checkpoint format of both backends."""
-    tc = config.train
-    return torch.optim.Adam(
-        agent.parameters(),
-        lr=tc.lr,
-        betas=(tc.adam_beta1, tc.adam_beta2),
-        eps=tc.adam_eps,
-        weight_decay=tc.weight_decay,
-    )
 
 
 def agent_outputs(agent: Agent, seq: Sequences, detach_opponent: bool = True):
@@ -305,7 +281,7 @@ def update_agent(
 # ----------------------------------------------------------------------------- backend
 
 
-class ReferenceBackend(Backend):
+class ReferenceBackend(Backend, name="reference"):
     """:func:`play_batch`, then :func:`update_agent` for every learner in turn, each with
     its own ``torch.optim.Adam`` (``optimizer_states``: one ``state_dict`` per agent, None
     for a fresh one). The trainer's interface, :class:`somlab.backend.Backend`."""

@@ -25,7 +25,12 @@ from typing import Any
 
 import torch
 
-from somlab.backend import Backend, OptimizerStates
+# the backends ``train.backend`` may name, each entered in somlab.backend.BACKENDS as its
+# class is defined
+import somlab.learner  # noqa: F401
+import somlab.reference  # noqa: F401
+from somlab.backend import Backend, make_backend
+from somlab.backend.records import InferenceSettings, Rollout
 from somlab.config import RunConfig
 from somlab.factories import (
     NetworkDims,
@@ -37,31 +42,10 @@ from somlab.factories import (
     make_generator,
 )
 from somlab.games.base import TurnBasedGame
-from somlab.learner import PooledBackend
 from somlab.metrics import batch_metrics
-from somlab.models.agents import Agent
-from somlab.reference import ReferenceBackend
-from somlab.rollout import InferenceSettings, Rollout
 from somlab.stop import StopRequest
 
 # ----------------------------------------------------------------------------- backends
-
-
-BACKENDS: dict[str, Callable[..., Backend]] = {
-    "pooled": PooledBackend,
-    "reference": ReferenceBackend,
-}
-
-
-def make_backend(
-    agents: list[Agent],
-    config: RunConfig,
-    optimizer_states: OptimizerStates | None = None,
-    frozen: Collection[int] = (),
-) -> Backend:
-    """The backend ``train.backend`` names, for ``agents``, of which ``frozen`` (indices)
-    play without learning."""
-    return BACKENDS[config.train.backend](agents, config, optimizer_states, frozen)
 
 
 def play_training_batch(

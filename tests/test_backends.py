@@ -19,13 +19,13 @@ import json
 import pytest
 import torch
 
+from somlab.backend.records import InferenceSettings, Rollout
 from somlab.config import ConfigError, GameConfig, RunConfig, apply_overrides
 from somlab.factories import draw_agent_ids
 from somlab.games import make
 from somlab.learner import PooledBackend
 from somlab.models.agents import MODEL_KINDS
 from somlab.reference import ReferenceBackend
-from somlab.rollout import InferenceSettings, Rollout
 from somlab.train import Trainer
 from tests.models import single_thread  # noqa: F401 (autouse fixture)
 from tests.models.test_pool import close, game_dims, gen, make_agents, rollout_for, tiny_config
@@ -53,7 +53,7 @@ PLAY_CASES = [("door", [k] * 5) for k in MODEL_KINDS] + [
 )
 def test_play_gives_the_same_batch(game_name: str, kinds: list[str]):
     B = 16
-    settings = InferenceSettings(num_steps=3, lr=0.5, temperature=1.0)
+    settings = InferenceSettings.of(num_steps=3, lr=0.5, temperature=1.0)
     agents = make_agents(kinds, game_dims(game_name), seed=13)
 
     def fresh_game():

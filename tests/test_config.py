@@ -7,6 +7,7 @@ import json
 
 import pytest
 
+from somlab.backend.records import InferenceSettings
 from somlab.config import (
     GAME_NAMES,
     LEARNED_MODELS,
@@ -15,7 +16,6 @@ from somlab.config import (
     RunConfig,
     apply_overrides,
 )
-from somlab.rollout import InferenceSettings
 
 SECTIONS = ("game_options", "net", "inference", "train")
 

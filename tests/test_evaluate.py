@@ -6,9 +6,9 @@ from __future__ import annotations
 
 import torch
 
+from somlab.backend.records import Rollout
 from somlab.evaluate import door_mechanism, keep_states, policy_inputs, recipe_mechanism
 from somlab.games import make
-from somlab.rollout import Rollout
 
 SUN, STAR, MOON, LIGHTNING = range(4)
 

@@ -15,14 +15,15 @@ import pytest
 import torch
 from mlflow.tracking import MlflowClient
 
+from somlab.backend.records import InferenceSettings
 from somlab.config import ConfigError, RunConfig, apply_overrides
-from somlab.factories import draw_agent_ids, learner_kinds, scripted_opponent
+from somlab.factories import SCRIPTED_ID, draw_agent_ids, learner_kinds, scripted_opponent
 from somlab.games import make
 from somlab.games.scripted import scripted_action
 from somlab.learner import PooledBackend
 from somlab.metrics import batch_metrics
 from somlab.reference import ReferenceBackend
-from somlab.rollout import SCRIPTED_ID, InferenceSettings, play_batch
+from somlab.rollout import play_batch
 from somlab.train import Trainer
 from tests.cli_helpers import assert_one_line_error, main_exit
 from tests.models import single_thread  # noqa: F401 (autouse fixture)
@@ -180,7 +181,7 @@ def test_a_scripted_opponent_plays_its_script(play, kind):
     pick = game.action_names.index("pick")
     agents = make_agents([kind], game_dims("recipe"), seed=5)
     ids = torch.tensor([[0, SCRIPTED_ID]] * 8)
-    settings = InferenceSettings(num_steps=2, lr=0.5)
+    settings = InferenceSettings.of(num_steps=2, lr=0.5)
     ro = play(game, agents, ids, torch.Generator().manual_seed(1), settings, scripted=always(pick))
     scripted_turn = (ro.acting == 1) & ro.step_valid
     assert bool(scripted_turn.any()) and bool(((ro.acting == 0) & ro.step_valid).any())
@@ -210,7 +211,7 @@ def test_doubled_first_plays_as_in_play_scripted(play):
         agents,
         ids,
         torch.Generator().manual_seed(2),
-        InferenceSettings(num_steps=2, lr=0.5),
+        InferenceSettings.of(num_steps=2, lr=0.5),
         scripted=recording("doubled-first", calls),
     )
     assert len(calls) == game.max_steps
@@ -227,7 +228,7 @@ def test_a_scripted_slot_without_a_player_is_refused():
     agents = make_agents(["nom"], game_dims("recipe"), seed=0)
     ids = torch.tensor([[0, SCRIPTED_ID]] * 4)
     with pytest.raises(ValueError, match="no scripted player"):
-        play_batch(game, agents, ids, torch.Generator(), InferenceSettings())
+        play_batch(game, agents, ids, torch.Generator(), InferenceSettings.of())
 
 
 @pytest.mark.parametrize("kind", ["som", "tog"])
@@ -240,7 +241,7 @@ def test_both_backends_play_a_scripted_opponent_alike(kind):
         b = backend([copy.deepcopy(a) for a in agents], config)
         game = make("recipe", batch_size=16, seed=9)
         ids = draw_agent_ids(config, 16, torch.Generator(), torch.device("cpu"))
-        settings = InferenceSettings(num_steps=3, lr=0.5)
+        settings = InferenceSettings.of(num_steps=3, lr=0.5)
         rollouts.append(b.play(game, ids, torch.Generator().manual_seed(4), settings))
     pooled, reference = rollouts
     assert torch.equal(pooled.actions, reference.actions)

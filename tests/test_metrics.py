@@ -7,8 +7,8 @@ import math
 import pytest
 import torch
 
+from somlab.backend.records import Rollout
 from somlab.metrics import batch_metrics, inference_outcome, som_slots
-from somlab.rollout import Rollout
 from tests.models import single_thread  # noqa: F401 (autouse fixture)
 
 T = 8

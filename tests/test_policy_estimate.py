@@ -8,15 +8,11 @@ import pytest
 import torch
 import torch.nn.functional as F
 
+from somlab.backend.records import InferenceSettings, som_goal_input, wrong_goals
+from somlab.config import POLICY_ESTIMATES
 from somlab.games import make
 from somlab.reference import play_batch as reference_play
-from somlab.rollout import (
-    POLICY_ESTIMATES,
-    InferenceSettings,
-    play_batch,
-    som_goal_input,
-    wrong_goals,
-)
+from somlab.rollout import play_batch
 from tests.models import single_thread  # noqa: F401 (autouse fixture)
 from tests.models.test_pool import game_dims, gen, make_agents
 
@@ -37,7 +33,7 @@ def test_each_option_feeds_its_input_on_a_hand_built_case():
     assert torch.equal(start, torch.full((2, 3), 1 / 3))
     assert torch.equal(som_goal_input("inferred", estimate, true, wrong, True), fed["inferred"])
     with pytest.raises(ValueError, match="policy_estimate must be one of"):
-        InferenceSettings(policy_estimate="oracle")
+        InferenceSettings.of(policy_estimate="oracle")
 
 
 def test_wrong_goals_are_goals_the_other_could_hold_and_does_not():
@@ -62,7 +58,7 @@ def test_wrong_goals_are_goals_the_other_could_hold_and_does_not():
 def test_a_played_batch_feeds_each_option(mode, play):
     B, K = 12, 3
     agents = make_agents(["som", "som"], game_dims("coin"), seed=3)
-    settings = InferenceSettings(num_steps=2, lr=0.5, policy_estimate=mode)
+    settings = InferenceSettings.of(num_steps=2, lr=0.5, policy_estimate=mode)
     game = make("coin", batch_size=B, seed=4)
     ro = play(game, agents, torch.tensor([[0, 1]] * B), gen(5), settings)
     other = F.one_hot(ro.goals.flip(1), K).float()  # [B, 2, K] the other's goal per slot
@@ -92,13 +88,17 @@ def test_the_default_is_the_papers_input_bit_for_bit():
     agents = make_agents(["som", "som"], game_dims("coin"), seed=3)
     ids = torch.tensor([[0, 1]] * 8)
     default = play_batch(
-        make("coin", batch_size=8, seed=4), agents, ids, gen(5), InferenceSettings(2, 0.5)
+        make("coin", batch_size=8, seed=4),
+        agents,
+        ids,
+        gen(5),
+        InferenceSettings.of(num_steps=2, lr=0.5),
     )
-    named = InferenceSettings(2, 0.5, policy_estimate="inferred")
+    named = InferenceSettings.of(num_steps=2, lr=0.5, policy_estimate="inferred")
     again = play_batch(make("coin", batch_size=8, seed=4), agents, ids, gen(5), named)
     assert torch.equal(default.actions, again.actions) and torch.equal(
         default.estimate, again.estimate
     )
-    other = InferenceSettings(2, 0.5, policy_estimate="true")
+    other = InferenceSettings.of(num_steps=2, lr=0.5, policy_estimate="true")
     ablated = play_batch(make("coin", batch_size=8, seed=4), agents, ids, gen(5), other)
     assert not torch.equal(default.z_other_in[0], ablated.z_other_in[0])

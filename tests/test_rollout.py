@@ -1,18 +1,22 @@
-"""Playing batches (somlab.rollout.play_batch), per-slot sequences and Door's agent draws."""
+"""Playing batches (somlab.rollout.play_batch), per-slot sequences
+(somlab.backend.records) and Door's agent draws."""
 
 from __future__ import annotations
+
+import dataclasses
 
 import pytest
 import torch
 import torch.nn.functional as F
 
+from somlab.backend.records import InferenceSettings, Rollout, learner_sequences, slot_sequences
 from somlab.config import GameConfig, RunConfig
 from somlab.factories import draw_agent_ids
 from somlab.games import DoorGame, make
 from somlab.metrics import inference_outcome
 from somlab.models.agents import MODEL_KINDS, Agent
 from somlab.models.inference import advance_other_state, infer_other_goal
-from somlab.rollout import InferenceSettings, Rollout, learner_sequences, play_batch, slot_sequences
+from somlab.rollout import play_batch
 from tests.models import single_thread  # noqa: F401 (autouse fixture)
 from tests.models.test_inference import goal_driven_net
 
@@ -32,7 +36,7 @@ def fixed_ids(B: int) -> torch.Tensor:
     return torch.tensor([0, 1]).expand(B, 2).contiguous()
 
 
-FAST = InferenceSettings(num_steps=2, lr=0.1, temperature=1.0)
+FAST = InferenceSettings.of(num_steps=2, lr=0.1, temperature=1.0)
 
 
 # --------------------------------------------------------------------------- play_batch
@@ -131,7 +135,7 @@ def test_zero_inference_steps_keep_the_uniform_initial_estimate():
         agents_for(game, ["som", "som"]),
         fixed_ids(B),
         gen(4),
-        InferenceSettings(num_steps=0),
+        dataclasses.replace(InferenceSettings.of(), num_steps=0),
     )
     # a uniform estimate (1/K everywhere) has argmax 0 at every step
     assert (ro.estimate == 0).all()
@@ -142,7 +146,7 @@ def test_zero_inference_steps_keep_the_uniform_initial_estimate():
 def test_play_batch_som_inference_equals_manual_replay():
     """Greedy play (the generator then feeds inference only), replayed step by step."""
     B, steps, lr = 6, 3, 1.0
-    settings = InferenceSettings(num_steps=steps, lr=lr, temperature=1.0)
+    settings = InferenceSettings.of(num_steps=steps, lr=lr, temperature=1.0)
     game = make("coin", batch_size=B, seed=6)
     agents = agents_for(game, ["som", "nom"], seed=1)
     noise = gen(12)
@@ -212,7 +216,7 @@ def test_som_agents_with_a_goal_driven_network_infer_each_others_goals():
     ref = goal_driven_net(game.num_goals, game.num_actions, H, obs_dim=game.obs_dim)
     for a in agents:
         a.net.load_state_dict(ref.state_dict())
-    ro = play_batch(game, agents, fixed_ids(B), gen(8), InferenceSettings(num_steps=10))
+    ro = play_batch(game, agents, fixed_ids(B), gen(8), InferenceSettings.of(num_steps=10))
     for slot in (0, 1):
         has, inferred, t_inf = inference_outcome(ro, slot)
         assert has.all() and inferred.all()

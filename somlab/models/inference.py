@@ -58,8 +58,8 @@ def infer_other_goal(
     saved_state: LSTMState,
     actions: torch.Tensor,
     uniforms: torch.Tensor,
-    lr: float = 0.1,
-    temperature: float = 1.0,
+    lr: float,
+    temperature: float,
     live: torch.Tensor | None = None,
 ) -> torch.Tensor:
     """The estimate logits ``[N, K]`` after one SGD iteration per slice of ``uniforms``.
@@ -68,7 +68,9 @@ def infer_other_goal(
     ``[N]`` (with the other as "self"); z_self ``[N, K]`` the inferring agent's own goal
     (second goal slot of f_other); z_logits ``[N, K]`` the current estimate; saved_state the
     recurrent state of f_other before this step, the same for every iteration; uniforms
-    ``[num_steps, N, K]`` each iteration's noise; live ``[N]`` float mask (0 = frozen row).
+    ``[num_steps, N, K]`` each iteration's noise; lr and temperature SGD's step and the
+    Gumbel-softmax τ (a run's :class:`~somlab.config.InferenceConfig`: paper 0.1 and 1.0);
+    live ``[N]`` float mask (0 = frozen row).
     Works under ``torch.no_grad()`` too (the acting loop's): the gradient is enabled here.
     """
     z = z_logits.detach().clone()

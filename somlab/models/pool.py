@@ -502,9 +502,9 @@ def infer_and_advance(
     z_logits: torch.Tensor,
     saved_state: LSTMState,
     actions: torch.Tensor,
-    num_steps: int = 10,
-    lr: float = 0.1,
-    temperature: float = 1.0,
+    num_steps: int,
+    lr: float,
+    temperature: float,
     generator: torch.Generator | None = None,
     live: torch.Tensor | None = None,
     compiled: bool = False,
@@ -513,12 +513,14 @@ def infer_and_advance(
     and ``f_other``'s next state (one step on with ``onehot(argmax)`` of it).
 
     The inputs are those of :func:`~somlab.models.inference.infer_other_goal`, ``[N, ...]``
-    in row order; row n uses the weights of agent ``groups`` puts it with. The loss is a sum
-    over rows and the padding rows feed no loss, so each row's estimate receives exactly its
-    own gradient. The Gumbel noise is one ``[num_steps, N, K]`` uniform draw from
-    ``generator`` in row order (on the CPU the same numbers as one ``[N, K]`` draw per
-    iteration). Each iteration is :func:`~somlab.models.kernels.inference_iteration`
-    (the gradient written out by hand), as a ``torch.compile`` kernel with ``compiled``.
+    in row order (``num_steps``, ``lr`` and ``temperature`` a run's
+    :class:`~somlab.config.InferenceConfig`, resolved); row n uses the weights of agent
+    ``groups`` puts it with. The loss is a sum over rows and the padding rows feed no loss,
+    so each row's estimate receives exactly its own gradient. The Gumbel noise is one
+    ``[num_steps, N, K]`` uniform draw from ``generator`` in row order (on the CPU the same
+    numbers as one ``[N, K]`` draw per iteration). Each iteration is
+    :func:`~somlab.models.kernels.inference_iteration` (the gradient written out by hand),
+    as a ``torch.compile`` kernel with ``compiled``.
     """
     w_obs, w_goal_a, w_goal_b = (w.detach() for w in net.input_blocks())
     with torch.no_grad():

@@ -22,6 +22,7 @@ import pytest
 import torch
 import torch.nn.functional as F
 
+from somlab.backend.records import InferenceSettings, Rollout, StepRecord, initial_estimate
 from somlab.config import ConfigError, GameConfig, RunConfig, apply_overrides
 from somlab.factories import draw_agent_ids
 from somlab.games import make
@@ -32,9 +33,9 @@ from somlab.models.inference import goal_log_likelihoods, update_log_posterior
 from somlab.models.network import LSTMState
 from somlab.models.pool import group_rows, stack_agents
 from somlab.models.sparse import sparse_rows
-from somlab.reference import ReferenceBackend, StepRecord
+from somlab.reference import ReferenceBackend
 from somlab.reference import play_batch as reference_play_batch
-from somlab.rollout import InferenceSettings, Rollout, exact_estimates, initial_estimate
+from somlab.rollout import exact_estimates
 from tests.models import single_thread  # noqa: F401 (autouse fixture)
 from tests.models.test_pool import make_agents as noisy_agents
 from tests.test_backends import short_run as backend_run
@@ -42,7 +43,7 @@ from tests.test_backends import train
 from tests.test_rollout import DoorAtTheDoor
 
 H = 16
-EXACT = InferenceSettings(method="exact")
+EXACT = InferenceSettings.of(method="exact")
 
 
 def gen(seed: int) -> torch.Generator:
@@ -202,7 +203,7 @@ def test_both_backends_play_the_same_exact_batch(game_name: str, kinds: list[str
     for s, z in ro.z_other_in.items():
         assert torch.equal(z, ref.z_other_in[s])
     # the method switched: SGD's estimates from the same seed are not these
-    sgd = pooled.play(fresh_game(game_name, B), ids, gen(16), InferenceSettings(num_steps=3))
+    sgd = pooled.play(fresh_game(game_name, B), ids, gen(16), InferenceSettings.of(num_steps=3))
     assert not torch.equal(sgd.estimate, ro.estimate)
 
 
@@ -257,7 +258,7 @@ def test_exact_estimates_replay_the_exact_method_on_a_played_batch(game_name, ki
     ro = pooled.play(game, ids, gen(34), EXACT)
     assert torch.equal(exact_estimates(ro, agents, K), ro.estimate)
 
-    sgd = pooled.play(fresh_game(game_name, B, seed=35), ids, gen(36), InferenceSettings())
+    sgd = pooled.play(fresh_game(game_name, B, seed=35), ids, gen(36), InferenceSettings.of())
     scored = exact_estimates(sgd, agents, K)
     assert not torch.equal(scored, sgd.estimate)
     obs = sgd.dense_obs()
@@ -278,7 +279,7 @@ def test_distinct_goals_never_estimate_the_own_goal():
     config = RunConfig(game="coin")
     ids = draw_agent_ids(config, B, gen(42), torch.device("cpu"))
     game = fresh_game("coin", B, seed=43)
-    ro = PooledBackend(agents, config).play(game, ids, gen(44), InferenceSettings())
+    ro = PooledBackend(agents, config).play(game, ids, gen(44), InferenceSettings.of())
     est = exact_estimates(ro, agents, 3, distinct_goals=True)
     observer = 1 - ro.acting
     own = ro.goals.gather(1, observer.T).T  # [T, B] the observer's own goal
@@ -286,7 +287,7 @@ def test_distinct_goals_never_estimate_the_own_goal():
 
 
 def test_initial_estimate_is_flat_and_picks_the_first_goal():
-    for settings in (InferenceSettings(), EXACT):
+    for settings in (InferenceSettings.of(), EXACT):
         z = initial_estimate(3, 4, settings, "cpu")
         assert z.shape == (3, 2, 4)
         torch.testing.assert_close(F.softmax(z, -1), torch.full((3, 2, 4), 0.25))

@@ -12,11 +12,13 @@ import pytest
 import torch
 import torch.nn.functional as F
 
+from somlab.config import InferenceConfig
 from somlab.models.inference import advance_other_state, gumbel_softmax, infer_other_goal
 from somlab.models.network import LSTMState, PolicyNetwork
 from tests.models import single_thread  # noqa: F401 (autouse fixture)
 
 D, K, A, H = 12, 3, 5, 6
+LR, TAU = InferenceConfig().lr, InferenceConfig().temperature  # the paper's 0.1 and 1.0
 
 
 # --------------------------------------------------------------------------- helpers
@@ -114,7 +116,7 @@ def test_inference_recovers_the_goal_of_a_goal_driven_actor(num_goals: int, num_
         out, actor_state = net.step(obs, z_actor, z_observer, actor_state)
         actions = torch.multinomial(F.softmax(out.logits, -1), 1, generator=g).squeeze(1)
         noise = torch.rand((10, N, num_goals), generator=g)
-        z = infer_other_goal(net, obs, z_observer, z, other_state, actions, noise, 0.1, 1.0)
+        z = infer_other_goal(net, obs, z_observer, z, other_state, actions, noise, LR, TAU)
         other_state = advance_other_state(net, obs, z_observer, z, other_state)
     assert z.argmax(-1).tolist() == true_goal.tolist()
 
@@ -127,7 +129,7 @@ def test_no_gradient_reaches_network_parameters():
     before = {n: p.detach().clone() for n, p in net.named_parameters()}
     assert all(p.requires_grad for p in net.parameters())
     obs, z_self, z, saved, actions = problem()
-    out = infer_other_goal(net, obs, z_self, z, saved, actions, draw_noise(0, 5, 4))
+    out = infer_other_goal(net, obs, z_self, z, saved, actions, draw_noise(0, 5, 4), LR, TAU)
     assert all(p.grad is None for p in net.parameters())
     for n, p in net.named_parameters():
         assert torch.equal(p, before[n]), n
@@ -140,9 +142,9 @@ def test_inference_under_no_grad_gives_the_same_estimate():
     net = random_net()
     obs, z_self, z, saved, actions = problem()
     noise = draw_noise(0, 3, 4)
-    free = infer_other_goal(net, obs, z_self, z, saved, actions, noise)
+    free = infer_other_goal(net, obs, z_self, z, saved, actions, noise, LR, TAU)
     with torch.no_grad():
-        ng = infer_other_goal(net, obs, z_self, z, saved, actions, noise)
+        ng = infer_other_goal(net, obs, z_self, z, saved, actions, noise, LR, TAU)
     assert torch.isfinite(free).all()
     assert not torch.allclose(free, z)
     torch.testing.assert_close(ng, free)
@@ -156,12 +158,12 @@ def test_batched_inference_equals_per_episode_inference():
     N, steps, seed = 5, 4, 7
     obs, z_self, z, saved, actions = problem(N, seed=1)
     noise = draw_noise(seed, steps, N)
-    batched = infer_other_goal(net, obs, z_self, z, saved, actions, noise)
+    batched = infer_other_goal(net, obs, z_self, z, saved, actions, noise, LR, TAU)
     for i in range(N):
         row = slice(i, i + 1)
         state = LSTMState(saved.h[row], saved.c[row])
         args = obs[row], z_self[row], z[row], state, actions[row], noise[:, row]
-        torch.testing.assert_close(batched[row], infer_other_goal(net, *args))
+        torch.testing.assert_close(batched[row], infer_other_goal(net, *args, LR, TAU))
 
 
 def test_rows_are_independent():
@@ -169,12 +171,12 @@ def test_rows_are_independent():
     net = random_net(2)
     obs, z_self, z, saved, actions = problem(4, seed=2)
     noise = draw_noise(3, 5, 4)
-    first = infer_other_goal(net, obs, z_self, z, saved, actions, noise)
+    first = infer_other_goal(net, obs, z_self, z, saved, actions, noise, LR, TAU)
     obs2, z2, actions2 = obs.clone(), z.clone(), actions.clone()
     obs2[1:] = 1.0 - obs2[1:]
     z2[1:] += 3.0
     actions2[1:] = (actions2[1:] + 1) % A
-    second = infer_other_goal(net, obs2, z_self, z2, saved, actions2, noise)
+    second = infer_other_goal(net, obs2, z_self, z2, saved, actions2, noise, LR, TAU)
     torch.testing.assert_close(second[0], first[0])
     assert not torch.allclose(second[1:], first[1:])
 
@@ -187,16 +189,16 @@ def test_every_iteration_restarts_from_the_saved_state():
     obs, z_self, z, saved, actions = problem(4, seed=4)
     k = 6
     noise = draw_noise(5, k, 4)
-    together = infer_other_goal(net, obs, z_self, z, saved, actions, noise)
+    together = infer_other_goal(net, obs, z_self, z, saved, actions, noise, LR, TAU)
     # k single iterations, each from the same saved state, with the same noise
     restored = z
     for u in noise:
-        restored = infer_other_goal(net, obs, z_self, restored, saved, actions, u[None])
+        restored = infer_other_goal(net, obs, z_self, restored, saved, actions, u[None], LR, TAU)
     torch.testing.assert_close(together, restored, atol=1e-6, rtol=1e-6)
     # counter-example: an implementation that advances the recurrent state every iteration
     advancing, state = z, saved
     for u in noise:
-        advancing = infer_other_goal(net, obs, z_self, advancing, state, actions, u[None])
+        advancing = infer_other_goal(net, obs, z_self, advancing, state, actions, u[None], LR, TAU)
         state = advance_other_state(net, obs, z_self, advancing, state)
     assert (together - advancing).abs().max() > 1e-3
 
@@ -209,8 +211,8 @@ def test_live_mask_freezes_rows():
     obs, z_self, z, saved, actions = problem(4, seed=5)
     live = torch.tensor([1.0, 0.0, 1.0, 0.0])
     noise = draw_noise(6, 5, 4)
-    masked = infer_other_goal(net, obs, z_self, z, saved, actions, noise, live=live)
-    unmasked = infer_other_goal(net, obs, z_self, z, saved, actions, noise)
+    masked = infer_other_goal(net, obs, z_self, z, saved, actions, noise, LR, TAU, live=live)
+    unmasked = infer_other_goal(net, obs, z_self, z, saved, actions, noise, LR, TAU)
     assert torch.equal(masked[1], z[1]) and torch.equal(masked[3], z[3])
     torch.testing.assert_close(masked[[0, 2]], unmasked[[0, 2]])
     assert not torch.allclose(unmasked[[1, 3]], z[[1, 3]])
@@ -274,5 +276,5 @@ def test_each_iteration_is_exactly_minus_lr_grad(temperature: float):
 def test_zero_iterations_return_the_estimate_unchanged():
     net = random_net(8)
     obs, z_self, z, saved, actions = problem(3, seed=8)
-    out = infer_other_goal(net, obs, z_self, z, saved, actions, draw_noise(0, 0, 3))
+    out = infer_other_goal(net, obs, z_self, z, saved, actions, draw_noise(0, 0, 3), LR, TAU)
     assert torch.equal(out, z)

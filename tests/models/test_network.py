@@ -6,12 +6,12 @@ import pytest
 import torch
 import torch.nn.functional as F
 
+from somlab.backend.records import Sequences
 from somlab.games import make
 from somlab.losses import action_prediction_loss
 from somlab.models.agents import MODEL_KINDS, Agent
 from somlab.models.network import LSTMState, PolicyNetwork
 from somlab.reference import agent_outputs
-from somlab.rollout import Sequences
 from tests.models import single_thread  # noqa: F401 (autouse fixture)
 
 GAMES = ("coin", "recipe", "door")

@@ -16,6 +16,8 @@ import pytest
 import torch
 import torch.nn.functional as F
 
+from somlab.backend import make_optimizer
+from somlab.backend.records import InferenceSettings, Rollout, learner_sequences
 from somlab.config import GameConfig, RunConfig, apply_overrides
 from somlab.factories import draw_agent_ids
 from somlab.games import make
@@ -28,8 +30,8 @@ from somlab.models.network import LSTMState
 from somlab.models.pool import group_by_kind, group_rows, stack_agents, stack_parameters
 from somlab.models.sparse import sparse_rows
 from somlab.optim import StackedAdam
-from somlab.reference import agent_outputs, make_optimizer
-from somlab.rollout import InferenceSettings, Rollout, learner_sequences, play_batch
+from somlab.reference import agent_outputs
+from somlab.rollout import play_batch
 from tests.models import single_thread  # noqa: F401 (autouse fixture)
 from tests.test_rollout import DoorAtTheDoor
 
@@ -273,7 +275,7 @@ def test_pool_inference_equals_algorithm_1_per_agent(
         if not rows.any():
             continue
         st = LSTMState(saved.h[rows], saved.c[rows])
-        args = obs[rows], z_self[rows], z[rows], st, actions[rows], noise[:, rows], lr
+        args = obs[rows], z_self[rows], z[rows], st, actions[rows], noise[:, rows], lr, 1.0
         ref = infer_other_goal(agent.net, *args)
         close(z_new[rows], ref)
         adv = advance_other_state(agent.net, obs[rows], z_self[rows], z_new[rows], st)
@@ -363,7 +365,7 @@ def rollout_for(game_name: str, agents: list[Agent], B: int, seed: int) -> Rollo
         ids = draw_agent_ids(config, B, gen(seed), torch.device("cpu"))
     else:
         ids = torch.tensor([0, 1]).expand(B, 2).contiguous()
-    return play_batch(game, agents, ids, gen(seed + 1), InferenceSettings(num_steps=2))
+    return play_batch(game, agents, ids, gen(seed + 1), InferenceSettings.of(num_steps=2))
 
 
 @pytest.mark.parametrize("game,P", [("door", 5), ("coin", 2)])

@@ -104,16 +104,17 @@ def test_rollout_records_the_observations_sparse_and_sequences_read_them():
     """play_batch records the observations as sparse rows over the game's basis only
     (tests/test_rollout.py checks them against the game's dense observations); the
     learner's sequences built from them are those built from the dense observations."""
+    from somlab.backend.records import InferenceSettings
     from somlab.config import RunConfig, apply_overrides
     from somlab.factories import build_agents, build_game, learner_kinds
     from somlab.learner import pool_sequences
-    from somlab.rollout import InferenceSettings, play_batch
+    from somlab.rollout import play_batch
 
     config = apply_overrides(RunConfig(), ["game=coin", "model=som", "train.batch_size=6"])
     game = build_game(config, torch.Generator().manual_seed(1))
     agents = build_agents(config, game, learner_kinds(config))
     ids = torch.tensor([[0, 1]] * 6)
-    ro = play_batch(game, agents, ids, torch.Generator().manual_seed(0), InferenceSettings())
+    ro = play_batch(game, agents, ids, torch.Generator().manual_seed(0), InferenceSettings.of())
     assert ro.obs is None and ro.obs_rows.base is not None
     sparse_seq, counts = pool_sequences(ro, [0, 1], game.num_goals)
     ro.obs, ro.obs_rows = ro.dense_obs(), None
