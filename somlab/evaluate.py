@@ -1,5 +1,13 @@
 """Playing a trained run without learning: metrics and a per-episode trace (SPEC §4).
 
+The episodes are played by the backend the run's ``train.backend`` names, through
+:meth:`somlab.backend.Backend.play`, as the trainer plays them (:func:`somlab.backend.
+make_backend`): the pooled and the reference backend give the same actions and estimates
+from the same seed (tests/test_backends.py), so the same metrics and trace. A run trained
+against a scripted opponent (Recipe's ``--opponent doubled-first``) is played against it;
+its slot's ``model`` in the trace is the script's name and its ``agent`` −1
+(:data:`~somlab.factories.SCRIPTED_ID`).
+
 The trace has one row per episode and slot: the goals, SOM's estimate after each of the
 other's moves and what its policy was fed as the other's goal on each of its own turns, t_inf
 and the outcome; and what each game's mechanism needs (issue #29;
@@ -31,7 +39,6 @@ replay FILE`` play with no MLflow store (:func:`load_agents_file`, ``torch.load`
 
 from __future__ import annotations
 
-import dataclasses
 import io
 import json
 import math
@@ -42,14 +49,26 @@ from typing import Any
 
 import torch
 
+# the backends ``train.backend`` may name, each entered in somlab.backend.BACKENDS as its
+# class is defined
+import somlab.learner  # noqa: F401
+import somlab.reference  # noqa: F401
+from somlab.backend import make_backend
+from somlab.backend.records import InferenceSettings, Rollout
 from somlab.config import ConfigError, RunConfig
-from somlab.factories import NetworkDims, build_agents, build_game, draw_agent_ids, make_generator
+from somlab.factories import (
+    NetworkDims,
+    build_agents,
+    build_game,
+    draw_agent_ids,
+    make_generator,
+    player_kind,
+)
 from somlab.games.base import TurnBasedGame
 from somlab.games.door import DOOR_COL, DoorGame
 from somlab.games.recipe import RECIPE_NEEDS
 from somlab.metrics import batch_metrics, inference_outcome, som_slots
 from somlab.models.agents import Agent
-from somlab.rollout import InferenceSettings, Rollout, play_batch
 
 
 def keep_states(game: TurnBasedGame) -> list[torch.Tensor]:
@@ -141,7 +160,7 @@ def episode_trace(
             row: dict[str, Any] = {
                 "episode": first_index + b,
                 "slot": s,
-                "model": kinds[int(ro.agent_ids[b, s])],
+                "model": player_kind(config, kinds, int(ro.agent_ids[b, s])),
                 "agent": int(ro.agent_ids[b, s]),
                 "goal": int(ro.goals[b, s]),
                 "other_goal": int(ro.goals[b, 1 - s]),
@@ -203,19 +222,19 @@ def evaluate(
     progress: Any = None,
     estimate: str = "inferred",
 ) -> tuple[dict[str, float], list[dict[str, Any]]]:
-    """Plays ``episodes`` (sampling actions, no learning); returns means and the trace.
-    ``estimate``: what SOM's policy is fed as the other's goal (module docstring)."""
+    """Plays ``episodes`` (sampling actions, no learning) on the backend ``train.backend``
+    names; returns means and the trace. ``estimate``: what SOM's policy is fed as the
+    other's goal (module docstring)."""
     played_config = eval_config(config, seed)
     generator = make_generator(played_config)
     game = build_game(
         played_config, generator, overlap=True, batch_size=min(config.batch_size, episodes)
     )
     try:
-        inference = dataclasses.replace(
-            InferenceSettings.from_config(config, episodes), policy_estimate=estimate
-        )
+        inference = InferenceSettings.from_config(config, episodes, policy_estimate=estimate)
     except ValueError as err:
         raise ConfigError(f"--estimate: {err}") from None
+    backend = make_backend(agents, config)
     kinds = [a.kind for a in agents]
     states = keep_states(game)
     sums: dict[str, list[float]] = defaultdict(list)
@@ -227,9 +246,7 @@ def evaluate(
         while played < episodes:
             ids = draw_agent_ids(played_config, game.batch_size, generator, game.device)
             states.clear()
-            ro = play_batch(
-                game, agents, ids, generator, inference, sparse_obs=config.train.sparse_observations
-            )
+            ro = backend.play(game, ids, generator, inference)
             n = min(game.batch_size, episodes - played)
             for k, v in batch_metrics(config.game, ro, kinds).items():
                 if not math.isnan(v):

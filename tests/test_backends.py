@@ -16,16 +16,26 @@ import dataclasses
 import hashlib
 import json
 
+import numpy as np
 import pytest
 import torch
 
 from somlab.backend.records import InferenceSettings, Rollout
 from somlab.config import ConfigError, GameConfig, RunConfig, apply_overrides
-from somlab.factories import draw_agent_ids
+from somlab.evaluate import evaluate
+from somlab.factories import (
+    SCRIPTED_ID,
+    NetworkDims,
+    build_agents,
+    build_game,
+    draw_agent_ids,
+    learner_kinds,
+)
 from somlab.games import make
 from somlab.learner import PooledBackend
 from somlab.models.agents import MODEL_KINDS
 from somlab.reference import ReferenceBackend
+from somlab.replay.record import record_episodes
 from somlab.train import Trainer
 from tests.models import single_thread  # noqa: F401 (autouse fixture)
 from tests.models.test_pool import close, game_dims, gen, make_agents, rollout_for, tiny_config
@@ -85,6 +95,56 @@ def test_play_gives_the_same_batch(game_name: str, kinds: list[str]):
     assert ro.stats.keys() == ref.stats.keys()
     for k, v in ro.stats.items():
         assert torch.equal(v, ref.stats[k]), k
+
+
+RECORD_CASES = [
+    ("door", ["spp"] * 5, "spp"),  # SPP's opponent network predicts; early ends
+    ("coin", ["som", "som"], "som"),
+    ("recipe", ["ipp", "som"], "som"),
+    ("recipe", ["som"], "doubled-first"),  # a scripted opponent in slot 1 (issue #29)
+]
+
+
+@pytest.mark.parametrize(
+    "game_name,kinds,opponent", RECORD_CASES, ids=[f"{g}-{k[0]}-{o}" for g, k, o in RECORD_CASES]
+)
+def test_play_gives_the_same_step_records(game_name: str, kinds: list[str], opponent: str):
+    """A recorder (the replays') sees the same steps on either backend: the same movers,
+    actions and live rows, and estimates, policies and predictions within float32 rounding;
+    NaN where none (a script's policy, the predictions of kinds that make none). Recording
+    changes nothing of the batch."""
+    B = 12
+    settings = InferenceSettings.of(num_steps=3, lr=0.5)
+    agents = make_agents(kinds, game_dims(game_name), seed=23)
+    config = RunConfig(
+        game=game_name,
+        model=kinds[0],
+        opponent=opponent if game_name == "recipe" else "",
+        game_options=GameConfig(door_pool_size=5),
+    )
+    ids = draw_agent_ids(config, B, gen(24), torch.device("cpu"))
+
+    def fresh_game():
+        return DoorAtTheDoor(B, seed=25) if game_name == "door" else make(game_name, B, seed=25)
+
+    records: dict[str, list] = {}
+    for backend in both(agents, config):
+        kept = records.setdefault(type(backend).__name__, [])
+        ro = backend.play(fresh_game(), ids, gen(26), settings, recorder=kept.append)
+        plain = backend.play(fresh_game(), ids, gen(26), settings)
+        assert torch.equal(ro.actions, plain.actions) and torch.equal(ro.logp, plain.logp)
+    pooled, reference = records["PooledBackend"], records["ReferenceBackend"]
+    assert len(pooled) == len(reference) == fresh_game().max_steps
+    for mine, ref in zip(pooled, reference, strict=True):
+        assert mine.t == ref.t
+        for name in ("acting", "actions", "live"):
+            assert torch.equal(getattr(mine, name), getattr(ref, name)), (mine.t, name)
+        for name in ("policy", "predicted", "estimate_logits"):
+            close(getattr(mine, name), getattr(ref, name), equal_nan=True, msg=name)
+    scripted_moves = torch.stack([r.acting == 1 for r in pooled]) & (opponent == "doubled-first")
+    assert bool(torch.stack([r.policy.isnan().all(-1) for r in pooled])[scripted_moves].all())
+    predicts = any(k in ("ipp", "spp") for k in kinds)
+    assert bool(torch.stack([(~r.predicted.isnan()).any() for r in pooled]).any()) == predicts
 
 
 # --------------------------------------------------------------------------- learn
@@ -273,6 +333,67 @@ def test_the_pooled_trainer_is_bit_for_bit_the_one_before_backends(game, model, 
     assert config.train.backend == RunConfig().train.backend  # the default
     trainer, history = train(config)
     assert run_digest(trainer, history) == PINNED[game, model]
+
+
+# --------------------------------------------------------------------------- eval, replays
+
+EVAL_CASES = [
+    ("coin", "som", {}),
+    ("door", "spp", {}),
+    ("recipe", "som", {"opponent": "doubled-first"}),
+]
+
+
+@pytest.mark.parametrize(
+    "game,model,over", EVAL_CASES, ids=[f"{g}-{m}-{o.get('opponent', m)}" for g, m, o in EVAL_CASES]
+)
+def test_eval_and_replays_play_on_the_runs_backend(game, model, over, monkeypatch):
+    """``somlab eval`` (:func:`~somlab.evaluate.evaluate`) and ``somlab replay``
+    (:func:`~somlab.replay.record.record_episodes`) play through :meth:`Backend.play` of the
+    backend ``train.backend`` names, and both backends give the same numbers: the same
+    trace, the metrics within float32 rounding, the same replayed moves and beliefs within
+    float32 rounding."""
+    played: list[str] = []
+    for cls in (PooledBackend, ReferenceBackend):
+
+        def spy(self, *args, _play=cls.play, _name=cls.name, **kwargs):
+            played.append(_name)
+            return _play(self, *args, **kwargs)
+
+        monkeypatch.setattr(cls, "play", spy)
+    config = short_run(game, model, "pooled", **over)
+    torch.manual_seed(31)
+    dims = NetworkDims.of(build_game(config, gen(31), batch_size=1), config)
+    agents = build_agents(config, dims, learner_kinds(config))
+    got = {}
+    for backend in ("pooled", "reference"):
+        run = apply_overrides(config, {"train.backend": backend})
+        got[backend] = (
+            evaluate(run, agents, 20, seed=7),
+            record_episodes(run, agents, 2, seed=7, batch_width=16),
+        )
+        assert played == [backend] * 3, played  # two batches of eval, one of replays
+        played.clear()
+    ((metrics, trace), episodes), ((ref_metrics, ref_trace), ref_episodes) = got.values()
+    assert trace == ref_trace and len(trace) == 40
+    assert set(metrics) == set(ref_metrics)
+    for k, v in ref_metrics.items():
+        assert metrics[k] == pytest.approx(v, rel=1e-5, abs=1e-6), k
+    for mine, ref in zip(episodes, ref_episodes, strict=True):
+        assert (mine.kinds, mine.agent_ids, mine.goals) == (ref.kinds, ref.agent_ids, ref.goals)
+        assert [(st.t, st.acting, st.action) for st in mine.steps] == [
+            (st.t, st.acting, st.action) for st in ref.steps
+        ]
+        for st, rt in zip(mine.steps, ref.steps, strict=True):
+            for a, b in zip(st.beliefs, rt.beliefs, strict=True):
+                assert (a is None) == (b is None)
+                if a is not None:
+                    np.testing.assert_allclose(a, b, atol=1e-5, rtol=1e-5)
+    if "opponent" in over:  # the scripted slot: named by its script, no belief, agent id -1
+        assert episodes[0].kinds == ("som", "doubled-first")
+        assert episodes[0].agent_ids == (0, SCRIPTED_ID)
+        assert all(st.beliefs[1] is None for st in episodes[0].steps)
+        assert {r["model"] for r in trace if r["slot"] == 1} == {"doubled-first"}
 
 
 # --------------------------------------------------------------------------- checkpoints

@@ -15,17 +15,20 @@ import pytest
 import torch
 from mlflow.tracking import MlflowClient
 
+from somlab import tracking
 from somlab.backend.records import InferenceSettings
 from somlab.config import ConfigError, RunConfig, apply_overrides
+from somlab.evaluate import evaluate
 from somlab.factories import SCRIPTED_ID, draw_agent_ids, learner_kinds, scripted_opponent
 from somlab.games import make
 from somlab.games.scripted import scripted_action
 from somlab.learner import PooledBackend
 from somlab.metrics import batch_metrics
 from somlab.reference import ReferenceBackend
+from somlab.replay.record import record_episodes
 from somlab.rollout import play_batch
 from somlab.train import Trainer
-from tests.cli_helpers import assert_one_line_error, main_exit
+from tests.cli_helpers import assert_one_line_error, main_exit, somlab_home_at
 from tests.models import single_thread  # noqa: F401 (autouse fixture)
 from tests.models.test_pool import close, game_dims, make_agents
 from tests.test_backends import short_run, train
@@ -343,34 +346,55 @@ def test_a_resumed_run_continues_exactly(opponent, over):
 
 # --------------------------------------------------------------------------- end to end
 
+TINY = [
+    "train.recipe_pretrain_episodes=16",
+    "train.batch_size=16",
+    "train.log_every=16",
+    "net.hidden_size=8",
+    "train.threads=1",
+]
+E2E = {  # run name -> ``somlab train --game recipe`` options (and TINY)
+    "som-vs-doubled-first-s0": ["--model", "som", "--opponent", "doubled-first"],
+    "som-vs-nom-frozenopp-s0": ["--model", "som", "--opponent", "nom"]
+    + ["--set", "train.opponent_learns=false"],
+}
 
-def test_a_run_against_doubled_first_in_a_real_store(somlab_home, capsys):
-    code = main_exit(
-        [
-            "train",
-            "--game",
-            "recipe",
-            "--model",
-            "som",
-            "--opponent",
-            "doubled-first",
-            "--episodes",
-            "32",
-            "--set",
-            "train.recipe_pretrain_episodes=32",
-            "--set",
-            "train.batch_size=16",
-            "--set",
-            "train.log_every=16",
-            "--set",
-            "net.hidden_size=8",
-            "--set",
-            "train.threads=1",
-        ]
-    )
-    assert code == 0, capsys.readouterr().err
-    client = MlflowClient(f"sqlite:///{somlab_home / 'mlflow.db'}")
-    (run,) = client.search_runs([client.get_experiment_by_name("recipe").experiment_id])
+
+def train_in_store(argv: list[str]) -> str:
+    """``somlab train --game recipe ARGV`` for 32 episodes, tiny (:data:`TINY`), in the
+    current project folder; its MLflow run id."""
+    sets = [x for item in TINY for x in ("--set", item)]
+    argv = ["train", "--game", "recipe", *argv, "--episodes", "32", *sets]
+    assert main_exit(argv) == 0
+    client = MlflowClient(tracking.setup())
+    (run,) = client.search_runs(
+        [client.get_experiment_by_name("recipe").experiment_id],
+        order_by=["attributes.start_time DESC"],
+        max_results=1,
+    )  # the run just trained
+    return run.info.run_id
+
+
+@pytest.fixture(scope="module")
+def store(tmp_path_factory) -> dict:
+    """A project folder with the two tiny runs of :data:`E2E` (by run name), trained once
+    through the command line."""
+    home = tmp_path_factory.mktemp("opponents")
+    with pytest.MonkeyPatch.context() as mp, somlab_home_at(home, mp):
+        torch.manual_seed(0)
+        return {"home": home} | {name: train_in_store(argv) for name, argv in E2E.items()}
+
+
+@pytest.fixture
+def project(store, monkeypatch) -> dict:
+    """The module's store as SOMLAB_HOME and cwd."""
+    with somlab_home_at(store["home"], monkeypatch):
+        yield store
+
+
+def test_a_run_against_doubled_first_in_a_real_store(project):
+    client = MlflowClient(tracking.setup())
+    run = client.get_run(project["som-vs-doubled-first-s0"])
     assert run.info.status == "FINISHED"
     assert run.info.run_name == "som-vs-doubled-first-s0"
     assert run.data.params["opponent"] == "doubled-first"
@@ -379,33 +403,64 @@ def test_a_run_against_doubled_first_in_a_real_store(somlab_home, capsys):
     assert run.data.metrics["recipe/win_opponent"] > 0.5  # the script crafts
 
 
-def test_a_frozen_opponent_run_in_a_real_store(somlab_home, capsys):
-    code = main_exit(
-        [
-            "train",
-            "--game",
-            "recipe",
-            "--model",
-            "nom",
-            "--opponent",
-            "nom",
-            "--episodes",
-            "16",
-            "--set",
-            "train.recipe_pretrain_episodes=16",
-            "--set",
-            "train.batch_size=16",
-            "--set",
-            "net.hidden_size=8",
-            "--set",
-            "train.opponent_learns=false",
-            "--set",
-            "train.threads=1",
-        ]
-    )
-    assert code == 0, capsys.readouterr().err
-    client = MlflowClient(f"sqlite:///{somlab_home / 'mlflow.db'}")
-    (run,) = client.search_runs([client.get_experiment_by_name("recipe").experiment_id])
+def test_a_frozen_opponent_run_in_a_real_store(project):
+    client = MlflowClient(tracking.setup())
+    run = client.get_run(project["som-vs-nom-frozenopp-s0"])
     assert run.info.status == "FINISHED"
-    assert run.info.run_name == "nom-vs-nom-frozenopp-s0"
+    assert run.info.run_name == "som-vs-nom-frozenopp-s0"
     assert run.data.params["train.opponent_learns"] == "False"
+
+
+OPPONENTS = [
+    pytest.param("som-vs-doubled-first-s0", "doubled-first", SCRIPTED_ID, id="doubled-first"),
+    pytest.param("som-vs-nom-frozenopp-s0", "nom", 1, id="frozen-nom"),
+]
+
+
+@pytest.mark.parametrize("name,opponent,opponent_id", OPPONENTS)
+def test_eval_plays_against_the_opponent_it_trained_against(project, name, opponent, opponent_id):
+    """``somlab eval RUN``: slot 1 is the opponent of training (the script, agent id −1, or
+    the frozen network, agent 1), and SOM in slot 0 infers its goal."""
+    run_id = project[name]
+    assert main_exit(["eval", run_id, "--episodes", "20"]) == 0
+    client = MlflowClient(tracking.setup())
+    (evaluation,) = client.search_runs(
+        [client.get_run(run_id).info.experiment_id], f"tags.`somlab.source_run` = '{run_id}'"
+    )
+    assert evaluation.info.status == "FINISHED"
+    assert evaluation.info.run_name == f"{name}-eval"
+    metrics = evaluation.data.metrics
+    assert {"eval/recipe/win", "eval/recipe/win_opponent", "eval/som/inference_acc"} <= set(metrics)
+    if opponent == "doubled-first":
+        assert metrics["eval/recipe/win_opponent"] > 0.5  # the script crafts
+    trace = tracking.load_table(evaluation.info.run_id)
+    assert len(trace) == 40
+    slot0, slot1 = trace[trace.slot == 0], trace[trace.slot == 1]
+    assert set(slot0.model) == {"som"} and set(slot0.agent) == {0}
+    assert set(slot1.model) == {opponent} and set(slot1.agent) == {opponent_id}
+    assert all(len(e) > 0 for e in slot0.estimates)  # SOM inferred the opponent's goal
+    assert slot1.estimates.isna().all()  # nobody infers the agent
+
+
+@pytest.mark.parametrize("name,opponent,opponent_id", OPPONENTS)
+def test_replay_draws_the_opponent_it_trained_against(project, name, opponent, opponent_id):
+    """``somlab replay RUN``: the GIF and the page, with slot 1 named as its model (the
+    script's name), no belief of its own where it keeps none, and SOM's belief about it;
+    the first episode that ``somlab eval`` plays with that seed."""
+    run_id = project[name]
+    assert main_exit(["replay", run_id, "--episodes", "1", "--seed", "3"]) == 0
+    folder = project["home"] / "replays" / run_id
+    assert sorted(p.name for p in folder.iterdir()) == [
+        "recipe-episode-000.gif",
+        "recipe-episode-000.html",
+    ]
+    loaded = tracking.load_run(run_id)
+    (episode,) = record_episodes(loaded.config, loaded.agents, 1, seed=3)
+    assert episode.kinds == ("som", opponent)
+    assert episode.agent_ids == (0, opponent_id)
+    assert all(step.beliefs[1] is None for step in episode.steps)  # a script, or NOM
+    assert all(step.beliefs[0].shape == (4,) for step in episode.steps)
+    _, trace = evaluate(loaded.config, loaded.agents, 1, seed=3)
+    row = next(r for r in trace if r["slot"] == 0)
+    moves = [st for st in episode.steps if st.acting == 1]
+    assert [int(st.beliefs[0].argmax()) for st in moves] == row["estimates"]

@@ -15,6 +15,7 @@ from mlflow.tracking import MlflowClient
 from PIL import Image
 
 from somlab import rollout, tracking
+from somlab.backend.records import InferenceSettings
 from somlab.config import RunConfig, apply_overrides
 from somlab.evaluate import eval_config
 from somlab.factories import build_game, draw_agent_ids, make_generator
@@ -85,7 +86,7 @@ def direct_rollout(run_id: str, seed: int = SEED, width: int = 1):
     generator = make_generator(config)
     game = build_game(config, generator, overlap=True, batch_size=width)
     ids = draw_agent_ids(config, width, generator, game.device)
-    settings = rollout.InferenceSettings.from_config(loaded.config, width)
+    settings = InferenceSettings.from_config(loaded.config, width)
     return loaded, rollout.play_batch(game, loaded.agents, ids, generator, settings)
 
 

@@ -9,6 +9,7 @@ action in the title), and for each slot a panel of what it believes about the ot
 | tog      | the true goal it is given                                                   |
 | ipp, spp | its last prediction of the other's next action, the actual one marked       |
 | nom      | no model of the other (said so)                                             |
+| a script | a scripted opponent (Recipe's ``--opponent doubled-first``): no belief      |
 
 :func:`draw_frames` draws a recorded episode's frames in turn on one matplotlib figure;
 :mod:`somlab.replay.files` writes them as a GIF and an HTML page.
@@ -20,6 +21,7 @@ from typing import Any
 
 import numpy as np
 
+from somlab.config import LEARNED_MODELS
 from somlab.replay.record import Episode, Step
 
 TITLE_PT, TEXT_PT, TICK_PT = 11, 10, 9
@@ -212,12 +214,17 @@ def _draw_belief(ax, ep: Episode, step: Step, s: int) -> None:
     ax.set_ylim(0, 1.16)  # room above a bar at 1.0 for its "true" label
     ax.set_yticks(np.linspace(0.0, 1.0, 6))
     ax.tick_params(labelsize=TICK_PT)
-    if kind == "nom":
-        ax.set_title(f"{title}: no model of the other", fontsize=TEXT_PT)
+    if kind == "nom" or kind not in LEARNED_MODELS:  # NOM, or a scripted opponent
+        what, why = (
+            ("no model of the other", "NOM keeps no belief\nabout the other agent")
+            if kind == "nom"
+            else ("a scripted player", "a scripted player keeps\nno belief about the other")
+        )
+        ax.set_title(f"{title}: {what}", fontsize=TEXT_PT)
         ax.text(
             0.5,
             0.5,
-            "NOM keeps no belief\nabout the other agent",
+            why,
             ha="center",
             va="center",
             transform=ax.transAxes,

@@ -1,13 +1,15 @@
 """Playing a trained run's evaluation episodes and recording every step for its replays.
 
-The episodes are played as :func:`somlab.evaluate.evaluate` plays them (the evaluation
-seed, batches of ``min(batch_size, episodes)``, Door's pair drawn the same way) but with the
-reference backend's per-agent rollout (:func:`somlab.reference.play_batch`), whose recorder
-sees each step's estimate logits and predicted distributions; its actions and estimates are
-the pooled rollout's (tests/test_backends.py). So the replays of ``--episodes N --seed S``
-are the first N episodes that ``somlab eval --episodes N --seed S`` plays. Each step keeps
-the game's state after the move and what each slot believes about the other (SPEC §2's
-models): the data a frame draws (:mod:`somlab.replay.frames`), nothing drawn here.
+The episodes are played as :func:`somlab.evaluate.evaluate` plays them: the evaluation seed,
+batches of ``min(batch_size, episodes)``, Door's pair drawn the same way, on the backend the
+run's ``train.backend`` names (:meth:`somlab.backend.Backend.play`), with a recorder that
+sees each step's :class:`~somlab.backend.records.StepRecord` (the estimate logits and the
+predicted distributions). So the replays of ``--episodes N --seed S`` are the first N
+episodes that ``somlab eval --episodes N --seed S`` plays, on either backend (the two give
+the same actions and estimates; tests/test_backends.py). Each step keeps the game's state
+after the move and what each slot believes about the other (SPEC §2's models): the data a
+frame draws (:mod:`somlab.replay.frames`), nothing drawn here. A scripted opponent's slot
+(agent id :data:`~somlab.factories.SCRIPTED_ID`) is named by its script and holds no belief.
 """
 
 from __future__ import annotations
@@ -18,13 +20,13 @@ from typing import Any
 import numpy as np
 import torch
 
+from somlab.backend import make_backend
+from somlab.backend.records import InferenceSettings, StepRecord
 from somlab.config import RunConfig
 from somlab.evaluate import eval_config
-from somlab.factories import build_game, draw_agent_ids, make_generator
+from somlab.factories import build_game, draw_agent_ids, make_generator, player_kind
 from somlab.metrics import inference_outcome
 from somlab.models.agents import Agent
-from somlab.reference import StepRecord, play_batch
-from somlab.rollout import InferenceSettings
 
 
 @dataclass
@@ -45,8 +47,8 @@ class Episode:
 
     game: str
     index: int
-    kinds: tuple[str, str]  # model of each slot
-    agent_ids: tuple[int, int]  # learner (Door: pool member) of each slot
+    kinds: tuple[str, str]  # model of each slot (a scripted opponent: its script's name)
+    agent_ids: tuple[int, int]  # learner (Door: pool member) of each slot; -1: a script
     goals: tuple[int, int]
     first_mover: int
     action_names: tuple[str, ...]
@@ -108,6 +110,7 @@ def record_episodes(
     width = batch_width or min(config.batch_size, episodes)
     game = build_game(played_config, generator, overlap=True, batch_size=width)
     inference = InferenceSettings.from_config(config, episodes)
+    backend = make_backend(agents, config)
     kinds = [a.kind for a in agents]
     for a in agents:
         a.eval()
@@ -117,11 +120,10 @@ def record_episodes(
         records: list[tuple[StepRecord, dict[str, torch.Tensor]]] = []
 
         with torch.no_grad():
-            ro = play_batch(
-                game, agents, ids, generator, inference, recorder=_Recorder(records).keep
-            )
+            ro = backend.play(game, ids, generator, inference, recorder=_Recorder(records).keep)
         t_inf = {}
-        slot_kinds = [kinds[int(ids[0, s])] for s in (0, 1)]  # the same in every row
+        # the same in every row
+        slot_kinds = [player_kind(config, kinds, int(ids[0, s])) for s in (0, 1)]
         for s in (0, 1):
             if slot_kinds[s] == "som":
                 t_inf[s] = inference_outcome(ro, s)[2]
@@ -132,7 +134,7 @@ def record_episodes(
 
 
 def _episode(config, game, ro, records, b, index, kinds, t_inf) -> Episode:
-    slot_kinds = tuple(kinds[int(ro.agent_ids[b, s])] for s in (0, 1))
+    slot_kinds = tuple(player_kind(config, kinds, int(ro.agent_ids[b, s])) for s in (0, 1))
     goals = (int(ro.goals[b, 0]), int(ro.goals[b, 1]))
     ep = Episode(
         game=config.game,
