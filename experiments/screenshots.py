@@ -1,17 +1,26 @@
-"""What a person sees: the MLflow UI and optuna-dashboard on a small store, screenshotted in
-headless Chromium (Debian's ``chromium`` package: ``apt-get install -y chromium``).
+"""What a person sees: the MLflow UI and optuna-dashboard on a small store, and a committed
+replay page, screenshotted in headless Chromium (Debian's ``chromium`` package:
+``apt-get install -y chromium``).
 
     .venv/bin/python experiments/screenshots.py                  # build a store, shoot
     .venv/bin/python experiments/screenshots.py --home /tmp/store  # reuse (or build) a store
+    .venv/bin/python experiments/screenshots.py --only-replay    # the replay page alone
 
 Without ``--home`` the store is built in a temporary folder and removed at the end; with
 ``--home DIR`` it is built there unless ``DIR/mlflow.db`` exists already. Building it takes
 a few minutes on two cores: ``somlab reproduce --profile smoke --workers 1`` (training runs,
 evaluations and a report run with REPORT.md and the figures), one short ``ninf`` study, and
 a one-episode GIF replay of a SOM run. Then ``make ui`` and ``make dashboard`` serve it on
-free ports (``PORT=``, ``DASHBOARD_PORT=``), Chromium saves one PNG per view into ``--out``
-(default docs/results/screenshots), and the servers are stopped whatever happens.
-docs/results/screenshots/README.md says what each PNG shows.
+free ports (``PORT=``, ``DASHBOARD_PORT=``), and Chromium saves one PNG per view into
+``--out`` (default docs/results/screenshots): the views below, the report run's
+``REPORT.md`` in a window tall enough for its summary table (with a warning when a table
+row holds HTML, which MLflow's viewer and GitHub show as text), and each of its figures; a
+metric or image view whose main panel comes out blank is shot again with more time. The
+servers are stopped whatever happens. The replay page (``--replay``, default the committed
+docs/results/replays/coin_som_s0_3m_episode3.html, drawn by ``somlab replay`` from a 3M
+network) is shot at the frames of ``--replay-frames``: a copy of the page that opens on
+that frame, as its slider shows it. docs/results/screenshots/README.md says what each PNG
+shows.
 
 The MLflow UI is a single-page app with hash routes: ``#/experiments/E`` (the runs),
 ``#/experiments/E/runs/R`` (a run's overview and description), ``.../model-metrics`` (its
@@ -25,6 +34,7 @@ import argparse
 import contextlib
 import json
 import os
+import re
 import shutil
 import signal
 import socket
@@ -41,7 +51,12 @@ from mlflow.tracking import MlflowClient
 REPO = Path(__file__).resolve().parent.parent
 SOMLAB = REPO / ".venv" / "bin" / "somlab"
 WINDOW = "1600,1000"
+REPORT_WINDOW = "1600,2200"  # REPORT.md: the summary table and its claims, not just the title
+REPLAY_PAGE = REPO / "docs" / "results" / "replays" / "coin_som_s0_3m_episode3.html"
+REPLAY_FRAMES = "1,3,14,20"  # episode 3: no t_inf yet, agent 1's t_inf, the coins it takes
 START_TIMEOUT_S = 600  # the MLflow UI starts four workers: minutes on a busy machine
+CONTENT_BOX = (470, 250, 1160, 950)  # the MLflow UI's main panel in a 1600x1000 window
+TRIES = 3  # a chart or an image artifact not drawn yet: shot again, with twice the time
 
 
 def somlab(home: Path, *args: str) -> None:
@@ -203,9 +218,10 @@ def chromium() -> str:
     sys.exit("no Chromium: apt-get install -y chromium")
 
 
-def shoot(url: str, png: Path, profile: Path, budget_ms: int = 15000) -> None:
-    """Saves ``url`` as seen by a 1600x1000 headless Chromium after ``budget_ms`` of page
-    time (the single-page apps fetch their data after the first paint)."""
+def shoot(url: str, png: Path, profile: Path, budget_ms: int = 15000, window: str = WINDOW) -> None:
+    """Saves ``url`` as seen by a headless Chromium of ``window`` (width,height; default
+    1600x1000) after ``budget_ms`` of page time (the single-page apps fetch their data after
+    the first paint)."""
     subprocess.run(
         [
             chromium(),
@@ -215,7 +231,7 @@ def shoot(url: str, png: Path, profile: Path, budget_ms: int = 15000) -> None:
             "--hide-scrollbars",
             "--no-first-run",
             f"--user-data-dir={profile}",
-            f"--window-size={WINDOW}",
+            f"--window-size={window}",
             f"--virtual-time-budget={budget_ms}",
             f"--screenshot={png}",
             url,
@@ -226,6 +242,30 @@ def shoot(url: str, png: Path, profile: Path, budget_ms: int = 15000) -> None:
         timeout=600,  # a busy machine takes minutes to run the MLflow UI's scripts
     )
     print(f"  {png.name}: {url}", flush=True)
+
+
+def blank(png: Path) -> bool:
+    """Whether the MLflow UI's main panel in ``png`` is (nearly) empty: under 2% of its
+    pixels not white. On a busy machine the metric charts (spinners) and an image artifact
+    (nothing) can still be loading when the page time runs out."""
+    from PIL import Image
+
+    with Image.open(png) as image:
+        counts = image.convert("L").crop(CONTENT_BOX).histogram()
+    return 1 - counts[255] / sum(counts) < 0.02
+
+
+def shoot_drawn(url: str, png: Path, profile: Path, budget_ms: int) -> None:
+    """:func:`shoot`, again with twice the page time while the main panel comes out
+    blank (up to :data:`TRIES` shots); a warning if it still is."""
+    for attempt in range(1, TRIES + 1):
+        shoot(url, png, profile, budget_ms)
+        if not blank(png):
+            return
+        if attempt < TRIES:
+            budget_ms *= 2
+            print(f"  {png.name}: the main panel is empty; again with {budget_ms} ms", flush=True)
+    print(f"  warning: {png.name} is still empty after {TRIES} shots", flush=True)
 
 
 def views(client: MlflowClient) -> dict[str, str]:
@@ -240,21 +280,48 @@ def views(client: MlflowClient) -> dict[str, str]:
     if report is None:
         sys.exit("the store has no report run: the reproduction did not draw its figures")
     report_page = f"#/experiments/{report_exp}/runs/{report.info.run_id}"
-    figures = [a.path for a in client.list_artifacts(report.info.run_id)]
-    figure = next((p for p in figures if p.endswith(".png")), "")
-    if not figure:  # the figures may sit in a folder
-        for folder in (a.path for a in client.list_artifacts(report.info.run_id) if a.is_dir):
-            pngs = [a.path for a in client.list_artifacts(report.info.run_id, folder)]
-            figure = next((p for p in pngs if p.endswith(".png")), figure)
-    return {
+    top = client.list_artifacts(report.info.run_id)
+    figures = [a.path for a in top if a.path.endswith(".png")]
+    for folder in (a.path for a in top if a.is_dir):  # the figures may sit in a folder
+        pngs = client.list_artifacts(report.info.run_id, folder)
+        figures += [a.path for a in pngs if a.path.endswith(".png")]
+    pages = {
         "01-experiments.png": "#/experiments",
         "02-coin-runs.png": f"#/experiments/{coin}/runs",
         "03-som-run-overview.png": runs,
         "04-som-run-metrics.png": f"{runs}/model-metrics",
         "05-som-run-replay-gif.png": f"{runs}/artifacts/{gif}",
         "06-report-run-report-md.png": f"{report_page}/artifacts/REPORT.md",
-        "07-report-run-figure.png": f"{report_page}/artifacts/{figure}",
     }
+    for figure in sorted(figures):
+        pages[f"07-report-run-{Path(figure).stem}.png"] = f"{report_page}/artifacts/{figure}"
+    return pages
+
+
+def report_html_rows(client: MlflowClient) -> list[str]:
+    """The rows of the report run's REPORT.md tables that hold HTML (``<br>``, a tag):
+    MLflow's Markdown viewer and GitHub show it as text (issue #31 item 4)."""
+    (report,) = client.search_runs([experiment(client, "report")], max_results=1)
+    with tempfile.TemporaryDirectory() as tmp:
+        text = Path(client.download_artifacts(report.info.run_id, "REPORT.md", tmp)).read_text()
+    tag = re.compile(r"</?[A-Za-z][A-Za-z0-9]*(\s[^<>]*)?/?>")
+    return [line for line in text.splitlines() if line.startswith("|") and tag.search(line)]
+
+
+def shoot_replay(page: Path, frames: list[int], out: Path, profile: Path) -> None:
+    """Shoots the replay page ``page`` at each 1-based frame of ``frames``: a copy of the
+    page that opens on that frame (its script ends with ``show(0);``), as its slider shows
+    it; ``1N-replay-page-frameKK.png``."""
+    text = page.read_text()
+    if text.count("\nshow(0);") != 1:
+        sys.exit(f"{page}: no single 'show(0);' to open another frame (the page changed)")
+    last = int(re.search(r'id="step" min="0" max="(\d+)"', text).group(1)) + 1
+    for n, frame in enumerate(frames):
+        if not 1 <= frame <= last:
+            sys.exit(f"--replay-frames: frame {frame} is not in 1..{last} of {page.name}")
+        copy = profile / f"replay-frame{frame:02d}.html"
+        copy.write_text(text.replace("\nshow(0);", f"\nshow({frame - 1});"))
+        shoot(copy.as_uri(), out / f"{11 + n}-replay-page-frame{frame:02d}.png", profile, 5000)
 
 
 def study_parent(client: MlflowClient) -> tuple[str, str]:
@@ -297,8 +364,30 @@ def main() -> None:
         help="the store (a SOMLAB_HOME) to show; built there when it has no mlflow.db "
         "(default: built in a temporary folder, removed afterwards)",
     )
+    parser.add_argument(
+        "--replay",
+        type=Path,
+        default=REPLAY_PAGE,
+        help="the replay page (somlab replay --format html) to shoot "
+        "(default docs/results/replays/coin_som_s0_3m_episode3.html)",
+    )
+    parser.add_argument(
+        "--replay-frames",
+        default=REPLAY_FRAMES,
+        help=f"its frames to shoot, 1-based, comma-separated (default {REPLAY_FRAMES})",
+    )
+    parser.add_argument(
+        "--only-replay", action="store_true", help="shoot the replay page only: no store"
+    )
     args = parser.parse_args()
     chromium()  # fail before minutes of building
+    frames = [int(f) for f in args.replay_frames.split(",") if f.strip()]
+    args.out.mkdir(parents=True, exist_ok=True)
+    with tempfile.TemporaryDirectory(prefix="chromium-") as profile:
+        shoot_replay(args.replay.resolve(), frames, args.out, Path(profile))
+    if args.only_replay:
+        print(f"screenshots in {args.out}")
+        return
     with contextlib.ExitStack() as stack:
         if args.home is None:
             home = Path(stack.enter_context(tempfile.TemporaryDirectory(prefix="somlab-shots-")))
@@ -319,7 +408,14 @@ def main() -> None:
                 # are the "Model training" mode's, which this query selects
                 budget = 40000 if "metrics" in png else 15000  # the charts load last
                 url = f"{ui}/{route}?workflowType=machine_learning"
-                shoot(url, args.out / png, profile, budget)
+                if "report-md" in png:
+                    shoot(url, args.out / png, profile, budget, REPORT_WINDOW)
+                elif "metrics" in png or "/artifacts/" in route:  # drawn after the page
+                    shoot_drawn(url, args.out / png, profile, budget)
+                else:
+                    shoot(url, args.out / png, profile, budget)
+            for row in report_html_rows(client):
+                print(f"  warning: REPORT.md has HTML in a table row: {row[:120]}", flush=True)
             shoot(f"{dash}/dashboard", args.out / "09-dashboard-studies.png", profile)
             study = study_id(dash, "ninf")
             shoot(f"{dash}/dashboard/studies/{study}", args.out / "10-dashboard-study.png", profile)
