@@ -23,10 +23,10 @@ from dataclasses import dataclass, field
 
 import torch
 
+from somlab.backend.records import InferenceSettings
 from somlab.config import RunConfig, apply_overrides
 from somlab.cpu import BUSY_LIMIT, CpuMonitor
 from somlab.factories import build_agents, build_game, learner_kinds, make_generator
-from somlab.rollout import InferenceSettings
 from somlab.train import make_backend, play_training_batch
 
 _deadline = float("inf")

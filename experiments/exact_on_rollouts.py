@@ -26,11 +26,12 @@ import sys
 import torch
 
 from somlab import tracking
+from somlab.backend.records import InferenceSettings
 from somlab.config import INFERENCE_METHODS
 from somlab.evaluate import eval_config
 from somlab.factories import build_game, draw_agent_ids, make_generator
 from somlab.metrics import inference_outcome, som_slots
-from somlab.rollout import InferenceSettings, exact_estimates, play_batch
+from somlab.rollout import exact_estimates, play_batch
 
 
 def outcome(ro, kinds: list[str]) -> tuple[list[bool], list[int]]:

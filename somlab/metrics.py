@@ -6,7 +6,7 @@ import math
 
 import torch
 
-from somlab.rollout import Rollout
+from somlab.backend.records import Rollout
 
 
 def inference_outcome(

@@ -79,9 +79,16 @@ PLANTED = [
     pytest.param(
         "somlab.reference",
         "from somlab.learner import PooledBackend",
-        "layers",
+        ("layers", "reference-not-pooled"),
         ["somlab.reference is not allowed to import somlab.learner:"],
         id="reference-learner-cycle",
+    ),
+    pytest.param(
+        "somlab.optim",
+        "from somlab.reference import ReferenceBackend",
+        "pooled-not-reference",
+        ["somlab.optim is not allowed to import somlab.reference:"],
+        id="pooled-imports-reference",
     ),
     pytest.param(
         "somlab.train",
@@ -100,7 +107,8 @@ PLANTED = [
     pytest.param(
         "somlab.models.network",
         "def _trainer():\n    from somlab.train import Trainer\n\n    return Trainer",
-        "layers",
+        # the trainer imports both backends: through it, each reaches the other
+        ("layers", "reference-not-pooled", "pooled-not-reference"),
         ["somlab.models is not allowed to import somlab.train:", "somlab.models.network -> "],
         id="upward-inside-a-function",
     ),
@@ -162,7 +170,8 @@ def test_the_check_fails_on_a_planted_violation(tree, module, text, contract, sa
     code, output = check(tree)
     print(output[output.find("Broken contracts") :])  # -s shows what each case printed
     assert code == 1, output
-    assert broken(output) == [NAMES[contract]], output
+    expected = (contract,) if isinstance(contract, str) else contract
+    assert sorted(broken(output)) == sorted(NAMES[c] for c in expected), output
     for line in says:
         assert line in output, output
 
