@@ -52,7 +52,7 @@ against itself."""
 NINF_STEPS = (1, 5, 10, 20)
 """SOM's inference-step counts of the paper's Figure 7 (the ``ninf`` sweep)."""
 POLICY_ESTIMATES = ("inferred", "true", "wrong", "uniform", "zero", "uniform-start")
-"""What SOM's policy may be fed as the other's goal (:func:`somlab.rollout.som_goal_input`):
+"""What SOM's policy may be fed as the other's goal (:func:`somlab.backend.records.som_goal_input`):
 only "inferred" is the paper's; the others are evaluation-time ablations (issue #29,
 ``somlab eval --estimate``)."""
 HIDDEN_DEFAULT = {"coin": 64, "recipe": 64, "door": 128}  # paper §4 "Training Details"
