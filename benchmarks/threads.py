@@ -35,7 +35,9 @@ if __package__ in (None, ""):
 SPIN = "while True:\n    pass\n"
 
 
-def run_cell(game: str, model: str, threads: int, batches: int, cell_s: float) -> dict:
+def run_cell(
+    game: str, model: str, threads: int, batches: int, cell_s: float, sets: tuple = ()
+) -> dict:
     """In this process: the cell's median batch rate (env steps/s) and the timed batches."""
     import statistics
 
@@ -45,7 +47,7 @@ def run_cell(game: str, model: str, threads: int, batches: int, cell_s: float) -
     from somlab.cpu import CpuMonitor
 
     torch.set_num_threads(threads)
-    bench = TrainerBench(game, model, [f"train.threads={threads}"])
+    bench = TrainerBench(game, model, [f"train.threads={threads}", *sets])
     bench.batch()  # warm-up (compilation, first allocations)
     monitor = CpuMonitor()
     rates, start = [], time.perf_counter()
@@ -75,6 +77,7 @@ def cell_in_subprocess(args: argparse.Namespace, game: str, threads: int, policy
         str(args.batches),
         "--cell-s",
         str(args.cell_s),
+        *(f"--cell-set={item}" for item in getattr(args, "sets", ())),
     ]
     out = subprocess.run(cmd, env=env, capture_output=True, text=True, check=True)
     return json.loads(out.stdout.strip().splitlines()[-1])
@@ -91,12 +94,15 @@ def stop(processes: list[subprocess.Popen]) -> None:
         p.wait()
 
 
-def beside_busy(game: str, model: str, threads: int, batches: int, cell_s: float) -> dict:
+def beside_busy(
+    game: str, model: str, threads: int, batches: int, cell_s: float, sets: tuple = ()
+) -> dict:
     """``make bench``'s row beside a busy process: one cell idle, then one beside a process
     spinning in a Python loop, each in a fresh process; ``{"idle": cell, "busy": cell,
-    "ratio": busy/idle}``. The default thread count keeps the ratio near 1 (0.91-1.06x on
-    every game, docs/PERFORMANCE.md "Threads"); two threads gave 0.34-0.45x of one."""
-    args = argparse.Namespace(model=model, batches=batches, cell_s=cell_s)
+    "ratio": busy/idle}``; ``sets``: config overrides of both cells. The default thread count
+    keeps the ratio near 1 (0.91-1.06x on every game, docs/PERFORMANCE.md "Threads"); two
+    threads gave 0.34-0.45x of one."""
+    args = argparse.Namespace(model=model, batches=batches, cell_s=cell_s, sets=sets)
     idle = cell_in_subprocess(args, game, threads, "default")
     busy = spinners(1)
     try:
@@ -121,6 +127,8 @@ def parse(argv: list[str] | None = None) -> argparse.Namespace:
     p.add_argument("--batches", type=int, default=3, help="timed batches per cell (default 3)")
     p.add_argument("--cell-s", type=float, default=30.0, help="seconds per cell at most")
     p.add_argument("--cell", help=argparse.SUPPRESS)  # internal: run one cell, print JSON
+    # internal: a config override of the cell (repeatable)
+    p.add_argument("--cell-set", action="append", default=[], help=argparse.SUPPRESS)
     args = p.parse_args(argv)
     from somlab.config import GAME_NAMES, LEARNED_MODELS
 
@@ -150,7 +158,8 @@ def main(argv: list[str] | None = None) -> int:
     args = parse(argv)
     if args.cell:
         game, model, threads = args.cell.split(",")
-        print(json.dumps(run_cell(game, model, int(threads), args.batches, args.cell_s)))
+        cell = run_cell(game, model, int(threads), args.batches, args.cell_s, args.cell_set)
+        print(json.dumps(cell))
         return 0
     loads = ["idle", *(f"busy {n}" for n in args.busy_counts)]
     print(

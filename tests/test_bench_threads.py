@@ -24,7 +24,9 @@ def test_bad_input_is_refused(argv, capsys):
 
 
 def test_one_cell_times_at_least_one_batch():
-    cell = run_cell("coin", "nom", 1, batches=1, cell_s=0.001)
+    cell = run_cell(
+        "coin", "nom", 1, batches=1, cell_s=0.001, sets=("train.batch_size=32", "train.compile=off")
+    )
     assert cell["batches"] == 1 and cell["steps_per_s"] > 0
     assert 0.0 <= cell["other_share"] <= 1.0
 
@@ -34,6 +36,7 @@ def test_the_row_beside_a_busy_process_times_both_cells():
     a fresh process, and their ratio."""
     from benchmarks.threads import beside_busy
 
-    row = beside_busy("coin", "nom", 1, batches=1, cell_s=0.001)
+    small = ("train.batch_size=32", "train.compile=off")  # the cells' work, not their speed
+    row = beside_busy("coin", "nom", 1, batches=1, cell_s=0.001, sets=small)
     assert row["idle"]["batches"] == row["busy"]["batches"] == 1
     assert row["ratio"] == row["busy"]["steps_per_s"] / row["idle"]["steps_per_s"] > 0
