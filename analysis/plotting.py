@@ -48,7 +48,8 @@ pixels wide, unreadable at page width; two rows of three read at a glance."""
 GAME_COLOR = {"coin": "tab:blue", "recipe": "tab:red", "door": "tab:green"}
 GAME_TITLE = {"coin": "Coin", "recipe": "Recipe", "door": "Door"}
 X_LABEL = "training episodes"
-X_LABEL_RECIPE = "training episodes (adversarial game, after pre-training)"
+X_LABEL_RECIPE = "training episodes\n(adversarial game, after pre-training)"
+"""On two lines: on one it ran into the neighbouring panel's tick labels."""
 DEFAULT_OUT = Path("figures")
 SCORE_LABEL = {
     "coin": "mean reward per episode",
@@ -298,6 +299,8 @@ def draw_model_curves(
     ax.set_title(GAME_TITLE[game])
     if curves:
         ax.legend(fontsize=8, loc="upper left")
+    else:  # only the yardsticks: say that the models' curves are missing, not flat
+        ax.text(0.5, 0.5, "no runs of the models", transform=ax.transAxes, ha="center", color="0.5")
     return finish(name, save(fig, name, out_dir), missing)
 
 
