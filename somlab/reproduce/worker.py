@@ -124,19 +124,19 @@ def sync_for_worker(study, jobs: list[Job], storage_url: str) -> int:
                 if JOB in t.user_attrs
             }
             state = sync_queue(study, jobs)
-            first = [j.key for j in jobs if state.get(j.key) == "WAITING"]
-            return sum(1 for key in first if key not in before and _was_started(study, key))
+            started = {  # the jobs with a stopped, dead or short trial: read once
+                t.user_attrs.get(JOB)
+                for t in study.get_trials(
+                    deepcopy=False, states=(TrialState.FAIL, TrialState.COMPLETE)
+                )
+            }
+            return sum(
+                1
+                for j in jobs
+                if state.get(j.key) == "WAITING" and j.key not in before and j.key in started
+            )
         finally:
             fcntl.flock(lock, fcntl.LOCK_UN)
-
-
-def _was_started(study, key: str) -> bool:
-    from optuna.trial import TrialState
-
-    return any(
-        t.user_attrs.get(JOB) == key and t.state in (TrialState.FAIL, TrialState.COMPLETE)
-        for t in study.get_trials(deepcopy=False)
-    )
 
 
 def run_job(
