@@ -9,9 +9,17 @@ makes one :class:`StopRequest` per command and passes it down (``cli`` -> ``runs
 
 from __future__ import annotations
 
+import os
 import threading
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from contextlib import contextmanager
+from types import FrameType
+from typing import Any
+
+Handler = Callable[[int, Any], None]
+
+#: seconds after which a signal that arrived during an import is delivered again
+IMPORT_RETRY_S = 0.1
 
 
 class StopRequest:
@@ -55,6 +63,39 @@ class StopRequest:
             yield self
         finally:
             self._watchers -= 1
+
+
+def _importing(frame: FrameType | None) -> bool:
+    """Whether the interrupted code is inside an ``import`` (importlib's ``_find_and_load``
+    is on its stack)."""
+    while frame is not None:
+        code = frame.f_code
+        if code.co_name == "_find_and_load" and code.co_filename.startswith("<frozen importlib"):
+            return True
+        frame = frame.f_back
+    return False
+
+
+def after_imports(handler: Handler) -> Handler:
+    """``handler``, put off while the main thread is importing a module.
+
+    torch's native initialisation calls back into Python while ``import torch`` runs; an
+    exception a signal handler raises there cannot cross the C++ frames, and the process
+    aborts (SIGABRT, "terminate called after throwing an instance of
+    'pybind11::error_already_set'") instead of stopping cleanly. So a signal that arrives
+    during an import is sent again every :data:`IMPORT_RETRY_S` seconds until the import is
+    done; the handler then sees it once, as if it had arrived then.
+    """
+
+    def deferring(signum: int, frame: Any) -> None:
+        if _importing(frame):
+            again = threading.Timer(IMPORT_RETRY_S, os.kill, (os.getpid(), signum))
+            again.daemon = True
+            again.start()
+            return
+        handler(signum, frame)
+
+    return deferring
 
 
 class Stopped(KeyboardInterrupt):

@@ -24,7 +24,7 @@ from typing import Any
 from somlab.cli import figures, playing, queues, training
 from somlab.cli.common import Parser, fail
 from somlab.outbox import ServerAway
-from somlab.stop import Stopped, StopRequest
+from somlab.stop import Stopped, StopRequest, after_imports
 
 
 def parser() -> argparse.ArgumentParser:
@@ -45,8 +45,10 @@ def parser() -> argparse.ArgumentParser:
 
 def _stop_handler(stop: StopRequest):
     """The SIGINT/SIGTERM handler: a training run stops after its current batch (so its
-    resume is exact); anything else, or a second signal, stops at once."""
+    resume is exact); anything else, or a second signal, stops at once. A signal during an
+    import is put off until it is done (:func:`~somlab.stop.after_imports`)."""
 
+    @after_imports
     def handle(signum: int, frame: Any) -> None:
         if not stop.request():
             raise KeyboardInterrupt(f"signal {signum}")

@@ -425,12 +425,13 @@ def _worker_process(profile: str, storage_url: str, threads: int) -> None:
     import signal
     import sys
 
-    from somlab.stop import StopRequest
+    from somlab.stop import StopRequest, after_imports
 
     _die_with_parent()
     stop = StopRequest()
     state = {"signals": 0, "in_job": False}
 
+    @after_imports  # a signal during `import torch` would abort the process
     def on_term(signum: int, frame: Any) -> None:
         state["signals"] += 1
         if state["signals"] == 1 and stop.request():
