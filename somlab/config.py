@@ -51,6 +51,9 @@ RECIPE_PAIRS = (("som", "nom"), ("som", "ipp"), ("som", "spp"), ("som", "tog"), 
 against itself."""
 NINF_STEPS = (1, 5, 10, 20)
 """SOM's inference-step counts of the paper's Figure 7 (the ``ninf`` sweep)."""
+BACKEND_NAMES = ("pooled", "reference")
+"""The backends ``train.backend`` may name (:mod:`somlab.backend`): the same numbers from the
+same seed, played by stacked weights (pooled) or per agent as Algorithm 1 (reference)."""
 POLICY_ESTIMATES = ("inferred", "true", "wrong", "uniform", "zero", "uniform-start")
 """What SOM's policy may be fed as the other's goal (:func:`somlab.backend.records.som_goal_input`):
 only "inferred" is the paper's; the others are evaluation-time ablations (issue #29,
@@ -259,7 +262,7 @@ class TrainConfig:
     learned opponent only: a scripted one (``--opponent doubled-first``) never learns."""
 
     def validate(self) -> None:
-        if self.backend not in ("pooled", "reference"):
+        if self.backend not in BACKEND_NAMES:
             raise ConfigError(
                 f"train.backend must be 'pooled' or 'reference', got {self.backend!r}"
             )
@@ -543,6 +546,12 @@ def on_threads(config: RunConfig, threads: int | None) -> RunConfig:
     """``config`` trained on ``threads`` torch threads (a worker's ``--threads``, which wins
     over the runs' own ``train.threads``: an execution setting); None leaves it as it is."""
     return config if threads is None else apply_overrides(config, {"train.threads": threads})
+
+
+def on_backend(config: RunConfig, backend: str | None) -> RunConfig:
+    """``config`` played by ``backend`` (``somlab eval/replay --backend``: an execution
+    setting, the numbers are the same); None leaves the run's own."""
+    return config if backend is None else apply_overrides(config, {"train.backend": backend})
 
 
 def apply_overrides(config: RunConfig, overrides: dict[str, Any] | list[str]) -> RunConfig:

@@ -12,7 +12,7 @@ from collections.abc import Callable
 from typing import TYPE_CHECKING, Any
 
 from somlab import tracking
-from somlab.config import ConfigError, RunConfig
+from somlab.config import ConfigError, RunConfig, on_backend
 from somlab.outbox import ServerAway
 from somlab.stop import Stopped, StopRequest
 
@@ -189,9 +189,11 @@ def eval_run(
     seed: int | None = None,
     progress: Any = None,
     extra_tags: dict[str, str] | None = None,
+    backend: str | None = None,
 ) -> tuple[str, dict[str, float]]:
     """Plays ``episodes`` with a trained run's networks and logs an eval run (metrics and the
-    per-episode trace ``eval_trace.json``). Returns ``(eval_run_id, metrics)``.
+    per-episode trace ``eval_trace.json``). Returns ``(eval_run_id, metrics)``. ``backend``
+    plays them on another backend than the run's ``train.backend`` (the same numbers).
 
     A source without readable networks raises :class:`~somlab.tracking.RunNotFound` and a
     bad seed ConfigError, both before the eval run is created. Interrupted (SIGINT, or
@@ -202,7 +204,7 @@ def eval_run(
     from somlab.evaluate import eval_config, evaluate
 
     loaded = tracking.load_run(source_run_id)
-    config = loaded.config
+    config = on_backend(loaded.config, backend)
     seed = config.seed + 10_000 if seed is None else seed
     eval_config(config, seed)  # checked before the run exists
     tags = {"somlab.source_run": source_run_id, **(extra_tags or {})}

@@ -146,3 +146,26 @@ def test_the_export_carries_the_new_trace_columns(trained, tmp_path):
     assert set(trace["role"]) <= {"goer", "sitter", "neither"}
     assert all(isinstance(v, list) for v in trace["policy_inputs"])
     assert trace["reached_goal"].dtype == bool
+
+
+def test_eval_and_replay_on_either_backend_give_the_same(trained, tmp_path):
+    """``--backend`` plays a trained run on the other backend (issue #30 item 2): the same
+    metrics for a logged run, the same replay of a file; the eval run of the store
+    records the backend it was played on."""
+    from mlflow import MlflowClient
+
+    from tests.test_cli import store_uri
+
+    home, printed = trained["home"], {}
+    for backend in ("pooled", "reference"):
+        out = ok(run_somlab(home, "eval", trained["coin"], "--episodes", "8", "--backend", backend))
+        printed[backend] = [line for line in out.splitlines() if line.startswith("eval/")]
+        run = MlflowClient(store_uri(home)).get_run(out.split("run id: ")[1].split()[0])
+        assert run.data.params["train.backend"] == backend
+        replay = ("replay", str(trained["files"]["coin"]), "--episodes", "1", "--format", "html")
+        ok(run_somlab(home, *replay, "--backend", backend, "--out", str(tmp_path / backend)))
+    assert printed["pooled"] and printed["pooled"] == printed["reference"]
+    pages = [(tmp_path / b / "coin-episode-000.html").read_bytes() for b in ("pooled", "reference")]
+    assert pages[0] == pages[1]
+    proc = run_somlab(home, "eval", trained["coin"], "--backend", "fast")
+    assert proc.returncode == 2 and "invalid choice: 'fast'" in proc.stderr

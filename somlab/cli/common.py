@@ -13,6 +13,8 @@ import sys
 from pathlib import Path
 from typing import Any, NoReturn
 
+from somlab.config import BACKEND_NAMES
+
 EXIT_USAGE = 2
 
 
@@ -93,6 +95,13 @@ def played_run_options(p: argparse.ArgumentParser, episodes: int, what: str) -> 
     p.add_argument("--episodes", type=int, default=episodes, help=f"{what} (default {episodes})")
     seed_help = "evaluation seed (default: the run's seed + 10000)"
     p.add_argument("--seed", type=int, default=None, help=seed_help)
+    p.add_argument(
+        "--backend",
+        choices=BACKEND_NAMES,
+        default=None,
+        help="which backend plays the episodes (default: the run's train.backend); both give "
+        "the same numbers from the same seed",
+    )
 
 
 def queue_options(p: argparse.ArgumentParser, jobs: str) -> None:

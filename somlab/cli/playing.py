@@ -32,7 +32,9 @@ def cmd_eval(args: argparse.Namespace) -> int:
         fail("--out is for an agents file or an --estimate ablation; a run's eval is logged")
     try:
         with Progress(f"eval {args.run_id[:8]}") as bar:
-            run_id, metrics = eval_run(args.run_id, args.episodes, args.seed, progress=bar)
+            run_id, metrics = eval_run(
+                args.run_id, args.episodes, args.seed, progress=bar, backend=args.backend
+            )
     except (tracking.RunNotFound, tracking.StoreError, ConfigError) as err:
         fail(str(err))  # raised before the eval run is created
     for k, v in metrics.items():
@@ -40,7 +42,7 @@ def cmd_eval(args: argparse.Namespace) -> int:
     if args.replays:
         from somlab.replay import write_replays
 
-        loaded = tracking.load_run(args.run_id)
+        loaded = _on_backend(tracking.load_run(args.run_id), args.backend)
         width = min(loaded.config.batch_size, args.episodes)  # the eval's first batch
         try:
             out, files = write_replays(
@@ -70,7 +72,7 @@ def cmd_replay(args: argparse.Namespace) -> int:
         fail(f"--out {args.out!r} is a file; give a folder (new or existing)")
     from_file = _is_agents_file(args.run_id)
     try:
-        loaded = _played_agents(args.run_id)
+        loaded = _on_backend(_played_agents(args.run_id), args.backend)
         if args.seed is not None:
             eval_config(loaded.config, args.seed)
     except (tracking.RunNotFound, tracking.StoreError, ConfigError) as err:
@@ -109,6 +111,16 @@ def _played_agents(run: str):
     return tracking.LoadedRun(source_run, config, agents, None)
 
 
+def _on_backend(loaded: Any, backend: str | None) -> Any:
+    """``loaded`` (a :class:`~somlab.tracking.LoadedRun`) played by ``backend`` (``--backend``;
+    None: the run's own ``train.backend``)."""
+    from dataclasses import replace
+
+    from somlab.config import on_backend
+
+    return replace(loaded, config=on_backend(loaded.config, backend))
+
+
 def _eval_without_store(args: argparse.Namespace) -> int:
     """``somlab eval`` of an agents file, or with an ``--estimate`` ablation: no MLflow run;
     the metrics are printed and written, with the trace, to ``--out`` (default
@@ -120,7 +132,7 @@ def _eval_without_store(args: argparse.Namespace) -> int:
     if args.replays and args.estimate != "inferred":
         fail("--replays draw the paper's input (--estimate inferred); drop one of the two")
     try:
-        loaded = _played_agents(args.run_id)
+        loaded = _on_backend(_played_agents(args.run_id), args.backend)
         seed = loaded.config.seed + 10_000 if args.seed is None else args.seed
         eval_config(loaded.config, seed)
     except (tracking.RunNotFound, tracking.StoreError, ConfigError) as err:
