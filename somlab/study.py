@@ -31,7 +31,7 @@ from dataclasses import asdict, dataclass, field
 from typing import Any
 
 from somlab import queue
-from somlab.config import DEFAULT_THREADS, RunConfig, apply_overrides, on_threads
+from somlab.config import RunConfig, apply_overrides, on_threads, use_threads
 from somlab.outbox import ServerAway
 from somlab.queue import default_storage, open_storage
 
@@ -300,10 +300,8 @@ def work(
     ``stop`` (the CLI's :class:`~somlab.stop.StopRequest`) stops a trial's training after its
     current batch, checkpointed; the trial is queued again."""
     import optuna
-    import torch
 
-    if threads != 0:  # 0: torch's own choice; None: the trials' own train.threads
-        torch.set_num_threads(threads or DEFAULT_THREADS)
+    use_threads(threads)  # the runs' own train.threads win inside each run
     optuna.logging.set_verbosity(optuna.logging.WARNING)
     warnings.filterwarnings("ignore", category=optuna.exceptions.ExperimentalWarning)
     storage = open_storage(

@@ -19,7 +19,7 @@ from functools import partial
 from typing import Any
 
 from somlab import queue
-from somlab.config import DEFAULT_THREADS, on_threads
+from somlab.config import on_threads, use_threads
 from somlab.outbox import ServerAway
 from somlab.reproduce.profiles import MODELS, Job, plan
 
@@ -313,12 +313,10 @@ def work(
     ``threads`` is every run's torch threads (:func:`~somlab.config.on_threads`); None
     leaves each run its own ``train.threads``."""
     import optuna
-    import torch
 
     from somlab.stop import Stopped, StopRequest
 
-    if threads != 0:  # 0: torch's own choice; None: the runs' own (and one for the evals)
-        torch.set_num_threads(threads or DEFAULT_THREADS)
+    use_threads(threads)  # the runs' own train.threads win inside each run
     stop = stop if stop is not None else StopRequest()
     plan_jobs = plan(profile)
     jobs = {j.key: j for j in plan_jobs}
