@@ -44,10 +44,10 @@ DONE = True
 """
 
 
-def _run(mode: str, tmp_path: Path) -> str:
+def _run(mode: str, tmp_path: Path, child: str = CHILD) -> str:
     (tmp_path / "slow_module.py").write_text(SLOW_MODULE)
     out = subprocess.run(
-        [sys.executable, "-c", CHILD, mode, str(tmp_path)],
+        [sys.executable, "-c", child, mode, str(tmp_path)],
         capture_output=True,
         text=True,
         timeout=60,
@@ -69,14 +69,7 @@ def test_a_deferred_handler_runs_once_the_import_is_done(tmp_path: Path) -> None
 def test_outside_an_import_the_handler_runs_at_once(mode: str, tmp_path: Path) -> None:
     """Not importing, the deferred handler is the handler: the signal interrupts the sleep
     at once, well before the 5 s sleep ends."""
-    child = CHILD.replace("import slow_module", "pass")
     start = time.monotonic()
-    out = subprocess.run(
-        [sys.executable, "-c", child, mode, str(tmp_path)],
-        capture_output=True,
-        text=True,
-        timeout=60,
-        check=True,
-    )
-    assert out.stdout.strip().startswith("interrupted;")
+    out = _run(mode, tmp_path, CHILD.replace("import slow_module", "pass"))
+    assert out.startswith("interrupted;")
     assert time.monotonic() - start < 4
