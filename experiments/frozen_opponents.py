@@ -37,10 +37,7 @@ from __future__ import annotations
 
 import argparse
 import math
-import os
-import subprocess
 import sys
-import time
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -48,6 +45,7 @@ REPO = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(REPO))
 
 from analysis.stats import final_value, interval  # noqa: E402
+from experiments.driver import Planned, client_of, latest_run, train_all  # noqa: E402
 from somlab.config import RunConfig, apply_overrides  # noqa: E402
 from somlab.reproduce import PROFILES  # noqa: E402
 
@@ -96,85 +94,25 @@ class Job:
         return out
 
 
-def client_of(home: Path):
-    """A client of the store in ``home``, or None before its first run made it."""
-    from mlflow.tracking import MlflowClient
-
-    store = home.resolve() / "mlflow.db"
-    return MlflowClient(f"sqlite:///{store}") if store.exists() else None
-
-
-def latest_run(client, job: Job, args: argparse.Namespace):
-    """The newest training run of ``job`` at this budget in the store, or None."""
-    if client is None:
-        return None
-    experiment = client.get_experiment_by_name("recipe")
-    if experiment is None:
-        return None
+def planned(job: Job, args: argparse.Namespace) -> Planned:
+    """``job`` as the driver trains it, found in the store at this budget."""
     config = job.config(args)
     query = (
-        f"attributes.run_name = '{config.run_name}' and params.episodes = '{config.episodes}'"
+        f"params.episodes = '{config.episodes}'"
         f" and params.`train.recipe_pretrain_episodes` = '{args.pretrain}'"
-        " and tags.`somlab.type` = 'train'"
     )
-    runs = client.search_runs(
-        [experiment.experiment_id], query, order_by=["attributes.start_time DESC"]
-    )
-    return runs[0] if runs else None
+    return Planned("recipe", config.run_name, query, tuple(job.argv(args)))
 
 
-def somlab(home: Path, argv: list[str], log: Path) -> int:
-    """``somlab argv`` as a child process in ``home``, its output appended to ``log``; its
-    exit status. Ctrl-C reaches the child too, which stops after its batch with a
-    checkpoint (KILLED: a rerun resumes it), so this waits for it rather than kill it."""
-    env = {k: v for k, v in os.environ.items() if k != "MLFLOW_TRACKING_URI"}
-    env.update(SOMLAB_HOME=str(home), OMP_NUM_THREADS="1")
-    with log.open("a") as out:
-        out.write(f"$ somlab {' '.join(argv)}\n")
-        out.flush()
-        child = subprocess.Popen(
-            [sys.executable, "-m", "somlab.cli", *argv], cwd=home, env=env, stdout=out, stderr=out
-        )
-        while True:
-            try:
-                return child.wait()
-            except KeyboardInterrupt:
-                print("(waiting for the run to checkpoint)", flush=True)
-
-
-def train_all(jobs: list[Job], args: argparse.Namespace) -> None:
-    home = args.home
-    logs = home / "logs" / "frozen_opponents"
-    logs.mkdir(parents=True, exist_ok=True)
-    for n, job in enumerate(jobs, 1):
-        name = job.config(args).run_name
-        run = latest_run(client_of(home), job, args)
-        status = run.info.status if run else None
-        head = f"[{n}/{len(jobs)}] {name}"
-        if status == "FINISHED":
-            print(f"{head}: finished before ({run.info.run_id}), skipped", flush=True)
-            continue
-        if status in ("KILLED", "RUNNING"):  # RUNNING: a process that died; the CLI checks
-            argv, what = ["train", "--resume", run.info.run_id], f"resuming {run.info.run_id}"
-        else:
-            argv, what = job.argv(args), "training"
-        print(f"{head}: {what} ...", flush=True, end=" ")
-        t0 = time.perf_counter()
-        code = somlab(home, argv, logs / f"{name}.log")
-        took = time.perf_counter() - t0
-        if code != 0:
-            print(f"exit {code} after {took:.0f} s (see {logs / (name + '.log')})", flush=True)
-            if code in (130, 143, -2, -15):  # interrupted: stop here, a rerun continues
-                raise SystemExit(code)
-            continue
-        print(f"done in {took:.0f} s", flush=True)
+def latest(client, job: Job, args: argparse.Namespace):
+    return latest_run(client, planned(job, args))
 
 
 def finals(client, jobs: list[Job], args: argparse.Namespace) -> dict[Job, dict[str, float]]:
     """Each FINISHED job's final values of :data:`KEYS`."""
     out: dict[Job, dict[str, float]] = {}
     for job in jobs:
-        run = latest_run(client, job, args)
+        run = latest(client, job, args)
         if run is None or run.info.status != "FINISHED":
             continue
         values = {}
@@ -320,7 +258,8 @@ def main() -> int:
     args.home.mkdir(parents=True, exist_ok=True)
     jobs = [Job(m, o, s) for s in range(args.seeds) for o in opponents for m in models]
     if not args.report:
-        train_all(jobs, args)
+        logs = args.home / "logs" / "frozen_opponents"
+        train_all(args.home, [planned(j, args) for j in jobs], logs)
     report(jobs, args)
     return 0
 
