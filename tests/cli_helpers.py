@@ -1,6 +1,7 @@
 """Running somlab's command line from tests: in-process (:func:`main_exit`) or as a child
-process (:func:`run_somlab`) in a project folder of its own (:func:`somlab_home_at`), and
-the check every refused command must pass (:func:`assert_one_line_error`)."""
+process (:func:`run_somlab`) in a project folder of its own (:func:`somlab_home_at`), the
+check every refused command must pass (:func:`assert_one_line_error`), and config
+overrides as options (:func:`set_options`)."""
 
 from __future__ import annotations
 
@@ -27,6 +28,12 @@ def main_exit(argv: list[str]) -> int:
         return cli.main(argv)
     except SystemExit as stop:
         return stop.code
+
+
+def set_options(*assignments: str) -> list[str]:
+    """``--set KEY=VALUE`` for each of ``assignments``, in order: the command line's config
+    overrides."""
+    return [option for assignment in assignments for option in ("--set", assignment)]
 
 
 @contextmanager

@@ -12,24 +12,17 @@ import torch
 from mlflow.tracking import MlflowClient
 
 from somlab import tracking
-from tests.cli_helpers import main_exit
+from tests.cli_helpers import main_exit, set_options
 
-SMALL = [
-    "--set",
+SMALL = set_options(
     "train.batch_size=8",
-    "--set",
     "train.log_every=20",  # budgets of 48 and 96 episodes end between two log points
-    "--set",
     "train.checkpoint_every=32",
-    "--set",
     "net.hidden_size=8",
-    "--set",
     "train.ppo_epochs=1",
-    "--set",
     "train.threads=1",
-    "--set",
     "train.compile=off",
-]
+)
 GAMES = {
     "coin": ["--game", "coin", "--model", "som"],
     "recipe": [

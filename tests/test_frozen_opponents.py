@@ -28,8 +28,9 @@ from somlab.reference import ReferenceBackend
 from somlab.replay.record import record_episodes
 from somlab.rollout import play_batch
 from somlab.train import Trainer
-from tests.cli_helpers import assert_one_line_error, main_exit, somlab_home_at
+from tests.cli_helpers import assert_one_line_error, main_exit, set_options, somlab_home_at
 from tests.models import single_thread  # noqa: F401 (autouse fixture)
+from tests.models.test_exact_inference import assert_same_points
 from tests.models.test_pool import close, game_dims, make_agents
 from tests.test_backends import short_run, train
 
@@ -316,11 +317,7 @@ def test_trainers_give_the_same_run_on_either_backend(model, opponent, over):
     over = {"opponent": opponent, "train.recipe_pretrain_episodes": 32, "episodes": 32, **over}
     pooled, h_pooled = train(short_run("recipe", model, "pooled", **over))
     reference, h_reference = train(short_run("recipe", model, "reference", **over))
-    assert [s for s, _ in h_pooled] == [s for s, _ in h_reference]
-    for (step, ours), (_, theirs) in zip(h_pooled, h_reference, strict=True):
-        assert set(ours) == set(theirs), step
-        for k, v in theirs.items():
-            assert ours[k] == pytest.approx(v, rel=1e-4, abs=1e-5, nan_ok=True), (step, k)
+    assert_same_points(h_pooled, h_reference)
     for mine, ref in zip(pooled.agents, reference.agents, strict=True):
         for (n, p), (_, q) in zip(mine.named_parameters(), ref.named_parameters(), strict=True):
             close(p, q, atol=5e-3, rtol=0, msg=n)
@@ -363,8 +360,7 @@ E2E = {  # run name -> ``somlab train --game recipe`` options (and TINY)
 def train_in_store(argv: list[str]) -> str:
     """``somlab train --game recipe ARGV`` for 32 episodes, tiny (:data:`TINY`), in the
     current project folder; its MLflow run id."""
-    sets = [x for item in TINY for x in ("--set", item)]
-    argv = ["train", "--game", "recipe", *argv, "--episodes", "32", *sets]
+    argv = ["train", "--game", "recipe", *argv, "--episodes", "32", *set_options(*TINY)]
     assert main_exit(argv) == 0
     client = MlflowClient(tracking.setup())
     (run,) = client.search_runs(
@@ -392,11 +388,16 @@ def project(store, monkeypatch) -> dict:
         yield store
 
 
-def test_a_run_against_doubled_first_in_a_real_store(project):
-    client = MlflowClient(tracking.setup())
-    run = client.get_run(project["som-vs-doubled-first-s0"])
+def finished_run(project: dict, name: str):
+    """The store's run ``name`` (of :data:`E2E`), checked finished and named so."""
+    run = MlflowClient(tracking.setup()).get_run(project[name])
     assert run.info.status == "FINISHED"
-    assert run.info.run_name == "som-vs-doubled-first-s0"
+    assert run.info.run_name == name
+    return run
+
+
+def test_a_run_against_doubled_first_in_a_real_store(project):
+    run = finished_run(project, "som-vs-doubled-first-s0")
     assert run.data.params["opponent"] == "doubled-first"
     assert run.data.tags["opponent"] == "doubled-first"
     assert {"recipe/win", "recipe/win_opponent", "som/inference_acc"} <= set(run.data.metrics)
@@ -404,10 +405,7 @@ def test_a_run_against_doubled_first_in_a_real_store(project):
 
 
 def test_a_frozen_opponent_run_in_a_real_store(project):
-    client = MlflowClient(tracking.setup())
-    run = client.get_run(project["som-vs-nom-frozenopp-s0"])
-    assert run.info.status == "FINISHED"
-    assert run.info.run_name == "som-vs-nom-frozenopp-s0"
+    run = finished_run(project, "som-vs-nom-frozenopp-s0")
     assert run.data.params["train.opponent_learns"] == "False"
 
 

@@ -8,13 +8,12 @@ from __future__ import annotations
 import signal
 import subprocess
 import sys
-import time
 
 import pytest
 
 from somlab import tracking
 from tests.cli_helpers import assert_one_line_error
-from tests.test_resume_kill import ARGS, history, somlab, store
+from tests.test_resume_kill import ARGS, history, somlab, store, wait_for_step
 
 
 @pytest.mark.slow
@@ -23,16 +22,8 @@ def test_two_resumes_started_together_give_exactly_one_writer(tmp_path):
     home.mkdir()
     store(home).search_experiments()
     proc = somlab(home, *ARGS, wait=False)
-    client, run_id = store(home), None
-    deadline = time.time() + 300
-    while time.time() < deadline:  # SIGKILL mid-run, after a checkpoint: a stale run
-        time.sleep(0.2)
-        runs = client.search_runs([e.experiment_id for e in client.search_experiments()])
-        if runs:
-            run_id = runs[0].info.run_id
-            steps = [s for s, _ in history(client, run_id)]
-            if steps and max(steps) >= 80:
-                break
+    client = store(home)
+    run_id = wait_for_step(client)  # SIGKILL mid-run, after a checkpoint: a stale run
     assert run_id is not None and proc.poll() is None, "the run finished before it was killed"
     proc.send_signal(signal.SIGKILL)
     proc.wait()

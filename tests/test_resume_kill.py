@@ -16,6 +16,7 @@ import mlflow
 import pytest
 
 from somlab import tracking
+from tests.cli_helpers import set_options
 
 ARGS = [
     "train",
@@ -27,18 +28,14 @@ ARGS = [
     "3",
     "--episodes",
     "480",
-    "--set",
-    "train.batch_size=8",
-    "--set",
-    "train.log_every=16",
-    "--set",
-    "train.checkpoint_every=32",
-    "--set",
-    "net.hidden_size=8",
-    "--set",
-    "train.ppo_epochs=1",
-    "--set",
-    "train.threads=1",
+    *set_options(
+        "train.batch_size=8",
+        "train.log_every=16",
+        "train.checkpoint_every=32",
+        "net.hidden_size=8",
+        "train.ppo_epochs=1",
+        "train.threads=1",
+    ),
 ]
 
 
@@ -82,6 +79,23 @@ def history(client, run_id, key="train/reward"):
     ]
 
 
+def wait_for_step(client, step: int = 80, within_s: float = 300) -> str | None:
+    """The id of the run in ``client``'s store once it has logged ``train/reward`` at
+    ``step`` or later (with ``ARGS``, past two checkpoints: mid-run), polled for at most
+    ``within_s`` seconds; None if no run has started by then."""
+    run_id = None
+    deadline = time.time() + within_s
+    while time.time() < deadline:
+        time.sleep(0.2)
+        runs = client.search_runs([e.experiment_id for e in client.search_experiments()])
+        if runs:
+            run_id = runs[0].info.run_id
+            steps = [s for s, _ in history(client, run_id)]
+            if steps and max(steps) >= step:
+                break
+    return run_id
+
+
 @pytest.fixture(scope="module")
 def reference(tmp_path_factory):
     """An uninterrupted run of ``ARGS``: (home, run id)."""
@@ -103,18 +117,8 @@ def test_stop_then_resume_matches_uninterrupted(sig, reference, tmp_path, monkey
     home.mkdir()
     store(home).search_experiments()  # create the store before the process touches it
     proc = somlab(home, *ARGS, wait=False)
-    client = None
-    run_id = None
-    deadline = time.time() + 300
-    while time.time() < deadline:  # stop after the second checkpoint, mid-run
-        time.sleep(0.2)
-        client = client or store(home)
-        runs = client.search_runs([e.experiment_id for e in client.search_experiments()])
-        if runs:
-            run_id = runs[0].info.run_id
-            steps = [s for s, _ in history(client, run_id)]
-            if steps and max(steps) >= 80:
-                break
+    client = store(home)
+    run_id = wait_for_step(client)  # stop after the second checkpoint, mid-run
     assert run_id is not None and proc.poll() is None, "the run finished before it was stopped"
     assert tracking.run_liveness(client.get_run(run_id)) == "alive"
     proc.send_signal(sig)

@@ -19,17 +19,39 @@ from tests.test_servers import free_port
 
 pytestmark = pytest.mark.slow
 QUICK_S = 120  # far below the 900 s outage limit: a child's start on a busy machine, then one try
+TRAIN = ("train", "--game", "coin", "--model", "nom", "--episodes", "16")
 
 
 def mount(*args: str) -> bool:
     return subprocess.run(["mount", *args], capture_output=True).returncode == 0
 
 
+def tmpfs_at(folder: Path, size: str) -> None:
+    """Makes ``folder`` and mounts a tmpfs of ``size`` (``mount``'s spelling) on it, for a
+    disk that fills up; skips the test unless root may mount it."""
+    if os.getuid() != 0:
+        pytest.skip("a full disk needs a tmpfs mount (root)")
+    folder.mkdir()
+    if not mount("-t", "tmpfs", "-o", f"size={size}", "tmpfs", str(folder)):
+        pytest.skip("cannot mount a tmpfs here")
+
+
 def trained(home: Path) -> str:
-    """A short NOM run in ``home``'s store; its run id."""
-    done = run_somlab(home, "train", "--game", "coin", "--model", "nom", "--episodes", "16")
+    """A short NOM run (:data:`TRAIN`) in ``home``'s store; its run id."""
+    done = run_somlab(home, *TRAIN)
     assert done.returncode == 0, done.stderr[-2000:]
     return done.stdout.strip().splitlines()[-1].split()[-1]
+
+
+def assert_refused_at_once(home: Path, run_id: str, causes: tuple[str, ...]) -> None:
+    """A new run (:data:`TRAIN`) and an evaluation of ``run_id`` in ``home`` each fail
+    within :data:`QUICK_S` with one line naming ``home`` and one of ``causes``."""
+    for args in (TRAIN, ("eval", run_id, "--episodes", "8")):
+        start = time.monotonic()
+        refused = run_somlab(home, *args, timeout=QUICK_S)
+        assert time.monotonic() - start < QUICK_S
+        assert_one_line_error(refused.returncode, refused.stderr, str(home))
+        assert any(cause in refused.stderr for cause in causes), refused.stderr
 
 
 @pytest.fixture
@@ -55,26 +77,14 @@ def read_only_home(tmp_path):
 
 def test_a_read_only_store_fails_at_once_with_one_line(read_only_home):
     home, run_id = read_only_home
-    for args in (
-        ("train", "--game", "coin", "--model", "nom", "--episodes", "16"),
-        ("eval", run_id, "--episodes", "8"),
-    ):
-        start = time.monotonic()
-        refused = run_somlab(home, *args, timeout=QUICK_S)
-        assert time.monotonic() - start < QUICK_S
-        assert_one_line_error(refused.returncode, refused.stderr, str(home))
-        assert "readonly" in refused.stderr or "Read-only" in refused.stderr, refused.stderr
+    assert_refused_at_once(home, run_id, causes=("readonly", "Read-only"))
 
 
 @pytest.fixture
 def full_home(tmp_path):
     """A project folder on a 64 MB tmpfs with a store and a finished run, then filled up."""
-    if os.getuid() != 0:
-        pytest.skip("a full disk needs a tmpfs mount (root)")
     home = tmp_path / "full"
-    home.mkdir()
-    if not mount("-t", "tmpfs", "-o", "size=64m", "tmpfs", str(home)):
-        pytest.skip("cannot mount a tmpfs here")
+    tmpfs_at(home, "64m")
     try:
         run_id = trained(home)
         with open(home / "filler", "wb") as filler:  # every free block
@@ -91,23 +101,12 @@ def full_home(tmp_path):
 
 def test_a_full_store_fails_at_once_with_one_line(full_home):
     home, run_id = full_home
-    for args in (
-        ("train", "--game", "coin", "--model", "nom", "--episodes", "16"),
-        ("eval", run_id, "--episodes", "8"),
-    ):
-        start = time.monotonic()
-        refused = run_somlab(home, *args, timeout=QUICK_S)
-        assert time.monotonic() - start < QUICK_S
-        assert_one_line_error(refused.returncode, refused.stderr, str(home))
-        assert "full" in refused.stderr or "No space left" in refused.stderr, refused.stderr
+    assert_refused_at_once(home, run_id, causes=("full", "No space left"))
 
 
 def test_an_unreachable_server_fails_within_the_outage_limit_with_one_line(tmp_path):
     uri = f"http://127.0.0.1:{free_port()}"  # nothing listens there
-    for args in (
-        ("train", "--game", "coin", "--model", "nom", "--episodes", "16"),
-        ("eval", "0123456789abcdef0123456789abcdef", "--episodes", "8"),
-    ):
+    for args in (TRAIN, ("eval", "0123456789abcdef0123456789abcdef", "--episodes", "8")):
         start = time.monotonic()
         away = run_somlab(
             tmp_path, *args, MLFLOW_TRACKING_URI=uri, SOMLAB_SERVER_OUTAGE_S="8", timeout=QUICK_S
@@ -124,12 +123,8 @@ def test_an_unreachable_server_fails_within_the_outage_limit_with_one_line(tmp_p
 @pytest.fixture
 def full_artifacts(somlab_home):
     """``somlab_home`` whose artifacts folder is a 2 MB tmpfs (the store beside it is not)."""
-    if os.getuid() != 0:
-        pytest.skip("a full disk needs a tmpfs mount (root)")
     folder = somlab_home / "mlartifacts"
-    folder.mkdir()
-    if not mount("-t", "tmpfs", "-o", "size=2m", "tmpfs", str(folder)):
-        pytest.skip("cannot mount a tmpfs here")
+    tmpfs_at(folder, "2m")
     yield somlab_home
     subprocess.run(["umount", str(folder)], check=True)
 

@@ -215,13 +215,20 @@ def test_door_greedy_both_roles_are_fixed_for_the_episode():
     assert door_roles(game).tolist() == [1]
 
 
-def test_door_greedy_both_solves_a_hand_made_episode():
+def played_door_episode(player: str, goals: list[int], pos: list[list[int]]):
+    """A fresh one-episode Door game from the hand-made ``goals`` and positions ``pos``,
+    played to its end with ``player`` in both slots."""
     game = fresh("door")
-    game.goals = torch.tensor([[0, 4]])
-    game.pos = torch.tensor([[[0, 3], [4, 6]]])
+    game.goals = torch.tensor([goals])
+    game.pos = torch.tensor([pos])
     g = gen()
     while not bool(game.done.all()):
-        game.step(scripted_action("greedy-both", game, g))
+        game.step(scripted_action(player, game, g))
+    return game
+
+
+def test_door_greedy_both_solves_a_hand_made_episode():
+    game = played_door_episode("greedy-both", goals=[0, 4], pos=[[0, 3], [4, 6]])
     # slot 1 needs 6 moves to switch 0, then slot 0 two more (door, goal): 2 * 8 steps at most
     assert bool(game.reached[0]) and game.ended_at[0].item() <= 16
 
@@ -350,12 +357,7 @@ def test_door_by_position_sitter_follows_the_goers_row():
 
 
 def test_door_by_position_solves_a_hand_made_episode():
-    game = fresh("door")
-    game.goals = torch.tensor([[0, 4]])
-    game.pos = torch.tensor([[[2, 3], [4, 6]]])
-    g = gen()
-    while not bool(game.done.all()):
-        game.step(scripted_action("by-position", game, g))
+    game = played_door_episode("by-position", goals=[0, 4], pos=[[2, 3], [4, 6]])
     assert bool(game.reached[0]) and game.ended_at[0].item() <= 22
 
 

@@ -353,6 +353,16 @@ def short_run(game: str, backend: str, **over) -> RunConfig:
     return backend_run(game, "som", backend, **{"inference.method": "exact", **over})
 
 
+def assert_same_points(ours: list, theirs: list) -> None:
+    """Two Trainers' logged points (tests/test_backends.py's ``train``): the same steps and,
+    at each, the same metrics within float32 rounding of the updates before it."""
+    assert [s for s, _ in ours] == [s for s, _ in theirs]
+    for (step, mine), (_, ref) in zip(ours, theirs, strict=True):
+        assert set(mine) == set(ref), step
+        for k, v in ref.items():
+            assert mine[k] == pytest.approx(v, rel=1e-4, abs=1e-5, nan_ok=True), (step, k)
+
+
 @pytest.mark.parametrize(
     "game,over",
     [("coin", {}), ("recipe", {"train.recipe_pretrain_episodes": 32}), ("door", {})],
@@ -371,14 +381,10 @@ def test_trainers_give_the_same_exact_run(game: str, over: dict):
     pooled, h_pooled = train(short_run(game, "pooled", **over))
     reference, h_reference = train(short_run(game, "reference", **over))
     assert pooled.inference.exact and reference.inference.exact
-    assert [s for s, _ in h_pooled] == [s for s, _ in h_reference]
+    assert_same_points(h_pooled, h_reference)
     som_points = [m for _, m in h_pooled if "som/inference_acc" in m]
     assert len(som_points) >= 2
     assert all(0 <= m["som/inference_acc"] <= 1 for m in som_points)
-    for (step, ours), (_, theirs) in zip(h_pooled, h_reference, strict=True):
-        assert set(ours) == set(theirs), step
-        for k, v in theirs.items():
-            assert ours[k] == pytest.approx(v, rel=1e-4, abs=1e-5, nan_ok=True), (step, k)
     for mine, ref in zip(pooled.agents, reference.agents, strict=True):
         for (n, p), (_, q) in zip(mine.named_parameters(), ref.named_parameters(), strict=True):
             # as in tests/test_backends.py: float32 rounding through Adam's normalised step
