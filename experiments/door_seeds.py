@@ -37,8 +37,8 @@ from pathlib import Path
 REPO = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(REPO))
 
-from analysis.stats import final_value, interval  # noqa: E402
-from experiments.driver import Planned, client_of, latest_run, somlab, train_all  # noqa: E402
+from analysis.stats import final_value  # noqa: E402
+from experiments.driver import Planned, cell, client_of, latest_run, somlab, train_all  # noqa: E402
 from somlab.reproduce import PROFILES  # noqa: E402
 
 MODELS = ("som", "nom")
@@ -86,15 +86,6 @@ def evaluate_all(args: argparse.Namespace) -> None:
         print("done" if code == 0 else f"exit {code}", flush=True)
         if code != 0:
             raise SystemExit(code)
-
-
-def cell(values: list[float]) -> str:
-    good = [v for v in values if math.isfinite(v)]
-    if not good:
-        return f"{'-':>8} {'':>17}"
-    low, high = interval(good)
-    band = f"[{low:.3f}, {high:.3f}]" if math.isfinite(low) else "(one seed)"
-    return f"{sum(good) / len(good):>8.3f} {band:>17}"
 
 
 def report(args: argparse.Namespace) -> None:

@@ -11,6 +11,7 @@ current child at a checkpoint) or one left RUNNING by a process that died contin
 
 from __future__ import annotations
 
+import math
 import os
 import subprocess
 import sys
@@ -104,3 +105,16 @@ def train_all(home: Path, plan: list[Planned], logs: Path) -> None:
                 raise SystemExit(code)
             continue
         print(f"done in {took:.0f} s", flush=True)
+
+
+def cell(values: list[float]) -> str:
+    """A table cell of the finite ``values``: their mean and the 95% t interval over seeds
+    (:func:`analysis.stats.interval`); "(one seed)" for one, "-" for none."""
+    from analysis.stats import interval
+
+    good = [v for v in values if math.isfinite(v)]
+    if not good:
+        return f"{'-':>8} {'':>17}"
+    low, high = interval(good)
+    band = f"[{low:.3f}, {high:.3f}]" if math.isfinite(low) else "(one seed)"
+    return f"{sum(good) / len(good):>8.3f} {band:>17}"

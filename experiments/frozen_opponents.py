@@ -44,8 +44,8 @@ from pathlib import Path
 REPO = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(REPO))
 
-from analysis.stats import final_value, interval  # noqa: E402
-from experiments.driver import Planned, client_of, latest_run, train_all  # noqa: E402
+from analysis.stats import final_value  # noqa: E402
+from experiments.driver import Planned, cell, client_of, latest_run, train_all  # noqa: E402
 from somlab.config import RunConfig, apply_overrides  # noqa: E402
 from somlab.reproduce import PROFILES  # noqa: E402
 
@@ -121,15 +121,6 @@ def finals(client, jobs: list[Job], args: argparse.Namespace) -> dict[Job, dict[
             values[key] = final_value([m.value for m in points])
         out[job] = values
     return out
-
-
-def cell(values: list[float]) -> str:
-    good = [v for v in values if math.isfinite(v)]
-    if not good:
-        return f"{'-':>8} {'':>17}"
-    low, high = interval(good)
-    band = f"[{low:.3f}, {high:.3f}]" if math.isfinite(low) else "(one seed)"
-    return f"{sum(good) / len(good):>8.3f} {band:>17}"
 
 
 def report(jobs: list[Job], args: argparse.Namespace) -> None:
