@@ -185,6 +185,30 @@ def test_door_replay_names_the_pool_pair(project):
         assert {k for k in range(5) if step.state["open"][k]} == on
 
 
+@pytest.mark.parametrize("game", list(RUNS))
+def test_each_step_keeps_the_outcome_so_far_and_the_last_the_final_one(project, game):
+    """A step's outcome is the one after its move, from its own state: Coin's R of the coins
+    collected so far (the final reward on the last step), Recipe's crafts, Door's goal."""
+    loaded, ro = direct_rollout(project[game])
+    (episode,) = record_episodes(loaded.config, loaded.agents, 1, SEED)
+    first, last = episode.steps[0], episode.steps[-1]
+    if game == "coin":
+        assert first.outcome in {f"reward so far {r}" for r in (-1, 0, 1)}  # a coin at most
+        assert last.outcome == "reward so far " + episode.outcome.removeprefix("reward ")
+        rewards = [float(st.outcome.split()[-1]) for st in episode.steps]
+        collected = [int(st.state["collected"].sum()) for st in episode.steps]
+        changed = [a != b for a, b in zip(rewards, rewards[1:], strict=False)]
+        grew = [a != b for a, b in zip(collected, collected[1:], strict=False)]
+        assert all(g for c, g in zip(changed, grew, strict=True) if c)  # moves only on a coin
+    elif game == "recipe":
+        crafted = ["crafted" if ro.stats["crafted"][0, s] else "not crafted yet" for s in (0, 1)]
+        assert last.outcome == f"so far agent 0 {crafted[0]}, agent 1 {crafted[1]}"
+    else:
+        reached = bool(ro.stats["success"][0])
+        assert last.outcome == ("goal reached" if reached else "no goal reached yet")
+        assert all(st.outcome == "no goal reached yet" for st in episode.steps[:-1])
+
+
 def test_episodes_beyond_one_batch_are_evaluations_episodes_in_order(project):
     """5 episodes with batch_size 4: two batches, as ``somlab eval --episodes 5`` plays."""
     loaded, ro = direct_rollout(project["coin"], width=4)

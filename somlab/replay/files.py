@@ -67,19 +67,35 @@ def write_episode(ep: Episode, folder: Path, formats: tuple[str, ...] = FORMATS)
     return written
 
 
+PAGE_CSS = (
+    "html,body{height:100%;margin:0}"
+    "body{display:flex;flex-direction:column;font-family:sans-serif;font-size:16px}"
+    "#bar{flex:none;display:flex;align-items:center;gap:1em;padding:0.4em 1em}"
+    "#bar h1{font-size:1.1em;margin:0}"
+    "#step{flex:1;max-width:40em}"
+    "#view{flex:1 1 0;min-height:0}"
+    "#frame{display:block;width:100%;height:100%;object-fit:contain}"
+)
+"""The page's layout: the title and controls in one line on top, and the frame below,
+scaled (up or down) to fit the rest of the window in width and height with its aspect
+ratio kept (``object-fit: contain``), so the controls stay in view without scrolling."""
+
+
 def _html(ep: Episode, pngs: list[str]) -> str:
-    """A page with every frame inline (base64 PNG), a step slider and a little JS."""
-    title = html.escape(f"somlab replay: {ep.game} episode {ep.index} ({ep.outcome})")
+    """A page with every frame inline (base64 PNG), a step slider and a little JS. Its
+    title names the episode, not its outcome: each frame gives the outcome so far, and the
+    final one only on the last frame."""
+    title = html.escape(f"somlab replay: {ep.game} episode {ep.index} ({len(pngs)} steps)")
     frames = ",\n".join(f'"data:image/png;base64,{p}"' for p in pngs)
     return f"""<!doctype html>
 <html><head><meta charset="utf-8"><title>{title}</title>
-<style>body{{font-family:sans-serif;margin:1em}} input[type=range]{{width:640px}}</style>
+<meta name="viewport" content="width=device-width, initial-scale=1">
+<style>{PAGE_CSS}</style>
 </head><body>
-<h3>{title}</h3>
-<div><button id="play">play</button>
+<div id="bar"><h1>{title}</h1><button id="play">play</button>
 <input type="range" id="step" min="0" max="{len(pngs) - 1}" value="0">
 <span id="label"></span></div>
-<img id="frame" alt="step frame">
+<div id="view"><img id="frame" alt="step frame"></div>
 <script>
 const frames = [
 {frames}

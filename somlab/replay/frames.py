@@ -1,8 +1,9 @@
 """Drawing one replay frame: the grid after a move and each slot's belief about the other.
 
 Each frame is one step played: the grid after the move (the agent that moved ringed, its
-action in the title), and for each slot a panel of what it believes about the other (SPEC
-§2's models):
+action in the title), the outcome so far on its top line (the final one on the last
+frame only: :func:`outcome_status`), and for each slot a panel of what it believes about
+the other (SPEC §2's models):
 
 | kind     | panel                                                                       |
 | som      | softmax(z̃_other) after the step's inference, K bars; argmax, t_inf marked  |
@@ -70,6 +71,16 @@ def som_status(
     if last:
         return f"{head}; no t_inf (the final estimate is wrong)"
     return head
+
+
+def outcome_status(running: str, final: str, last: bool) -> str:
+    """The outcome a frame's top line gives: the outcome so far at that step (``running``,
+    the recorded step's), and the episode's final outcome (``final``) only on the last
+    frame, labelled as the end: an earlier frame cannot know it (as :func:`som_status`
+    shows ``t_inf`` only once it has happened)."""
+    if last:
+        return f"episode over: {final}"
+    return running
 
 
 def _draw_agents(ax, pos: np.ndarray, acting: int, labels: tuple[str, str]) -> None:
@@ -291,8 +302,9 @@ def draw_frames(ep: Episode, fig) -> Any:
     gs = fig.add_gridspec(2, 2, width_ratios=(1.35, 1), hspace=0.75, wspace=0.15)
     grid = fig.add_subplot(gs[:, 0])
     panels = [fig.add_subplot(gs[s, 1]) for s in (0, 1)]
-    fig.suptitle(f"{who}; episode outcome: {ep.outcome}", fontsize=TEXT_PT, y=0.995)
     for i, step in enumerate(ep.steps):
+        outcome = outcome_status(step.outcome, ep.outcome, i == T - 1)
+        fig.suptitle(f"{who}; {outcome}" if outcome else who, fontsize=TEXT_PT, y=0.995)
         for ax in (grid, *panels):
             _clear(ax)
         caption = DRAW_GRID[ep.game](grid, ep, step)

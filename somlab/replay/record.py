@@ -7,9 +7,10 @@ sees each step's :class:`~somlab.backend.records.StepRecord` (the estimate logit
 predicted distributions). So the replays of ``--episodes N --seed S`` are the first N
 episodes that ``somlab eval --episodes N --seed S`` plays, on either backend (the two give
 the same actions and estimates; tests/test_backends.py). Each step keeps the game's state
-after the move and what each slot believes about the other (SPEC §2's models): the data a
-frame draws (:mod:`somlab.replay.frames`), nothing drawn here. A scripted opponent's slot
-(agent id :data:`~somlab.factories.SCRIPTED_ID`) is named by its script and holds no belief.
+after the move, the outcome so far (the episode's final outcome is known only at its end)
+and what each slot believes about the other (SPEC §2's models): the data a frame draws
+(:mod:`somlab.replay.frames`), nothing drawn here. A scripted opponent's slot (agent id
+:data:`~somlab.factories.SCRIPTED_ID`) is named by its script and holds no belief.
 """
 
 from __future__ import annotations
@@ -25,6 +26,7 @@ from somlab.backend.records import InferenceSettings, StepRecord
 from somlab.config import RunConfig
 from somlab.evaluate import eval_config
 from somlab.factories import build_game, draw_agent_ids, make_generator, player_kind
+from somlab.games.coin import coin_reward
 from somlab.metrics import inference_outcome
 from somlab.models.agents import Agent
 
@@ -39,6 +41,7 @@ class Step:
     state: dict[str, np.ndarray]  # the game's state after the move (:func:`_snapshot`)
     beliefs: list[np.ndarray | None]  # per slot: the panel's values (None: NOM)
     targets: list[int | None]  # per slot, IPP/SPP: the action the prediction was about
+    outcome: str = ""  # the outcome so far, after this move (:func:`running_outcome`)
 
 
 @dataclass
@@ -54,7 +57,7 @@ class Episode:
     action_names: tuple[str, ...]
     num_goals: int
     t_inf: dict[int, int]  # SOM slots: the 1-based step of t_inf, -1 if not inferred
-    outcome: str
+    outcome: str  # the episode's final outcome: a frame shows it only on the last step
     steps: list[Step] = field(default_factory=list)
 
 
@@ -82,6 +85,21 @@ def _outcome(game: str, stats: dict[str, torch.Tensor], b: int) -> str:
         return f"agent 0 {crafted[0]}, agent 1 {crafted[1]}"
     won = "success" if stats["success"][b] else "failure"
     return f"{won} after {int(stats['length'][b])} steps"
+
+
+def running_outcome(game: str, state: dict[str, np.ndarray], goals: tuple[int, int]) -> str:
+    """The outcome so far, from one episode's state after a move (:func:`_snapshot`'s
+    arrays of one row): what a frame may show before the end, where :func:`_outcome` (the
+    final one) is not known yet. Coin: the paper's R of the coins collected so far (paid
+    at the end); Recipe: who has crafted; Door: whether a goal has been reached."""
+    if game == "coin":
+        collected = torch.as_tensor(state["collected"])[None]
+        r = float(coin_reward(collected, torch.tensor([goals]))[0])
+        return f"reward so far {r:g}"
+    if game == "recipe":
+        crafted = ["crafted" if state["crafted"][s] else "not crafted yet" for s in (0, 1)]
+        return f"so far agent 0 {crafted[0]}, agent 1 {crafted[1]}"
+    return "goal reached" if bool(state["reached"]) else "no goal reached yet"
 
 
 class _Recorder:
@@ -167,14 +185,16 @@ def _episode(config, game, ro, records, b, index, kinds, t_inf) -> Episode:
                 beliefs[s] = np.eye(game.num_goals)[goals[1 - s]]
             elif kind in ("ipp", "spp") and last_prediction[s] is not None:
                 beliefs[s], targets[s] = last_prediction[s]
+        row = {k: v[b].numpy().copy() for k, v in state.items()}
         ep.steps.append(
             Step(
                 t=t,
                 acting=acting,
                 action=int(rec.actions[b]),
-                state={k: v[b].numpy().copy() for k, v in state.items()},
+                state=row,
                 beliefs=beliefs,
                 targets=targets,
+                outcome=running_outcome(config.game, row, goals),
             )
         )
     return ep
