@@ -8,7 +8,7 @@ from pathlib import Path
 
 import pandas as pd
 
-from analysis.plotting import DEFAULT_OUT, DrawResult, Line, Panel, draw_panels
+from analysis.plotting import DEFAULT_OUT, DrawResult, Line, Panel, Style, draw_panels, styled
 from analysis.runs import (
     EXACT,
     LABEL,
@@ -25,11 +25,11 @@ NAME = "coin_strategy"
 TITLE = "Figure 2 — Coin strategy: Self / Other / Neither coins vs training episodes"
 PANELS = ("tog", "som", "nom", "ipp", "spp")
 KINDS = {
-    # (label, colour, line style, width): a model that takes every coin has Self on Other
-    # (TOG: both at ~2); the wide solid Self under the dashed Other shows through its gaps
-    "self": ("Self", "tab:blue", "-", 2.6),
-    "other": ("Other", "tab:red", (0, (4, 2)), 1.4),
-    "neither": ("Neither", "tab:green", (0, (1, 1.5)), 1.6),
+    # a model that takes every coin has Self on Other (TOG: both at ~2): the wide solid
+    # Self under the dashed Other shows through its gaps, and each has its own markers
+    "self": ("Self", Style("tab:blue", "-", 2.6, "o", 1 / 6)),
+    "other": ("Other", Style("tab:red", (0, (4, 2)), 1.4, "s", 3 / 6)),
+    "neither": ("Neither", Style("tab:green", (0, (1, 1.5)), 1.6, "^", 5 / 6)),
 }
 KEYS = [f"coin/{kind}" for kind in KINDS]
 
@@ -42,17 +42,16 @@ def panel(runs: pd.DataFrame, model: str, cache: Histories) -> Panel:
     lines = [
         Line(
             label,
-            color,
+            style,
             curves_of(rows, f"coin/{kind}", cache),
             missing_metric("coin", f"model {model}", f"coin/{kind}"),
-            ls,
-            lw,
         )
-        for kind, (label, color, ls, lw) in KINDS.items()
+        for kind, (label, style) in KINDS.items()
     ]
     return Panel(LABEL[model], lines)
 
 
+@styled
 def draw(out_dir: Path | str = DEFAULT_OUT) -> DrawResult:
     runs = train_runs("coin")
     cache = histories(runs, KEYS)
@@ -62,6 +61,5 @@ def draw(out_dir: Path | str = DEFAULT_OUT) -> DrawResult:
         [panel(runs, model, cache) for model in models],
         "coins per agent and episode",
         out_dir,
-        legend_loc="upper left",
         no_lines="no coin/* metrics",
     )

@@ -8,16 +8,17 @@ from __future__ import annotations
 from pathlib import Path
 
 from analysis.plotting import (
-    COLOR,
     DEFAULT_OUT,
     GAME_TITLE,
-    LINESTYLE,
+    MODEL_STYLE,
     X_LABEL,
     X_LABEL_RECIPE,
     DrawResult,
     Line,
     Panel,
+    Style,
     draw_panels,
+    styled,
 )
 from analysis.runs import (
     EXACT,
@@ -36,12 +37,12 @@ TITLE = "Figure 5 — SOM inference accuracy vs training episodes"
 KEY = "som/inference_acc"
 
 
-def series_color(label: str) -> str:
-    """SOM's green on Coin and Door (SOM-exact's own); on Recipe the colour of SOM's partner."""
+def series_style(label: str) -> Style:
+    """SOM's line on Coin and Door (SOM-exact's own); on Recipe the line of SOM's partner."""
     if label == LABEL[EXACT]:
-        return COLOR[EXACT]
+        return MODEL_STYLE[EXACT]
     other = label.removeprefix("SOM").removeprefix(" vs ").lower() or "som"
-    return COLOR.get(other, COLOR["som"])
+    return MODEL_STYLE.get(other, MODEL_STYLE["som"])
 
 
 def panel(game: str) -> Panel:
@@ -53,23 +54,23 @@ def panel(game: str) -> Panel:
     lines = [
         Line(
             label,
-            series_color(label),
+            series_style(label),
             curves_of(rows, KEY, histories(rows, [KEY])),
             missing_metric(game, label, KEY),
-            LINESTYLE[EXACT] if label == LABEL[EXACT] else "-",
         )
         for label, rows in groups.items()
     ]
     return Panel(GAME_TITLE[game], lines, xlabel=xlabel)
 
 
+@styled
 def draw(out_dir: Path | str = DEFAULT_OUT) -> DrawResult:
     return draw_panels(
         NAME,
         [panel(game) for game in GAMES],
         "inference accuracy",
         out_dir,
-        legend_loc="lower right",
         no_lines=f"no {KEY}",
+        legend="right",
         ylim=(-0.02, 1.02),
     )

@@ -19,6 +19,7 @@ from analysis.plotting import (
     finish,
     new_figure,
     save,
+    styled,
 )
 from analysis.runs import EXACT, GAMES, eval_traces
 
@@ -51,8 +52,9 @@ def summary(rows: pd.DataFrame) -> dict:
     }
 
 
+@styled
 def draw(out_dir: Path | str = DEFAULT_OUT) -> DrawResult:
-    fig = new_figure(1, width=6.0, height=4.0)
+    fig = new_figure(1)
     ax = fig.axes[0]
     missing: list[str] = []
     drawn = 0
@@ -83,5 +85,5 @@ def draw(out_dir: Path | str = DEFAULT_OUT) -> DrawResult:
     ax.set_ylim(0, 1.02)
     ax.set_xlim(left=0)
     ax.set_title("Inference step distribution")
-    ax.legend(fontsize=8, loc="lower right")
+    ax.legend(loc="lower right")
     return finish(NAME, save(fig, NAME, out_dir), missing)

@@ -16,11 +16,14 @@ from analysis.plotting import (
     SCORE_LABEL,
     DrawResult,
     Missing,
+    figure_legend,
     finish,
+    hollow_entry,
     keep_span,
     new_figure,
     no_data,
     save,
+    styled,
 )
 from analysis.runs import (
     GAMES,
@@ -41,11 +44,14 @@ TITLE = "Figure 7 — Score and inference accuracy vs number of inference steps"
 ACC_KEY = "som/inference_acc"
 SCORE_COLOR, ACC_COLOR = "tab:blue", "tab:red"
 MARKERS = ("o", "s", "^", "D", "v")
-MIN_SPAN = {"coin": 0.5, "recipe": 0.2, "door": 0.2}
-"""The least range of each game's score axis: differences below a few points of a fraction
-(or a tenth of Coin's reward) are noise at these seeds, and a panel spanning only them
-(Recipe's 0.4775-0.4925) would draw them as a swing."""
-SCORE_BOUNDS = {"coin": (None, None), "recipe": (0.0, 1.0), "door": (0.0, 1.0)}
+MIN_SPAN = {"coin": 4.0, "recipe": 0.2, "door": 0.2}
+"""The least range of each game's score axis, a fifth of its scale (a fraction's 0 to 1,
+Coin's reward up to greedy-both's 19.69): differences of a few points are noise at these
+seeds, and a panel spanning only them (Recipe's 0.4775-0.4925, Coin's 16.6-17.5 of one
+point's error bar) would draw them as a swing."""
+SCORE_BOUNDS = {"coin": (None, None), "recipe": (-0.02, 1.02), "door": (-0.02, 1.02)}
+"""A fraction's axis stays within its range, with the margin of the other figures' (a
+point at 0.0 is not cut by the axis)."""
 
 Point = tuple[Final | None, Final | None]
 """(final score, final inference accuracy) of the runs with one number of steps."""
@@ -81,10 +87,15 @@ def sweep(game: str) -> tuple[dict[str, dict[int, Point]], list[str]]:
     return out, missing
 
 
+@styled
 def draw(out_dir: Path | str = DEFAULT_OUT) -> DrawResult:
-    fig = new_figure(len(GAMES), width=12.0, height=3.2)
+    """One panel per game; one legend above them names the two axes' lines, the markers of
+    Recipe's pairings where the sweep ran several, and the hollow single-seed points."""
+    fig = new_figure(len(GAMES))
     missing: list[str] = []
     drawn = 0
+    hollow = False
+    pairings: dict[str, str] = {}
     for ax, game in zip(fig.axes, GAMES, strict=True):
         ax.set_title(GAME_TITLE[game])
         ax.set_xlabel("number of inference steps")
@@ -92,19 +103,17 @@ def draw(out_dir: Path | str = DEFAULT_OUT) -> DrawResult:
         missing += lacking
         if not data:
             no_data(ax)
+            ax.set_yticks([])
             continue
         twin = ax.twinx()
         several = len(data) > 1
-        hollow = False
         if game == "recipe" and not several:
             ax.set_title(f"{GAME_TITLE[game]} ({next(iter(data))})")
         for i, (label, points) in enumerate(data.items()):
             marker = MARKERS[i % len(MARKERS)]
-            suffix = f" {label}" if several else ""
-            for axis, index, color, what in (
-                (ax, 0, SCORE_COLOR, SCORE_LABEL[game]),
-                (twin, 1, ACC_COLOR, "inference accuracy"),
-            ):
+            if several:
+                pairings.setdefault(label, marker)
+            for axis, index, color in ((ax, 0, SCORE_COLOR), (twin, 1, ACC_COLOR)):
                 xs = [n for n, p in points.items() if p[index] is not None]
                 if not xs:
                     continue
@@ -116,7 +125,6 @@ def draw(out_dir: Path | str = DEFAULT_OUT) -> DrawResult:
                     marker=marker,
                     capsize=3,
                     lw=1.2,
-                    label=what + suffix,
                 )
                 # a point of one seed has no error bar to show its noise: drawn hollow
                 single = [n for n in xs if len(points[n][index].values) == 1]
@@ -137,24 +145,14 @@ def draw(out_dir: Path | str = DEFAULT_OUT) -> DrawResult:
         keep_span(ax, MIN_SPAN[game], *SCORE_BOUNDS[game])
         twin.set_ylabel("inference accuracy", color=ACC_COLOR)
         twin.set_ylim(-0.02, 1.02)
-        handles = ax.get_legend_handles_labels()
-        twin_handles = twin.get_legend_handles_labels()
-        if hollow:
-            handles[0].append(
-                Line2D([], [], ls="none", marker="o", mfc="white", mec="0.3", mew=1.2)
-            )
-            handles[1].append("hollow: one seed")
-        # below the axes: inside, a legend of one axes would cover the other's line
-        ax.legend(
-            handles[0] + twin_handles[0],
-            handles[1] + twin_handles[1],
-            fontsize=7,
-            loc="upper center",
-            bbox_to_anchor=(0.5, -0.16),
-            ncol=2,
-            frameon=False,
-        )
         drawn += 1
     if not drawn:
         return Missing(NAME, missing)
+    entries = [
+        (Line2D([], [], color=SCORE_COLOR, marker="o", lw=1.2), "score (left axis)"),
+        (Line2D([], [], color=ACC_COLOR, marker="o", lw=1.2), "inference accuracy (right axis)"),
+        *((Line2D([], [], color="0.3", marker=m, ls="none"), p) for p, m in pairings.items()),
+        *([hollow_entry()] if hollow else []),
+    ]
+    figure_legend(fig, entries)
     return finish(NAME, save(fig, NAME, out_dir), missing)

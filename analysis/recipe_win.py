@@ -16,9 +16,8 @@ from pathlib import Path
 import pandas as pd
 
 from analysis.plotting import (
-    COLOR,
     DEFAULT_OUT,
-    GRID_COLUMNS,
+    MODEL_STYLE,
     X_LABEL_RECIPE,
     DrawResult,
     Missing,
@@ -26,11 +25,15 @@ from analysis.plotting import (
     draw_band,
     draw_yardsticks,
     episode_axis,
+    figure_legend,
     finish,
-    first_in_row,
+    hollow_entry,
+    legend_entry,
     new_figure,
     no_data,
     save,
+    seed_range,
+    styled,
 )
 from analysis.runs import (
     LABEL,
@@ -51,14 +54,6 @@ PAIRS = RECIPE_PAIRS
 SAME_TYPE = MODELS
 KEYS = ("recipe/win", "recipe/win_opponent")
 YARDSTICKS = ("random", "greedy-own")
-SAME_TYPE_STYLES = (
-    ("-", 3.0),
-    ((0, (5, 2)), 2.2),
-    ((0, (3, 1, 1, 1)), 1.8),
-    (":", 1.8),
-    ("-", 0.9),
-)
-"""Line style and width of each same-type pair's line, so that one under another shows."""
 
 
 def pair_rows(runs: pd.DataFrame, a: str, b: str) -> pd.DataFrame:
@@ -68,13 +63,19 @@ def pair_rows(runs: pd.DataFrame, a: str, b: str) -> pd.DataFrame:
     return pd.concat([runs_of(runs, a, b), runs_of(runs, b, a)])
 
 
+@styled
 def draw(out_dir: Path | str = DEFAULT_OUT) -> DrawResult:
+    """Each panel's lines in the models' :data:`MODEL_STYLE`, its seeds in its title; a
+    legend above the panels names the models once, one below them the yardsticks and the
+    bounds."""
     runs = train_runs("recipe")
     cache = histories(runs, KEYS)
     ys, missing = yardsticks("recipe", "recipe/win", YARDSTICKS)
-    fig = new_figure(len(PAIRS) + 1, height=3.0, sharey=True, columns=GRID_COLUMNS)
+    fig = new_figure(len(PAIRS) + 1, sharey=True)
     drawn = 0
     used: list[pd.DataFrame] = []
+    shown: set[str] = set()
+    counts: list[int] = []
     for ax, (a, b) in zip(fig.axes, PAIRS, strict=False):
         ax.set_title(f"{LABEL[a]}–{LABEL[b]}")
         wins_a, wins_b = pair_curves(runs, a, b, cache)
@@ -83,33 +84,37 @@ def draw(out_dir: Path | str = DEFAULT_OUT) -> DrawResult:
             no_data(ax)
         else:
             used.append(pair_rows(runs, a, b))
-            draw_band(ax, band(wins_a), LABEL[a], COLOR[a])
-            draw_band(ax, band(wins_b), LABEL[b], COLOR[b])
+            pairs = ((a, wins_a), (b, wins_b))
+            n = [draw_band(ax, band(wins), None, MODEL_STYLE[m]) for m, wins in pairs]
+            ax.set_title(f"{LABEL[a]}–{LABEL[b]} ({seed_range(n)})")
+            shown |= {a, b}
+            counts += n
             drawn += 1
     same = fig.axes[-1]
     same.set_title("same-type pairs")
-    found = False
-    for i, model in enumerate(SAME_TYPE):
+    same_counts: list[int] = []
+    for model in SAME_TYPE:
         wins, _ = pair_curves(runs, model, model, cache)
         if not wins:
             missing.append(missing_pair(model, model))
             continue
         used.append(pair_rows(runs, model, model))
-        # the pairs sit near 0.5 on one another: each its own dashes, the first widest
-        label = f"{LABEL[model]}–{LABEL[model]}"
-        ls, lw = SAME_TYPE_STYLES[i % len(SAME_TYPE_STYLES)]
-        draw_band(same, band(wins), label, COLOR[model], ls, lw)
-        found = True
-    if not found:
+        same_counts.append(draw_band(same, band(wins), None, MODEL_STYLE[model]))
+        shown.add(model)
+    if same_counts:
+        same.set_title(f"same-type pairs ({seed_range(same_counts)})")
+        counts += same_counts
+        drawn += 1
+    else:
         no_data(same)
-    drawn += found
     if not drawn:
         return Missing(NAME, missing)
     frozen = max((int(r["frozen"].max()) for r in used if not r.empty), default=0)
     bounds = bound_lines("recipe")
+    lines = []
     for i, ax in enumerate(fig.axes):
         ax.set_ylim(-0.02, 1.02)
-        draw_yardsticks(ax, ys, bounds)
+        lines = draw_yardsticks(ax, ys, bounds, labelled=False)
         if frozen > 0:
             ax.axvline(frozen, color="0.6", ls=":", lw=1)
             if i == 0:
@@ -118,15 +123,13 @@ def draw(out_dir: Path | str = DEFAULT_OUT) -> DrawResult:
                     xy=(frozen, 1.0),
                     xytext=(2, -10),
                     textcoords="offset points",
-                    fontsize=7,
                     color="0.4",
                 )
-        episode_axis(ax, "")
+        episode_axis(ax, X_LABEL_RECIPE if ax.get_subplotspec().is_last_row() else "")
         ax.set_ylim(-0.02, 1.02)
-        if ax.get_legend_handles_labels()[0]:
-            ax.legend(fontsize=7, loc="upper left")
-    for ax in fig.axes:
-        if first_in_row(fig, ax):
-            ax.set_ylabel("win fraction")
-    fig.supxlabel(X_LABEL_RECIPE, fontsize=10)
+    fig.supylabel("win fraction")
+    models = [legend_entry(style, LABEL[m]) for m, style in MODEL_STYLE.items() if m in shown]
+    hollow = [hollow_entry()] if 1 in counts else []
+    figure_legend(fig, [*models, *hollow])
+    figure_legend(fig, lines, where="lower")
     return finish(NAME, save(fig, NAME, out_dir), missing)

@@ -19,6 +19,19 @@ def test_equal_yardsticks_share_one_label():
     assert labels == {"random = greedy-own (0.00)", "greedy-both (1.00)"}
 
 
+def test_yardsticks_unlabelled_write_no_text_and_give_their_legend_entries():
+    fig, ax = plt.subplots()
+    entries = draw_yardsticks(ax, {"random": 0.0, "greedy-own": 0.5}, {"oracle": 0.6}, False)
+    plt.close(fig)
+    assert not ax.texts
+    assert [label for _, label in entries] == [
+        "random (0.00)",
+        "greedy-own (0.50)",
+        "bound: oracle (0.60)",
+    ]
+    assert [line.get_color() for line, _ in entries] == ["0.45", "0.45", "tab:cyan"]
+
+
 def test_the_same_figure_saves_to_the_same_bytes(tmp_path):
     """The PDF carries no creation date, so redrawing committed figures from the same runs
     changes no file."""
