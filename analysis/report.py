@@ -184,11 +184,35 @@ def _moving_text(c: Claim) -> str:
     return f"level (largest: {k} {100 * mv.mean:+.1f}%)"
 
 
-def _summary_row(c: Claim) -> str:
-    """One claim in the summary: its verdict, each quantity's paper and measured values ("; "
-    between them: no HTML, so that the table reads the same in MLflow's viewer and on
-    GitHub), what still moves, the seed counts, the budget the claim is read at and the
-    paper's for its games."""
+SUMMARY_TABLES = (
+    ("", "| claim | verdict | most likely cause |"),
+    ("### Paper → measured", "| claim | paper → measured (mean ± std over seeds) |"),
+    (
+        "### How far training went",
+        "| claim | still moving? (change over the last 20% of training) | seeds "
+        "| episodes read | the paper's episodes |",
+    ),
+)
+"""The summary's three tables (title, header): narrow enough for MLflow's Markdown viewer,
+which shows a wide table in a scrolling box with its columns cut."""
+
+
+def _cells(cells: list[str]) -> str:
+    return "| " + " | ".join(cell.replace("|", "\\|") for cell in cells) + " |"
+
+
+def _short_verdict(c: Claim) -> str:
+    """The verdict, with a long list of missing runs left to the claim's section."""
+    if c.verdict.startswith("no data") and len(c.missing) > 1:
+        return f"no data ({len(c.missing)} sets of runs missing; its section lists them)"
+    return c.verdict
+
+
+def _summary_rows(c: Claim) -> tuple[str, str, str]:
+    """One claim's rows in the summary's three tables (:data:`SUMMARY_TABLES`): its verdict
+    and cause; each quantity's paper and measured values ("; " between them: no HTML, so
+    that the tables read the same in MLflow's viewer and on GitHub); what still moves, the
+    seed counts, the budget the claim is read at and the paper's for its games."""
 
     def shown(value: Final | Derived, unit: str) -> str:
         text = _measured(value, unit)
@@ -207,8 +231,11 @@ def _summary_row(c: Claim) -> str:
     paper_budget = "; ".join(f"{GAME_TITLE[g]} {PAPER_BUDGET[g]}" for g in games)
     budget = c.budget_text() if c.budget else "—"
     cause = c.why.split(":", 1)[0] if c.why else "—"
-    cells = [c.claim, c.verdict, cause, values or "—", _moving_text(c), seeds, budget, paper_budget]
-    return "| " + " | ".join(cell.replace("|", "\\|") for cell in cells) + " |"
+    return (
+        _cells([c.claim, _short_verdict(c), cause]),
+        _cells([f"`{c.id}`", values or "—"]),
+        _cells([f"`{c.id}`", _moving_text(c), seeds, budget, paper_budget]),
+    )
 
 
 def _ablation_section(claims: list[Claim]) -> list[str]:
@@ -436,15 +463,16 @@ def write_report(
         *_profile_lines(),
         "## Summary",
         "",
-        "Each quantity as *paper* → measured (mean ± std over seeds; how, in the next "
-        "section); the claims' sections below give each quantity's seeds and episodes, and "
-        "its checks.",
-        "",
-        "| claim | verdict | most likely cause | paper → measured | still moving? (change over "
-        "the last 20% of training) | seeds | episodes read | the paper's episodes |",
-        "| --- | --- | --- | --- | --- | --- | --- | --- |",
+        "Each claim's verdict and its most likely cause, then each quantity as *paper* → "
+        "measured (mean ± std over seeds; how, in the next section), then how far training "
+        "went; the claims' sections below give each quantity's seeds and episodes, and its "
+        "checks.",
     ]
-    lines += [_summary_row(c) for c in claims]
+    rows = [_summary_rows(c) for c in claims]
+    for i, (title, header) in enumerate(SUMMARY_TABLES):
+        lines += ["", title, ""] if title else [""]
+        lines += [header, "|" + " --- |" * (header.count(" | ") + 1)]
+        lines += [row[i] for row in rows]
     lines += ["", *_tally(claims)]
     lines += [
         "",

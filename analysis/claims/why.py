@@ -69,8 +69,16 @@ def explain(claim: Claim, bounds: Bounds | None = None) -> None:
             f"{BUDGET}: {', '.join(moving) or 'a deciding curve'} still "
             f"{'moves' if len(moving) == 1 else 'move'} over the last 20% of training."
         )
-    elif verdict.startswith("not evidence"):
+    elif verdict.startswith("no data"):
+        claim.why = ""  # no measurement to explain: the verdict names the missing runs
+    elif verdict.startswith("not evidence (1 seed"):
         claim.why = f"{SPREAD}: one seed, so no interval over seeds."
+    elif verdict.startswith("not evidence"):
+        unsettled = ", ".join(claim.unsettled) or "a check"
+        claim.why = (
+            f"{SPREAD}: the interval over {claim.seeds} seeds of {unsettled} holds its "
+            "threshold, so the seeds read both ways; more seeds decide it."
+        )
     elif claim.id in CAUSES:
         cause, text = CAUSES[claim.id]
         if bounds is not None and claim.id.startswith("door-"):

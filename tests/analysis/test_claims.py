@@ -490,22 +490,34 @@ def test_every_claim_row_gives_paper_measured_std_seeds_and_episodes(runs, tmp_p
     assert "| spp/\\|Other − Neither\\| / larger | 0 (“as many”) | 2.9% ± — | — | — |" in text
     spp_self = "| spp/self | > Other | 2.000 ± — | — | n/a (too few points) | 1 (0) | 3,000 |"
     assert spp_self in table_rows
-    # the summary: one row per claim, with each quantity's paper and measured values
+    # the summary: three narrow tables (MLflow's viewer cuts wide ones), one row per claim
     summary = text.split("## Summary", 1)[1].split("\n## ", 1)[0]
     rows = [line for line in summary.splitlines() if line.startswith("| Coin: SOM earns")]
     assert len(rows) == 1, summary
-    assert "reward/som: *highest of the four* → 10.500 ± 0.707; " in rows[0]
+    som_id = next(c.id for c in claims if c.claim.startswith("Coin: SOM earns"))
+    measured, budget = (
+        [line for line in part.splitlines() if line.startswith(f"| `{som_id}` |")]
+        for part in summary.split("### ")[1:]
+    )
+    assert "reward/som: *highest of the four* → 10.500 ± 0.707; " in measured[0]
     assert "<br>" not in text  # no HTML: MLflow's viewer shows it literally
-    assert rows[0].endswith("| 2 | 3,000 | Coin ~2–3M (SOM parts Other from Neither at ~2M) |")
+    assert budget[0].endswith("| 2 | 3,000 | Coin ~2–3M (SOM parts Other from Neither at ~2M) |")
+    tables = [line for line in summary.splitlines() if line.startswith("| ")]
+    assert len(tables) == 3 * (len(claims) + 2)
+    assert max(line.replace("\\|", "").count("|") - 1 for line in tables) <= 5
     c = Claim("x", "A claim.", "How.", checks={"a > b": True})
     c.add("a", Final(np.array([1.0, 3.0]), [0, 1], ["a0", "a1"], [10, 10]), "2", "")
     c.add("b", Final(np.array([0.5]), [0], ["b0"], [20]), "|x|", "%")
-    assert report._summary_row(c) == (
-        "| A claim. | holds | — | a: *2* → 2.000 ± 1.414; b: *\\|x\\|* → 50.0% ± — | — | 1–2 | 10 "
-        "| Coin ~2–3M (SOM parts Other from Neither at ~2M); "
-        "Recipe not stated (100k untrained, then training); Door ~10–20M |"
+    assert report._summary_rows(c) == (
+        "| A claim. | holds | — |",
+        "| `x` | a: *2* → 2.000 ± 1.414; b: *\\|x\\|* → 50.0% ± — |",
+        "| `x` | — | 1–2 | 10 | Coin ~2–3M (SOM parts Other from Neither at ~2M); "
+        "Recipe not stated (100k untrained, then training); Door ~10–20M |",
     )
-    assert len([line for line in summary.splitlines() if line.startswith("| ")]) == len(claims) + 2
+    many = Claim("y", "B claim.", "How.", missing=["coin: no runs of tog", "coin: no runs of ipp"])
+    assert report._summary_rows(many)[0] == (
+        "| B claim. | no data (2 sets of runs missing; its section lists them) | — |"
+    )
 
 
 def test_derived_values_come_from_the_means_and_their_spread_from_each_seed():

@@ -131,6 +131,21 @@ def test_every_claim_that_does_not_hold_says_its_most_likely_cause():
     held = claim_of(level)
     explain(held)
     assert held.why == ""
+    spread = claim_of(level)
+    spread.unsettled = {"SOM clearly > NOM": "[0.08, 0.18] holds 0.15"}
+    explain(spread)
+    assert spread.verdict.startswith("not evidence (3 seeds")
+    assert spread.why == (
+        "the seeds' spread: the interval over 3 seeds of SOM clearly > NOM holds its "
+        "threshold, so the seeds read both ways; more seeds decide it."
+    )
+    one_seed = claim_of([curve(0, 0.0)], passes=False)
+    explain(one_seed)
+    assert one_seed.why == "the seeds' spread: one seed, so no interval over seeds."
+    nothing = claim_of(level, passes=False)
+    nothing.id, nothing.checks = "recipe-som-wins", {}  # a cause in CAUSES, but no runs
+    explain(nothing)
+    assert nothing.verdict.startswith("no data") and nothing.why == ""
 
 
 def _margin_over_seeds(som_levels: list[float], nom_level: float = 10.0):
