@@ -22,7 +22,10 @@ RECIPE_RACE = (
     "the recipes decide the race: the agent that needs one copy of the shared type wins as "
     "soon as it picks either copy, and the trained one-copy agents win 0.92–0.95 whatever "
     "their model (docs/DECISIONS.md, 'Recipe and Door learn'). Knowing the other's recipe "
-    "cannot turn a two-copy race against an opponent that takes its copy first.",
+    "cannot turn a two-copy race against an opponent that takes its copy first; and the "
+    "trained SOM plays alike whatever recipe it is fed (fed the true one it wins at most 1.4 "
+    "points more, fed a wrong one at most 2.2 less, on six networks: docs/DECISIONS.md, "
+    "'What SOM's policy is fed').",
 )
 DOOR_BOARD = (
     STRUCTURE,
