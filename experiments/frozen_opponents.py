@@ -22,6 +22,8 @@ opponent with a t interval over the seeds, and SOM−NOM and TOG−NOM paired by
 
     .venv/bin/python experiments/frozen_opponents.py --home ~/somlab-frozen
     .venv/bin/python experiments/frozen_opponents.py --home ~/somlab-frozen --report
+    .venv/bin/python experiments/frozen_opponents.py --home ~/somlab-frozen --report \
+        --figure docs/results/frozen-opponents/recipe_win.png
     .venv/bin/python experiments/frozen_opponents.py --home /tmp/fo --seeds 1 \
         --episodes 2048 --pretrain 2048 --log-every 512
     .venv/bin/python experiments/frozen_opponents.py --time 3
@@ -163,6 +165,51 @@ def report(jobs: list[Job], args: argparse.Namespace) -> None:
             print(f"{opp:<15}{model.upper() + '-NOM':<10}{per_seed}{cell(diffs)}")
 
 
+def figure(jobs: list[Job], args: argparse.Namespace, out: Path) -> None:
+    """Slot 0's ``recipe/win`` against adversarial episodes, one panel per opponent, each
+    model's mean over the seeds with its ± std band (:mod:`analysis.plotting`'s styles),
+    written to ``out`` (PNG)."""
+    import numpy as np
+
+    from analysis.plotting import MODEL_STYLE, X_LABEL_RECIPE, draw_band, new_figure, styled
+    from analysis.stats import RunCurve, band
+
+    client = client_of(args.home)
+    opponents = [o for o in OPPONENTS if any(j.opponent == o for j in jobs)]
+    models = [m for m in MODELS if any(j.model == m for j in jobs)]
+
+    @styled
+    def draw() -> None:
+        fig = new_figure(len(opponents), sharey=True)
+        for ax, opp in zip(fig.axes, opponents, strict=True):
+            for model in models:
+                curves = []
+                for job in (j for j in jobs if j.opponent == opp and j.model == model):
+                    run = latest(client, job, args)
+                    if run is None or run.info.status != "FINISHED":
+                        continue
+                    points = sorted(
+                        client.get_metric_history(run.info.run_id, "recipe/win"),
+                        key=lambda m: m.step,
+                    )
+                    steps = np.array([m.step for m in points], dtype=float)
+                    values = np.array([m.value for m in points])
+                    curves.append(RunCurve(run.info.run_id, job.seed, steps, values))
+                if curves:
+                    draw_band(
+                        ax, band(curves), f"{model.upper()} ({len(curves)})", MODEL_STYLE[model]
+                    )
+            ax.set_title(f"slot 1: {opp}")
+            ax.set_ylim(-0.02, 1.02)
+            ax.set_ylabel("slot 0's win fraction")
+            ax.set_xlabel(X_LABEL_RECIPE)
+            ax.legend(loc="lower right")
+        fig.savefig(out, dpi=150)
+
+    draw()
+    print(f"wrote {out}")
+
+
 def time_batches(args: argparse.Namespace) -> None:
     """Episodes/s of ``args.time`` adversarial batches of every configuration, one thread."""
     import torch
@@ -228,6 +275,9 @@ def main() -> int:
         "--checkpoint-every", type=int, default=PROFILE.overrides["train.checkpoint_every"]
     )
     p.add_argument("--report", action="store_true", help="print the table; train nothing")
+    p.add_argument(
+        "--figure", type=Path, default=None, metavar="PNG", help="with --report: draw the curves"
+    )
     p.add_argument("--time", type=int, default=0, metavar="N", help="time N batches of each")
     args = p.parse_args()
     models = args.models.split(",")
@@ -252,6 +302,8 @@ def main() -> int:
         logs = args.home / "logs" / "frozen_opponents"
         train_all(args.home, [planned(j, args) for j in jobs], logs)
     report(jobs, args)
+    if args.figure is not None:
+        figure(jobs, args, args.figure)
     return 0
 
 
