@@ -245,14 +245,16 @@ def shoot(url: str, png: Path, profile: Path, budget_ms: int = 15000, window: st
 
 
 def blank(png: Path) -> bool:
-    """Whether the MLflow UI's main panel in ``png`` is (nearly) empty: under 2% of its
-    pixels not white. On a busy machine the metric charts (spinners) and an image artifact
-    (nothing) can still be loading when the page time runs out."""
+    """Whether the MLflow UI's main panel in ``png`` is (nearly) empty: under 0.5% of its
+    pixels dark (grey level under 160; a drawn chart, figure or GIF has 2% and more). On a
+    busy machine the metric charts (spinners) and an image artifact (nothing, or MLflow's
+    light grey loading skeleton: grey 232 and lighter, 7% of the panel) can still be loading
+    when the page time runs out."""
     from PIL import Image
 
     with Image.open(png) as image:
         counts = image.convert("L").crop(CONTENT_BOX).histogram()
-    return 1 - counts[255] / sum(counts) < 0.02
+    return sum(counts[:160]) / sum(counts) < 0.005
 
 
 def shoot_drawn(url: str, png: Path, profile: Path, budget_ms: int) -> None:
