@@ -37,9 +37,10 @@ DOOR_OPEN = (
     "the board does not give the other's goal away, so SOM's inference has room to help.",
 )
 DOOR_REST = (
-    "Why SOM ends below NOM, and its seeds far apart, is not measured yet: "
-    "`experiments/estimate_ablation.py` on the trained Door SOM runs tells whether its policy "
-    "uses its estimate."
+    "On one trained Door SOM network (seed 2 at 400k episodes), SOM's inference is at chance "
+    "(0.216 against 1/5; about a goer 0.248, a sitter 0.208) and its policy plays alike "
+    "whatever goal it is fed (success 0.376 inferred, 0.339 fed the true goal, 0.350 a wrong "
+    "one): docs/DECISIONS.md, 'What SOM's policy is fed'."
 )
 CAUSES: dict[str, tuple[str, str]] = {
     "recipe-som-wins": RECIPE_RACE,
