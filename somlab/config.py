@@ -548,23 +548,6 @@ def on_threads(config: RunConfig, threads: int | None) -> RunConfig:
     return config if threads is None else apply_overrides(config, {"train.threads": threads})
 
 
-def use_threads(threads: int | None) -> None:
-    """Sets this process's torch threads for a queue worker's ``--threads`` (``somlab worker``
-    and ``somlab study``): N threads; None, :data:`DEFAULT_THREADS` for what runs between
-    the runs (each run then sets its own ``train.threads``); 0 leaves torch's own choice
-    (every core)."""
-    if threads != 0:
-        import torch
-
-        torch.set_num_threads(threads or DEFAULT_THREADS)
-
-
-def on_backend(config: RunConfig, backend: str | None) -> RunConfig:
-    """``config`` played by ``backend`` (``somlab eval/replay --backend``: an execution
-    setting, the numbers are the same); None leaves the run's own."""
-    return config if backend is None else apply_overrides(config, {"train.backend": backend})
-
-
 def apply_overrides(config: RunConfig, overrides: dict[str, Any] | list[str]) -> RunConfig:
     """A new, validated config with ``section.field`` overrides applied.
 

@@ -53,6 +53,19 @@ def default_storage() -> str:
     return str(project_root() / "optuna.journal")
 
 
+def use_threads(threads: int | None) -> None:
+    """Sets this process's torch threads for a queue worker's ``--threads`` (``somlab worker``
+    and ``somlab study``): N threads; None, :data:`~somlab.config.DEFAULT_THREADS` for what
+    runs between the runs (each run then sets its own ``train.threads``); 0 leaves torch's
+    own choice (every core)."""
+    if threads != 0:
+        import torch
+
+        from somlab.config import DEFAULT_THREADS
+
+        torch.set_num_threads(threads or DEFAULT_THREADS)
+
+
 class NoQueuedTrial(LookupError):
     """``study.ask()`` on a queue-only storage found no waiting (enqueued) trial."""
 

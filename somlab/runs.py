@@ -12,7 +12,7 @@ from collections.abc import Callable
 from typing import TYPE_CHECKING, Any
 
 from somlab import tracking
-from somlab.config import ConfigError, RunConfig, on_backend
+from somlab.config import ConfigError, RunConfig, apply_overrides
 from somlab.outbox import ServerAway
 from somlab.stop import Stopped, StopRequest
 
@@ -181,6 +181,12 @@ def _run_scripted(
     generator = make_generator(config)
     game = build_game(config, generator, batch_size=min(config.batch_size, config.episodes))
     return run_scripted(config, game, generator, log, progress)
+
+
+def on_backend(config: RunConfig, backend: str | None) -> RunConfig:
+    """``config`` played by ``backend`` (``somlab eval/replay --backend``: an execution
+    setting, the numbers are the same); None leaves the run's own."""
+    return config if backend is None else apply_overrides(config, {"train.backend": backend})
 
 
 def eval_run(

@@ -31,7 +31,7 @@ from dataclasses import asdict, dataclass, field
 from typing import Any
 
 from somlab import queue
-from somlab.config import RunConfig, apply_overrides, on_threads, use_threads
+from somlab.config import RunConfig, apply_overrides, on_threads
 from somlab.outbox import ServerAway
 from somlab.queue import default_storage, open_storage
 
@@ -301,7 +301,7 @@ def work(
     current batch, checkpointed; the trial is queued again."""
     import optuna
 
-    use_threads(threads)  # the runs' own train.threads win inside each run
+    queue.use_threads(threads)  # the runs' own train.threads win inside each run
     optuna.logging.set_verbosity(optuna.logging.WARNING)
     warnings.filterwarnings("ignore", category=optuna.exceptions.ExperimentalWarning)
     storage = open_storage(

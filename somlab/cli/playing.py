@@ -116,7 +116,7 @@ def _on_backend(loaded: Any, backend: str | None) -> Any:
     None: the run's own ``train.backend``)."""
     from dataclasses import replace
 
-    from somlab.config import on_backend
+    from somlab.runs import on_backend
 
     return replace(loaded, config=on_backend(loaded.config, backend))
 

@@ -19,7 +19,7 @@ from functools import partial
 from typing import Any
 
 from somlab import queue
-from somlab.config import on_threads, use_threads
+from somlab.config import on_threads
 from somlab.outbox import ServerAway
 from somlab.reproduce.profiles import MODELS, Job, plan
 
@@ -316,7 +316,7 @@ def work(
 
     from somlab.stop import Stopped, StopRequest
 
-    use_threads(threads)  # the runs' own train.threads win inside each run
+    queue.use_threads(threads)  # the runs' own train.threads win inside each run
     stop = stop if stop is not None else StopRequest()
     plan_jobs = plan(profile)
     jobs = {j.key: j for j in plan_jobs}
