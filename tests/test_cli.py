@@ -8,6 +8,7 @@ count runs without creating a store, with sqlite3 directly).
 
 from __future__ import annotations
 
+import argparse
 import json
 import re
 import sqlite3
@@ -466,3 +467,19 @@ def test_help(tmp_path, args, words):
     for word in words:
         assert word in proc.stdout, word
     assert not (tmp_path / "mlflow.db").exists()
+
+
+def test_every_verb_is_described_by_its_function():
+    """Each verb's --help description is its cmd_* function's docstring (somlab.cli.common.verb),
+    so no verb goes without one and none is written twice."""
+    import inspect
+
+    from somlab.cli import parser
+
+    sub = next(a for a in parser()._actions if isinstance(a, argparse._SubParsersAction))
+    assert set(sub.choices) >= {"train", "eval", "replay", "save-agents", "reproduce", "study"}
+    for name, verb_parser in sub.choices.items():
+        func = verb_parser.get_default("func")
+        assert func.__name__ == "cmd_" + name.replace("-", "_")
+        assert len(verb_parser.description) > 40, name
+        assert verb_parser.description == inspect.cleandoc(func.__doc__)

@@ -4,12 +4,15 @@ Bad input prints one line, ``somlab: error: ...``, and exits with status 2 (:fun
 argparse's usage errors included (:class:`Parser`). The options that several verbs take
 (``--set``, a played run and its episodes, a queue's storage and workers, a database
 storage's heartbeat) are added here, so that each says the same thing wherever it appears.
+A verb is made by :func:`verb` from its ``cmd_*`` function, whose docstring is its ``--help``.
 """
 
 from __future__ import annotations
 
 import argparse
+import inspect
 import sys
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any, NoReturn
 
@@ -79,6 +82,16 @@ def check_storage(url: str | None) -> None:
         from somlab.tracking import first_line
 
         fail(f"--storage {url!r} is not a usable database URL ({first_line(err)})")
+
+
+def verb(sub: Any, func: Callable[[argparse.Namespace], int], help: str) -> Parser:
+    """The subcommand that runs ``func``, named after it (``cmd_save_agents``: ``save-agents``).
+    Its ``--help`` description is ``func``'s docstring, so that what a verb does is written
+    once, at its code."""
+    name = func.__name__.removeprefix("cmd_").replace("_", "-")
+    p = sub.add_parser(name, help=help, description=inspect.cleandoc(func.__doc__ or ""))
+    p.set_defaults(func=func)
+    return p
 
 
 def set_option(p: argparse.ArgumentParser, what: str) -> None:

@@ -11,11 +11,13 @@ import argparse
 import os
 from typing import Any
 
-from somlab.cli.common import fail
+from somlab.cli.common import fail, verb
 from somlab.config import GAME_NAMES
 
 
 def cmd_figures(args: argparse.Namespace) -> int:
+    """Redraw every figure from whatever runs MLflow has (or an export of them, --runs), write
+    REPORT.md, and say which figure lacks which runs. Also `python -m analysis`."""
     import analysis
     from analysis.export_format import ExportError
     from analysis.source import ExportSource
@@ -58,6 +60,14 @@ def _has_runs(runs: Any) -> None:
 
 
 def cmd_export(args: argparse.Namespace) -> int:
+    """Write what the figures and REPORT.md read from the MLflow store (MLFLOW_TRACKING_URI,
+    else $SOMLAB_HOME/mlflow.db) into DIR, small enough to commit, so that `somlab figures
+    --runs DIR` redraws them with no store: the FINISHED train and eval runs of coin, recipe and
+    door without Optuna trials (runs.csv.gz: params, tags, last metrics), every logged point of
+    their metrics (metrics.csv.gz), the eval runs' trace tables (eval_traces.csv.gz) and
+    manifest.json (date, git commit, store, counts, sizes, SHA-256). Floats round-trip exactly.
+    DIR must be new, empty or an earlier export (replaced); it is written beside and renamed
+    into place, so a failure leaves it as it was."""
     from analysis.export import export_runs
     from analysis.export_format import ExportError
     from somlab.tracking import StoreError
@@ -79,38 +89,19 @@ def cmd_export(args: argparse.Namespace) -> int:
 
 def add_parsers(sub: Any) -> None:
     """The ``figures`` and ``export`` verbs."""
-    f = sub.add_parser(
-        "figures",
-        help="redraw the paper's figures from the logged runs",
-        description="Redraw every figure from whatever runs MLflow has (or an export of "
-        "them, --runs), write REPORT.md, and say which figure lacks which runs. Also "
-        "`python -m analysis`.",
-    )
-    f.add_argument("--out", default=None, help="output folder (default $SOMLAB_HOME/figures/)")
-    f.add_argument(
-        "--no-mlflow", action="store_true", help="do not log the figures as an MLflow run"
-    )
+    f = verb(sub, cmd_figures, "redraw the paper's figures from the logged runs")
     f.add_argument(
         "--runs",
         metavar="DIR",
         help="read the runs from this export (made by `somlab export`) instead of MLflow: "
         "no store is opened or created and no report run is logged",
     )
-    f.set_defaults(func=cmd_figures)
-
-    x = sub.add_parser(
-        "export",
-        help="write the runs the figures read as a compact export (to commit)",
-        description="Write what the figures and REPORT.md read from the MLflow store "
-        "(MLFLOW_TRACKING_URI, else $SOMLAB_HOME/mlflow.db) into DIR, small enough to "
-        "commit, so that `somlab figures --runs DIR` redraws them with no store: the "
-        "FINISHED train and eval runs of coin, recipe and door without Optuna trials "
-        "(runs.csv.gz: params, tags, last metrics), every logged point of their metrics "
-        "(metrics.csv.gz), the eval runs' trace tables (eval_traces.csv.gz) and "
-        "manifest.json (date, git commit, store, counts, sizes, SHA-256). Floats round-trip "
-        "exactly. DIR must be new, empty or an earlier export (replaced); it is written "
-        "beside and renamed into place, so a failure leaves it as it was.",
+    f.add_argument("--out", default=None, help="output folder (default $SOMLAB_HOME/figures/)")
+    f.add_argument(
+        "--no-mlflow", action="store_true", help="do not log the figures as an MLflow run"
     )
+
+    x = verb(sub, cmd_export, "write the runs the figures read as a compact export (to commit)")
     x.add_argument("--out", required=True, metavar="DIR", help="the export folder to write")
     x.add_argument(
         "--keep-personal",
@@ -118,4 +109,3 @@ def add_parsers(sub: Any) -> None:
         help="keep user names, host names and absolute paths (tags mlflow.user, somlab.host, "
         "mlflow.source.*, the store's folder), which are left out by default",
     )
-    x.set_defaults(func=cmd_export)

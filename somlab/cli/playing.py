@@ -13,12 +13,14 @@ import argparse
 from pathlib import Path
 from typing import Any
 
-from somlab.cli.common import Progress, fail, played_run_options
+from somlab.cli.common import Progress, fail, played_run_options, verb
 from somlab.config import POLICY_ESTIMATES, ConfigError
 from somlab.stop import Stopped
 
 
 def cmd_eval(args: argparse.Namespace) -> int:
+    """Play N episodes with a trained run's networks (no learning); log eval metrics and a
+    per-episode trace (goals, estimate per step, t_inf, outcome) as a new run."""
     from somlab import tracking
     from somlab.runs import eval_run
 
@@ -62,6 +64,12 @@ def cmd_eval(args: argparse.Namespace) -> int:
 
 
 def cmd_replay(args: argparse.Namespace) -> int:
+    """Play N evaluation episodes with a trained run's networks (no learning; the first N that
+    `somlab eval --episodes N --seed S` plays) and draw each step: the grid, the agent that
+    moved, and each agent's belief about the other (SOM: softmax of its estimate with the
+    inferred goal and t_inf; TOG: the true goal; IPP/SPP: the predicted next action; NOM: none).
+    Writes an animated GIF and a self-contained HTML page with a step slider per episode, and
+    logs them to the run under replays/."""
     from somlab import tracking
     from somlab.evaluate import eval_config
 
@@ -161,6 +169,8 @@ def _eval_without_store(args: argparse.Namespace) -> int:
 
 
 def cmd_save_agents(args: argparse.Namespace) -> int:
+    """Write a trained run's final networks (weights only, float16 by default) and its config
+    into one file, which `somlab eval FILE` and `somlab replay FILE` play with no MLflow store."""
     from somlab import tracking
     from somlab.evaluate import save_agents
 
@@ -182,13 +192,7 @@ def cmd_save_agents(args: argparse.Namespace) -> int:
 
 def add_parsers(sub: Any) -> None:
     """The ``eval``, ``save-agents`` and ``replay`` verbs."""
-    e = sub.add_parser(
-        "eval",
-        help="play a trained run without learning",
-        description="Play N episodes with a trained run's networks (no "
-        "learning); log eval metrics and a per-episode trace "
-        "(goals, estimate per step, t_inf, outcome) as a new run.",
-    )
+    e = verb(sub, cmd_eval, "play a trained run without learning")
     played_run_options(e, episodes=1000, what="episodes to play")
     e.add_argument(
         "--replays",
@@ -212,32 +216,15 @@ def add_parsers(sub: Any) -> None:
         help="for an agents file or an --estimate ablation: the folder for metrics.json and "
         "eval_trace.json (default $SOMLAB_HOME/evals/<name>/)",
     )
-    e.set_defaults(func=cmd_eval)
 
-    sa = sub.add_parser(
-        "save-agents",
-        help="write a trained run's final networks to one small file",
-        description="Write a trained run's final networks (weights only, float16 by default) "
-        "and its config into one file, which `somlab eval FILE` and `somlab replay FILE` "
-        "play with no MLflow store.",
-    )
+    sa = verb(sub, cmd_save_agents, "write a trained run's final networks to one small file")
     sa.add_argument("run_id", help="MLflow run id of a training run")
     sa.add_argument("--out", required=True, metavar="FILE", help="the file to write")
     sa.add_argument(
         "--dtype", choices=("float16", "float32"), default="float16", help="default float16"
     )
-    sa.set_defaults(func=cmd_save_agents)
 
-    rp = sub.add_parser(
-        "replay",
-        help="draw a trained run's evaluation episodes as GIF and HTML replays",
-        description="Play N evaluation episodes with a trained run's networks (no learning; "
-        "the first N that `somlab eval --episodes N --seed S` plays) and draw each step: the "
-        "grid, the agent that moved, and each agent's belief about the other (SOM: softmax of "
-        "its estimate with the inferred goal and t_inf; TOG: the true goal; IPP/SPP: the "
-        "predicted next action; NOM: none). Writes an animated GIF and a self-contained HTML "
-        "page with a step slider per episode, and logs them to the run under replays/.",
-    )
+    rp = verb(sub, cmd_replay, "draw a trained run's evaluation episodes as GIF and HTML replays")
     played_run_options(rp, episodes=1, what="episodes to replay")
     rp.add_argument(
         "--format", choices=("gif", "html", "both"), default="both", help="default both"
@@ -245,4 +232,3 @@ def add_parsers(sub: Any) -> None:
     rp.add_argument(
         "--out", default="", help="local folder (default $SOMLAB_HOME/replays/<run_id>/)"
     )
-    rp.set_defaults(func=cmd_replay)

@@ -18,12 +18,17 @@ from somlab.cli.common import (
     heartbeat_options,
     queue_options,
     set_option,
+    verb,
 )
 from somlab.config import DEFAULT_THREADS, GAME_NAMES, ConfigError
 from somlab.outbox import ServerAway
 
 
 def cmd_reproduce(args: argparse.Namespace) -> int:
+    """Run every run of the paper's protocol (all games, models, Recipe pairings, the Door pool,
+    seeds, evaluations, the inference-steps sweep) from a queue held in Optuna's storage, then
+    draw the figures and write REPORT.md. Prints the plan and an ETA first; re-running skips
+    finished runs."""
     from somlab import reproduce
 
     if args.profile not in reproduce.PROFILES:
@@ -57,6 +62,9 @@ def cmd_reproduce(args: argparse.Namespace) -> int:
 
 
 def cmd_study(args: argparse.Namespace) -> int:
+    """Run (or continue) an Optuna study from studies/: inference (SOM inference lr, steps,
+    temperature), ninf (grid over 1, 5, 10, 20 inference steps), a2c (lr, batch size, entropy).
+    Each trial is an MLflow run nested under the study's parent run."""
     from studies import NAMES
 
     if args.name not in NAMES:
@@ -96,6 +104,11 @@ def cmd_study(args: argparse.Namespace) -> int:
 
 
 def cmd_worker(args: argparse.Namespace) -> int:
+    """Take queued runs from a study (somlab study NAME --workers 0) or a reproduce profile
+    (somlab reproduce --workers 0) and run them until the queue is empty; exits 0. Run any
+    number of workers, on any machines that reach the storage and the MLflow tracking server
+    (MLFLOW_TRACKING_URI=http://HOST:PORT); a run whose worker died is retried by another from
+    its last checkpoint."""
     if (args.study is None) == (args.profile is None):
         fail("give one queue to work on: --study NAME or --profile NAME")
     if args.heartbeat < 1 or args.grace <= args.heartbeat:
@@ -143,16 +156,7 @@ def _work(args: argparse.Namespace, storage: str, beat: dict[str, Any]) -> int:
 
 def add_parsers(sub: Any) -> None:
     """The ``reproduce``, ``study`` and ``worker`` verbs."""
-    r = sub.add_parser(
-        "reproduce",
-        help="run the paper's whole protocol, then figures+report",
-        description="Run every run of the paper's protocol (all games, models, "
-        "Recipe pairings, the Door pool, seeds, evaluations, the "
-        "inference-steps sweep) from a queue held in Optuna's "
-        "storage, then draw the figures and write REPORT.md. "
-        "Prints the plan and an ETA first; re-running skips "
-        "finished runs.",
-    )
+    r = verb(sub, cmd_reproduce, "run the paper's whole protocol, then figures+report")
     r.add_argument(
         "--profile",
         default="overnight",
@@ -183,16 +187,8 @@ def add_parsers(sub: Any) -> None:
         help="seconds the throughput probe may take in all (default 60); models it has no "
         "time for take the overnight run's rates, and the ETA says so",
     )
-    r.set_defaults(func=cmd_reproduce)
 
-    st = sub.add_parser(
-        "study",
-        help="run an Optuna study of studies/ (each trial a run)",
-        description="Run (or continue) an Optuna study from studies/: inference (SOM "
-        "inference lr, steps, temperature), ninf (grid over 1, 5, 10, 20 inference steps), a2c "
-        "(lr, batch size, entropy). Each trial is an MLflow run nested under the study's "
-        "parent run.",
-    )
+    st = verb(sub, cmd_study, "run an Optuna study of studies/ (each trial a run)")
     st.add_argument("name", help="inference, ninf or a2c")
     st.add_argument("--trials", type=int, default=8, help="trials to add (default 8)")
     queue_options(st, "trials")
@@ -202,17 +198,8 @@ def add_parsers(sub: Any) -> None:
     st.add_argument("--episodes", type=int, default=None, help="episodes per trial")
     set_option(st, "override a config field of every trial")
     heartbeat_options(st)
-    st.set_defaults(func=cmd_study)
 
-    w = sub.add_parser(
-        "worker",
-        help="drain a queue (a study or a reproduce profile), then exit",
-        description="Take queued runs from a study (somlab study NAME --workers 0) or a "
-        "reproduce profile (somlab reproduce --workers 0) and run them until the queue is "
-        "empty; exits 0. Run any number of workers, on any machines that reach the storage "
-        "and the MLflow tracking server (MLFLOW_TRACKING_URI=http://HOST:PORT); a run whose "
-        "worker died is retried by another from its last checkpoint.",
-    )
+    w = verb(sub, cmd_worker, "drain a queue (a study or a reproduce profile), then exit")
     queue_of = w.add_mutually_exclusive_group()
     queue_of.add_argument("--study", default=None, metavar="NAME", help="a study's name")
     queue_of.add_argument("--profile", default=None, metavar="NAME", help="a reproduce profile")
@@ -226,4 +213,3 @@ def add_parsers(sub: Any) -> None:
         "0: torch's own choice, every core)",
     )
     heartbeat_options(w)
-    w.set_defaults(func=cmd_worker)

@@ -12,7 +12,7 @@ import argparse
 import sys
 from typing import Any
 
-from somlab.cli.common import Progress, check_storage, fail, set_option
+from somlab.cli.common import Progress, check_storage, fail, set_option, verb
 from somlab.config import ConfigError, RunConfig, apply_overrides
 from somlab.outbox import ServerAway
 from somlab.stop import Stopped
@@ -86,6 +86,8 @@ def _trial_config(spec: str, storage: str | None) -> RunConfig:
 
 
 def cmd_train(args: argparse.Namespace) -> int:
+    """Train SOM, TOG, NOM, IPP or SPP on Coin, Recipe or Door (or play a scripted reference
+    player), logging the run to MLflow. Prints the run id at the end."""
     from somlab import tracking
     from somlab.runs import train_run
 
@@ -194,13 +196,7 @@ def _resumable(args: argparse.Namespace) -> tuple[RunConfig, tuple[str, dict[str
 
 def add_parser(sub: Any) -> None:
     """The ``train`` verb."""
-    t = sub.add_parser(
-        "train",
-        help="train a model (or play a scripted player) on a game",
-        description="Train SOM, TOG, NOM, IPP or SPP on Coin, Recipe or Door "
-        "(or play a scripted reference player), logging the run to "
-        "MLflow. Prints the run id at the end.",
-    )
+    t = verb(sub, cmd_train, "train a model (or play a scripted player) on a game")
     t.add_argument(
         "--game", default="", help="coin, recipe or door (required unless --resume or --from-trial)"
     )
@@ -243,4 +239,3 @@ def add_parser(sub: Any) -> None:
         "MLflow run; with --episodes N above its budget, extend a finished or unfinished run "
         "to N (the same numbers as a run trained to N from the start)",
     )
-    t.set_defaults(func=cmd_train)
