@@ -3,8 +3,10 @@
 Each figure is a module with ``NAME``, ``TITLE`` and ``draw(out_dir) -> list[Path] |
 Missing``; :func:`draw_all` draws them all, writes ``REPORT.md``/``report.json`` and logs
 everything as artifacts of an MLflow run (tag ``somlab.type`` = report, experiment
-"report"). Analysis reads runs through :mod:`analysis.source` only (the MLflow store via
-:mod:`somlab.tracking`, or an export of it made by ``somlab export``); it never trains.
+"report"), with ``REPORT.html``, the report as one page for MLflow's viewer
+(:mod:`analysis.report_page`). Analysis reads runs through :mod:`analysis.source` only (the
+MLflow store via :mod:`somlab.tracking`, or an export of it made by ``somlab export``); it
+never trains.
 
     .venv/bin/python -m analysis --out figures
     .venv/bin/python -m analysis --runs runs/ --out figures   # from an export, no store
@@ -12,6 +14,7 @@ everything as artifacts of an MLflow run (tag ``somlab.type`` = report, experime
 
 from __future__ import annotations
 
+import tempfile
 from dataclasses import dataclass
 from pathlib import Path
 from types import ModuleType
@@ -29,6 +32,7 @@ from analysis import (
 from analysis.claims import measure_claims
 from analysis.plotting import DEFAULT_OUT, DrawResult, Missing, result_missing, result_paths
 from analysis.report import write_report
+from analysis.report_page import write_report_page
 from analysis.runs import snapshot
 from analysis.source import MlflowSource, RunSource, use_source
 
@@ -162,6 +166,8 @@ def _log_report(
                 client.log_artifact(run_id, str(path), artifact_path="figures")
         client.log_artifact(run_id, str(report))
         client.log_artifact(run_id, str(report_json))
+        with tempfile.TemporaryDirectory() as tmp:  # MLflow's view of it: one page, figures in
+            client.log_artifact(run_id, str(write_report_page(report, Path(tmp))))
         if reproduction is not None:
             client.log_dict(run_id, reproduction.plan, "plan.json")
         rows = [

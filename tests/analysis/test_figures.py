@@ -496,7 +496,7 @@ def test_figures_and_report_are_logged_as_an_mlflow_report_run(full):
         names = {Path(a.path).name for a in client.list_artifacts(result["run_id"], "figures")}
         top = {a.path for a in client.list_artifacts(result["run_id"])}
     assert names == {f"{n}.{ext}" for n in FIGURES for ext in ("png", "pdf")}
-    assert {"REPORT.md", "report.json", "figures"} <= top
+    assert {"REPORT.md", "REPORT.html", "report.json", "figures"} <= top
 
 
 # --------------------------------------------------------------------------- missing runs
