@@ -134,6 +134,27 @@ PLANTED = [
         id="analysis-imports-runs",
     ),
     pytest.param(
+        "analysis.stats",
+        "from analysis.runs import train_runs",
+        "analysis-layers",
+        ["analysis.stats is not allowed to import analysis.runs:"],
+        id="analysis-upward",
+    ),
+    pytest.param(
+        "analysis.coin_reward",
+        "from analysis import coin_strategy",
+        "analysis-layers",
+        ["analysis.coin_reward is not allowed to import analysis.coin_strategy:"],
+        id="analysis-figure-imports-figure",
+    ),
+    pytest.param(
+        "analysis.scratch",
+        "from analysis.stats import final_value",
+        "analysis-layers",
+        ["The following modules are not listed as layers:", "- analysis.scratch"],
+        id="analysis-unlisted-module",
+    ),
+    pytest.param(
         "somlab.runs",
         "import analysis",
         "cli-draws-figures",
@@ -188,7 +209,7 @@ def test_a_subpackage_is_one_member(tree):
 
 def test_the_viewer_reads_the_contracts_layers():
     rows = layers.layers()
-    (contract,) = [c for c in contracts() if c["type"] == "layers"]
+    (contract,) = [c for c in contracts() if c["type"] == "layers" and c["id"] == "layers"]
     assert len(rows) == len(contract["layers"])
     assert rows[-1] == (("somlab.cli",), True)  # top last
     assert layers.layer_of("somlab.tracking.store", rows) == layers.layer_of(
@@ -196,6 +217,11 @@ def test_the_viewer_reads_the_contracts_layers():
     )
     assert layers.layer_of("somlab.games.coin", rows) < layers.layer_of("somlab.train", rows)
     assert layers.layer_of("analysis.runs", rows) is None
+    assert layers.containers() == ["somlab", "analysis"]
+    inside = layers.layers(container="analysis")
+    assert layers.layer_of("analysis.claims.base", inside) > layers.layer_of(
+        "analysis.runs", inside
+    )
 
 
 def test_the_viewer_prints_every_module(capsys):

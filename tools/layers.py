@@ -26,12 +26,21 @@ def config() -> dict:
     return tomllib.loads(CONFIG.read_text())
 
 
-def layers(cfg: dict | None = None) -> list[tuple[tuple[str, ...], bool]]:
-    """The layers contract's layers, bottom first: each its members' full names and whether
-    they are independent (``a | b``) or may import each other (``a : b``)."""
+def containers(cfg: dict | None = None) -> list[str]:
+    """The packages that have a layers contract (somlab, analysis), in the file's order."""
     cfg = cfg or config()
-    (contract,) = [c for c in cfg["contracts"] if c["type"] == "layers"]
-    (container,) = contract["containers"]
+    return [c["containers"][0] for c in cfg["contracts"] if c["type"] == "layers"]
+
+
+def layers(
+    cfg: dict | None = None, container: str = "somlab"
+) -> list[tuple[tuple[str, ...], bool]]:
+    """The layers of ``container``'s layers contract, bottom first: each its members' full
+    names and whether they are independent (``a | b``) or may import each other (``a : b``)."""
+    cfg = cfg or config()
+    (contract,) = [
+        c for c in cfg["contracts"] if c["type"] == "layers" and c["containers"] == [container]
+    ]
     out = []
     for layer in reversed(contract["layers"]):
         independent = ":" not in layer
@@ -59,16 +68,19 @@ def graph(cfg: dict) -> grimp.ImportGraph:
 def main(argv: list[str] | None = None) -> int:
     argparse.ArgumentParser(description=__doc__.split("\n\n")[0]).parse_args(argv)
     cfg = config()
-    rows = layers(cfg)
+    rows = {name: layers(cfg, name) for name in containers(cfg)}
     g = graph(cfg)
 
     def label(module: str) -> str:
-        i = layer_of(module, rows)
+        root = module.split(".")[0]
+        i = layer_of(module, rows[root]) if root in rows else None
         return f"{module} [{i}]" if i is not None else module
 
-    print(f"layers of {CONFIG.name}, top first ('|': independent, ':' may import each other):")
-    for i, (members, independent) in reversed(list(enumerate(rows))):
-        print(f"  {i:2d}  {(' | ' if independent else ' : ').join(members)}")
+    for name, its_rows in rows.items():
+        print(f"layers of {name} in {CONFIG.name}, top first ('|': independent, ':' may import")
+        print("each other):")
+        for i, (members, independent) in reversed(list(enumerate(its_rows))):
+            print(f"  {i:2d}  {(' | ' if independent else ' : ').join(members)}")
     print("other contracts:")
     for c in cfg["contracts"]:
         if c["type"] != "layers":
