@@ -84,7 +84,14 @@ def test_smoke_profile_end_to_end(tmp_path):
     assert report_run.info.status == "FINISHED"
     assert len(client.get_metric_history(report_run.info.run_id, "report/claims_hold")) == 2
     listed = {a.path for a in client.list_artifacts(report_run.info.run_id)}
-    assert {"REPORT.md", "REPORT.html", "report.json", "claims.json", "plan.json", "figures"} <= listed
+    assert {
+        "REPORT.md",
+        "REPORT.html",
+        "report.json",
+        "claims.json",
+        "plan.json",
+        "figures",
+    } <= listed
     tied = client.search_runs(
         exps, f"tags.`somlab.report_run` = '{report_run.info.run_id}'", max_results=10_000
     )
