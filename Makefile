@@ -18,17 +18,29 @@ TEST_WORKERS ?= 2
 # the stores somlab writes by default: $SOMLAB_HOME, else this folder (somlab/tracking/store.py)
 HOME_DIR = $${SOMLAB_HOME:-$(CURDIR)}
 
-.PHONY: install test lint format ui dashboard servers reproduce-paper reproduce-quick bench clean
+.PHONY: install venv-install test lint format ui dashboard servers reproduce-paper reproduce-quick bench clean
 
 install: $(STAMP)
 
+# Two makes at once (make ui and make dashboard, after a pull that changed pyproject.toml)
+# would run two pip installs into one venv, and one fails: the install holds a lock, and the
+# make that waited for it finds the venv installed.
 $(STAMP): pyproject.toml
-	test -x $(BIN)/python || $(PY) -m venv $(VENV) || python3 -m venv $(VENV)
-	$(BIN)/pip install --quiet --upgrade pip
-	# the CPU build of torch first: a bare requirement would pull a CUDA build of several GB
-	$(BIN)/pip install --quiet torch==2.13.0
-	$(BIN)/pip install --quiet -e '.[dev]'
-	touch $(STAMP)
+	mkdir -p $(VENV)
+	flock $(VENV)/.install-lock $(MAKE) --no-print-directory venv-install
+
+# the CPU build of torch first: a bare requirement would pull a CUDA build of several GB
+venv-install:
+	@if [ -f $(STAMP) ] && [ $(STAMP) -nt pyproject.toml ]; then \
+		echo "$(VENV) installed meanwhile by another make"; \
+	else \
+		set -ex; \
+		test -x $(BIN)/python || $(PY) -m venv $(VENV) || python3 -m venv $(VENV); \
+		$(BIN)/pip install --quiet --upgrade pip; \
+		$(BIN)/pip install --quiet torch==2.13.0; \
+		$(BIN)/pip install --quiet -e '.[dev]'; \
+		touch $(STAMP); \
+	fi
 
 # make lint: ruff, and the import layers (import-linter on importlinter.toml; its report only
 # when a contract is broken; docs/ARCHITECTURE.md, "The map of the house")
