@@ -79,6 +79,8 @@ def coin_estimate_names(trace: pd.DataFrame) -> dict[str, float]:
     som = _som_rows(trace)
     finals: list[str] = []
     every: list[str] = []
+    if som.empty:  # no SOM observer (another model's trace): no estimates, no columns for them
+        som = pd.DataFrame(columns=["goal", "other_goal", "estimates"])
     for goal, other, estimates in zip(
         som["goal"], som["other_goal"], som["estimates"], strict=True
     ):

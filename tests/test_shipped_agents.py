@@ -169,3 +169,23 @@ def test_eval_and_replay_on_either_backend_give_the_same(trained, tmp_path):
     assert pages[0] == pages[1]
     proc = run_somlab(home, "eval", trained["coin"], "--backend", "fast")
     assert proc.returncode == 2 and "invalid choice: 'fast'" in proc.stderr
+
+
+def test_the_trace_tables_script_on_eval_folders(trained, tmp_path):
+    for game in ("coin", "door"):
+        agents = str(trained["files"][game])
+        ok(run_somlab(tmp_path, "eval", agents, "--episodes", "4", "--out", str(tmp_path / game)))
+    script = [sys.executable, str(ROOT / "experiments" / "trace_tables.py")]
+    out = ok(
+        subprocess.run(
+            script + [str(tmp_path / "coin"), str(tmp_path / "door")],
+            capture_output=True,
+            text=True,
+            timeout=300,
+        )
+    )
+    assert f"== {tmp_path / 'coin'} (coin, 8 rows)" in out and "final_own" in out
+    assert f"== {tmp_path / 'door'} (door, " in out and "SOM's accuracy by the other's role" in out
+    assert "goer_step" in out  # Door's role table
+    proc = subprocess.run(script + [str(tmp_path)], capture_output=True, text=True, timeout=300)
+    assert proc.returncode == 2 and "no eval_trace.json in" in proc.stderr and not proc.stdout

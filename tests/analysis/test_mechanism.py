@@ -75,6 +75,8 @@ def test_coin_estimate_names():
     # all five estimates: 0 (own), 2 (neither), 1 (other), 0 (other), 1 (own)
     assert names["all_own"] == pytest.approx(2 / 5) and names["all_neither"] == pytest.approx(1 / 5)
     assert math.isnan(coin_estimate_names(trace.iloc[2:])["final_own"])
+    spp = pd.DataFrame([{"slot": 0, "model": "spp", "goal": 0, "other_goal": 1}])
+    assert all(math.isnan(v) for v in coin_estimate_names(spp).values())  # no SOM: no error
 
 
 def test_recipe_role_table():
