@@ -3,7 +3,7 @@
 Each figure is a module with ``NAME``, ``TITLE`` and ``draw(out_dir) -> list[Path] |
 Missing``; :func:`draw_all` draws them all, writes ``REPORT.md``/``report.json`` and logs
 everything as artifacts of an MLflow run (tag ``somlab.type`` = report, experiment
-"report"), with ``REPORT.html``, the report as one page for MLflow's viewer
+"report"), with ``REPORT.html``, the report as one page with its figures inside
 (:mod:`analysis.report_page`). Analysis reads runs through :mod:`analysis.source` only (the
 MLflow store via :mod:`somlab.tracking`, or an export of it made by ``somlab export``); it
 never trains.
@@ -166,7 +166,7 @@ def _log_report(
                 client.log_artifact(run_id, str(path), artifact_path="figures")
         client.log_artifact(run_id, str(report))
         client.log_artifact(run_id, str(report_json))
-        with tempfile.TemporaryDirectory() as tmp:  # MLflow's view of it: one page, figures in
+        with tempfile.TemporaryDirectory() as tmp:  # the report as one page, figures inside
             client.log_artifact(run_id, str(write_report_page(report, Path(tmp))))
         if reproduction is not None:
             client.log_dict(run_id, reproduction.plan, "plan.json")

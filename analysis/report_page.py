@@ -1,15 +1,18 @@
-"""REPORT.md as one self-contained HTML page, ``REPORT.html``, for MLflow's artifact view.
+"""REPORT.md as one self-contained HTML page, ``REPORT.html``, beside it in the report run.
 
 MLflow's Markdown viewer puts each table of REPORT.md in a fixed-height box of its own that
 scrolls (at 1600 px the summary's first table showed 6 of its 25 claims), and it does not
-show the figures that REPORT.md names by relative path. Its HTML viewer shows a page as it
-is, in one frame. So the report run also holds this page: the same Markdown rendered by
-markdown-it (CommonMark with tables; raw HTML in the Markdown is escaped, not passed on),
-every figure it names embedded as a ``data:`` URI, so the page needs no other artifact,
-and a style sheet that lets a table take the page's width and an image scale down to it.
+show the figures that REPORT.md names by relative path. So the report run also holds this
+page: the same Markdown rendered by markdown-it (CommonMark with tables; raw HTML in the
+Markdown is escaped, not passed on), every figure it names embedded as a ``data:`` URI, so
+the page needs no other file, and a style sheet that lets a table take the page's width and
+an image scale down to it. MLflow's download button for it gives the whole report, figures
+included, in one file that any browser opens. (MLflow 3.18's own HTML preview stayed on its
+loading placeholder in headless Chromium for every HTML artifact we tried, 74 bytes
+included: docs/results/screenshots/README.md.)
 
-REPORT.md stays the source: the page adds nothing to it, and is written only beside the
-logged run (GitHub and a local folder read REPORT.md itself).
+REPORT.md stays the source: the page adds nothing to it, and is written only for the logged
+run (GitHub and a local folder read REPORT.md itself).
 """
 
 from __future__ import annotations

@@ -13,10 +13,11 @@ evaluations and a report run with REPORT.md and the figures), one short ``ninf``
 a one-episode GIF replay of a SOM run. Then ``make ui`` and ``make dashboard`` serve it on
 free ports (``PORT=``, ``DASHBOARD_PORT=``), and Chromium saves one PNG per view into
 ``--out`` (default docs/results/screenshots): the views below, the report run's
-``REPORT.md`` and ``REPORT.html`` (the same report as one page, :mod:`analysis.report_page`)
-in a window tall enough for its summary table (with a warning when a table row of REPORT.md
-holds HTML, which MLflow's viewer and GitHub show as text), and each of its figures; a
-metric or image view whose main panel comes out blank is shot again with more time. The
+``REPORT.md`` in a window tall enough for its summary table (with a warning when a table row
+holds HTML, which MLflow's viewer and GitHub show as text), its ``REPORT.html`` (the same
+report as one page, :mod:`analysis.report_page`) downloaded and opened as a file, and each
+of its figures; a metric or image view whose main panel comes out blank is shot again with
+more time. The
 servers are stopped whatever happens. The replay page (``--replay``, default the committed
 docs/results/replays/coin_som_s0_3m_episode3.html, drawn by ``somlab replay`` from a 3M
 network) is shot at the frames of ``--replay-frames``: a copy of the page that opens on
@@ -295,7 +296,6 @@ def views(client: MlflowClient) -> dict[str, str]:
         "04-som-run-metrics.png": f"{runs}/model-metrics",
         "05-som-run-replay-gif.png": f"{runs}/artifacts/{gif}",
         "06-report-run-report-md.png": f"{report_page}/artifacts/REPORT.md",
-        "06-report-run-report-html.png": f"{report_page}/artifacts/REPORT.html",
     }
     for figure in sorted(figures):
         pages[f"07-report-run-{Path(figure).stem}.png"] = f"{report_page}/artifacts/{figure}"
@@ -412,7 +412,7 @@ def main() -> None:
                 # are the "Model training" mode's, which this query selects
                 budget = 40000 if "metrics" in png else 15000  # the charts load last
                 url = f"{ui}/{route}?workflowType=machine_learning"
-                if "report-md" in png or "report-html" in png:
+                if "report-md" in png:
                     shoot(url, args.out / png, profile, budget, REPORT_WINDOW)
                 elif "metrics" in png or "/artifacts/" in route:  # drawn after the page
                     shoot_drawn(url, args.out / png, profile, budget)
@@ -420,6 +420,10 @@ def main() -> None:
                     shoot(url, args.out / png, profile, budget)
             for row in report_html_rows(client):
                 print(f"  warning: REPORT.md has HTML in a table row: {row[:120]}", flush=True)
+            (report,) = client.search_runs([experiment(client, "report")], max_results=1)
+            page = client.download_artifacts(report.info.run_id, "REPORT.html", str(profile))
+            png = args.out / "06-report-run-report-html.png"
+            shoot(Path(page).as_uri(), png, profile, 5000, REPORT_WINDOW)
             shoot(f"{dash}/dashboard", args.out / "09-dashboard-studies.png", profile)
             study = study_id(dash, "ninf")
             shoot(f"{dash}/dashboard/studies/{study}", args.out / "10-dashboard-study.png", profile)
