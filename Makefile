@@ -26,8 +26,7 @@ install: $(STAMP)
 # would run two pip installs into one venv, and one fails: the install holds a lock, and the
 # make that waited for it finds the venv installed.
 $(STAMP): pyproject.toml
-	mkdir -p $(VENV)
-	flock $(VENV)/.install-lock $(MAKE) --no-print-directory venv-install
+	mkdir -p $(VENV) && flock $(VENV)/.install-lock $(MAKE) --no-print-directory venv-install
 
 # the CPU build of torch first: a bare requirement would pull a CUDA build of several GB
 venv-install:

@@ -20,6 +20,7 @@ from __future__ import annotations
 import base64
 import html
 from pathlib import Path
+from urllib.parse import unquote
 
 from markdown_it import MarkdownIt
 
@@ -35,9 +36,11 @@ img { max-width: 100%; height: auto; display: block; margin: 0.5em 0; }
 
 
 def _embedded(folder: Path, src: str) -> str:
-    """``src`` as a data URI when it names a PNG in ``folder``, else unchanged."""
-    path = folder / src
-    if src.endswith(".png") and "/" not in src and path.is_file():
+    """``src`` (as markdown-it percent-encodes it) as a data URI when it names a PNG in
+    ``folder``, else unchanged."""
+    name = unquote(src)
+    path = folder / name
+    if name.endswith(".png") and "/" not in name and path.is_file():
         return "data:image/png;base64," + base64.b64encode(path.read_bytes()).decode("ascii")
     return src
 
@@ -61,6 +64,7 @@ def report_page(markdown: str, folder: Path, title: str = "somlab report") -> st
 def write_report_page(report: Path, out: Path) -> Path:
     """Writes ``out/REPORT.html`` from the REPORT.md at ``report`` and the figures beside it."""
     page = out / "REPORT.html"
-    first = report.read_text().splitlines()[:1] or ["somlab report"]
-    page.write_text(report_page(report.read_text(), report.parent, first[0].lstrip("# ")))
+    text = report.read_text()
+    headings = [line[2:].strip() for line in text.splitlines() if line.startswith("# ")]
+    page.write_text(report_page(text, report.parent, headings[0] if headings else "somlab report"))
     return page

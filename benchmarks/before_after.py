@@ -8,7 +8,9 @@ It checks ``--before`` out as a ``git worktree`` in a temporary folder (removed 
 then runs ``benchmarks/run.py --no-mlflow --threads T`` (the arguments after ``--`` added)
 ``--rounds`` times for each tree, before and after in turn (B A B A ...), so that a drift
 of the machine's speed falls on both alike. The earlier tree runs its own ``benchmarks/run.py``
-with its own somlab first on ``PYTHONPATH``. Each run's output is kept in ``--out``.
+with its own somlab first on ``PYTHONPATH``. Each run's output is kept in ``--out`` (default
+``$SOMLAB_HOME/bench/before-after-COMMIT/``, ``SOMLAB_HOME`` being the current folder when
+unset).
 
 Then, per row of the throughput table (game, model, and the label of a variant row), it
 prints the median steps/s of each tree over its rounds, the ratio after/before, and the
@@ -60,11 +62,19 @@ def noise(values: Iterable[float]) -> float:
     return max(values) / min(values) if values and min(values) > 0 else float("nan")
 
 
+def common_rows(
+    before: list[dict[str, tuple[float, float]]], after: list[dict[str, tuple[float, float]]]
+) -> list[str]:
+    """The rows (in the after tree's order) with a positive steps/s in every round of both."""
+    return [k for k in after[0] if all(k in r and r[k][0] > 0 for r in before + after)]
+
+
 def compare(
     before: list[dict[str, tuple[float, float]]], after: list[dict[str, tuple[float, float]]]
 ) -> list[str]:
     """The comparison table's lines, for rows that both trees printed in every round."""
-    keys = [k for k in after[0] if all(k in r for r in before + after)]
+    keys = common_rows(before, after)
+    dropped = sorted({k for r in before + after for k in r} - set(keys))
     lines = [
         f"{'row':<34}{'before':>9}{'after':>9}{'ratio':>7}{'noise':>7}{'busy%':>7}",
         "-" * 73,
@@ -90,11 +100,14 @@ def compare(
             f"{statistics.median(noises):.2f}, largest {max(noises):.2f}; 'slower': the ratio "
             "is below 1 by more than its row's noise"
         )
+    if dropped:
+        lines.append(f"not compared (not in every round of both trees): {', '.join(dropped)}")
     return lines
 
 
 def bench(tree: Path, args: argparse.Namespace, log: Path) -> dict[str, tuple[float, float]]:
-    env = dict(os.environ, PYTHONPATH=str(tree))
+    env = dict(os.environ)
+    env["PYTHONPATH"] = os.pathsep.join(p for p in (str(tree), env.get("PYTHONPATH")) if p)
     cmd = [sys.executable, str(tree / "benchmarks" / "run.py"), "--no-mlflow"]
     cmd += ["--threads", str(args.threads), *args.bench_args]
     print(f"  {log.name}: {' '.join(cmd[1:])}", flush=True)
@@ -122,15 +135,20 @@ def main(argv: list[str] | None = None) -> int:
     )
     if rev.returncode != 0:
         p.error(f"--before {args.before!r} is not a commit of {REPO}")
-    home = Path(os.environ.get("SOMLAB_HOME", REPO))
+    home = Path(os.environ.get("SOMLAB_HOME") or ".")  # somlab's rule: the current folder
     out = args.out or home / "bench" / f"before-after-{rev.stdout.strip()[:7]}"
     out.mkdir(parents=True, exist_ok=True)
     with tempfile.TemporaryDirectory(prefix="somlab-before-") as tmp:
         tree = Path(tmp) / "tree"
-        subprocess.run(
+        added = subprocess.run(
             ["git", "-C", str(REPO), "worktree", "add", "--detach", "-q", str(tree), args.before],
-            check=True,
+            capture_output=True,
+            text=True,
         )
+        if added.returncode != 0:
+            lines = (added.stderr.strip() or "no message").splitlines()
+            print(f"before_after: error: git worktree add failed: {lines[-1]}", file=sys.stderr)
+            return 2
         try:
             before, after = [], []
             for n in range(1, args.rounds + 1):
@@ -146,6 +164,11 @@ def main(argv: list[str] | None = None) -> int:
     )
     for line in compare(before, after):
         print(line)
+    if not common_rows(before, after):
+        print(
+            "before_after: error: no throughput row in every round of both trees", file=sys.stderr
+        )
+        return 1
     return 0
 
 

@@ -7,7 +7,7 @@ MLflow store.
         --episodes 1000 --out /tmp/eval-recipe
     .venv/bin/python experiments/trace_tables.py /tmp/eval-recipe [DIR ...]
 
-Per game (the trace's ``model`` and columns say which):
+Per game (``metrics.json``'s ``eval/<game>/...`` keys say which):
 
 - Recipe: :func:`~analysis.mechanism.recipe_role_table`, per model and role (``single``:
   needs one copy of the shared type, ``doubled``: two), the win rate and what the slot
@@ -65,14 +65,19 @@ def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("folders", nargs="+", type=Path, help="folders written by somlab eval --out")
     args = p.parse_args(argv)
-    missing = [f for f in args.folders if not (f / "eval_trace.json").is_file()]
-    if missing:
-        print(f"trace_tables: error: no eval_trace.json in {missing[0]}", file=sys.stderr)
-        return 2
-    pd.set_option("display.width", 160)
     for folder in args.folders:
-        game, trace = read_trace(folder)
-        print(f"== {folder} ({game or 'unknown game'}, {len(trace)} rows)")
+        for name in ("eval_trace.json", "metrics.json"):
+            if not (folder / name).is_file():
+                print(f"trace_tables: error: no {name} in {folder}", file=sys.stderr)
+                return 2
+    read = [(folder, *read_trace(folder)) for folder in args.folders]
+    for folder, game, _ in read:
+        if not game:
+            print(f"trace_tables: error: {folder}/metrics.json names no game", file=sys.stderr)
+            return 2
+    pd.set_option("display.width", 160)
+    for folder, game, trace in read:
+        print(f"== {folder} ({game}, {len(trace)} rows)")
         for title, table in tables(game, trace):
             print(f"{title}:")
             print(table.round(3).to_string() if not table.empty else "  (no rows)")

@@ -8,7 +8,9 @@ import subprocess
 import sys
 from pathlib import Path
 
-from benchmarks.before_after import compare, noise, parse_rows
+from benchmarks.before_after import common_rows, compare, noise, parse_rows
+from benchmarks.run import table_row
+from benchmarks.throughput import BatchTiming, Measurement
 
 ROOT = Path(__file__).resolve().parent.parent
 
@@ -59,3 +61,17 @@ def test_a_revision_that_is_not_a_commit_is_refused_in_one_line():
     )
     assert proc.returncode == 2 and "is not a commit of" in proc.stderr.splitlines()[-1]
     assert not proc.stdout
+
+
+def test_the_rows_that_make_bench_prints_are_read():
+    """Rows written by benchmarks/run.py's own table_row, so that a change of its format
+    that this script cannot read fails here."""
+    m = Measurement("x", repeats=[[BatchTiming(0.5, 0.5, 20480, 1024)]] * 3, busy=[0.02, 0.5])
+    text = "\n".join(
+        [table_row("coin", "som", 1024, m), table_row("coin", "som", 1024, m, "exact inference")]
+    )
+    rows = parse_rows(text)
+    assert rows == {"coin som": (20480.0, 50.0), "coin som exact inference": (20480.0, 50.0)}
+    assert common_rows([rows], [rows]) == ["coin som", "coin som exact inference"]
+    assert common_rows([rows], [{"coin nom": (1.0, 0.0)}]) == []
+    assert not compare([rows], [rows])[-1].startswith("not compared")

@@ -77,8 +77,8 @@ def main(argv: list[str] | None = None) -> int:
         return f"{module} [{i}]" if i is not None else module
 
     for name, its_rows in rows.items():
-        print(f"layers of {name} in {CONFIG.name}, top first ('|': independent, ':' may import")
-        print("each other):")
+        print(f"layers of {name} in {CONFIG.name}, top first")
+        print("  ('|': independent, ':' may import each other):")
         for i, (members, independent) in reversed(list(enumerate(its_rows))):
             print(f"  {i:2d}  {(' | ' if independent else ' : ').join(members)}")
     print("other contracts:")
