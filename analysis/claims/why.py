@@ -37,10 +37,11 @@ DOOR_OPEN = (
     "the board does not give the other's goal away, so SOM's inference has room to help.",
 )
 DOOR_REST = (
-    "On one trained Door SOM network (seed 2 at 400k episodes), SOM's inference is at chance "
-    "(0.216 against 1/5; about a goer 0.248, a sitter 0.208) and its policy plays alike "
-    "whatever goal it is fed (success 0.376 inferred, 0.339 fed the true goal, 0.350 a wrong "
-    "one): docs/DECISIONS.md, 'What SOM's policy is fed'."
+    "On two trained Door SOM networks (seeds 2 and 3 at 400k episodes), seed 2 infers at "
+    "chance (0.216 against 1/5) and plays alike whatever goal it is fed; seed 3 reads a goer's "
+    "goal (0.572) but not a sitter's (0.241), and succeeds less when fed the true goal (0.567) "
+    "than with its own estimate (0.681): its policy reads the estimate as a signal of its own, "
+    "not as the other's goal. docs/DECISIONS.md, 'What SOM's policy is fed'."
 )
 CAUSES: dict[str, tuple[str, str]] = {
     "recipe-som-wins": RECIPE_RACE,
