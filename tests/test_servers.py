@@ -336,7 +336,12 @@ def test_runs_train_through_a_tracking_server_outage_and_a_postgresql_crash(
     uri, storage = on_servers
     name = f"t-{uuid.uuid4().hex[:12]}"
     episodes, every = 2048, 128  # a run may end during the outage: it then waits for it
-    over = dict(TINY, **{"train.log_every": every, "train.checkpoint_every": 1024})
+    # compile off: a run of 256 batches compiles its kernels (train.compile=auto), and one
+    # worker compiling for long while the other, warm from the disk cache, trained its whole
+    # run failed this test (the runs must train side by side)
+    over = dict(
+        TINY, **{"train.log_every": every, "train.checkpoint_every": 1024, "train.compile": "off"}
+    )
     beat = {"heartbeat_interval": 1, "grace_period": 60}  # the heartbeat meets the outage
     run_study(
         "inference", 2, 0, storage, name, episodes=episodes, overrides=over, prune=False, **beat
