@@ -280,7 +280,7 @@ def views(client: MlflowClient) -> dict[str, str]:
     replays = [a.path for a in client.list_artifacts(som.info.run_id, "replays")]
     gif = next((p for p in replays if p.endswith(".gif")), "replays")
     report_exp = experiment(client, "report")
-    (report,) = client.search_runs([report_exp], max_results=1) or [None]
+    report = report_run(client)
     if report is None:
         sys.exit("the store has no report run: the reproduction did not draw its figures")
     report_page = f"#/experiments/{report_exp}/runs/{report.info.run_id}"
@@ -302,10 +302,16 @@ def views(client: MlflowClient) -> dict[str, str]:
     return pages
 
 
+def report_run(client: MlflowClient):
+    """The store's report run (the smoke reproduction's), or None."""
+    (report,) = client.search_runs([experiment(client, "report")], max_results=1) or [None]
+    return report
+
+
 def report_html_rows(client: MlflowClient) -> list[str]:
     """The rows of the report run's REPORT.md tables that hold HTML (``<br>``, a tag):
     MLflow's Markdown viewer and GitHub show it as text (issue #31 item 4)."""
-    (report,) = client.search_runs([experiment(client, "report")], max_results=1)
+    report = report_run(client)
     with tempfile.TemporaryDirectory() as tmp:
         text = Path(client.download_artifacts(report.info.run_id, "REPORT.md", tmp)).read_text()
     tag = re.compile(r"</?[A-Za-z][A-Za-z0-9]*(\s[^<>]*)?/?>")
@@ -420,7 +426,7 @@ def main() -> None:
                     shoot(url, args.out / png, profile, budget)
             for row in report_html_rows(client):
                 print(f"  warning: REPORT.md has HTML in a table row: {row[:120]}", flush=True)
-            (report,) = client.search_runs([experiment(client, "report")], max_results=1)
+            report = report_run(client)
             page = client.download_artifacts(report.info.run_id, "REPORT.html", str(profile))
             png = args.out / "06-report-run-report-html.png"
             shoot(Path(page).as_uri(), png, profile, 5000, REPORT_WINDOW)

@@ -40,8 +40,7 @@ from analysis.mechanism import (  # noqa: E402
 def read_trace(folder: Path) -> tuple[str, pd.DataFrame]:
     """The game (from ``metrics.json``'s keys) and the trace table of an eval folder."""
     table = json.loads((folder / "eval_trace.json").read_text())
-    metrics = json.loads((folder / "metrics.json").read_text())
-    keys = metrics.get("metrics", metrics)
+    keys = json.loads((folder / "metrics.json").read_text())
     games = {k.split("/")[1] for k in keys if k.count("/") >= 2 and k.startswith("eval/")}
     game = next((g for g in ("recipe", "door", "coin") if g in games), "")
     return game, pd.DataFrame(table["data"], columns=table["columns"])
