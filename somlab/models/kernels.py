@@ -156,11 +156,32 @@ def lstm_cell_backward(
     return d_gates, d_c * s_f
 
 
+def pin_vector_width() -> None:
+    """Make inductor's choice of CPU vector width part of its disk-cache key, once per process.
+
+    Inductor picks the widest vector ISA that the CPU lists and that passes a probe (compile
+    a test program, ``dlopen`` it in a child Python within 60 s). On a loaded machine the
+    probe can time out, and that process generates 8-lane AVX2 code on an AVX-512 machine.
+    The FX-graph cache key does not hold that choice, so a later process loads the 8-lane
+    source under the same key and rebuilds it with AVX-512 flags: heap corruption, exit 134
+    (measured: docs/PERFORMANCE.md, "a bad entry in torch's compile cache"). With
+    ``cpp.simdlen`` set to the width this process picked, the width is in the key: an entry
+    built at another width is a cache miss, never a wrong kernel. A width set by the user
+    (``torch._inductor.config.cpp.simdlen``) is kept.
+    """
+    from torch._inductor import config as inductor_config
+    from torch._inductor import cpu_vec_isa
+
+    if inductor_config.cpp.simdlen is None:
+        inductor_config.cpp.simdlen = cpu_vec_isa.pick_vec_isa().bit_width()
+
+
 class _Compiled:
     """``torch.compile(fn, dynamic=True)``; on a failure to compile, one warning and ``fn``."""
 
     def __init__(self, fn: Callable) -> None:
         self.fn = fn
+        pin_vector_width()
         self.kernel = torch.compile(fn, dynamic=True)
         self.failed = False
 

@@ -9,6 +9,9 @@ both recurrent parameters.
 
 from __future__ import annotations
 
+import os
+import subprocess
+import sys
 import warnings
 
 import pytest
@@ -171,10 +174,58 @@ def test_a_kernel_that_cannot_be_compiled_runs_eagerly_with_a_warning():
 
     kernels._COMPILED.pop(doubled, None)
     x = torch.arange(5.0)
-    with inductor_config.patch({"cpp.cxx": ("/nonexistent/c++",), "fx_graph_cache": False}):
+    no_compiler = {
+        "cpp.cxx": ("/nonexistent/c++",),
+        "fx_graph_cache": False,
+        "cpp.simdlen": inductor_config.cpp.simdlen,  # restored: the pin sees no compiler here
+    }
+    with inductor_config.patch(no_compiler):
         with pytest.warns(RuntimeWarning, match="torch.compile failed for doubled"):
             assert torch.equal(kernels.compiled(doubled)(x), doubled(x))
         with warnings.catch_warnings():
             warnings.simplefilter("error")  # no second warning
             assert torch.equal(kernels.compiled(doubled)(x + 1), doubled(x + 1))
     kernels._COMPILED.pop(doubled, None)
+
+
+_CHILD = """
+import torch
+from torch._inductor import config
+from somlab.models import kernels
+torch.set_num_threads(1)
+gates, c = torch.randn(6, 4 * 37, generator=torch.Generator().manual_seed(0)), torch.zeros(6, 37)
+got = kernels.compiled(kernels.lstm_cell_forward)(gates, c)
+want = kernels.lstm_cell_forward(gates, c)
+assert all(torch.allclose(g, w, atol=1e-5) for g, w in zip(got, want))
+print(config.cpp.simdlen)
+"""
+
+
+def test_a_kernel_cached_at_another_vector_width_is_compiled_again(tmp_path):
+    """Inductor's disk cache keyed without the vector width let an 8-lane (AVX2) kernel,
+    written by a process whose ISA probe had timed out, be rebuilt with AVX-512 flags by the
+    next process: heap corruption (docs/PERFORMANCE.md). kernels.pin_vector_width puts the
+    width in the key. Here the first process is made to pick AVX2 (ATEN_CPU_CAPABILITY), the
+    second picks the machine's widest; they share one cache, and the second must compile its
+    own entry rather than load the first's."""
+    from torch._inductor import cpu_vec_isa
+
+    if cpu_vec_isa.pick_vec_isa().bit_width() <= 256 or "avx2" not in map(
+        str, cpu_vec_isa.valid_vec_isa_list()
+    ):
+        pytest.skip("needs a CPU whose widest vector ISA is wider than AVX2")
+    env = {**os.environ, "TORCHINDUCTOR_CACHE_DIR": str(tmp_path / "inductor")}
+    widths = []
+    for capability in ("avx2", None):
+        child_env = dict(env)
+        child_env.pop("ATEN_CPU_CAPABILITY", None)
+        if capability:
+            child_env["ATEN_CPU_CAPABILITY"] = capability
+        done = subprocess.run(
+            [sys.executable, "-c", _CHILD], env=child_env, capture_output=True, text=True
+        )
+        assert done.returncode == 0, done.stderr[-2000:]
+        widths.append(done.stdout.split()[-1])
+    entries = sorted(p.parent.name for p in (tmp_path / "inductor" / "fxgraph").glob("*/*/*"))
+    assert len(entries) == 2 and entries[0] != entries[1]  # one entry per width, two keys
+    assert widths == ["256", str(cpu_vec_isa.pick_vec_isa().bit_width())]
