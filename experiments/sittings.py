@@ -1,6 +1,6 @@
 """How long a reproduction took on its machine, summed over its sittings, from its runs.
 
-    .venv/bin/python experiments/sittings.py STORE [--profile overnight] [--pauses FILE]
+    .venv/bin/python experiments/sittings.py STORE [--profile overnight] [--pauses F] [--workers N]
 
 A reproduction that outlasts a sitting is continued by re-running ``somlab reproduce``, so
 no single process saw its whole wall-clock. Its runs did. A training run logs a point every
@@ -11,6 +11,12 @@ checkpoint, in the same MLflow run. An evaluation run counts from its start to i
 run still running counts to now. A sitting is a stretch of time in which at least one run
 of the profile (tag ``somlab.profile``) was running, and the reproduction's wall-clock is
 the sum of the sittings.
+
+A sitting in which fewer runs ran side by side than the machine has workers for (one worker
+beside another experiment, say) is longer than the reproduction needs. So each sitting also
+shows its run-hours (the sum of its runs' stretches) and how many ran at once on average,
+and the last line says how long those run-hours take with ``--workers`` runs at once
+throughout: the measured counterpart of the dry run's ETA.
 
 Time in which the queue was stopped on purpose (SIGSTOP, to time a benchmark on a quiet
 machine) is left out where it shows as such a gap; a shorter stop is not, unless
@@ -132,6 +138,12 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--profile", default="overnight", help="default overnight")
     parser.add_argument("--pauses", type=Path, help="stretches the queue was stopped on purpose")
     parser.add_argument(
+        "--workers",
+        type=int,
+        default=2,
+        help="runs at once for the last line's time (default 2, the overnight plan's)",
+    )
+    parser.add_argument(
         "--gap",
         type=float,
         default=900.0,
@@ -143,24 +155,41 @@ def main(argv: list[str] | None = None) -> int:
     except (OSError, ValueError) as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2
-    sittings = union(run_intervals(client_of(args.store), args.profile, args.gap))
+    if args.workers < 1:
+        print(f"error: --workers must be at least 1, got {args.workers}", file=sys.stderr)
+        return 2
+    stretches = run_intervals(client_of(args.store), args.profile, args.gap)
+    sittings = union(stretches)
     if not sittings:
         print(f"error: no run of profile {args.profile!r} in {args.store}", file=sys.stderr)
         return 2
     stops = union([p for p, _ in pauses])  # overlapping pauses count once
-    total = paused = 0.0
-    print(f"{'sitting':<8}{'start (UTC)':<18}{'end (UTC)':<18}{'length':>9}{'paused':>9}")
+    total = paused = run_total = 0.0
+    print(
+        f"{'sitting':<8}{'start (UTC)':<18}{'end (UTC)':<18}{'length':>9}{'paused':>9}"
+        f"{'run-hours':>11}{'at once':>9}"
+    )
     for i, sitting in enumerate(sittings, 1):
         length = sitting[1] - sitting[0]
         stopped = sum(overlap(sitting, p) for p in stops)
-        total, paused = total + length, paused + stopped
+        ran = sum(
+            (b - a) - sum(overlap((a, b), p) for p in stops)
+            for a, b in stretches
+            if sitting[0] <= a and b <= sitting[1]
+        )
+        total, paused, run_total = total + length, paused + stopped, run_total + ran
+        at_once = f"{ran / (length - stopped):.1f}" if length - stopped > 0 else "-"
         print(
             f"{i:<8}{stamp(sitting[0]):<18}{stamp(sitting[1]):<18}"
-            f"{hours(length):>9}{hours(stopped):>9}"
+            f"{hours(length):>9}{hours(stopped):>9}{hours(ran):>11}{at_once:>9}"
         )
     print(
         f"{len(sittings)} sitting(s): {hours(total)} with runs running, {hours(paused)} of it "
         f"paused on purpose, {hours(total - paused)} of reproduction"
+    )
+    print(
+        f"{hours(run_total)} of runs (run-hours, less the pauses): "
+        f"{hours(run_total / args.workers)} with {args.workers} running at once throughout"
     )
     return 0
 

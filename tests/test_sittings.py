@@ -60,6 +60,11 @@ def test_sittings_sum_the_time_runs_ran_and_leave_out_gaps_and_pauses(tmp_path):
     assert out.returncode == 0, out.stderr
     assert "2 sitting(s): 1.02 h with runs running" in out.stdout  # 40 + 21 min
     assert "1.02 h of reproduction" in out.stdout
+    # run-hours: A 30 + B 20 + C 10 + 20 + the evaluation 1 = 81 min, 2 at once: 40.5 min
+    assert "1.35 h of runs (run-hours, less the pauses): 0.68 h with 2 running" in out.stdout
+    first = next(line for line in out.stdout.splitlines() if line.startswith("1 "))
+    assert first.split()[-2:] == ["h", "1.5"]  # 60 run-min in its 40 min
+    assert "1.35 h with 1 running" in sittings(tmp_path, "--gap", "600", "--workers", "1").stdout
 
     pauses = tmp_path / "pauses.txt"
     pauses.write_text(
@@ -71,6 +76,7 @@ def test_sittings_sum_the_time_runs_ran_and_leave_out_gaps_and_pauses(tmp_path):
     out = sittings(tmp_path, "--gap", "600", "--pauses", str(pauses))
     assert out.returncode == 0, out.stderr
     assert "1.02 h with runs running, 0.13 h of it paused on purpose, 0.88 h" in out.stdout
+    assert "1.08 h of runs" in out.stdout  # A and B both ran in the 8 paused minutes: 81 - 16
 
     quick = sittings(tmp_path, "--profile", "quick", "--gap", "600").stdout
     assert "3 sitting(s): 0.15 h" in quick  # 6 + 2 + 1 min
@@ -87,6 +93,8 @@ def test_bad_input_is_one_line_and_exit_2(tmp_path):
     out = sittings(tmp_path, "--pauses", str(bad))
     assert out.returncode == 2 and out.stderr.strip().count("\n") == 0
     assert "pauses.txt:1" in out.stderr
+    out = sittings(tmp_path, "--workers", "0")
+    assert out.returncode == 2 and "--workers must be at least 1" in out.stderr
 
 
 def iso(minutes: float, zone: str = "") -> str:
