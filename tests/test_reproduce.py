@@ -313,3 +313,15 @@ def test_the_eta_left_counts_only_what_unfinished_jobs_have_left():
     left = remaining_seconds(["a", "b", "c", "d"], {"a"}, {"b": 0.25, "a": 0.5}, seconds)
     assert left == [150.0, 300.0, 50.0]  # a finished; b three quarters to go
     assert makespan(left, 2) == 300.0  # b then d on one worker (200), c on the other
+
+
+def test_the_plan_table_gives_the_hours_left_beside_the_hours_of_all_runs():
+    from somlab.reproduce.eta import describe
+    from somlab.reproduce.profiles import Job
+
+    jobs = [Job(f"coin/som/s{s}", "train", "coin", "som", seed=s, episodes=3600) for s in (0, 1, 2)]
+    state = {jobs[0].key: "COMPLETE", jobs[1].key: "RUNNING"}
+    table, _ = describe(jobs, state, {("coin", "som"): 1.0}, {jobs[1].key: 0.5})
+    header, row = table.splitlines()
+    assert header.split()[3:] == ["episodes", "1-worker", "h", "left", "h", "left"]
+    assert row.split() == ["coin", "train", "3", "10,800", "3.0", "2", "1.5"]

@@ -109,7 +109,7 @@ def reproduce(
         raise Stopped(
             "stopped before any run started; the queue is saved, the same command starts it"
         ) from None
-    table, _ = describe(jobs, state, measured.rates)
+    table, _ = describe(jobs, state, measured.rates, fractions)
     seconds = {j.key: job_seconds(j, measured.rates) for j in jobs}
     complete = {k for k, v in state.items() if v == "COMPLETE"}
     remaining = remaining_seconds([j.key for j in jobs], complete, fractions, seconds)
@@ -128,7 +128,7 @@ def reproduce(
             "needed)"
         )
     else:
-        say(f"  to finish in 24 h: {needed} such workers")
+        say(f"  to finish in 24 h: {needed} such worker{'s' if needed != 1 else ''}")
     for line in measured.notes(workers):
         say(f"  {line}")
     if dry_run:

@@ -46,24 +46,34 @@ def workers_for(seconds: list[float], hours: float) -> int | None:
 
 
 def describe(
-    jobs: list[Job], state: dict[str, str], eps_per_s: dict[tuple[str, str], float]
+    jobs: list[Job],
+    state: dict[str, str],
+    eps_per_s: dict[tuple[str, str], float],
+    fractions: dict[str, float] | None = None,
 ) -> tuple[str, list[float]]:
-    """A plan table (per game and kind: runs, episodes, hours, left) and the seconds of each
-    job not yet complete, in queue order."""
+    """A plan table (per game and kind: runs, episodes, the 1-worker hours of them all, the
+    runs left and their 1-worker hours) and the seconds of each job not yet complete, in
+    queue order. A run resumed from its checkpoint counts only the share of its episodes it
+    has left (``fractions``, as :func:`remaining_seconds`)."""
+    fractions = fractions or {}
     rows: dict[tuple[str, str], list[float]] = {}
     left_s: list[float] = []
     for job in jobs:
-        row = rows.setdefault((job.game, job.kind), [0, 0, 0.0, 0])
+        row = rows.setdefault((job.game, job.kind), [0, 0, 0.0, 0, 0.0])
         seconds = job_seconds(job, eps_per_s)
         row[0] += 1
         row[1] += job_episodes(job)
         row[2] += seconds / 3600
         if state.get(job.key) != "COMPLETE":
             row[3] += 1
+            row[4] += (1.0 - fractions.get(job.key, 0.0)) * seconds / 3600
             left_s.append(seconds)
-    lines = [f"{'game':<8}{'kind':<7}{'runs':>6}{'episodes':>14}{'1-worker h':>12}{'left':>6}"]
-    for (game, kind), (n, eps, hours, left) in sorted(rows.items()):
-        lines.append(f"{game:<8}{kind:<7}{n:>6}{eps:>14,}{hours:>12.1f}{left:>6}")
+    lines = [
+        f"{'game':<8}{'kind':<7}{'runs':>6}{'episodes':>14}{'1-worker h':>12}{'left':>6}"
+        f"{'h left':>8}"
+    ]
+    for (game, kind), (n, eps, hours, left, hours_left) in sorted(rows.items()):
+        lines.append(f"{game:<8}{kind:<7}{n:>6}{eps:>14,}{hours:>12.1f}{left:>6}{hours_left:>8.1f}")
     return "\n".join(lines), left_s
 
 
