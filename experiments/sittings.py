@@ -9,8 +9,9 @@ between them is much longer than its usual one (over ``--gap`` seconds and three
 run's median gap): then it had been killed with its sitting and was continued later from a
 checkpoint, in the same MLflow run. An evaluation run counts from its start to its end. A
 run still running counts to now. A sitting is a stretch of time in which at least one run
-of the profile (tag ``somlab.profile``) was running, and the reproduction's wall-clock is
-the sum of the sittings.
+of the profile (tag ``somlab.profile``) was running, or a worker was between two of them
+(less than ``--join`` seconds apart), and the reproduction's wall-clock is the sum of the
+sittings.
 
 A sitting in which fewer runs ran side by side than the machine has workers for (one worker
 beside another experiment, say) is longer than the reproduction needs. So each sitting also
@@ -86,11 +87,12 @@ def running_stretches(client: MlflowClient, run, gap_s: float, now: float) -> li
     return [(a, b) for a, b in zip(times, times[1:], strict=False) if b - a <= limit]
 
 
-def union(intervals: list[Interval]) -> list[Interval]:
-    """The intervals merged where they overlap or touch, in order."""
+def union(intervals: list[Interval], join_s: float = 0.0) -> list[Interval]:
+    """The intervals merged where they overlap, touch or lie less than ``join_s`` apart, in
+    order."""
     merged: list[list[float]] = []
     for start, end in sorted(intervals):
-        if merged and start <= merged[-1][1]:
+        if merged and start <= merged[-1][1] + join_s:
             merged[-1][1] = max(merged[-1][1], end)
         else:
             merged.append([start, end])
@@ -144,6 +146,13 @@ def main(argv: list[str] | None = None) -> int:
         help="runs at once for the last line's time (default 2, the overnight plan's)",
     )
     parser.add_argument(
+        "--join",
+        type=float,
+        default=120.0,
+        help="seconds between two runs within which they are one sitting (a worker between "
+        "two runs; default 120)",
+    )
+    parser.add_argument(
         "--gap",
         type=float,
         default=900.0,
@@ -159,7 +168,7 @@ def main(argv: list[str] | None = None) -> int:
         print(f"error: --workers must be at least 1, got {args.workers}", file=sys.stderr)
         return 2
     stretches = run_intervals(client_of(args.store), args.profile, args.gap)
-    sittings = union(stretches)
+    sittings = union(stretches, args.join)
     if not sittings:
         print(f"error: no run of profile {args.profile!r} in {args.store}", file=sys.stderr)
         return 2

@@ -81,6 +81,13 @@ def test_sittings_sum_the_time_runs_ran_and_leave_out_gaps_and_pauses(tmp_path):
     quick = sittings(tmp_path, "--profile", "quick", "--gap", "600").stdout
     assert "3 sitting(s): 0.15 h" in quick  # 6 + 2 + 1 min
 
+    # two scripted runs a minute apart, one worker moving from one to the next: one sitting
+    add_run(client, exp, "tiny", 2000, [], 2001, kind="eval")
+    add_run(client, exp, "tiny", 2002, [], 2003, kind="eval")
+    assert "1 sitting(s): 0.05 h" in sittings(tmp_path, "--profile", "tiny").stdout
+    apart = sittings(tmp_path, "--profile", "tiny", "--join", "30").stdout
+    assert "2 sitting(s): 0.03 h" in apart  # 1 + 1 min
+
 
 def test_bad_input_is_one_line_and_exit_2(tmp_path):
     client = MlflowClient(f"sqlite:///{tmp_path / 'mlflow.db'}")
