@@ -252,6 +252,19 @@ class Claim:
         if math.isfinite(lo) and math.isfinite(hi) and lo < threshold < hi:
             self.unsettled[check] = f"[{lo:.3g}, {hi:.3g}] holds {threshold:.3g}"
 
+    def within(self, check: str, value: Final | Derived, lo: float, hi: float) -> None:
+        """Checks that ``value``'s mean lies in the paper's range [lo, hi] widened by
+        :data:`RANGE_SLACK` (:func:`in_range`); where its t interval over seeds holds an end of
+        that widened range, the seeds do not decide it either way and the check is also
+        :attr:`unsettled`, as in :meth:`compare`."""
+        self.checks[check] = in_range(value.mean, lo, hi)
+        a, b = value.interval
+        if math.isfinite(a) and math.isfinite(b):
+            for end in (lo - RANGE_SLACK, hi + RANGE_SLACK):
+                if a < end < b:
+                    self.unsettled[check] = f"[{a:.3g}, {b:.3g}] holds {end:.3g}"
+                    break
+
     def curves_deciding(self) -> dict[str, Final]:
         """The measured quantities whose curves decide the claim: its values that are
         learning curves, and :attr:`deciding`."""
@@ -412,7 +425,9 @@ def verdict(
     if seeds < MIN_SEEDS:
         return f"not evidence (1 seed; {so_far})"
     if unsettled:
-        name, text = next(iter(unsettled.items()))
+        failing = [k for k in unsettled if not checks.get(k, True)]
+        name = (failing or list(unsettled))[0]  # a failing check first: it decides "so far"
+        text = unsettled[name]
         more = f" and {len(unsettled) - 1} more" if len(unsettled) > 1 else ""
         return (
             f"not evidence ({seeds} seeds: {name}, its {CONFIDENCE:.0%} interval {text}"

@@ -22,7 +22,6 @@ from analysis.claims.base import (
     Measurements,
     derive,
     finals_of,
-    in_range,
     rel_diff,
     rel_margin,
     som_beats_baselines,
@@ -143,7 +142,7 @@ def coin_claims(m: Measurements) -> list[Claim]:
     )
     for model, v in acc.items():
         c.add(f"{model}/action prediction accuracy", v, "about 50%", "%")
-        c.checks[f"{LABEL[model]} ≈ 50%"] = in_range(v.mean, 0.50, 0.50)
+        c.within(f"{LABEL[model]} ≈ 50%", v, 0.50, 0.50)
     claims.append(c)
     claims.append(_coin_timing_claim(m))
     return claims

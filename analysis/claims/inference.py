@@ -17,7 +17,6 @@ from analysis.claims.base import (
     Claim,
     Derived,
     Measurements,
-    in_range,
 )
 from analysis.runs import (
     GAMES,
@@ -98,7 +97,7 @@ def inference_claims(m: Measurements) -> list[Claim]:
     )
     for name, found in acc.items():
         a.add(name, found, "∼60–80%", "%")
-        a.checks[f"{name} in range"] = in_range(found.mean, 0.60, 0.80)
+        a.within(f"{name} in range", found, 0.60, 0.80)
     b = Claim(
         "inference-accuracy-coin",
         "On Coin SOM's inference accuracy converges to about 75%.",
@@ -109,7 +108,7 @@ def inference_claims(m: Measurements) -> list[Claim]:
     )
     if "coin/SOM" in acc:
         b.add("coin/SOM", acc["coin/SOM"], "∼75%", "%")
-        b.checks["Coin ≈ 75%"] = in_range(acc["coin/SOM"].mean, 0.75, 0.75)
+        b.within("Coin ≈ 75%", acc["coin/SOM"], 0.75, 0.75)
     deciding = {f"{k} inference accuracy in training": v for k, v in acc.items()}
     spread = _spread_claim(curves, missing)
     traces = _trace_claims(m)
@@ -199,7 +198,7 @@ def _trace_claims(m: Measurements) -> list[Claim]:
     )
     for game, v in inferred.items():
         f.add(f"{game}/inferred", v, "∼70–80%", "%")
-        f.checks[f"{game} in range"] = in_range(v.value, 0.70, 0.80)
+        f.within(f"{game} in range", v, 0.70, 0.80)
     c = Claim(
         "inference-within-5",
         "In Coin and Recipe, 80% of correct inferences happen within the first five steps.",

@@ -14,7 +14,6 @@ from analysis.claims.base import (
     Claim,
     Measurements,
     derive,
-    in_range,
 )
 from analysis.runs import (
     LABEL,
@@ -61,8 +60,8 @@ def recipe_claims(m: Measurements) -> list[Claim]:
         if som is not None:
             c.add(f"som-vs-{b}/som", som, "∼75–80%", "%")
             d.add(f"som-vs-{b}/{b}", other, "∼15–20%", "%")
-            c.checks[f"SOM vs {LABEL[b]} in range"] = in_range(som.mean, 0.75, 0.80)
-            d.checks[f"{LABEL[b]} vs SOM in range"] = in_range(other.mean, 0.15, 0.20)
+            c.within(f"SOM vs {LABEL[b]} in range", som, 0.75, 0.80)
+            d.within(f"{LABEL[b]} vs SOM in range", other, 0.15, 0.20)
     claims += [c, d]
 
     ties = _difference_claim(
@@ -103,7 +102,7 @@ def recipe_claims(m: Measurements) -> list[Claim]:
         c.missing += miss
         if win is not None:
             c.add(f"{model}-vs-{model}", win, "∼40–50%", "%")
-            c.checks[f"{LABEL[model]}–{LABEL[model]} in range"] = in_range(win.mean, 0.40, 0.50)
+            c.within(f"{LABEL[model]}–{LABEL[model]} in range", win, 0.40, 0.50)
     claims.append(c)
     return claims
 

@@ -31,7 +31,7 @@ from analysis.mechanism import (
 )
 from analysis.runs import LABEL, MODELS, eval_tables
 
-MECHANISM_OF = {
+MECHANISM_OF: dict[str, str | tuple[str, ...]] = {
     "coin-som-beats-baselines": "coin",
     "coin-som-other-neither": "coin",
     "coin-accuracy-with-separation": "coin",
@@ -41,8 +41,11 @@ MECHANISM_OF = {
     "recipe-tog-beats-som": "recipe",
     "door-som-beats-baselines": "door",
     "door-smaller-margin": "door",
+    "inference-accuracy-range": ("coin", "recipe", "door"),
+    "inference-inferred-fraction": ("coin", "recipe", "door"),
 }
-"""Claim id → the game whose traces show its mechanism."""
+"""Claim id → the game whose traces show its mechanism; for a claim on every game, the games
+of which those whose checks fail (a check's name starts with its game) give the line."""
 NEEDS = {
     "coin": ("goal", "other_goal", "estimates", "inferred"),
     "recipe": ("role", "outcome", "first_pick", "shared_first"),

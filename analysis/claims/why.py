@@ -8,9 +8,10 @@ traces show of its mechanism (:mod:`analysis.claims.traces`)."""
 
 from __future__ import annotations
 
-from analysis.claims.base import Claim
+from analysis.claims.base import GAMES, Claim
 from analysis.claims.bounds import Bounds, door_sentence, recipe_sentence
 from analysis.claims.traces import MECHANISM_OF, Mechanisms
+from analysis.plotting import GAME_TITLE
 
 BUDGET = "the budget"
 STRUCTURE = "the game's structure"
@@ -43,6 +44,18 @@ DOOR_REST = (
     "than with its own estimate (0.681): its policy reads the estimate as a signal of its own, "
     "not as the other's goal. docs/DECISIONS.md, 'What SOM's policy is fed'."
 )
+ACCURACY_CAUSES: dict[str, tuple[str, str]] = {
+    "door": (
+        STRUCTURE,
+        "on Door the accuracy counts the estimates of both slots, and a switch-sitter moves "
+        "on its belief about the goer's goal, not on its own goal, so there is little of its "
+        "goal in its moves to read: SOM reads a goer's goal better than a sitter's (its "
+        "accuracy by the other's role is in the mechanism line below; docs/DECISIONS.md, "
+        "'What SOM's policy is fed', seeds 2 and 3), and the seeds spread from chance up.",
+    ),
+}
+"""Game → (cause, line) of an inference-accuracy claim that fails on that game."""
+ACCURACY_CLAIMS = ("inference-accuracy-range", "inference-inferred-fraction")
 CAUSES: dict[str, tuple[str, str]] = {
     "recipe-som-wins": RECIPE_RACE,
     "recipe-baselines-win-little": RECIPE_RACE,
@@ -80,10 +93,25 @@ def explain(claim: Claim, bounds: Bounds | None = None) -> None:
         claim.why = f"{SPREAD}: one seed, so no interval over seeds."
     elif verdict.startswith("not evidence"):
         unsettled = ", ".join(claim.unsettled) or "a check"
-        claim.why = (
-            f"{SPREAD}: the interval over {claim.seeds} seeds of {unsettled} holds its "
-            "threshold, so the seeds read both ways; more seeds decide it."
+        holds = (
+            "intervals {} hold their thresholds"
+            if len(claim.unsettled) > 1
+            else ("interval {} holds its threshold")
         )
+        claim.why = (
+            f"{SPREAD}: the {holds.format(f'over {claim.seeds} seeds of {unsettled}')}, so "
+            "the seeds read both ways; more seeds decide it."
+        )
+    elif claim.id in ACCURACY_CLAIMS and verdict == "does not hold":
+        games = failing_games(claim)
+        known = [g for g in games if g in ACCURACY_CAUSES]
+        parts = [ACCURACY_CAUSES[g][1] for g in known]
+        parts += [f"on {GAME_TITLE[g]}, not measured yet" for g in games if g not in known]
+        if known:
+            text = "; ".join(parts)
+            claim.why = f"{ACCURACY_CAUSES[known[0]][0]}: {text[0].upper()}{text[1:]}."
+        else:
+            claim.why = "not measured yet."
     elif claim.id in CAUSES:
         cause, text = CAUSES[claim.id]
         if bounds is not None and claim.id.startswith("door-"):
@@ -99,11 +127,25 @@ def explain(claim: Claim, bounds: Bounds | None = None) -> None:
         claim.why = "not measured yet."
 
 
+def failing_games(claim: Claim) -> list[str]:
+    """The games of a claim's failing checks, in the order of :data:`GAMES` (a check's name
+    starts with its game: "door/SOM in range")."""
+    failing = [name for name, ok in claim.checks.items() if not ok]
+    return [g for g in GAMES if any(name.startswith(g) for name in failing)]
+
+
 def attach_mechanism(claim: Claim, mechanisms: Mechanisms) -> None:
     """Sets ``claim.mechanism`` (and its values) where some check of a claim whose mechanism
-    the traces show (:data:`~analysis.claims.traces.MECHANISM_OF`) fails."""
-    game = MECHANISM_OF.get(claim.id)
-    if game is None or not claim.checks or all(claim.checks.values()):
-        claim.mechanism, claim.mechanism_values = "", {}
+    the traces show (:data:`~analysis.claims.traces.MECHANISM_OF`) fails; for a claim on
+    every game, the line of each game whose check fails."""
+    of = MECHANISM_OF.get(claim.id)
+    claim.mechanism, claim.mechanism_values = "", {}
+    if of is None or not claim.checks or all(claim.checks.values()):
         return
-    claim.mechanism, claim.mechanism_values = mechanisms.of(game)
+    if isinstance(of, str):
+        claim.mechanism, claim.mechanism_values = mechanisms.of(of)
+        return
+    games = [g for g in failing_games(claim) if g in of]
+    lines = {g: mechanisms.of(g) for g in games}
+    claim.mechanism = " ".join(f"{GAME_TITLE[g]}: {line}" for g, (line, _) in lines.items())
+    claim.mechanism_values = {g: values for g, (_, values) in lines.items()}

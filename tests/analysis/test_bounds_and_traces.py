@@ -257,6 +257,18 @@ def test_a_failed_claim_gets_a_line_of_numbers_from_the_traces():
     assert held.mechanism == "" and other.mechanism == ""
     assert failed.mechanism == recipe and failed.to_dict()["mechanism"] == recipe
 
+    # a claim on every game: the line of each game whose check fails, named
+    every = failed_claim("inference-accuracy-range")
+    every.checks = {"coin/SOM in range": True, "door/SOM in range": False}
+    with use_source(source), snapshot():
+        attach_mechanism(every, Mechanisms())
+    assert every.mechanism == f"Door: {door}"
+    assert every.mechanism_values == {"door": door_values}
+    every.checks = {"coin in range": False, "door in range": False}
+    with use_source(source), snapshot():
+        attach_mechanism(every, Mechanisms())
+    assert every.mechanism == f"Coin: {coin} Door: {door}"
+
 
 def test_traces_without_the_mechanism_columns_or_none_give_no_data():
     old = FakeSource()  # evaluated before the mechanism columns existed

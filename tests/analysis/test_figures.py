@@ -260,8 +260,11 @@ def log_everything(logged: Logged) -> dict[str, str]:
             curves["perf/wall_s"] = wall_s(50.0 if model == "som" else 200.0, points)  # slowest
             tags = None
             if model == "som":  # the main SOM runs are the sweep's 10-step points (reproduce)
+                # the seeds 0.02 apart, their accuracy 0.004 (on 2 seeds a 90% t interval is
+                # ±3.2 times their difference, and "about 75%" is checked in [70%, 80%])
+                apart = {k: 0.004 if k == "som/inference_acc" else 0.02 for k in COIN_SOM_SHAPE}
                 curves.update(
-                    {k: [x + 0.02 * (seed - 0.5) for x in v] for k, v in COIN_SOM_SHAPE.items()}
+                    {k: [x + apart[k] * (seed - 0.5) for x in v] for k, v in COIN_SOM_SHAPE.items()}
                 )
                 tags = ninf
             ids[f"coin/{model}/{seed}"] = log_run(

@@ -177,3 +177,78 @@ def test_a_comparison_whose_interval_holds_its_threshold_is_not_evidence():
     c.add("|x - y| / larger", close, "< 15%", "%")
     c.compare("x ≈ y", close, 0.15, above=False)
     assert c.checks == {"x ≈ y": True} and c.verdict == "holds"
+
+
+def test_a_range_whose_interval_holds_an_end_of_it_is_not_evidence():
+    """The paper's "about 75%" is checked on the mean in [70%, 80%]; where the t interval over
+    seeds holds an end of that range, the seeds read both ways (as for a comparison)."""
+    straddles = finals([curve(s, 0.0, level=v) for s, v in enumerate([0.775, 0.842, 0.790])])
+    c = Claim("x", "about 75%", "in [70%, 80%]")
+    c.add("acc", straddles, "∼75%", "%")
+    c.within("≈ 75%", straddles, 0.75, 0.75)
+    assert c.checks == {"≈ 75%": False}  # the mean, 80.2%, is above 80%
+    lo, hi = straddles.interval
+    assert c.unsettled == {"≈ 75%": f"[{lo:.3g}, {hi:.3g}] holds 0.8"} and lo < 0.8 < hi
+    assert c.verdict.startswith("not evidence (3 seeds: ≈ 75%") and "fails so far" in c.verdict
+
+    tight = finals([curve(s, 0.0, level=v) for s, v in enumerate([0.84, 0.85, 0.86])])
+    c = Claim("x", "about 75%", "in [70%, 80%]")
+    c.add("acc", tight, "∼75%", "%")
+    c.within("≈ 75%", tight, 0.75, 0.75)
+    assert not c.unsettled and c.verdict == "does not hold"
+    inside = finals([curve(s, 0.0, level=v) for s, v in enumerate([0.74, 0.75, 0.76])])
+    c = Claim("x", "about 75%", "in [70%, 80%]")
+    c.add("acc", inside, "∼75%", "%")
+    c.within("≈ 75%", inside, 0.75, 0.75)
+    assert c.checks == {"≈ 75%": True} and c.verdict == "holds"
+
+    # two unsettled checks, the passing one first: the verdict names the failing one
+    both = Claim("x", "in range in every game", "in [55%, 85%]")
+    both.add("coin/acc", straddles, "∼60–80%", "%")
+    both.within(
+        "coin/acc in range",
+        finals([curve(s, 0.0, level=v) for s, v in enumerate([0.80, 0.84, 0.88])]),
+        0.60,
+        0.80,
+    )
+    both.within(
+        "door/acc in range",
+        finals([curve(s, 0.0, level=v) for s, v in enumerate([0.10, 0.60])]),
+        0.60,
+        0.80,
+    )
+    assert list(both.unsettled) == ["coin/acc in range", "door/acc in range"]
+    assert both.checks == {"coin/acc in range": True, "door/acc in range": False}
+    assert both.verdict.startswith("not evidence (3 seeds: door/acc in range, its 90% interval")
+
+
+def test_an_inference_accuracy_claim_that_fails_on_door_names_door_s_cause():
+    from analysis.claims.why import explain
+
+    level = [curve(s, 0.0) for s in range(3)]
+    door = claim_of(level, passes=False)
+    door.id, door.checks = (
+        "inference-accuracy-range",
+        {"coin/SOM in range": True, "door/SOM in range": False},
+    )
+    explain(door)
+    assert door.why.startswith("the game's structure: On Door the accuracy counts the estimates")
+    assert "a switch-sitter moves on its belief about the goer's goal" in door.why
+    both = claim_of(level, passes=False)
+    both.id, both.checks = (
+        "inference-inferred-fraction",
+        {"recipe in range": False, "door in range": False},
+    )
+    explain(both)
+    assert both.why.startswith("the game's structure: On Door")
+    assert both.why.endswith("; on Recipe, not measured yet.")
+    recipe = claim_of(level, passes=False)
+    recipe.id, recipe.checks = "inference-accuracy-range", {"recipe/som-vs-nom/SOM in range": False}
+    explain(recipe)
+    assert recipe.why == "not measured yet."
+    spread = claim_of(level)
+    spread.unsettled = {"a": "[0, 1] holds 0.5", "b": "[0, 1] holds 0.5"}
+    explain(spread)
+    assert spread.why.startswith(
+        "the seeds' spread: the intervals over 3 seeds of a, b hold their thresholds"
+    )
