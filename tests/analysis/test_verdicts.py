@@ -222,30 +222,32 @@ def test_a_range_whose_interval_holds_an_end_of_it_is_not_evidence():
     assert both.verdict.startswith("not evidence (3 seeds: door/acc in range, its 90% interval")
 
 
+def explained(claim_id: str, checks: dict[str, bool]) -> Claim:
+    """A claim on level curves of three seeds with these checks, its cause explained."""
+    from analysis.claims.why import explain
+
+    claim = claim_of([curve(s, 0.0) for s in range(3)], passes=False)
+    claim.id, claim.checks = claim_id, checks
+    explain(claim)
+    return claim
+
+
 def test_an_inference_accuracy_claim_that_fails_on_door_names_door_s_cause():
     from analysis.claims.why import explain
 
-    level = [curve(s, 0.0) for s in range(3)]
-    door = claim_of(level, passes=False)
-    door.id, door.checks = (
-        "inference-accuracy-range",
-        {"coin/SOM in range": True, "door/SOM in range": False},
+    door = explained(
+        "inference-accuracy-range", {"coin/SOM in range": True, "door/SOM in range": False}
     )
-    explain(door)
     assert door.why.startswith("the game's structure: On Door the accuracy counts the estimates")
     assert "a switch-sitter moves on its belief about the goer's goal" in door.why
-    both = claim_of(level, passes=False)
-    both.id, both.checks = (
-        "inference-inferred-fraction",
-        {"recipe in range": False, "door in range": False},
+    both = explained(
+        "inference-inferred-fraction", {"recipe in range": False, "door in range": False}
     )
-    explain(both)
     assert both.why.startswith("the game's structure: On Door")
     assert both.why.endswith("; on Recipe, not measured yet.")
-    recipe = claim_of(level, passes=False)
-    recipe.id, recipe.checks = "inference-accuracy-range", {"recipe/som-vs-nom/SOM in range": False}
-    explain(recipe)
+    recipe = explained("inference-accuracy-range", {"recipe/som-vs-nom/SOM in range": False})
     assert recipe.why == "not measured yet."
+    level = [curve(s, 0.0) for s in range(3)]
     spread = claim_of(level)
     spread.unsettled = {"a": "[0, 1] holds 0.5", "b": "[0, 1] holds 0.5"}
     explain(spread)
