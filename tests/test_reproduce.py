@@ -148,6 +148,9 @@ def test_overnight_covers_the_seeds_sweep_and_ablation_it_promises():
         assert {j.episodes for j in main if j.game == game} == {prof.episodes[game]}
     sweep = [j for j in train if "inference.num_steps" in dict(j.overrides)]
     assert len([j for j in sweep if j.game == "coin"]) == 3  # 1, 5, 20 steps; 1 seed
+    # where SOM's Coin accuracy has levelled at 3M (issue #28): past 1.30M, the top of the
+    # 90% interval of the episode it levels at
+    assert {j.episodes for j in sweep if j.game == "coin"} == {1_300_000}
     assert len([j for j in sweep if j.game == "door"]) == 3
     ablation = [j for j in train if dict(j.tags).get("somlab.ablation")]
     assert sorted((j.model, j.seed) for j in ablation) == [

@@ -91,7 +91,9 @@ PROFILES: dict[str, Profile] = {
         model_seeds={"coin": {"ipp": 2, "spp": 2}},
         model_episodes={"coin": {"tog": 1_000_000}},
         ninf_seeds={"coin": 1, "recipe": 1, "door": 1},
-        ninf_episodes={"coin": 1_000_000, "door": 250_000},
+        # Coin's sweep where SOM's accuracy has levelled: by 1.03M ± 0.11M at 3M (90%
+        # interval up to 1.30M; docs/DECISIONS.md, "The Coin sweep's budget")
+        ninf_episodes={"coin": 1_300_000, "door": 250_000},
         ablation_seeds=2,  # issue #16: SOM and NOM, 2 seeds, the paper's frame and timing
         ablation_episodes=700_000,
         exact_seeds=2,
