@@ -217,6 +217,9 @@ class Claim:
     unsettled: dict[str, str] = field(default_factory=dict)
     """Checks whose quantity's interval over seeds holds their threshold, so that the seeds
     read both ways (:meth:`compare`): the interval, for the verdict."""
+    thin: set[str] = field(default_factory=set)
+    """Checks whose quantity rests on fewer than two seeds (no interval): they cannot decide
+    a claim that other seeds' checks leave open."""
     missing: list[str] = field(default_factory=list)
     notes: list[str] = field(default_factory=list)
     """Lines under the claim (what the ablation says about it)."""
@@ -249,7 +252,9 @@ class Claim:
         do not decide it either way and the check is also :attr:`unsettled`."""
         self.checks[check] = value.value >= threshold if above else value.value < threshold
         lo, hi = value.interval
-        if math.isfinite(lo) and math.isfinite(hi) and lo < threshold < hi:
+        if not (math.isfinite(lo) and math.isfinite(hi)):
+            self.thin.add(check)
+        elif lo < threshold < hi:
             self.unsettled[check] = f"[{lo:.3g}, {hi:.3g}] holds {threshold:.3g}"
 
     def within(self, check: str, value: Final | Derived, lo: float, hi: float) -> None:
@@ -259,7 +264,9 @@ class Claim:
         :attr:`unsettled`, as in :meth:`compare`."""
         self.checks[check] = in_range(value.mean, lo, hi)
         a, b = value.interval
-        if math.isfinite(a) and math.isfinite(b):
+        if not (math.isfinite(a) and math.isfinite(b)):
+            self.thin.add(check)
+        else:
             for end in (lo - RANGE_SLACK, hi + RANGE_SLACK):
                 if a < end < b:
                     self.unsettled[check] = f"[{a:.3g}, {b:.3g}] holds {end:.3g}"
@@ -319,6 +326,7 @@ class Claim:
             self.budget_text(),
             self.seeds,
             self.unsettled,
+            self.thin,
         )
 
     def to_dict(self) -> dict[str, Any]:
@@ -331,6 +339,7 @@ class Claim:
             "paper": dict(self.paper),
             "checks": {name: bool(ok) for name, ok in self.checks.items()},
             "unsettled": dict(self.unsettled),
+            "thin": sorted(self.thin),
             "missing": list(self.missing),
             "notes": list(self.notes),
             "movement": _jsonable({k: mv.to_dict() for k, mv in self.movement().items()}),
@@ -405,6 +414,7 @@ def verdict(
     budget: str = "",
     seeds: int = MIN_SEEDS,
     unsettled: dict[str, str] | None = None,
+    thin: set[str] | None = None,
 ) -> str:
     """*holds*, *does not hold*, *not reached at N episodes* or *not evidence*, from the
     checks and the movement of the deciding curves:
@@ -413,8 +423,10 @@ def verdict(
     - a deciding curve still moves (:attr:`Movement.moving`): "not reached at N episodes",
       with how the checks fare so far;
     - every deciding quantity rests on fewer than :data:`MIN_SEEDS` seeds: "not evidence";
-    - a check's interval over seeds holds its threshold (``unsettled``, :meth:`Claim.compare`):
-      "not evidence" too, naming the check, since its seeds read both ways;
+    - a check's interval over seeds holds its threshold (``unsettled``, :meth:`Claim.compare`)
+      and no other check fails clear of its own: "not evidence" too, naming the check, since
+      its seeds read both ways; so is a claim whose only failing checks rest on one seed
+      (``thin``);
     - a check fails: "does not hold"; runs missing: "no data"; else "holds"."""
     movement = movement or {}
     if not checks:
@@ -424,7 +436,12 @@ def verdict(
         return f"not reached at {budget} episodes ({so_far})"
     if seeds < MIN_SEEDS:
         return f"not evidence (1 seed; {so_far})"
-    if unsettled:
+    open_ = {**dict.fromkeys(thin or ()), **(unsettled or {})}
+    settled_fail = [k for k, ok in checks.items() if not ok and k not in open_]
+    if not settled_fail and not all(checks.values()) and not unsettled:
+        name = next(k for k, ok in checks.items() if not ok)  # it fails on one seed alone
+        return f"not evidence ({seeds} seeds: {name} on 1 seed; {so_far})"
+    if unsettled and not settled_fail:  # a check that fails clear of its threshold decides
         failing = [k for k in unsettled if not checks.get(k, True)]
         name = (failing or list(unsettled))[0]  # a failing check first: it decides "so far"
         text = unsettled[name]

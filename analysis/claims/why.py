@@ -38,11 +38,12 @@ DOOR_OPEN = (
     "the board does not give the other's goal away, so SOM's inference has room to help.",
 )
 DOOR_REST = (
-    "On two trained Door SOM networks (seeds 2 and 3 at 400k episodes), seed 2 infers at "
-    "chance (0.216 against 1/5) and plays alike whatever goal it is fed; seed 3 reads a goer's "
-    "goal (0.572) but not a sitter's (0.241), and succeeds less when fed the true goal (0.567) "
-    "than with its own estimate (0.681): its policy reads the estimate as a signal of its own, "
-    "not as the other's goal. docs/DECISIONS.md, 'What SOM's policy is fed'."
+    "On four trained Door SOM networks (seeds 2 to 5 at 400k episodes), the final estimate "
+    "about a sitter is at chance on every seed (0.197–0.241 against 1/5) and about a goer "
+    "0.248–0.572. Seed 2 plays alike whatever goal it is fed; seeds 3, 4 and 5 succeed less "
+    "when fed the true goal than with their own estimate (by 11.4, 9.7 and 14.0 points): the "
+    "policy reads the estimate as a signal of its own, not as the other's goal. "
+    "docs/DECISIONS.md, 'What SOM's policy is fed'."
 )
 ACCURACY_CAUSES: dict[str, tuple[str, str]] = {
     "door": (
@@ -51,7 +52,7 @@ ACCURACY_CAUSES: dict[str, tuple[str, str]] = {
         "on its belief about the goer's goal, not on its own goal, so there is little of its "
         "goal in its moves to read: SOM reads a goer's goal better than a sitter's (its "
         "accuracy by the other's role is in the mechanism line below; docs/DECISIONS.md, "
-        "'What SOM's policy is fed', seeds 2 and 3), and the seeds spread from chance up.",
+        "'What SOM's policy is fed', seeds 2 to 5), and the seeds spread from chance up",
     ),
 }
 """Game → (cause, line) of an inference-accuracy claim that fails on that game."""
@@ -91,6 +92,9 @@ def explain(claim: Claim, bounds: Bounds | None = None) -> None:
         claim.why = ""  # no measurement to explain: the verdict names the missing runs
     elif verdict.startswith("not evidence (1 seed"):
         claim.why = f"{SPREAD}: one seed, so no interval over seeds."
+    elif verdict.startswith("not evidence") and not claim.unsettled:
+        thin = ", ".join(k for k in claim.checks if k in claim.thin and not claim.checks[k])
+        claim.why = f"{SPREAD}: {thin or 'a check'} on one seed, so no interval over seeds."
     elif verdict.startswith("not evidence"):
         unsettled = ", ".join(claim.unsettled) or "a check"
         holds = (

@@ -254,3 +254,45 @@ def test_an_inference_accuracy_claim_that_fails_on_door_names_door_s_cause():
     assert spread.why.startswith(
         "the seeds' spread: the intervals over 3 seeds of a, b hold their thresholds"
     )
+
+
+def test_a_check_that_fails_clear_of_its_threshold_decides_beside_an_unsettled_one():
+    """A claim on every game that fails on one game clear of its range does not hold,
+    whatever another game's unsettled check says."""
+    wide = finals([curve(s, 0.0, level=v) for s, v in enumerate([0.80, 0.84, 0.88])])
+    low = finals([curve(s, 0.0, level=v) for s, v in enumerate([0.21, 0.36, 0.24, 0.28])])
+    c = Claim("x", "in range in every game", "in [55%, 85%]")
+    c.add("coin/acc", wide, "∼60–80%", "%")
+    c.add("door/acc", low, "∼60–80%", "%")
+    c.within("coin/acc in range", wide, 0.60, 0.80)
+    c.within("door/acc in range", low, 0.60, 0.80)
+    assert list(c.unsettled) == ["coin/acc in range"] and not c.checks["door/acc in range"]
+    assert c.verdict == "does not hold"
+
+
+def test_a_check_on_one_seed_does_not_decide_a_claim_of_several():
+    """SOM against NOM on three seeds, against IPP on one: IPP's failing check has no
+    interval, so it leaves the claim open, and NOM's unsettled check names it."""
+    from analysis.claims.why import explain
+
+    som = [curve(s, 0.0, level=v) for s, v in enumerate([11.0, 12.2, 11.6])]  # 9%, 18%, 14%
+    nom = [curve(s, 0.0, level=10.0) for s in range(3)]
+    ipp = [curve(0, 0.0, level=10.5)]
+    c = Claim("x", "SOM clearly above the baselines", "margin >= 15%")
+    c.add("som", finals(som), "—")
+    over_nom, over_ipp = (
+        derive(rel_margin, finals(som), finals(nom)),
+        derive(rel_margin, finals(som), finals(ipp)),
+    )
+    c.compare("SOM clearly > NOM", over_nom, 0.15)
+    c.compare("SOM clearly > IPP", over_ipp, 0.15)
+    assert c.thin == {"SOM clearly > IPP"} and not c.checks["SOM clearly > IPP"]
+    assert c.verdict.startswith("not evidence (3 seeds: SOM clearly > NOM, its 90% interval")
+    alone = Claim("x", "SOM clearly above IPP", "margin >= 15%")
+    alone.add("som", finals(som), "—")
+    alone.compare("SOM clearly > IPP", over_ipp, 0.15)
+    assert alone.verdict == "not evidence (3 seeds: SOM clearly > IPP on 1 seed; fails so far)"
+    explain(alone)
+    assert (
+        alone.why == "the seeds' spread: SOM clearly > IPP on one seed, so no interval over seeds."
+    )
