@@ -251,11 +251,7 @@ class Claim:
         its t interval over seeds (:attr:`Derived.interval`) holds the threshold, the seeds
         do not decide it either way and the check is also :attr:`unsettled`."""
         self.checks[check] = value.value >= threshold if above else value.value < threshold
-        lo, hi = value.interval
-        if not (math.isfinite(lo) and math.isfinite(hi)):
-            self.thin.add(check)
-        elif lo < threshold < hi:
-            self.unsettled[check] = f"[{lo:.3g}, {hi:.3g}] holds {threshold:.3g}"
+        self._settle(check, value, (threshold,))
 
     def within(self, check: str, value: Final | Derived, lo: float, hi: float) -> None:
         """Checks that ``value``'s mean lies in the paper's range [lo, hi] widened by
@@ -263,14 +259,18 @@ class Claim:
         that widened range, the seeds do not decide it either way and the check is also
         :attr:`unsettled`, as in :meth:`compare`."""
         self.checks[check] = in_range(value.mean, lo, hi)
-        a, b = value.interval
-        if not (math.isfinite(a) and math.isfinite(b)):
+        self._settle(check, value, (lo - RANGE_SLACK, hi + RANGE_SLACK))
+
+    def _settle(self, check: str, value: Final | Derived, thresholds: tuple[float, ...]) -> None:
+        """Marks ``check`` :attr:`thin` where ``value`` has no interval over seeds, else
+        :attr:`unsettled` where its interval holds the first of ``thresholds`` it holds."""
+        lo, hi = value.interval
+        if not (math.isfinite(lo) and math.isfinite(hi)):
             self.thin.add(check)
-        else:
-            for end in (lo - RANGE_SLACK, hi + RANGE_SLACK):
-                if a < end < b:
-                    self.unsettled[check] = f"[{a:.3g}, {b:.3g}] holds {end:.3g}"
-                    break
+            return
+        held = [t for t in thresholds if lo < t < hi]
+        if held:
+            self.unsettled[check] = f"[{lo:.3g}, {hi:.3g}] holds {held[0]:.3g}"
 
     def curves_deciding(self) -> dict[str, Final]:
         """The measured quantities whose curves decide the claim: its values that are
@@ -436,8 +436,8 @@ def verdict(
         return f"not reached at {budget} episodes ({so_far})"
     if seeds < MIN_SEEDS:
         return f"not evidence (1 seed; {so_far})"
-    open_ = {**dict.fromkeys(thin or ()), **(unsettled or {})}
-    settled_fail = [k for k, ok in checks.items() if not ok and k not in open_]
+    undecided = set(thin or ()) | set(unsettled or {})
+    settled_fail = [k for k, ok in checks.items() if not ok and k not in undecided]
     if not settled_fail and not all(checks.values()) and not unsettled:
         name = next(k for k, ok in checks.items() if not ok)  # it fails on one seed alone
         return f"not evidence ({seeds} seeds: {name} on 1 seed; {so_far})"
