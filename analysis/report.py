@@ -46,19 +46,16 @@ from analysis.claims.base import (
     FINAL_TEXT,
     GAIN_SLACK,
     LEVEL_FRACTION,
-    MIN_SEEDS,
     PAPER_BUDGET,
     PAPER_GAIN_1_5,
     PAPER_GAIN_10_20,
     PAPER_SETTING,
     RANGE_SLACK,
-    STILL_MOVING,
     TIE,
     WITHIN_5_TARGET,
     Claim,
     Derived,
     Measurements,
-    Movement,
     main_steps,
 )
 from analysis.claims.bounds import (
@@ -70,6 +67,7 @@ from analysis.claims.bounds import (
     read_bounds,
     recipe_sentence,
 )
+from analysis.claims.verdicts import MIN_SEEDS, STILL_MOVING, Movement
 from analysis.plotting import GAME_TITLE, DrawResult, result_missing, result_paths
 from analysis.runs import GAMES, MODELS, SCORE_KEY, snapshot
 from analysis.source import current_source

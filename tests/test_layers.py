@@ -217,10 +217,15 @@ def test_the_viewer_reads_the_contracts_layers():
     )
     assert layers.layer_of("somlab.games.coin", rows) < layers.layer_of("somlab.train", rows)
     assert layers.layer_of("analysis.runs", rows) is None
-    assert layers.containers() == ["somlab", "analysis"]
+    assert layers.containers() == ["somlab", "analysis", "analysis.claims"]
     inside = layers.layers(container="analysis")
     assert layers.layer_of("analysis.claims.base", inside) > layers.layer_of(
         "analysis.runs", inside
+    )
+    claims = layers.layers(container="analysis.claims")
+    assert layers.layer_of("analysis.claims.verdicts", claims) == 0  # the rules at the bottom
+    assert layers.layer_of("analysis.claims.coin", claims) == layers.layer_of(
+        "analysis.claims.door", claims
     )
 
 

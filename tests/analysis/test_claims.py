@@ -16,7 +16,8 @@ import pytest
 from analysis import claims as groups
 from analysis import report
 from analysis.claims import ABLATION, Claim, Derived, Measurements, measure_claims
-from analysis.claims.base import derive, verdict
+from analysis.claims.base import derive
+from analysis.claims.verdicts import verdict
 from analysis.report import write_report
 from analysis.runs import MAIN_NUM_STEPS, MODELS, snapshot
 from analysis.stats import Final

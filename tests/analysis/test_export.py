@@ -22,7 +22,7 @@ from mlflow.tracking import MlflowClient
 from analysis import FIGURES, Missing, draw_all
 from analysis.__main__ import main as analysis_main
 from analysis.claims import ABLATION
-from analysis.claims.base import verdict
+from analysis.claims.verdicts import verdict
 from analysis.export import _public_uri
 from analysis.export_format import (
     DATA_FILES,

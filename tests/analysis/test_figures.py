@@ -34,7 +34,7 @@ from mlflow.tracking import MlflowClient
 import analysis
 from analysis import FIGURES, draw_all
 from analysis.claims import measure_claims
-from analysis.claims.base import verdict
+from analysis.claims.verdicts import verdict
 from analysis.plotting import Missing, result_missing, result_paths
 from analysis.runs import MAIN_NUM_STEPS
 from somlab import tracking

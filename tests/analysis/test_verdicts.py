@@ -11,7 +11,8 @@ import numpy as np
 import pytest
 from scipy import stats as sps
 
-from analysis.claims.base import STILL_MOVING, Claim, Movement, derive, rel_margin, verdict
+from analysis.claims.base import Claim, derive, rel_margin
+from analysis.claims.verdicts import STILL_MOVING, Movement, verdict
 from analysis.stats import RunCurve, end_change, end_slope, finals, interval
 
 STEPS = np.arange(1, 51) * 10_000  # 50 points to 500k episodes
