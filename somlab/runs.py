@@ -158,6 +158,13 @@ def build_trainer(
     from somlab.train import Trainer
 
     check_fits(config)  # before a network is allocated: one line, not an OOM kill
+    if resume is not None and tracking.SHIPPED_KEY in resume[1]:
+        shipped = resume[1][tracking.SHIPPED_KEY]
+        raise ConfigError(
+            f"cannot train run {resume[0]} on: its networks came from the agents file "
+            f"{shipped['file']} ({shipped['dtype']} weights, no optimiser state); they play "
+            "(somlab eval, replay) but do not train"
+        )
     try:
         trainer = Trainer(config, log=log, checkpoint=checkpoint, progress=progress, stop=stop)
         if resume is not None:

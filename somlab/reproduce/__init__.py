@@ -48,7 +48,15 @@ from somlab.reproduce.eta import (
 )
 from somlab.reproduce.probe import REFERENCE_RATES, measure_throughput
 from somlab.reproduce.profiles import ABLATIONS, PROFILES, Job, Profile, job_episodes, plan
-from somlab.reproduce.worker import JOB, finished_run_ids, sync_for_worker, sync_queue, work
+from somlab.reproduce.worker import (
+    JOB,
+    adopt_finished,
+    finished_run_ids,
+    queued_jobs,
+    sync_for_worker,
+    sync_queue,
+    work,
+)
 
 __all__ = [
     "ABLATIONS",
@@ -70,6 +78,8 @@ __all__ = [
     "running_fractions",
     "sync_for_worker",
     "sync_queue",
+    "adopt_finished",
+    "queued_jobs",
     "work",
     "workers_for",
 ]

@@ -139,6 +139,42 @@ def sync_for_worker(study, jobs: list[Job], storage_url: str) -> int:
             fcntl.flock(lock, fcntl.LOCK_UN)
 
 
+def queued_jobs(storage_url: str, profile: str) -> set[str]:
+    """The jobs of ``profile`` that the queue has as complete, running or waiting (a
+    ``somlab import`` leaves their runs out: this store has, or will have, its own)."""
+    from optuna.trial import TrialState
+
+    study = _job_study(queue.open_storage(storage_url), profile)
+    held = (TrialState.COMPLETE, TrialState.RUNNING, TrialState.WAITING)
+    trials = study.get_trials(deepcopy=False, states=held)
+    return {t.user_attrs[JOB] for t in trials if JOB in t.user_attrs}
+
+
+def adopt_finished(storage_url: str, profile: str, finished: list[tuple[str, str, int]]) -> int:
+    """Records runs brought in from elsewhere (``somlab import``) as the protocol's finished
+    jobs: each ``(job key, run id, budget)`` becomes a complete ticket of the queue of
+    ``profile``, as a worker would have left it (the run id, and a training run's budget or
+    an evaluation's source's budget), so that ``somlab reproduce`` runs only the rest. Keys
+    outside the profile's plan, and jobs the queue already holds (:func:`queued_jobs`), are
+    left alone. Returns how many tickets were added."""
+    import optuna
+
+    jobs = {j.key: j for j in plan(profile)}
+    study = _job_study(queue.open_storage(storage_url), profile)
+    held = queued_jobs(storage_url, profile)
+    added = 0
+    for key, run_id, budget in finished:
+        job = jobs.get(key)
+        if job is None or key in held:
+            continue
+        attrs: dict[str, Any] = {JOB: key, "run_id": run_id, "imported": True}
+        attrs[BUDGET_ATTR if job.kind == "train" else SOURCE_BUDGET_ATTR] = int(budget)
+        study.add_trial(optuna.trial.create_trial(value=0.0, user_attrs=attrs))
+        held.add(key)
+        added += 1
+    return added
+
+
 def run_job(
     job: Job,
     run_ids: dict[str, str],

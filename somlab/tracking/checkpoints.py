@@ -160,6 +160,54 @@ def load_checkpoint(run_id: str, device: str = "cpu") -> tuple[RunConfig, dict[s
     return config, state
 
 
+SHIPPED_KEY = "shipped_from"
+"""Key of a checkpoint made from an agents file (:func:`log_shipped_networks`): the file's
+name and its weights' dtype. Such a checkpoint plays and cannot train on."""
+
+
+def log_shipped_networks(run_id: str, path: Path) -> None:
+    """Gives run ``run_id`` (an imported one, which has no checkpoint) the networks of the
+    agents file ``path`` (``somlab save-agents``): its config as ``config.json`` and a
+    checkpoint of the weights, cast to float32, with no optimiser or generator state. It
+    plays as the run did, within the file's rounding (float16 by default: the weights
+    rounded to 11 significant bits), and :func:`somlab.runs.build_trainer` refuses to train
+    it on. RunNotFound (one line) for a file that is not an agents file."""
+    import mlflow
+    import torch
+
+    from somlab.evaluate import AGENTS_FORMAT
+
+    try:
+        shipped = torch.load(Path(path), map_location="cpu", weights_only=True)
+        if shipped["format"] != AGENTS_FORMAT:
+            raise ValueError(f"format {shipped['format']!r}")
+    except Exception as err:  # torch raises many types on bad bytes; a dict without a key
+        raise RunNotFound(f"{path} is not a somlab agents file ({first_line(err)})") from None
+    agents = [
+        {k: v.float() if v.is_floating_point() else v for k, v in sd.items()}
+        for sd in shipped["agents"]
+    ]
+    state = {
+        "config": shipped["config"],
+        "agent_kinds": list(shipped["agent_kinds"]),
+        "net_dims": dict(shipped["net_dims"]),
+        "agents": agents,
+        "optimizers": [],
+        "episodes_done": dict(shipped.get("episodes_done", {})),
+        "generator_state": None,
+        "torch_rng_state": None,
+        "run_id": run_id,
+        SHIPPED_KEY: {"file": Path(path).name, "dtype": str(shipped["dtype"])},
+    }
+    client = mlflow.tracking.MlflowClient()
+    with tempfile.TemporaryDirectory() as tmp:
+        (Path(tmp) / CONFIG_PATH).write_text(shipped["config"])
+        store_call(client.log_artifact, run_id, str(Path(tmp) / CONFIG_PATH))
+        ckpt = Path(tmp) / Path(CHECKPOINT_PATH).name
+        save_atomically(state, ckpt)
+        store_call(client.log_artifact, run_id, str(ckpt), str(Path(CHECKPOINT_PATH).parent))
+
+
 def _unpickle_checkpoint(data: bytes, run_id: str, device: str) -> dict[str, Any]:
     """The checkpoint in ``data``, checked to be a whole somlab checkpoint of ``run_id``."""
     import torch
