@@ -272,3 +272,45 @@ def test_a_second_ticket_of_a_finished_job_runs_nothing(somlab_home, monkeypatch
     assert len(runs) == 1
     ids = {t.user_attrs["run_id"] for t in study.get_trials(deepcopy=False)}
     assert ids == {runs[0].info.run_id}
+
+
+def test_an_eval_whose_run_has_no_networks_fails_its_ticket_in_one_line_and_the_worker_goes_on(
+    somlab_home, monkeypatch, capsys
+):
+    """A training run brought in by ``somlab import`` without its agents file has no
+    networks: its evaluation's ticket fails with one line (no traceback) and the worker
+    runs the next ticket (it used to stop the worker)."""
+    from mlflow.tracking import MlflowClient
+    from optuna.trial import TrialState
+
+    from somlab import tracking
+
+    jobs = reproduce.plan("smoke")
+    ev = next(j for j in jobs if j.kind == "eval" and j.game == "coin")
+    train = next(j for j in jobs if j.key == ev.source)
+    after = next(j for j in jobs if j.model == "random")
+    url = str(somlab_home / "optuna.journal")
+    monkeypatch.setattr(worker, "plan", lambda profile: [train])
+    reproduce.sync_queue(worker._job_study(queue.open_storage(url), "smoke"), [train])
+    assert reproduce.work("smoke", url, 1, False) == 1
+    study = worker._job_study(queue.open_storage(url), "smoke")
+    run_id = reproduce.finished_run_ids(study)[train.key]
+    folder = tracking.local_artifact_dir(
+        MlflowClient(tracking.setup()).get_run(run_id).info.artifact_uri
+    )
+    (folder / tracking.CHECKPOINT_PATH).unlink()  # as an imported run without its networks
+
+    monkeypatch.setattr(worker, "plan", lambda profile: [train, ev, after])
+    reproduce.sync_queue(study, [train, ev, after])
+    capsys.readouterr()
+    assert reproduce.work("smoke", url, 1, False) == 1  # the next ticket; the eval failed
+    err = [line for line in capsys.readouterr().err.splitlines() if line.strip()]
+    assert len(err) == 1, err
+    assert err[0].startswith(f"worker: {ev.key} cannot run (run {run_id} has no readable")
+    assert "Traceback" not in err[0]
+    states = {t.user_attrs["job"]: t.state for t in study.get_trials(deepcopy=False)}
+    assert states == {
+        train.key: TrialState.COMPLETE,
+        ev.key: TrialState.FAIL,
+        after.key: TrialState.COMPLETE,
+    }

@@ -34,6 +34,12 @@ class HandBack(Exception):
     the queue and the worker takes the next one."""
 
 
+class NoNetworks(Exception):
+    """An evaluation whose training run has no networks in this store (a run brought in by
+    ``somlab import`` without its agents file): its ticket fails, the worker says so in one
+    line and takes the next one."""
+
+
 def _job_study(storage, profile: str):
     import optuna
 
@@ -351,6 +357,7 @@ def work(
     import optuna
 
     from somlab.stop import Stopped, StopRequest
+    from somlab.tracking import RunNotFound
 
     queue.use_threads(threads)  # the runs' own train.threads win inside each run
     stop = stop if stop is not None else StopRequest()
@@ -382,6 +389,7 @@ def work(
             raise KeyboardInterrupt("stop requested")
 
     def objective(trial) -> float:
+        optuna.logging.set_verbosity(optuna.logging.WARNING)  # after a NoNetworks ticket
         key = trial.user_attrs[JOB]
         if key not in jobs:
             raise RuntimeError(f"queued job {key!r} is not in the {profile!r} profile's plan")
@@ -417,6 +425,16 @@ def work(
         except ServerAway:  # checkpointed: queued again, a retry continues the run
             queue.retry(study, queue.stored(study, trial), JOB)
             raise
+        except RunNotFound as err:
+            if job.kind != "eval":
+                raise
+            print(
+                f"worker: {key} cannot run ({err}); its ticket fails, the next one runs",
+                file=sys.stderr,
+                flush=True,
+            )
+            optuna.logging.set_verbosity(optuna.logging.ERROR)  # not again, with a traceback
+            raise NoNetworks(key) from None
         except KeyboardInterrupt:
             interrupted(raising=False)
             raise
@@ -432,7 +450,9 @@ def work(
         return 0.0
 
     try:
-        return queue.drain(study, objective, JOB, "://" in storage_url, catch=(HandBack,))
+        return queue.drain(
+            study, objective, JOB, "://" in storage_url, catch=(HandBack, NoNetworks)
+        )
     except KeyboardInterrupt:
         optuna.logging.set_verbosity(optuna.logging.WARNING)
         what = f"{current[0]} stopped (a restart continues it)" if current else "no job running"
