@@ -25,6 +25,10 @@ machine) is left out where it shows as such a gap; a shorter stop is not, unless
 given (``2026-12-18T00:24:20``); ``#`` starts a comment. What of them lies inside a sitting
 is subtracted, overlapping pauses once.
 
+Runs brought in by ``somlab import`` (tag ``somlab.imported_from``) are left out, and their
+count is printed: an export keeps no metric timestamps, so their sittings are those measured
+in the store they were exported from (a reproduction that moved machines adds the two).
+
 A store is an MLflow tracking URI or a folder holding ``mlflow.db`` (a ``SOMLAB_HOME``).
 Exit status 2 (one line) when the store has no run of the profile or a pause is malformed.
 """
@@ -49,14 +53,24 @@ def client_of(store: str) -> MlflowClient:
     return MlflowClient(f"sqlite:///{Path(store).resolve() / 'mlflow.db'}")
 
 
-def run_intervals(client: MlflowClient, profile: str, gap_s: float) -> list[Interval]:
-    """The stretches in which each run tagged with ``profile`` was running."""
+IMPORTED_TAG = "somlab.imported_from"
+
+
+def run_intervals(
+    client: MlflowClient, profile: str, gap_s: float, imported: list[str] | None = None
+) -> list[Interval]:
+    """The stretches in which each run tagged with ``profile`` was running; the ids of the
+    imported runs, which are left out, go to ``imported``."""
     now = time.time()
     out: list[Interval] = []
     for exp in client.search_experiments():
         for run in client.search_runs(
             [exp.experiment_id], f"tags.`somlab.profile` = '{profile}'", max_results=50_000
         ):
+            if IMPORTED_TAG in run.data.tags:
+                if imported is not None:
+                    imported.append(run.info.run_id)
+                continue
             out += running_stretches(client, run, gap_s, now)
     return out
 
@@ -167,11 +181,17 @@ def main(argv: list[str] | None = None) -> int:
     if args.workers < 1:
         print(f"error: --workers must be at least 1, got {args.workers}", file=sys.stderr)
         return 2
-    stretches = run_intervals(client_of(args.store), args.profile, args.gap)
+    imported: list[str] = []
+    stretches = run_intervals(client_of(args.store), args.profile, args.gap, imported)
     sittings = union(stretches, args.join)
     if not sittings:
         print(f"error: no run of profile {args.profile!r} in {args.store}", file=sys.stderr)
         return 2
+    if imported:
+        print(
+            f"left out {len(imported)} imported runs (somlab import): their sittings are "
+            "measured in the store they were exported from"
+        )
     stops = union([p for p, _ in pauses])  # overlapping pauses count once
     total = paused = run_total = 0.0
     print(

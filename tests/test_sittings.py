@@ -16,11 +16,13 @@ T0 = 1_800_000_000.0  # seconds; a made-up day
 MIN = 60.0
 
 
-def add_run(client, exp, profile, start_min, points_min, end_min, status="FINISHED", kind="train"):
+def add_run(
+    client, exp, profile, start_min, points_min, end_min, status="FINISHED", kind="train", tags=()
+):
     run = client.create_run(
         exp,
         start_time=int((T0 + start_min * MIN) * 1000),
-        tags={"somlab.profile": profile, "somlab.type": kind},
+        tags={"somlab.profile": profile, "somlab.type": kind, **dict(tags)},
     )
     metrics = [
         Metric("coin/train/reward", 1.0, int((T0 + t * MIN) * 1000), i)
@@ -87,6 +89,11 @@ def test_sittings_sum_the_time_runs_ran_and_leave_out_gaps_and_pauses(tmp_path):
     assert "1 sitting(s): 0.05 h" in sittings(tmp_path, "--profile", "tiny").stdout
     apart = sittings(tmp_path, "--profile", "tiny", "--join", "30").stdout
     assert "2 sitting(s): 0.03 h" in apart  # 1 + 1 min
+
+    # a run brought in by somlab import: its timestamps are made up, so it is left out
+    add_run(client, exp, "tiny", 3000, [3001], 3100, tags={"somlab.imported_from": "abc"})
+    out = sittings(tmp_path, "--profile", "tiny").stdout
+    assert "left out 1 imported runs" in out and "1 sitting(s): 0.05 h" in out
 
 
 def test_bad_input_is_one_line_and_exit_2(tmp_path):
