@@ -148,7 +148,8 @@ def derive(fn: Callable[..., float], *inputs: Final) -> Derived:
                     for d, c in zip(by_seed, curves, strict=True)
                 ]
         per_seed = {s: fn(*(d[s] for d in by_seed)) for s in sorted(common)}
-    seeds = sorted(set().union(*(x.seeds for x in inputs)))
+    # the seeds its interval is over: the paired ones where there are, else every input's
+    seeds = sorted(per_seed) if per_seed else sorted(set().union(*(x.seeds for x in inputs)))
     episodes = [e for x in inputs for e in x.episodes]
     return Derived(value, seeds, episodes, per_seed)
 
@@ -494,7 +495,7 @@ def som_beats_baselines(m: Measurements, game: str) -> Claim:
     how = (
         f"check (SOM − baseline) / the larger >= {margin:.0%} (“clearly”) for each baseline"
         if margin
-        else "check SOM's mean > each baseline's mean"
+        else "check (SOM − baseline) / the larger > 0 for each baseline"
     )
     c = Claim(
         claim_id,
@@ -509,10 +510,12 @@ def som_beats_baselines(m: Measurements, game: str) -> Claim:
         for b in BASELINES:
             if b not in scores:
                 continue
+            # paired by seed at equal episodes, with an interval over the seeds both have
+            over = derive(rel_margin, scores["som"], scores[b])
             if margin:
-                over = derive(rel_margin, scores["som"], scores[b])
                 c.add(f"margin over {b}", over, f"≥ {margin:.0%} (“clearly”)", "%")
                 c.compare(f"SOM clearly > {LABEL[b]}", over, margin)
             else:
-                c.checks[f"SOM > {LABEL[b]}"] = scores["som"].mean > scores[b].mean
+                c.add(f"margin over {b}", over, "> 0", "%")
+                c.compare(f"SOM > {LABEL[b]}", over, 0.0)
     return c

@@ -533,3 +533,19 @@ def test_derived_values_come_from_the_means_and_their_spread_from_each_seed():
     c = Final(np.array([1.0, 2.0]), [0, 0], ["c0", "c1"], [10, 10])
     assert derive(lambda x, y: x - y, c, b).per_seed == {}
     assert np.isnan(derive(lambda x, y: x - y, c, b).std)
+
+
+def test_door_som_against_a_baseline_is_paired_by_seed_with_an_interval(runs):
+    """Door's "SOM beats the baselines" is read as Coin's is: SOM's margin over each
+    baseline, paired by seed, with a t interval over the seeds both have. Seeds that read
+    both ways leave it unsettled (the report's *not evidence*), however the means fall."""
+    for seed, (som, nom) in enumerate([(0.70, 0.50), (0.30, 0.52), (0.65, 0.55)]):
+        runs.log("door", "som", seed=seed, door__success=som)
+        runs.log("door", "nom", seed=seed, door__success=nom)
+    runs.log("door", "som", seed=3, door__success=0.10)  # a seed NOM lacks: not paired
+    door = claims_of(groups.door_claims)["door-som-beats-baselines"]
+    margin = door.values["margin over nom"]
+    assert margin.seeds == [0, 1, 2]
+    assert set(margin.per_seed) == {0, 1, 2}
+    assert margin.per_seed[1] == pytest.approx((0.30 - 0.52) / 0.52)
+    assert "SOM > NOM" in door.unsettled
