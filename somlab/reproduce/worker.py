@@ -148,9 +148,12 @@ def sync_for_worker(study, jobs: list[Job], storage_url: str) -> int:
 def queued_jobs(storage_url: str, profile: str) -> set[str]:
     """The jobs of ``profile`` that the queue has as complete, running or waiting (a
     ``somlab import`` leaves their runs out: this store has, or will have, its own)."""
+    return _held_jobs(_job_study(queue.open_storage(storage_url), profile))
+
+
+def _held_jobs(study) -> set[str]:
     from optuna.trial import TrialState
 
-    study = _job_study(queue.open_storage(storage_url), profile)
     held = (TrialState.COMPLETE, TrialState.RUNNING, TrialState.WAITING)
     trials = study.get_trials(deepcopy=False, states=held)
     return {t.user_attrs[JOB] for t in trials if JOB in t.user_attrs}
@@ -167,7 +170,7 @@ def adopt_finished(storage_url: str, profile: str, finished: list[tuple[str, str
 
     jobs = {j.key: j for j in plan(profile)}
     study = _job_study(queue.open_storage(storage_url), profile)
-    held = queued_jobs(storage_url, profile)
+    held = _held_jobs(study)  # the storage opened and read once
     added = 0
     for key, run_id, budget in finished:
         job = jobs.get(key)
