@@ -29,13 +29,14 @@ from __future__ import annotations
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Any
 
 import pandas as pd
 
 from analysis.export_format import RUN_TYPES, TRACE_TABLE, ExportError
 from analysis.source import ExportSource
 from somlab import tracking
-from somlab.config import GAME_NAMES
+from somlab.config import GAME_NAMES, ConfigError
 
 IMPORTED_TAG = "somlab.imported_from"
 """Tag of an imported run: its id in the store the export was made from."""
@@ -105,7 +106,8 @@ def import_runs(
             new_ids[old] = run_id
             networks = old in shipped
             if networks:
-                tracking.log_shipped_networks(run_id, shipped[old])
+                path, contents = shipped[old]
+                tracking.log_shipped_networks(run_id, contents, path.name)
             if run_type == "eval":
                 episodes = budgets.get(_text(row.get("params.eval.source_run")), 0)
             else:
@@ -123,25 +125,21 @@ def import_runs(
                 )
             )
     result.unmatched_agents = sorted(
-        str(path) for old, path in shipped.items() if old not in new_ids
+        str(path) for old, (path, _) in shipped.items() if old not in new_ids
     )
     return result
 
 
-def _agents_by_source(paths: list[Path]) -> dict[str, Path]:
-    """``{source run id: file}`` of the agents files, read before anything is written."""
-    import torch
-
-    found: dict[str, Path] = {}
+def _agents_by_source(paths: list[Path]) -> dict[str, tuple[Path, dict[str, Any]]]:
+    """``{source run id: (file, its contents)}`` of the agents files, each read once
+    (:func:`somlab.tracking.read_agents_file`), before anything is written."""
+    found: dict[str, tuple[Path, dict[str, Any]]] = {}
     for path in paths:
         try:
-            shipped = torch.load(Path(path), map_location="cpu", weights_only=True)
-            found[str(shipped["source_run"])] = Path(path)
-        except Exception as err:  # torch raises many types on bad bytes; a dict without it
-            raise ExportError(
-                f"{path} is not a somlab agents file ({type(err).__name__}); write one with "
-                "`somlab save-agents RUN_ID --out FILE`"
-            ) from None
+            shipped = tracking.read_agents_file(Path(path))
+        except ConfigError as err:
+            raise ExportError(str(err)) from None
+        found[str(shipped["source_run"])] = (Path(path), shipped)
     return found
 
 

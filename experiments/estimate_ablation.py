@@ -23,21 +23,11 @@ from pathlib import Path
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
 from somlab.config import POLICY_ESTIMATES  # noqa: E402
-from somlab.evaluate import evaluate, load_agents_file  # noqa: E402
+from somlab.evaluate import evaluate  # noqa: E402
+from somlab.runs import played_agents  # noqa: E402
 
 SCORE = {"coin": "eval/reward", "recipe": "eval/recipe/win", "door": "eval/door/success"}
 """The score of each game's figure (Recipe: slot 0's win rate, the model's slot)."""
-
-
-def load(run: str):
-    """The config and agents of an agents file or of an MLflow run."""
-    if Path(run).is_file():
-        config, agents, _ = load_agents_file(Path(run))
-        return config, agents
-    from somlab import tracking
-
-    loaded = tracking.load_run(run)
-    return loaded.config, loaded.agents
 
 
 def step0(trace: list[dict]) -> tuple[int, float, float]:
@@ -53,7 +43,8 @@ def step0(trace: list[dict]) -> tuple[int, float, float]:
 
 def ablation(run: str, episodes: int, seed: int | None, modes: list[str]) -> list[str]:
     """The printed lines: one table row per option, then the step-0 line."""
-    config, agents = load(run)
+    loaded = played_agents(run)
+    config, agents = loaded.config, loaded.agents
     if not any(a.kind == "som" for a in agents):
         raise SystemExit(f"{run} has no SOM agent ({', '.join(a.kind for a in agents)})")
     seed = config.seed + 10_000 if seed is None else seed

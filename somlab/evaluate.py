@@ -269,6 +269,7 @@ def evaluate(
 AGENTS_FORMAT = "somlab-agents/1"
 """The ``format`` entry of a file written by :func:`save_agents`."""
 AGENTS_KEYS = {"format", "config", "agent_kinds", "net_dims", "agents", "source_run", "dtype"}
+"""The entries every agents file has."""
 SHIP_DTYPES = {"float16": torch.float16, "float32": torch.float32}
 
 
@@ -307,9 +308,11 @@ def save_agents(
     return path.stat().st_size
 
 
-def load_agents_file(path: Path, device: str = "cpu") -> tuple[RunConfig, list[Agent], str]:
-    """The config, the agents (float32, on ``device``) and the source run id of a file
-    written by :func:`save_agents`; ConfigError (one line) for a file that is not one."""
+def read_agents_file(path: Path, device: str = "cpu") -> dict[str, Any]:
+    """The dict of a file written by :func:`save_agents`, its entries checked, its tensors
+    on ``device``; ConfigError (one line) for a file that is not one. The format's one
+    reader: playing a file (:func:`load_agents_file`) and importing it
+    (:func:`somlab.tracking.log_shipped_networks`) both read it here, once."""
     try:
         shipped = torch.load(Path(path), map_location=device, weights_only=True)
     except Exception as err:  # torch raises many types on bad bytes (pickle, zip, EOF)
@@ -321,6 +324,13 @@ def load_agents_file(path: Path, device: str = "cpu") -> tuple[RunConfig, list[A
     if missing or shipped["format"] != AGENTS_FORMAT:
         what = f"no {sorted(missing)[0]}" if missing else f"format {shipped['format']!r}"
         raise ConfigError(f"{path} is not a {AGENTS_FORMAT} file ({what})")
+    return shipped
+
+
+def load_agents_file(path: Path, device: str = "cpu") -> tuple[RunConfig, list[Agent], str]:
+    """The config, the agents (float32, on ``device``) and the source run id of a file
+    written by :func:`save_agents`; ConfigError (one line) for a file that is not one."""
+    shipped = read_agents_file(path, device)
     config = RunConfig.from_dict(json.loads(shipped["config"]))
     config.train.device = device
     dims = NetworkDims(**shipped["net_dims"])

@@ -190,6 +190,20 @@ def _run_scripted(
     return run_scripted(config, game, generator, log, progress)
 
 
+def played_agents(run: str) -> tracking.LoadedRun:
+    """The config and networks to play: of a file written by ``somlab save-agents`` (no
+    MLflow store is opened; the LoadedRun's id is the file's source run), or of the MLflow
+    run ``run``."""
+    from pathlib import Path
+
+    if not Path(run).is_file():
+        return tracking.load_run(run)
+    from somlab.evaluate import load_agents_file
+
+    config, agents, source_run = load_agents_file(Path(run))
+    return tracking.LoadedRun(source_run, config, agents, None)
+
+
 def on_backend(config: RunConfig, backend: str | None) -> RunConfig:
     """``config`` played by ``backend`` (``somlab eval/replay --backend``: an execution
     setting, the numbers are the same); None leaves the run's own."""

@@ -72,6 +72,7 @@ def cmd_replay(args: argparse.Namespace) -> int:
     logs them to the run under replays/."""
     from somlab import tracking
     from somlab.evaluate import eval_config
+    from somlab.runs import played_agents
 
     if args.episodes < 1:
         fail(f"--episodes must be >= 1, got {args.episodes}")
@@ -80,7 +81,7 @@ def cmd_replay(args: argparse.Namespace) -> int:
         fail(f"--out {args.out!r} is a file; give a folder (new or existing)")
     from_file = _is_agents_file(args.run_id)
     try:
-        loaded = _on_backend(_played_agents(args.run_id), args.backend)
+        loaded = _on_backend(played_agents(args.run_id), args.backend)
         if args.seed is not None:
             eval_config(loaded.config, args.seed)
     except (tracking.RunNotFound, tracking.StoreError, ConfigError) as err:
@@ -106,19 +107,6 @@ def _is_agents_file(run: str) -> bool:
     return Path(run).is_file()
 
 
-def _played_agents(run: str):
-    """The config and networks to play: of a file written by ``somlab save-agents`` (no
-    MLflow store is opened), or of the MLflow run ``run``."""
-    from somlab import tracking
-
-    if not _is_agents_file(run):
-        return tracking.load_run(run)
-    from somlab.evaluate import load_agents_file
-
-    config, agents, source_run = load_agents_file(Path(run))
-    return tracking.LoadedRun(source_run, config, agents, None)
-
-
 def _on_backend(loaded: Any, backend: str | None) -> Any:
     """``loaded`` (a :class:`~somlab.tracking.LoadedRun`) played by ``backend`` (``--backend``;
     None: the run's own ``train.backend``)."""
@@ -136,11 +124,12 @@ def _eval_without_store(args: argparse.Namespace) -> int:
     and the report, which read every eval run of a SOM run, never mix it in."""
     from somlab import tracking
     from somlab.evaluate import eval_config, evaluate, write_eval
+    from somlab.runs import played_agents
 
     if args.replays and args.estimate != "inferred":
         fail("--replays draw the paper's input (--estimate inferred); drop one of the two")
     try:
-        loaded = _on_backend(_played_agents(args.run_id), args.backend)
+        loaded = _on_backend(played_agents(args.run_id), args.backend)
         seed = loaded.config.seed + 10_000 if args.seed is None else args.seed
         eval_config(loaded.config, seed)
     except (tracking.RunNotFound, tracking.StoreError, ConfigError) as err:

@@ -34,6 +34,7 @@ from somlab.tracking.checkpoints import (
     load_run,
     local_artifact_dir,
     log_shipped_networks,
+    read_agents_file,
     save_atomically,
 )
 from somlab.tracking.liveness import (
@@ -100,6 +101,7 @@ __all__ = [
     "TrainingRun",
     "claim_run",
     "log_shipped_networks",
+    "read_agents_file",
     "create_run",
     "end_stale_runs",
     "experiment_id",

@@ -165,24 +165,23 @@ SHIPPED_KEY = "shipped_from"
 name and its weights' dtype. Such a checkpoint plays and cannot train on."""
 
 
-def log_shipped_networks(run_id: str, path: Path) -> None:
-    """Gives run ``run_id`` (an imported one, which has no checkpoint) the networks of the
-    agents file ``path`` (``somlab save-agents``): its config as ``config.json`` and a
-    checkpoint of the weights, cast to float32, with no optimiser or generator state. It
-    plays as the run did, within the file's rounding (float16 by default: the weights
-    rounded to 11 significant bits), and :func:`somlab.runs.build_trainer` refuses to train
-    it on. RunNotFound (one line) for a file that is not an agents file."""
-    import mlflow
-    import torch
+def read_agents_file(path: Path) -> dict[str, Any]:
+    """An agents file's contents, checked, its tensors on the CPU
+    (:func:`somlab.evaluate.read_agents_file`, the format's one reader, here for the layers
+    above evaluate's that may import only this package); ConfigError (one line) for a file
+    that is not one."""
+    from somlab.evaluate import read_agents_file as read  # torch: only when a file is read
 
-    from somlab.evaluate import AGENTS_FORMAT
+    return read(Path(path))
 
-    try:
-        shipped = torch.load(Path(path), map_location="cpu", weights_only=True)
-        if shipped["format"] != AGENTS_FORMAT:
-            raise ValueError(f"format {shipped['format']!r}")
-    except Exception as err:  # torch raises many types on bad bytes; a dict without a key
-        raise RunNotFound(f"{path} is not a somlab agents file ({first_line(err)})") from None
+
+def log_shipped_networks(run_id: str, shipped: dict[str, Any], name: str) -> None:
+    """Gives run ``run_id`` (an imported one, which has no checkpoint) the networks of an
+    agents file, ``shipped`` as :func:`read_agents_file` read it from the file ``name``: its
+    config as ``config.json`` and a checkpoint of the weights, cast to float32, with no
+    optimiser or generator state. It plays as the run did, within the file's rounding
+    (float16 by default: the weights rounded to 11 significant bits), and
+    :func:`somlab.runs.build_trainer` refuses to train it on."""
     agents = [
         {k: v.float() if v.is_floating_point() else v for k, v in sd.items()}
         for sd in shipped["agents"]
@@ -197,7 +196,7 @@ def log_shipped_networks(run_id: str, path: Path) -> None:
         "generator_state": None,
         "torch_rng_state": None,
         "run_id": run_id,
-        SHIPPED_KEY: {"file": Path(path).name, "dtype": str(shipped["dtype"])},
+        SHIPPED_KEY: {"file": name, "dtype": str(shipped["dtype"])},
     }
     client = mlflow.tracking.MlflowClient()
     with tempfile.TemporaryDirectory() as tmp:
