@@ -4,6 +4,9 @@ logging, less the pauses it is told of."""
 
 from __future__ import annotations
 
+import contextlib
+import importlib.util
+import io
 import subprocess
 import sys
 from pathlib import Path
@@ -12,6 +15,7 @@ from mlflow.entities import Metric
 from mlflow.tracking import MlflowClient
 
 ROOT = Path(__file__).resolve().parents[1]
+SCRIPT = ROOT / "experiments" / "sittings.py"
 T0 = 1_800_000_000.0  # seconds; a made-up day
 MIN = 60.0
 
@@ -34,13 +38,20 @@ def add_run(
     client.set_terminated(run.info.run_id, status, end_time=end)
 
 
+def script():
+    spec = importlib.util.spec_from_file_location("sittings", SCRIPT)
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
 def sittings(home: Path, *args: str) -> subprocess.CompletedProcess:
-    return subprocess.run(
-        [sys.executable, str(ROOT / "experiments" / "sittings.py"), str(home), *args],
-        capture_output=True,
-        text=True,
-        timeout=120,
-    )
+    """The script's main on ``home`` in this process (a process each costs seconds of
+    imports; :func:`test_bad_input_is_one_line_and_exit_2` runs it as a command once)."""
+    out, err = io.StringIO(), io.StringIO()
+    with contextlib.redirect_stdout(out), contextlib.redirect_stderr(err):
+        code = script().main([str(home), *args])
+    return subprocess.CompletedProcess(args, code, out.getvalue(), err.getvalue())
 
 
 def test_sittings_sum_the_time_runs_ran_and_leave_out_gaps_and_pauses(tmp_path):
@@ -99,7 +110,9 @@ def test_sittings_sum_the_time_runs_ran_and_leave_out_gaps_and_pauses(tmp_path):
 def test_bad_input_is_one_line_and_exit_2(tmp_path):
     client = MlflowClient(f"sqlite:///{tmp_path / 'mlflow.db'}")
     client.create_experiment("coin")
-    out = sittings(tmp_path)
+    out = subprocess.run(  # as a command: the exit status and the one line
+        [sys.executable, str(SCRIPT), str(tmp_path)], capture_output=True, text=True, timeout=120
+    )
     assert out.returncode == 2 and out.stderr.strip().count("\n") == 0
     assert "no run of profile 'overnight'" in out.stderr
     bad = tmp_path / "pauses.txt"
