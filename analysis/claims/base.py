@@ -85,9 +85,11 @@ DEFAULT_SETTING = "somlab's defaults (egocentric frame, incremental Coin reward)
 
 @dataclass
 class Derived:
-    """A quantity computed from measured ones. ``value`` (from the inputs' means, or from the
-    pooled evaluation episodes) is what checks use; ``per_seed`` holds the same quantity
-    computed seed by seed where the inputs pair by seed (one run per seed), for the std."""
+    """A quantity computed from measured ones. ``value`` is what checks use: the mean of
+    ``per_seed`` where the inputs pair by seed, so that it is the centre of
+    :attr:`interval`; else the quantity of the inputs' means, or of the pooled evaluation
+    episodes. ``per_seed`` holds the quantity computed seed by seed where the inputs pair by
+    seed (one run per seed), for the std and the interval."""
 
     value: float
     seeds: list[int]
@@ -130,9 +132,12 @@ class Derived:
 
 
 def derive(fn: Callable[..., float], *inputs: Final) -> Derived:
-    """``fn`` of the inputs' means; per seed where every input has one run per seed. Paired
-    by seed at equal episodes: where the inputs carry their curves, each seed's inputs are
-    read up to the episodes that all of that seed's runs reached
+    """``fn`` per seed where every input has one run per seed, and the value the mean over
+    the seeds that all inputs have (a comparison's value is then the centre of its paired
+    interval, and a seed that one side lacks weighs on neither); ``fn`` of the inputs'
+    means where they do not pair (two runs of one seed, as a Recipe pairing's slot orders).
+    Paired by seed at equal episodes: where the inputs carry their curves, each seed's
+    inputs are read up to the episodes that all of that seed's runs reached
     (:func:`~analysis.stats.final_value` of each curve cut there)."""
     value = fn(*(x.mean for x in inputs))
     by_seed = [dict(zip(x.seeds, x.values.tolist(), strict=True)) for x in inputs]
@@ -148,6 +153,9 @@ def derive(fn: Callable[..., float], *inputs: Final) -> Derived:
                     for d, c in zip(by_seed, curves, strict=True)
                 ]
         per_seed = {s: fn(*(d[s] for d in by_seed)) for s in sorted(common)}
+        good = [v for v in per_seed.values() if math.isfinite(v)]
+        if good:
+            value = float(np.mean(good))
     # the seeds its interval is over: the paired ones where there are, else every input's
     seeds = sorted(per_seed) if per_seed else sorted(set().union(*(x.seeds for x in inputs)))
     episodes = [e for x in inputs for e in x.episodes]
@@ -261,8 +269,9 @@ class Claim:
             self.thin.add(check)
             return
         held = [t for t in thresholds if lo < t < hi]
-        if held:
-            self.unsettled[check] = f"[{lo:.3g}, {hi:.3g}] holds {held[0]:.3g}"
+        if held:  # the interval's seeds: a comparison's paired ones, maybe fewer than the claim's
+            over = f"over {len(value.seeds)} seeds "
+            self.unsettled[check] = f"[{lo:.3g}, {hi:.3g}] {over}holds {held[0]:.3g}"
 
     def curves_deciding(self) -> dict[str, Final]:
         """The measured quantities whose curves decide the claim: its values that are

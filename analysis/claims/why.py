@@ -17,6 +17,30 @@ BUDGET = "the budget"
 STRUCTURE = "the game's structure"
 DEVIATION = "a deviation from the paper"
 SPREAD = "the seeds' spread"
+PARTNER = "the other's trained policy"
+
+COIN_LEFT = (
+    STRUCTURE,
+    "the other agent collects its own goal's coins, which are this agent's Other coins, so "
+    "fewer Other than Neither coins are left to find. Of the Other and Neither coins on the "
+    "board when a baseline collects one, 42.4–43.3% are Other, and its collections are "
+    "43.0–47.1% Other; at each collecting move it takes Other as often as the coins next "
+    "to it offer (within 0.01). SOM takes 67.1–74.0% Other from the same 41.4–42.2% left, "
+    "and 2–3 points more than the coins next to it offer. The baselines do not tell the "
+    "two colours apart, and a collector blind to them gathers fewer Other coins "
+    "(experiments/coin_baselines.py on the shipped networks of NOM seeds 0–2, IPP and SPP "
+    "seed 0 and SOM seeds 0–2 at 3M episodes, 2,048 evaluation episodes each; "
+    "docs/DECISIONS.md, 'Why two Coin baseline claims do not hold').",
+)
+COIN_PREDICTABLE = (
+    PARTNER,
+    "the other's trained Coin policy is nearly deterministic: its largest action "
+    "probability averages 0.910 (IPP seed 0's partner) and 0.924 (SPP seed 0's), the "
+    "accuracy of a predictor that knew that policy; IPP and SPP predict 60.7% and 61.6%, "
+    "two thirds of that. The paper's ~50% rests on how deterministic its partners were, "
+    "which it does not report (experiments/coin_baselines.py, 2,048 evaluation episodes "
+    "each at 3M; docs/DECISIONS.md, 'Why two Coin baseline claims do not hold').",
+)
 
 RECIPE_RACE = (
     STRUCTURE,
@@ -46,6 +70,8 @@ DOOR_REST = (
     "docs/DECISIONS.md, 'What SOM's policy is fed'."
 )
 ACCURACY_CAUSES: dict[str, tuple[str, str]] = {
+    "coin-baselines-other-neither": COIN_LEFT,
+    "coin-prediction-accuracy": COIN_PREDICTABLE,
     "door": (
         STRUCTURE,
         "on Door the accuracy counts the estimates of both slots, and a switch-sitter moves "
@@ -58,6 +84,8 @@ ACCURACY_CAUSES: dict[str, tuple[str, str]] = {
 """Game → (cause, line) of an inference-accuracy claim that fails on that game."""
 ACCURACY_CLAIMS = ("inference-accuracy-range", "inference-inferred-fraction")
 CAUSES: dict[str, tuple[str, str]] = {
+    "coin-baselines-other-neither": COIN_LEFT,
+    "coin-prediction-accuracy": COIN_PREDICTABLE,
     "recipe-som-wins": RECIPE_RACE,
     "recipe-baselines-win-little": RECIPE_RACE,
     "recipe-tog-beats-som": RECIPE_RACE,
@@ -96,16 +124,10 @@ def explain(claim: Claim, bounds: Bounds | None = None) -> None:
         thin = ", ".join(k for k in claim.checks if k in claim.thin and not claim.checks[k])
         claim.why = f"{SPREAD}: {thin or 'a check'} on one seed, so no interval over seeds."
     elif verdict.startswith("not evidence"):
-        unsettled = ", ".join(claim.unsettled) or "a check"
-        holds = (
-            "intervals {} hold their thresholds"
-            if len(claim.unsettled) > 1
-            else ("interval {} holds its threshold")
-        )
-        claim.why = (
-            f"{SPREAD}: the {holds.format(f'over {claim.seeds} seeds of {unsettled}')}, so "
-            "the seeds read both ways; more seeds decide it."
-        )
+        # each unsettled check with its interval, over the seeds it pairs (maybe fewer than
+        # the claim's): "SOM > NOM: [-0.25, 0.39] over 4 seeds holds 0"
+        held = "; ".join(f"{k}: {v}" for k, v in claim.unsettled.items())
+        claim.why = f"{SPREAD}: {held}, so the seeds read both ways; more seeds decide it."
     elif claim.id in ACCURACY_CLAIMS and verdict == "does not hold":
         games = failing_games(claim)
         known = [g for g in games if g in ACCURACY_CAUSES]
@@ -131,25 +153,31 @@ def explain(claim: Claim, bounds: Bounds | None = None) -> None:
         claim.why = "not measured yet."
 
 
-def failing_games(claim: Claim) -> list[str]:
-    """The games of a claim's failing checks, in the order of :data:`GAMES` (a check's name
-    starts with its game: "door/SOM in range")."""
-    failing = [name for name, ok in claim.checks.items() if not ok]
+def failing_games(claim: Claim, unsettled: bool = False) -> list[str]:
+    """The games of a claim's failing checks (with ``unsettled``, and of its passing checks
+    whose seeds read both ways), in the order of :data:`GAMES` (a check's name starts with
+    its game: "door/SOM in range")."""
+    failing = [
+        name
+        for name, ok in claim.checks.items()
+        if not ok or (unsettled and name in claim.unsettled)
+    ]
     return [g for g in GAMES if any(name.startswith(g) for name in failing)]
 
 
 def attach_mechanism(claim: Claim, mechanisms: Mechanisms) -> None:
     """Sets ``claim.mechanism`` (and its values) where some check of a claim whose mechanism
-    the traces show (:data:`~analysis.claims.traces.MECHANISM_OF`) fails; for a claim on
-    every game, the line of each game whose check fails."""
+    the traces show (:data:`~analysis.claims.traces.MECHANISM_OF`) fails, or passes on
+    seeds that read both ways (:attr:`~analysis.claims.base.Claim.unsettled`); for a claim
+    on every game, the line of each game whose check fails or is unsettled."""
     of = MECHANISM_OF.get(claim.id)
     claim.mechanism, claim.mechanism_values = "", {}
-    if of is None or not claim.checks or all(claim.checks.values()):
+    if of is None or not claim.checks or (all(claim.checks.values()) and not claim.unsettled):
         return
     if isinstance(of, str):
         claim.mechanism, claim.mechanism_values = mechanisms.of(of)
         return
-    games = [g for g in failing_games(claim) if g in of]
+    games = [g for g in failing_games(claim, unsettled=True) if g in of]
     lines = {g: mechanisms.of(g) for g in games}
     claim.mechanism = " ".join(f"{GAME_TITLE[g]}: {line}" for g, (line, _) in lines.items())
     claim.mechanism_values = {g: values for g, (_, values) in lines.items()}

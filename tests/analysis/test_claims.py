@@ -16,7 +16,7 @@ import pytest
 from analysis import claims as groups
 from analysis import report
 from analysis.claims import ABLATION, Claim, Derived, Measurements, measure_claims
-from analysis.claims.base import derive
+from analysis.claims.base import derive, rel_margin
 from analysis.claims.verdicts import verdict
 from analysis.report import write_report
 from analysis.runs import MAIN_NUM_STEPS, MODELS, snapshot
@@ -521,7 +521,7 @@ def test_every_claim_row_gives_paper_measured_std_seeds_and_episodes(runs, tmp_p
     )
 
 
-def test_derived_values_come_from_the_means_and_their_spread_from_each_seed():
+def test_a_derived_value_is_the_mean_over_the_paired_seeds_and_the_centre_of_its_interval():
     a = Final(np.array([1.0, 3.0]), [0, 1], ["a0", "a1"], [10, 10])
     b = Final(np.array([2.0, 2.0]), [0, 1], ["b0", "b1"], [10, 20])
     d = derive(lambda x, y: x - y, a, b)
@@ -529,9 +529,20 @@ def test_derived_values_come_from_the_means_and_their_spread_from_each_seed():
     assert d.value == 0.0 and d.per_seed == {0: -1.0, 1: 1.0}
     assert d.std == pytest.approx(np.std([-1.0, 1.0], ddof=1))
     assert d.episodes == [10, 10, 10, 20] and d.seeds == [0, 1]
-    # two runs of one seed (both slot orders of a Recipe pairing): no seed-by-seed values
+    # a ratio: the mean of the seeds' ratios, not the ratio of the means (2/3 here)
+    r = derive(rel_margin, a, b)
+    assert r.per_seed == {0: pytest.approx(-0.5), 1: pytest.approx(1 / 3)}
+    assert r.value == pytest.approx((-0.5 + 1 / 3) / 2)
+    assert r.value == pytest.approx(sum(r.interval) / 2)
+    # a seed that one side lacks weighs on neither: seed 2 of `e` is left out
+    e = Final(np.array([1.0, 3.0, 100.0]), [0, 1, 2], ["e0", "e1", "e2"], [10, 10, 10])
+    assert derive(lambda x, y: x - y, e, b).value == 0.0
+    assert derive(lambda x, y: x - y, e, b).seeds == [0, 1]
+    # two runs of one seed (both slot orders of a Recipe pairing): no seed-by-seed values,
+    # and the value is the quantity of the means
     c = Final(np.array([1.0, 2.0]), [0, 0], ["c0", "c1"], [10, 10])
     assert derive(lambda x, y: x - y, c, b).per_seed == {}
+    assert derive(lambda x, y: x - y, c, b).value == pytest.approx(1.5 - 2.0)
     assert np.isnan(derive(lambda x, y: x - y, c, b).std)
 
 

@@ -42,7 +42,7 @@ from somlab.config import InferenceConfig, RunConfig
 
 STEP = 1_000
 POINTS = 3
-"""Logged points per run (final = the last point); the Coin SOM runs log LONG points."""
+"""Logged points per run (final = the last point); the main Coin runs log LONG points."""
 LONG = 11
 """11 points: the final value is the mean of the last two (ceil(10% of 11))."""
 
@@ -255,7 +255,8 @@ def log_everything(logged: Logged) -> dict[str, str]:
     # Coin: five models x two seeds, scripted yardsticks, an eval, the sweep
     for model, targets in COIN.items():
         for seed in (0, 1):
-            points = LONG if model == "som" else POINTS
+            # every Coin model logs LONG points: comparisons pair seeds at equal episodes
+            points = LONG
             curves = {k: ramp(v, seed, points, spread=0.04 * v) for k, v in targets.items()}
             curves["perf/wall_s"] = wall_s(50.0 if model == "som" else 200.0, points)  # slowest
             tags = None
@@ -274,9 +275,9 @@ def log_everything(logged: Logged) -> dict[str, str]:
         log_run(logged, f"coin/{name}", "coin", name, 0, {"train/reward": [value] * 3})
     for n, (reward, _, _, acc) in SWEEP.items():
         for seed in (0, 1) if n == 5 else (0,):
-            curves = {
-                "train/reward": ramp(reward, seed, spread=0.2),
-                "som/inference_acc": ramp(acc, seed, spread=0.02),
+            curves = {  # as long as the main runs (the 10-step points): paired by episodes
+                "train/reward": ramp(reward, seed, LONG, spread=0.2),
+                "som/inference_acc": ramp(acc, seed, LONG, spread=0.02),
             }
             log_run(logged, f"coin/ninf/{n}/{seed}", "coin", "som", seed, curves, "", n, ninf)
     # Recipe: SOM–NOM in both slot orders (seed 0: SOM in slot 0; seed 1: SOM in slot 1)
@@ -421,7 +422,14 @@ def test_report_numbers_equal_those_recomputed_from_the_logged_values(full):
     values = claims["coin-som-other-neither"]["values"]
     assert values["som/other"]["mean"] == pytest.approx(other)
     rel = values["som/(Other − Neither) / larger"]
-    assert rel["mean"] == pytest.approx((other - neither) / other)
+    per_seed = [
+        1
+        - final_of(runs[f"coin/som/{s}"]["coin/neither"])
+        / final_of(runs[f"coin/som/{s}"]["coin/other"])
+        for s in (0, 1)
+    ]
+    assert rel["mean"] == pytest.approx(np.mean(per_seed))  # the mean of the paired seeds'
+    assert rel["mean"] != pytest.approx((other - neither) / other)  # not that of the means
     assert rel["n_seeds"] == 2 and rel["std"] > 0  # seed by seed
 
     # Recipe: SOM's win against NOM pools slot 0 (seed 0) and slot 1 (seed 1) runs
@@ -476,9 +484,12 @@ def test_report_numbers_equal_those_recomputed_from_the_logged_values(full):
         for n, p in prefix.items()
     }
     values = claims["ninf-threshold"]["values"]
-    assert values["coin/gain/1-5"]["mean"] == pytest.approx((means[5] - means[1]) / means[1])
-    gain = (means[20] - means[10]) / means[10]
+    # a gain pairs seeds: points 1 and 20 have seed 0 alone, so each gain is seed 0's
+    seed0 = {n: final_of(runs[f"{p}0"]["train/reward"]) for n, p in prefix.items()}
+    assert values["coin/gain/1-5"]["mean"] == pytest.approx((seed0[5] - seed0[1]) / seed0[1])
+    gain = (seed0[20] - seed0[10]) / seed0[10]
     assert values["coin/gain/10-20"]["mean"] == pytest.approx(gain)
+    assert values["coin/gain/1-5"]["seeds"] == [0]
     assert values["coin/score/5"]["mean"] == pytest.approx(means[5])
     assert values["coin/score/5"]["n_seeds"] == 2 and values["coin/score/20"]["n_seeds"] == 1
     assert values["coin/score/10"]["run_ids"] == [
@@ -642,15 +653,17 @@ def test_verdicts_follow_the_data(store):
     assert verdicts["coin-som-beats-baselines"] == "holds"
     assert verdicts["coin-tog-upper-bound"] == "holds"
 
-    # a second seed where SOM is far worse pulls its mean below NOM's
+    # a second seed where SOM is far worse pulls its margin over NOM below 15%; IPP and SPP
+    # have no second seed, so SOM's seed 1 weighs on neither comparison (paired by seed)
     som_run = coin_runs(logged, {"som": 2.0, "nom": 9.0}, seed=1)["som"]
     claims = {c.id: c for c in measure_claims()}
     assert verdict(claims["coin-som-beats-baselines"].checks, []) == "does not hold"
     assert claims["coin-som-beats-baselines"].checks == {
         "SOM clearly > NOM": False,
-        "SOM clearly > IPP": False,
-        "SOM clearly > SPP": False,
+        "SOM clearly > IPP": True,
+        "SOM clearly > SPP": True,
     }
+    assert claims["coin-som-beats-baselines"].values["margin over ipp"].seeds == [0]
     assert claims["coin-som-beats-baselines"].values["reward/som"].seeds == [0, 1]
 
     # traces: SOM on Coin infers late, then (a later evaluation of the same run) early

@@ -137,8 +137,8 @@ def test_every_claim_that_does_not_hold_says_its_most_likely_cause():
     explain(spread)
     assert spread.verdict.startswith("not evidence (3 seeds")
     assert spread.why == (
-        "the seeds' spread: the interval over 3 seeds of SOM clearly > NOM holds its "
-        "threshold, so the seeds read both ways; more seeds decide it."
+        "the seeds' spread: SOM clearly > NOM: [0.08, 0.18] holds 0.15, so the seeds read "
+        "both ways; more seeds decide it."
     )
     one_seed = claim_of([curve(0, 0.0)], passes=False)
     explain(one_seed)
@@ -189,7 +189,8 @@ def test_a_range_whose_interval_holds_an_end_of_it_is_not_evidence():
     c.within("≈ 75%", straddles, 0.75, 0.75)
     assert c.checks == {"≈ 75%": False}  # the mean, 80.2%, is above 80%
     lo, hi = straddles.interval
-    assert c.unsettled == {"≈ 75%": f"[{lo:.3g}, {hi:.3g}] holds 0.8"} and lo < 0.8 < hi
+    assert c.unsettled == {"≈ 75%": f"[{lo:.3g}, {hi:.3g}] over 3 seeds holds 0.8"}
+    assert lo < 0.8 < hi
     assert c.verdict.startswith("not evidence (3 seeds: ≈ 75%") and "fails so far" in c.verdict
 
     tight = finals([curve(s, 0.0, level=v) for s, v in enumerate([0.84, 0.85, 0.86])])
@@ -252,9 +253,7 @@ def test_an_inference_accuracy_claim_that_fails_on_door_names_door_s_cause():
     spread = claim_of(level)
     spread.unsettled = {"a": "[0, 1] holds 0.5", "b": "[0, 1] holds 0.5"}
     explain(spread)
-    assert spread.why.startswith(
-        "the seeds' spread: the intervals over 3 seeds of a, b hold their thresholds"
-    )
+    assert spread.why.startswith("the seeds' spread: a: [0, 1] holds 0.5; b: [0, 1] holds 0.5,")
 
 
 def test_a_check_that_fails_clear_of_its_threshold_decides_beside_an_unsettled_one():
