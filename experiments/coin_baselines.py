@@ -129,20 +129,21 @@ def play(run: str, episodes: int, seed: int | None) -> dict[str, Tally]:
         return step(actions)
 
     game.step = step_keeping_counts
-    events: list[tuple[int, int, int, float, float]] = []  # this batch's collections
-    predictions: list[tuple[int, int, float, float, float]] = []  # and its predictions
+    # this batch's collections and predictions: (episode, slot, {Tally list: value})
+    events: list[tuple[int, int, dict[str, float]]] = []
     last: list[torch.Tensor] = []  # the predicted action of the step before, -1 where none
 
     def keep(rec: StepRecord) -> None:
         for b, is_other, board, near in collections(rec, game.goals, before[0]):
-            events.append((b, int(rec.acting[b]), is_other, board, near))
+            seen = {"other": is_other, "board": board, "adjacent": near}
+            events.append((b, int(rec.acting[b]), seen))
         if rec.t > 0:  # the step before's prediction of this move
             for b in (last[0] >= 0).nonzero().squeeze(1).tolist():
                 if bool(rec.live[b]) and not bool(rec.policy[b].isnan().any()):
                     guess, pi = int(last[0][b]), rec.policy[b]
                     hit = float(int(rec.actions[b]) == guess)
-                    slot = 1 - int(rec.acting[b])
-                    predictions.append((b, slot, hit, float(pi[guess]), float(pi.max())))
+                    seen = {"hit": hit, "expected": float(pi[guess]), "ceiling": float(pi.max())}
+                    events.append((b, 1 - int(rec.acting[b]), seen))
         made = ~rec.predicted.isnan().any(-1) & rec.live
         last[:] = [torch.where(made, rec.predicted.nan_to_num(0).argmax(-1), -1)]
 
@@ -150,7 +151,6 @@ def play(run: str, episodes: int, seed: int | None) -> dict[str, Tally]:
     while done < episodes:
         ids = draw_agent_ids(played, game.batch_size, generator, game.device)
         events.clear()
-        predictions.clear()
         with torch.no_grad():
             ro = backend.play(game, ids, generator, inference, recorder=keep)
         n = min(game.batch_size, episodes - done)
@@ -160,18 +160,11 @@ def play(run: str, episodes: int, seed: int | None) -> dict[str, Tally]:
                 t.slots += 1
                 t.counts["other"] += float(ro.stats["other"][b, s])
                 t.counts["neither"] += float(ro.stats["neither"][b, s])
-        for b, s, is_other, board, near in events:
+        for b, s, seen in events:
             if b < n:
                 t = tallies[player_kind(config, kinds, int(ro.agent_ids[b, s]))]
-                t.other.append(is_other)
-                t.board.append(board)
-                t.adjacent.append(near)
-        for b, s, hit, expected, ceiling in predictions:
-            if b < n:
-                t = tallies[player_kind(config, kinds, int(ro.agent_ids[b, s]))]
-                t.hit.append(hit)
-                t.expected.append(expected)
-                t.ceiling.append(ceiling)
+                for name, value in seen.items():
+                    getattr(t, name).append(value)
         done += n
     return tallies
 
