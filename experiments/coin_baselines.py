@@ -32,13 +32,12 @@ predictor that knew the other's policy and the board after its own move would re
 accuracy near its ceiling says the number is set by how deterministic the other's trained
 policy is, not by the predictor.
 
-Every share has a 90% interval over its events (a normal approximation).
+Every share has the report's 90% t interval over its events (:func:`analysis.stats.interval`).
 """
 
 from __future__ import annotations
 
 import argparse
-import math
 import sys
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -47,6 +46,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
 import torch  # noqa: E402
 
+from analysis.stats import interval  # noqa: E402
 from somlab.backend import make_backend  # noqa: E402
 from somlab.backend.records import InferenceSettings, StepRecord  # noqa: E402
 from somlab.evaluate import eval_config  # noqa: E402
@@ -54,9 +54,6 @@ from somlab.factories import build_game, draw_agent_ids, make_generator, player_
 from somlab.games.base import DOWN, LEFT, RIGHT, UP  # noqa: E402
 from somlab.games.coin import COIN_DELTAS  # noqa: E402
 from somlab.runs import played_agents  # noqa: E402
-
-Z90 = 1.645
-"""The normal quantile of a two-sided 90% interval, as the report's intervals."""
 
 
 @dataclass
@@ -169,19 +166,11 @@ def play(run: str, episodes: int, seed: int | None) -> dict[str, Tally]:
     return tallies
 
 
-def mean_interval(xs: list[float]) -> tuple[float, float]:
-    """The mean and the half-width of its 90% normal interval."""
-    n = len(xs)
-    if n < 2:
-        return (xs[0] if xs else math.nan), math.nan
-    m = sum(xs) / n
-    var = sum((x - m) ** 2 for x in xs) / (n - 1)
-    return m, Z90 * math.sqrt(var / n)
-
-
 def share(xs: list[float]) -> str:
-    m, h = mean_interval(xs)
-    return f"{m:.3f} ± {h:.3f}"
+    """The mean of ``xs`` ± the half-width of its 90% interval."""
+    lo, hi = interval(xs)  # (nan, nan) under two values
+    mean = sum(xs) / len(xs) if xs else float("nan")
+    return f"{mean:.3f} ± {(hi - lo) / 2:.3f}"
 
 
 def lines(run: str, tallies: dict[str, Tally]) -> list[str]:

@@ -70,8 +70,6 @@ DOOR_REST = (
     "docs/DECISIONS.md, 'What SOM's policy is fed'."
 )
 ACCURACY_CAUSES: dict[str, tuple[str, str]] = {
-    "coin-baselines-other-neither": COIN_LEFT,
-    "coin-prediction-accuracy": COIN_PREDICTABLE,
     "door": (
         STRUCTURE,
         "on Door the accuracy counts the estimates of both slots, and a switch-sitter moves "
