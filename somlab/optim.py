@@ -10,10 +10,22 @@ from typing import Any
 import torch
 from torch.optim.adam import adam
 
-from somlab.backend import make_optimizer
 from somlab.config import RunConfig
 from somlab.models.agents import Agent
 from somlab.models.pool import unstack
+
+ADAM_FLAGS = {
+    "amsgrad": False,
+    "maximize": False,
+    "foreach": None,
+    "capturable": False,
+    "differentiable": False,
+    "fused": None,
+    "decoupled_weight_decay": False,
+}
+"""The entries of a ``torch.optim.Adam`` parameter group (torch 2.13) besides the
+hyperparameters, as :func:`~somlab.backend.make_optimizer` leaves them: what
+:meth:`StackedAdam.agent_state_dict` writes."""
 
 
 class StackedAdam:
@@ -26,7 +38,7 @@ class StackedAdam:
     (``torch.optim.adam.adam(fused=True)``: one pass over the parameters instead of seven,
     the same update up to float rounding). :meth:`agent_state_dict` /
     :meth:`load_agent_state_dict` convert to and from one agent's ``torch.optim.Adam`` state
-    (the checkpoint format).
+    (the checkpoint format, :func:`~somlab.backend.make_optimizer`'s).
     """
 
     def __init__(self, size: int, config: RunConfig) -> None:
@@ -81,29 +93,48 @@ class StackedAdam:
 
     def agent_state_dict(self, index: int, agent: Agent) -> dict[str, Any]:
         """Agent ``index``'s part as the state dict of a ``torch.optim.Adam`` over
-        ``agent.parameters()`` (what :func:`make_optimizer` builds)."""
-        opt = make_optimizer(agent, self.config)
+        ``agent.parameters()`` (what :func:`make_optimizer` builds), written as that
+        optimiser's ``state_dict()`` writes it (tests/models/test_pool.py compares the two)
+        without building one: a torch optimiser imports ``torch._dynamo`` when it is made
+        (~2 s of CPU, as much as importing torch), which the pooled backend needs nowhere
+        else."""
+        state: dict[int, dict[str, torch.Tensor]] = {}
+        names = [name for name, _ in agent.named_parameters()]
         if self.steps[index]:
-            for name, p in agent.named_parameters():
+            for i, name in enumerate(names):
                 if name in self.exp_avg:
-                    opt.state[p] = {
+                    state[i] = {
                         "step": torch.tensor(float(self.steps[index])),
                         "exp_avg": unstack(self.exp_avg[name], index),
                         "exp_avg_sq": unstack(self.exp_avg_sq[name], index),
                     }
-        return opt.state_dict()
+        group = {
+            "lr": self.lr,
+            "betas": self.betas,
+            "eps": self.eps,
+            "weight_decay": self.weight_decay,
+            **ADAM_FLAGS,
+            "params": list(range(len(names))),
+        }
+        return {"state": state, "param_groups": [group]}
 
     def load_agent_state_dict(self, index: int, agent: Agent, state: dict[str, Any]) -> None:
-        """Loads a ``torch.optim.Adam`` state dict of ``agent`` into position ``index``
-        (as ``Optimizer.load_state_dict``, its hyperparameters included)."""
-        opt = make_optimizer(agent, self.config)
-        opt.load_state_dict(state)
-        group = opt.param_groups[0]
+        """Loads a ``torch.optim.Adam`` state dict of ``agent`` into position ``index``, its
+        hyperparameters included (as ``Optimizer.load_state_dict`` would, without building
+        one: :meth:`agent_state_dict`)."""
+        groups = state["param_groups"]
+        named = list(agent.named_parameters())
+        if len(groups) != 1 or len(groups[0]["params"]) != len(named):
+            raise ValueError(
+                f"an Adam state dict of {[len(g['params']) for g in groups]} parameters in "
+                f"{len(groups)} groups does not fit an agent of {len(named)} parameters"
+            )
+        group = groups[0]
         self.lr, self.betas, self.eps = group["lr"], tuple(group["betas"]), group["eps"]
         self.weight_decay = group["weight_decay"]
         steps = set()
-        for name, p in agent.named_parameters():
-            st = opt.state.get(p)
+        for position, (name, p) in zip(group["params"], named, strict=True):
+            st = state["state"].get(position)
             if not st:
                 continue
             steps.add(int(st["step"]))
@@ -112,6 +143,7 @@ class StackedAdam:
                 self.exp_avg[name] = p.new_zeros(shape)
                 self.exp_avg_sq[name] = p.new_zeros(shape)
             for stacked, x in ((self.exp_avg, st["exp_avg"]), (self.exp_avg_sq, st["exp_avg_sq"])):
+                x = x.to(device=p.device, dtype=p.dtype)
                 stacked[name][index] = x.t() if x.dim() == 2 else x
         if len(steps) > 1:
             raise ValueError(f"an agent's Adam state has several step counts: {sorted(steps)}")

@@ -450,6 +450,34 @@ def test_stacked_adam_is_torch_adam_per_agent_with_skips():
         assert torch.equal(loaded.exp_avg_sq[n], adam.exp_avg_sq[n])
 
 
+NO_DYNAMO = """
+import sys
+from somlab.config import RunConfig, apply_overrides
+from somlab.train import Trainer
+config = apply_overrides(RunConfig(game="coin", model="som", episodes=16), {
+    "train.batch_size": 8, "train.checkpoint_every": 8, "train.compile": "off",
+    "train.backend": "pooled"})
+states = []
+trainer = Trainer(config, checkpoint=states.append)
+trainer.run()
+Trainer(config).load_state_dict(states[-1])
+print("torch._dynamo" in sys.modules, len(states))
+"""
+
+
+def test_pooled_training_and_its_checkpoints_never_import_dynamo():
+    """A torch optimiser imports torch._dynamo when it is made (~2 s of CPU per process);
+    the pooled backend trains, writes and loads its Adam states without one."""
+    import subprocess
+    import sys
+
+    done = subprocess.run(
+        [sys.executable, "-c", NO_DYNAMO], capture_output=True, text=True, timeout=300
+    )
+    assert done.returncode == 0, done.stderr[-2000:]
+    assert done.stdout.split() == ["False", "2"]
+
+
 @pytest.mark.parametrize("used", [(True, True, True), (True, False, True), (False, True, False)])
 def test_heads_product_equals_one_linear_layer_per_head(used: tuple[bool, ...]):
     """``_Heads`` (all output layers in one product) gives each head's ``x @ w + b`` and
