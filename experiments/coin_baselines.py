@@ -47,10 +47,9 @@ sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 import torch  # noqa: E402
 
 from analysis.stats import interval  # noqa: E402
-from somlab.backend import make_backend  # noqa: E402
-from somlab.backend.records import InferenceSettings, StepRecord  # noqa: E402
-from somlab.evaluate import eval_config  # noqa: E402
-from somlab.factories import build_game, draw_agent_ids, make_generator, player_kind  # noqa: E402
+from somlab.backend.records import StepRecord  # noqa: E402
+from somlab.evaluate import EvaluationPlay  # noqa: E402
+from somlab.factories import player_kind  # noqa: E402
 from somlab.games.base import DOWN, LEFT, RIGHT, UP  # noqa: E402
 from somlab.games.coin import COIN_DELTAS  # noqa: E402
 from somlab.runs import played_agents  # noqa: E402
@@ -109,14 +108,9 @@ def play(run: str, episodes: int, seed: int | None) -> dict[str, Tally]:
     if config.game != "coin":
         raise SystemExit(f"{run} is a {config.game} run; this experiment reads Coin")
     seed = config.seed + 10_000 if seed is None else seed
-    played = eval_config(config, seed)
-    generator = make_generator(played)
-    game = build_game(played, generator, overlap=True, batch_size=min(config.batch_size, episodes))
-    inference = InferenceSettings.from_config(config, episodes)
-    backend = make_backend(agents, config)
+    play = EvaluationPlay(config, agents, episodes, seed)
+    game = play.game
     kinds = [a.kind for a in agents]
-    for a in agents:
-        a.eval()
     tallies: dict[str, Tally] = {}
     before: list[torch.Tensor] = []  # the collected counts before the step in play
     step = game.step
@@ -144,13 +138,7 @@ def play(run: str, episodes: int, seed: int | None) -> dict[str, Tally]:
         made = ~rec.predicted.isnan().any(-1) & rec.live
         last[:] = [torch.where(made, rec.predicted.nan_to_num(0).argmax(-1), -1)]
 
-    done = 0
-    while done < episodes:
-        ids = draw_agent_ids(played, game.batch_size, generator, game.device)
-        events.clear()
-        with torch.no_grad():
-            ro = backend.play(game, ids, generator, inference, recorder=keep)
-        n = min(game.batch_size, episodes - done)
+    for ro, n in play.batches(recorder=keep):
         for b in range(n):
             for s in (0, 1):
                 t = tallies.setdefault(player_kind(config, kinds, int(ro.agent_ids[b, s])), Tally())
@@ -162,7 +150,7 @@ def play(run: str, episodes: int, seed: int | None) -> dict[str, Tally]:
                 t = tallies[player_kind(config, kinds, int(ro.agent_ids[b, s]))]
                 for name, value in seen.items():
                     getattr(t, name).append(value)
-        done += n
+        events.clear()
     return tallies
 
 

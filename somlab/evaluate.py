@@ -44,6 +44,7 @@ import json
 import math
 import os
 from collections import defaultdict
+from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
 
@@ -53,7 +54,7 @@ import torch
 # class is defined
 import somlab.learner  # noqa: F401
 import somlab.reference  # noqa: F401
-from somlab.backend import make_backend
+from somlab.backend import Recorder, make_backend
 from somlab.backend.records import InferenceSettings, Rollout
 from somlab.config import ConfigError, RunConfig
 from somlab.factories import (
@@ -74,7 +75,7 @@ from somlab.models.agents import Agent
 def keep_states(game: TurnBasedGame) -> list[torch.Tensor]:
     """Makes ``game`` (this instance) keep, after each step, the state the mechanism traces
     read: Recipe's inventories ``picked`` ``[B, 2, 4]``, Door's positions ``pos`` ``[B, 2, 2]``
-    (Coin: nothing). Returns the list they are appended to; clear it before each batch."""
+    (Coin: nothing). Returns the list they are appended to; clear it after each batch."""
     kept: list[torch.Tensor] = []
     if game.name not in ("recipe", "door"):
         return kept
@@ -214,6 +215,53 @@ def eval_config(config: RunConfig, seed: int) -> RunConfig:
     return RunConfig.from_dict({**config.to_dict(), "seed": seed})
 
 
+class EvaluationPlay:
+    """``episodes`` of ``agents`` played as every evaluation plays them: with the
+    evaluation ``seed`` (:func:`eval_config`), in batches of ``batch_width`` (default
+    ``min(batch_size, episodes)``), on the backend ``train.backend`` names, sampling actions
+    and learning nothing. Built before anything is played, so that a caller may watch
+    ``game`` first (:func:`keep_states`); :meth:`batches` plays. :func:`evaluate`,
+    :func:`somlab.replay.record.record_episodes` and experiments/coin_baselines.py play
+    through it, so that the same seed gives them the same episodes."""
+
+    def __init__(
+        self,
+        config: RunConfig,
+        agents: list[Agent],
+        episodes: int,
+        seed: int,
+        batch_width: int | None = None,
+        estimate: str = "inferred",
+    ) -> None:
+        self.config = eval_config(config, seed)
+        self.episodes = episodes
+        self.generator = make_generator(self.config)
+        width = batch_width or min(config.batch_size, episodes)
+        self.game = build_game(self.config, self.generator, overlap=True, batch_size=width)
+        try:
+            self.inference = InferenceSettings.from_config(
+                config, episodes, policy_estimate=estimate
+            )
+        except ValueError as err:
+            raise ConfigError(f"--estimate: {err}") from None
+        self.backend = make_backend(agents, config)
+        for a in agents:
+            a.eval()
+
+    def batches(self, recorder: Recorder | None = None) -> Iterator[tuple[Rollout, int]]:
+        """Plays the episodes: each batch's rollout and how many of its episodes count (all
+        but in the last batch, which may play more than are left). ``recorder`` sees every
+        step (:meth:`~somlab.backend.Backend.play`)."""
+        game, played = self.game, 0
+        while played < self.episodes:
+            ids = draw_agent_ids(self.config, game.batch_size, self.generator, game.device)
+            with torch.no_grad():
+                ro = self.backend.play(game, ids, self.generator, self.inference, recorder=recorder)
+            n = min(game.batch_size, self.episodes - played)
+            yield ro, n
+            played += n
+
+
 def evaluate(
     config: RunConfig,
     agents: list[Agent],
@@ -222,40 +270,24 @@ def evaluate(
     progress: Any = None,
     estimate: str = "inferred",
 ) -> tuple[dict[str, float], list[dict[str, Any]]]:
-    """Plays ``episodes`` (sampling actions, no learning) on the backend ``train.backend``
-    names; returns means and the trace. ``estimate``: what SOM's policy is fed as the
-    other's goal (module docstring)."""
-    played_config = eval_config(config, seed)
-    generator = make_generator(played_config)
-    game = build_game(
-        played_config, generator, overlap=True, batch_size=min(config.batch_size, episodes)
-    )
-    try:
-        inference = InferenceSettings.from_config(config, episodes, policy_estimate=estimate)
-    except ValueError as err:
-        raise ConfigError(f"--estimate: {err}") from None
-    backend = make_backend(agents, config)
+    """Plays ``episodes`` (:class:`EvaluationPlay`); returns means and the trace.
+    ``estimate``: what SOM's policy is fed as the other's goal (module docstring)."""
+    play = EvaluationPlay(config, agents, episodes, seed, estimate=estimate)
     kinds = [a.kind for a in agents]
-    states = keep_states(game)
+    states = keep_states(play.game)
     sums: dict[str, list[float]] = defaultdict(list)
     trace: list[dict[str, Any]] = []
     played = 0
-    for a in agents:
-        a.eval()
-    with torch.no_grad():
-        while played < episodes:
-            ids = draw_agent_ids(played_config, game.batch_size, generator, game.device)
-            states.clear()
-            ro = backend.play(game, ids, generator, inference)
-            n = min(game.batch_size, episodes - played)
-            for k, v in batch_metrics(config.game, ro, kinds).items():
-                if not math.isnan(v):
-                    sums[k].append(v)
-            rows = episode_trace(config, ro, kinds, played, states)
-            trace.extend(r for r in rows if r["episode"] < episodes)
-            played += n
-            if progress is not None:
-                progress.update(n)
+    for ro, n in play.batches():
+        for k, v in batch_metrics(config.game, ro, kinds).items():
+            if not math.isnan(v):
+                sums[k].append(v)
+        rows = episode_trace(config, ro, kinds, played, states)
+        trace.extend(r for r in rows if r["episode"] < episodes)
+        states.clear()
+        played += n
+        if progress is not None:
+            progress.update(n)
     metrics = {"eval/" + k.removeprefix("train/"): sum(v) / len(v) for k, v in sums.items()}
     t_infs = [r["t_inf"] for r in trace if r.get("inferred")]
     if t_infs:

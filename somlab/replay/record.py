@@ -21,11 +21,10 @@ from typing import Any
 import numpy as np
 import torch
 
-from somlab.backend import make_backend
-from somlab.backend.records import InferenceSettings, StepRecord
+from somlab.backend.records import StepRecord
 from somlab.config import RunConfig
-from somlab.evaluate import eval_config
-from somlab.factories import build_game, draw_agent_ids, make_generator, player_kind
+from somlab.evaluate import EvaluationPlay
+from somlab.factories import player_kind
 from somlab.games.coin import coin_reward
 from somlab.metrics import inference_outcome
 from somlab.models.agents import Agent
@@ -123,31 +122,22 @@ def record_episodes(
     batches of ``batch_width``, default ``min(batch_size, episodes)``; no learning) and
     records every step of each. ``batch_width`` lets ``somlab eval --replays`` replay the
     first episodes of a longer evaluation exactly."""
-    played_config = eval_config(config, seed)
-    generator = make_generator(played_config)
-    width = batch_width or min(config.batch_size, episodes)
-    game = build_game(played_config, generator, overlap=True, batch_size=width)
-    inference = InferenceSettings.from_config(config, episodes)
-    backend = make_backend(agents, config)
+    play = EvaluationPlay(config, agents, episodes, seed, batch_width)
     kinds = [a.kind for a in agents]
-    for a in agents:
-        a.eval()
     recorded: list[Episode] = []
-    while len(recorded) < episodes:
-        ids = draw_agent_ids(played_config, game.batch_size, generator, game.device)
-        records: list[tuple[StepRecord, dict[str, torch.Tensor]]] = []
-
-        with torch.no_grad():
-            ro = backend.play(game, ids, generator, inference, recorder=_Recorder(records).keep)
+    records: list[tuple[StepRecord, dict[str, torch.Tensor]]] = []
+    for ro, n in play.batches(recorder=_Recorder(records).keep):
         t_inf = {}
         # the same in every row
-        slot_kinds = [player_kind(config, kinds, int(ids[0, s])) for s in (0, 1)]
+        slot_kinds = [player_kind(config, kinds, int(ro.agent_ids[0, s])) for s in (0, 1)]
         for s in (0, 1):
             if slot_kinds[s] == "som":
                 t_inf[s] = inference_outcome(ro, s)[2]
-        n = min(game.batch_size, episodes - len(recorded))
         for b in range(n):
-            recorded.append(_episode(config, game, ro, records, b, len(recorded), kinds, t_inf))
+            recorded.append(
+                _episode(config, play.game, ro, records, b, len(recorded), kinds, t_inf)
+            )
+        records.clear()
     return recorded
 
 
