@@ -54,8 +54,10 @@ format: $(STAMP)
 	$(BIN)/ruff format somlab tests studies analysis benchmarks experiments tools
 	$(BIN)/ruff check --fix somlab tests studies analysis benchmarks experiments tools
 
+# --no-loadscope-reorder: the groups in the order tests/conftest.py gives them, longest first
+# (xdist's own order is by number of tests, which put the PostgreSQL group last)
 test: lint
-	$(BIN)/python -m pytest -n $(TEST_WORKERS) --dist loadgroup
+	$(BIN)/python -m pytest -n $(TEST_WORKERS) --dist loadgroup --no-loadscope-reorder
 
 # MLflow 3 opens in its GenAI view: workflowType=machine_learning shows the training runs.
 # A busy machine answers uvicorn's 5 s health check late: allow it 120 s.
