@@ -72,12 +72,10 @@ def report(tests: list[Test], top: int) -> list[str]:
     out.append("")
     out.append(f"{'file':<46} {'tests':>5} {'wall s':>7} {'CPU s':>7} {'children':>8} {'share':>6}")
     for name, mine in sorted(files.items(), key=lambda kv: -sum(t.wall for t in kv[1])):
-        wall, own = sum(t.wall for t in mine), sum(t.cpu for t in mine)
+        wall, used = sum(t.wall for t in mine), sum(t.cpu for t in mine)
         children = sum(t.children for t in mine)
-        share = own / cpu
-        out.append(
-            f"{name:<46} {len(mine):>5} {wall:>7.1f} {own:>7.1f} {children:>8.1f} {share:>6.1%}"
-        )
+        share = f"{used / cpu:>6.1%}" if cpu else f"{'-':>6}"
+        out.append(f"{name:<46} {len(mine):>5} {wall:>7.1f} {used:>7.1f} {children:>8.1f} {share}")
     out.append("")
     out.append(f"the {top} longest tests (wall s; CPU s = own + children)")
     for t in sorted(tests, key=lambda t: -t.wall)[:top]:

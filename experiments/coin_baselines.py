@@ -108,8 +108,8 @@ def play(run: str, episodes: int, seed: int | None) -> dict[str, Tally]:
     if config.game != "coin":
         raise SystemExit(f"{run} is a {config.game} run; this experiment reads Coin")
     seed = config.seed + 10_000 if seed is None else seed
-    play = EvaluationPlay(config, agents, episodes, seed)
-    game = play.game
+    episodes_played = EvaluationPlay(config, agents, episodes, seed)
+    game = episodes_played.game
     kinds = [a.kind for a in agents]
     tallies: dict[str, Tally] = {}
     before: list[torch.Tensor] = []  # the collected counts before the step in play
@@ -138,7 +138,7 @@ def play(run: str, episodes: int, seed: int | None) -> dict[str, Tally]:
         made = ~rec.predicted.isnan().any(-1) & rec.live
         last[:] = [torch.where(made, rec.predicted.nan_to_num(0).argmax(-1), -1)]
 
-    for ro, n in play.batches(recorder=keep):
+    for ro, n in episodes_played.batches(recorder=keep):
         for b in range(n):
             for s in (0, 1):
                 t = tallies.setdefault(player_kind(config, kinds, int(ro.agent_ids[b, s])), Tally())

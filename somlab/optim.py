@@ -93,11 +93,12 @@ class StackedAdam:
 
     def agent_state_dict(self, index: int, agent: Agent) -> dict[str, Any]:
         """Agent ``index``'s part as the state dict of a ``torch.optim.Adam`` over
-        ``agent.parameters()`` (what :func:`make_optimizer` builds), written as that
+        ``agent.parameters()`` (what :func:`~somlab.backend.make_optimizer` builds), written as that
         optimiser's ``state_dict()`` writes it (tests/models/test_pool.py compares the two)
         without building one: a torch optimiser imports ``torch._dynamo`` when it is made
         (~2 s of CPU, as much as importing torch), which the pooled backend needs nowhere
-        else."""
+        else. Its hyperparameters are the ones this optimiser holds: the config's, or those of
+        the state last loaded (a resumed run keeps its config, so the same)."""
         state: dict[int, dict[str, torch.Tensor]] = {}
         names = [name for name, _ in agent.named_parameters()]
         if self.steps[index]:

@@ -64,9 +64,12 @@ def pytest_collection_modifyitems(items: list[pytest.Item]) -> None:
 
 
 CPU_LOG = os.environ.get("SOMLAB_TEST_CPU_LOG", "")
+CPU_LOG = os.path.abspath(CPU_LOG) if CPU_LOG else ""  # tests change the working folder
 """A file to which each test appends a line: its node id, wall-clock seconds, the CPU seconds
 of the test process and of the child processes it waited for (setup and teardown included),
-the test process (xdist's worker id) and the time it ended. Empty: nothing is logged. CPU
+the test process (xdist's worker id) and the time it ended. Empty: nothing is logged.
+Children count once they have ended and been waited for: a module's server at its last
+test, processes a test kills without waiting for never (a lower bound, then). CPU
 seconds read where the time goes on a busy machine, where wall-clock durations do not;
 ``benchmarks/suite_time.py`` sums them by file and says how long each test process worked."""
 

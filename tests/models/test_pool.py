@@ -437,6 +437,7 @@ def test_stacked_adam_is_torch_adam_per_agent_with_skips():
     for i, opt in enumerate(opts):
         ours, theirs = adam.agent_state_dict(i, agents[i]), opt.state_dict()
         assert ours["param_groups"] == [dict(theirs["param_groups"][0], fused=None)]
+        assert set(ours["state"]) == set(theirs["state"])
         for j, st in theirs["state"].items():
             assert ours["state"][j]["step"] == st["step"]
             assert torch.equal(ours["state"][j]["exp_avg"], st["exp_avg"])
