@@ -48,7 +48,7 @@ import torch  # noqa: E402
 
 from analysis.stats import interval  # noqa: E402
 from somlab.backend.records import StepRecord  # noqa: E402
-from somlab.evaluate import EvaluationPlay  # noqa: E402
+from somlab.evaluate import EvaluationPlay, eval_seed  # noqa: E402
 from somlab.factories import player_kind  # noqa: E402
 from somlab.games.base import DOWN, LEFT, RIGHT, UP  # noqa: E402
 from somlab.games.coin import COIN_DELTAS  # noqa: E402
@@ -107,7 +107,7 @@ def play(run: str, episodes: int, seed: int | None) -> dict[str, Tally]:
     config, agents = loaded.config, loaded.agents
     if config.game != "coin":
         raise SystemExit(f"{run} is a {config.game} run; this experiment reads Coin")
-    seed = config.seed + 10_000 if seed is None else seed
+    seed = eval_seed(config, seed)
     episodes_played = EvaluationPlay(config, agents, episodes, seed)
     game = episodes_played.game
     kinds = [a.kind for a in agents]

@@ -23,7 +23,7 @@ from pathlib import Path
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
 from somlab.config import POLICY_ESTIMATES  # noqa: E402
-from somlab.evaluate import evaluate  # noqa: E402
+from somlab.evaluate import eval_seed, evaluate  # noqa: E402
 from somlab.runs import played_agents  # noqa: E402
 
 SCORE = {"coin": "eval/reward", "recipe": "eval/recipe/win", "door": "eval/door/success"}
@@ -47,7 +47,7 @@ def ablation(run: str, episodes: int, seed: int | None, modes: list[str]) -> lis
     config, agents = loaded.config, loaded.agents
     if not any(a.kind == "som" for a in agents):
         raise SystemExit(f"{run} has no SOM agent ({', '.join(a.kind for a in agents)})")
-    seed = config.seed + 10_000 if seed is None else seed
+    seed = eval_seed(config, seed)
     key = SCORE[config.game]
     lines = [
         f"{config.run_name} ({config.game}), {episodes} episodes, seed {seed}",

@@ -208,6 +208,16 @@ def policy_inputs(ro: Rollout, b: int, s: int) -> list[int]:
     return [int(g) if ok else -1 for g, ok in zip(fed.argmax(-1), one_hot, strict=True)]
 
 
+EVAL_SEED_OFFSET = 10_000
+"""An evaluation's default seed is its run's seed plus this: episodes the run never trained on."""
+
+
+def eval_seed(config: RunConfig, seed: int | None = None) -> int:
+    """``seed``, or by default the run's seed + :data:`EVAL_SEED_OFFSET` (``somlab eval``,
+    ``somlab replay`` and the experiments that play a run)."""
+    return config.seed + EVAL_SEED_OFFSET if seed is None else seed
+
+
 def eval_config(config: RunConfig, seed: int) -> RunConfig:
     """``config`` with the evaluation seed; ConfigError for a seed no generator takes."""
     if not 0 <= seed < 2**64:

@@ -228,11 +228,11 @@ def eval_run(
     :class:`~somlab.stop.Stopped` says so (an evaluation has no checkpoint)."""
     import mlflow
 
-    from somlab.evaluate import eval_config, evaluate
+    from somlab.evaluate import eval_config, eval_seed, evaluate
 
     loaded = tracking.load_run(source_run_id)
     config = on_backend(loaded.config, backend)
-    seed = config.seed + 10_000 if seed is None else seed
+    seed = eval_seed(config, seed)
     eval_config(config, seed)  # checked before the run exists
     tags = {"somlab.source_run": source_run_id, **(extra_tags or {})}
     tracking.end_stale_runs(  # an earlier evaluation of it whose process was killed

@@ -123,14 +123,14 @@ def _eval_without_store(args: argparse.Namespace) -> int:
     ``$SOMLAB_HOME/evals/<name>/``). An ablation is kept out of the store so that the figures
     and the report, which read every eval run of a SOM run, never mix it in."""
     from somlab import tracking
-    from somlab.evaluate import eval_config, evaluate, write_eval
+    from somlab.evaluate import eval_config, eval_seed, evaluate, write_eval
     from somlab.runs import played_agents
 
     if args.replays and args.estimate != "inferred":
         fail("--replays draw the paper's input (--estimate inferred); drop one of the two")
     try:
         loaded = _on_backend(played_agents(args.run_id), args.backend)
-        seed = loaded.config.seed + 10_000 if args.seed is None else args.seed
+        seed = eval_seed(loaded.config, args.seed)
         eval_config(loaded.config, seed)
     except (tracking.RunNotFound, tracking.StoreError, ConfigError) as err:
         fail(str(err))

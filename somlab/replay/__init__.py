@@ -14,6 +14,7 @@ import tempfile
 from pathlib import Path
 
 from somlab import tracking
+from somlab.evaluate import eval_seed
 from somlab.replay.files import FORMATS, write_episode
 from somlab.replay.record import record_episodes
 
@@ -42,7 +43,7 @@ def write_replays(
     Everything is drawn in a temporary folder first, so a failure leaves ``out`` as it was.
     Returns the folder and the files."""
     config = loaded.config
-    seed = config.seed + 10_000 if seed is None else seed
+    seed = eval_seed(config, seed)
     log_to = log_to or loaded.run_id
     out = Path(out) if out is not None else default_folder(log_to)
     recorded = record_episodes(config, loaded.agents, episodes, seed, batch_width)
