@@ -71,7 +71,7 @@ from analysis.claims.verdicts import MIN_SEEDS, STILL_MOVING, Movement
 from analysis.plotting import GAME_TITLE, DrawResult, result_missing, result_paths
 from analysis.runs import GAMES, MODELS, SCORE_KEY, snapshot
 from analysis.source import current_source
-from analysis.stats import CONFIDENCE, FINAL_FRACTION, Final
+from analysis.stats import CONFIDENCE, FINAL_FRACTION, SLOPE_POINTS, SLOPE_REACH, Final
 from somlab.config import NINF_STEPS
 
 # ----------------------------------------------------------------------------- writing
@@ -122,12 +122,14 @@ def _interval(value: Final | Derived, unit: str) -> str:
 
 def _change(mv: Movement) -> str:
     """A quantity's change over its runs' last 20%, relative to its final value, as
-    REPORT.md shows it: the mean over seeds and its interval, or "n/a"."""
+    REPORT.md shows it: the mean over seeds and its interval, or "n/a"; "moving" where it
+    still moves, "moving away from the flip" where that cannot change the verdict."""
     if not math.isfinite(mv.mean):
         return "n/a (too few points)"
     lo, hi = mv.interval
     span = f" [{100 * lo:+.1f}, {100 * hi:+.1f}]" if math.isfinite(lo) else " (1 seed)"
-    return f"{100 * mv.mean:+.1f}%{span}" + (" moving" if mv.moving else "")
+    state = " moving away from the flip" if mv.away else " moving" if mv.moving else ""
+    return f"{100 * mv.mean:+.1f}%{span}{state}"
 
 
 def _value_rows(c: Claim) -> list[str]:
@@ -168,11 +170,13 @@ def _value_rows(c: Claim) -> list[str]:
 
 def _moving_text(c: Claim) -> str:
     """The summary's movement cell: the quantities still moving, with their change over the
-    last 20% of training, else the largest change among the deciding ones."""
+    last 20% of training (those that keep the claim open where some do), else the largest
+    change among the deciding ones."""
     movement = c.movement()
     if not movement:
         return "—"
-    moving = {k: mv for k, mv in movement.items() if mv.moving}
+    moving = {k: mv for k, mv in movement.items() if mv.unsettles}
+    moving = moving or {k: mv for k, mv in movement.items() if mv.moving}
     if moving:
         return "; ".join(f"{k} {_change(mv)}" for k, mv in moving.items())
     finite = {k: mv for k, mv in movement.items() if math.isfinite(mv.mean)}
@@ -503,9 +507,13 @@ def write_report(
         f"within {COINCIDE:.0%} of the training episodes.",
         "- Verdicts, in this order: 'no data' if no check could be made; 'not reached at N "
         "episodes' if a curve that decides the claim still moves: its fitted change over the "
-        f"last 20% of its training, relative to its final value, is beyond {STILL_MOVING:.0%} "
-        f"as the mean over seeds, with a {CONFIDENCE:.0%} t interval over seeds that leaves "
-        "out 0 (on one seed, the change alone; a curve too short to fit counts as moving); "
+        f"last 20% of its training (at least its last {SLOPE_POINTS} logged points, within "
+        f"its last {SLOPE_REACH:.0%}), relative to its final value, is beyond "
+        f"{STILL_MOVING:.0%} as the mean over seeds, with a {CONFIDENCE:.0%} t interval over "
+        "seeds that leaves out 0 (on one seed, the change alone; a curve too short to fit "
+        "counts as moving), unless continuing that change would take each check it decides "
+        "further from flipping ('moving away from the flip'; judged on claims whose every "
+        "check states its bounds); "
         "the verdict says how the checks fare so far; 'not evidence' if every deciding "
         f"quantity rests on fewer than {MIN_SEEDS} seeds, or if a comparison's "
         f"{CONFIDENCE:.0%} interval over seeds holds its threshold, or a range's interval an "
@@ -559,6 +567,8 @@ def write_report(
             "level_fraction": LEVEL_FRACTION,
             "coincide": COINCIDE,
             "still_moving": STILL_MOVING,
+            "slope_points": SLOPE_POINTS,
+            "slope_reach": SLOPE_REACH,
             "confidence": CONFIDENCE,
             "min_seeds": MIN_SEEDS,
             "paper_budget": PAPER_BUDGET,

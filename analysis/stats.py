@@ -33,6 +33,13 @@ FINAL_FRACTION = 0.1
 MAX_GRID_POINTS = 400
 SLOPE_FRACTION = 0.2
 """The share of a run's training episodes at its end over which :func:`end_slope` fits."""
+SLOPE_POINTS = 3
+"""The fewest points :func:`end_slope` fits a line to. Where the last :data:`SLOPE_FRACTION`
+holds fewer (a run logged every 10,240 episodes for 50,176 has 2 there), it fits the last
+this many points instead, if they lie in the second half of the run (:data:`SLOPE_REACH`)."""
+SLOPE_REACH = 0.5
+"""The earliest share of a run's episodes that :func:`end_slope`'s widened window may reach
+back to: the fit stays on the end of training, never the whole curve."""
 SLOPE_PER = 100_000
 """Slopes are per this many episodes."""
 CONFIDENCE = 0.90
@@ -69,12 +76,17 @@ def final_value(values: Sequence[float] | np.ndarray) -> float:
 def end_slope(curve: RunCurve, fraction: float = SLOPE_FRACTION) -> float:
     """The least-squares slope of ``curve`` over the last ``fraction`` of its episodes (the
     points logged at episode counts of at least ``(1 - fraction) * last``), per
-    :data:`SLOPE_PER` episodes: how fast the run still moved when it stopped. NaN with
-    fewer than 3 such points."""
-    start = (1 - fraction) * curve.steps[-1]
-    keep = curve.steps >= start
-    if keep.sum() < 3:
-        return math.nan
+    :data:`SLOPE_PER` episodes: how fast the run still moved when it stopped. Where that
+    span holds fewer than :data:`SLOPE_POINTS` points, over the last :data:`SLOPE_POINTS`
+    points if they lie in the last :data:`SLOPE_REACH` of the episodes; else NaN."""
+    last = curve.steps[-1]
+    keep = curve.steps >= (1 - fraction) * last
+    if keep.sum() < SLOPE_POINTS:
+        if curve.steps.size < SLOPE_POINTS:
+            return math.nan
+        if curve.steps[-SLOPE_POINTS] < (1 - SLOPE_REACH) * last:
+            return math.nan
+        keep = np.arange(curve.steps.size) >= curve.steps.size - SLOPE_POINTS
     x = curve.steps[keep].astype(float)
     return float(np.polyfit(x, curve.values[keep].astype(float), 1)[0] * SLOPE_PER)
 

@@ -102,6 +102,19 @@ class Derived:
     """Extra numbers for report.json (counts of evaluation episodes, run ids, ...)."""
     note: str = ""
     """Shown beside the value in REPORT.md."""
+    fn: Callable[..., float] | None = None
+    inputs: tuple[Final, ...] = ()
+    """What :func:`derive` computed it with (``fn`` of the ``inputs``): how it would move with
+    them (:meth:`moved`). Empty for a quantity computed otherwise."""
+
+    def moved(self, which: Final, by: float) -> float:
+        """:attr:`value` if ``which``'s mean moved by ``by``: ``fn`` of the inputs' means,
+        before and after, added to :attr:`value` (``which`` not among the inputs: the value)."""
+        if self.fn is None or not any(x is which for x in self.inputs):
+            return self.value
+        before = self.fn(*(x.mean for x in self.inputs))
+        after = self.fn(*(x.mean + by if x is which else x.mean for x in self.inputs))
+        return self.value + after - before
 
     @property
     def mean(self) -> float:
@@ -159,7 +172,7 @@ def derive(fn: Callable[..., float], *inputs: Final) -> Derived:
     # the seeds its interval is over: the paired ones where there are, else every input's
     seeds = sorted(per_seed) if per_seed else sorted(set().union(*(x.seeds for x in inputs)))
     episodes = [e for x in inputs for e in x.episodes]
-    return Derived(value, seeds, episodes, per_seed)
+    return Derived(value, seeds, episodes, per_seed, fn=fn, inputs=inputs)
 
 
 def rel_diff(a: float, b: float) -> float:
@@ -173,6 +186,11 @@ def rel_margin(a: float, b: float) -> float:
     :func:`rel_diff`, comparable across games whatever their units."""
     scale = max(abs(a), abs(b))
     return (a - b) / scale if scale else 0.0
+
+
+def minus(a: float, b: float) -> float:
+    """a − b: the number of a check "a >= b" (its :class:`Bounds` from 0)."""
+    return a - b
 
 
 def gain(lo: float, hi: float) -> float:
@@ -198,6 +216,50 @@ FINAL_TEXT = (
 
 
 @dataclass
+class Bounds:
+    """Where a check's quantity must lie for it to hold: ``of`` the means of ``values``
+    between ``lo`` and ``hi`` (an infinite end: no bound that side; the check itself says
+    whether an end counts). The claim reads it to tell a still-moving curve that could flip
+    the check from one moving away from every flip (:meth:`Claim.movement`)."""
+
+    values: tuple[Final | Derived, ...]
+    of: Callable[..., float]
+    lo: float = -math.inf
+    hi: float = math.inf
+
+    def uses(self, which: Final) -> bool:
+        """Whether ``which`` is one of the values, or an input of one."""
+        return any(
+            v is which or (isinstance(v, Derived) and any(x is which for x in v.inputs))
+            for v in self.values
+        )
+
+    def number(self, which: Final | None = None, by: float = 0.0) -> float:
+        """``of`` the values' means, with ``which``'s mean moved by ``by``."""
+        means = [
+            v.moved(which, by) if isinstance(v, Derived) else v.mean + (by if v is which else 0.0)
+            for v in self.values
+        ]
+        return self.of(*means)
+
+    def toward_flip(self, holds: bool, which: Final, by: float) -> bool:
+        """Whether moving ``which`` by ``by`` brings the number toward an end that would
+        flip the check: a check that holds, toward a finite end; one that fails, back toward
+        the range."""
+        now, step = self.number(), self.number(which, by) - self.number()
+        if not (math.isfinite(now) and math.isfinite(step)) or step == 0:
+            return not math.isfinite(step)
+        if holds:
+            return math.isfinite(self.lo) if step < 0 else math.isfinite(self.hi)
+        below = not math.isfinite(self.hi) or (math.isfinite(self.lo) and now <= self.lo)
+        return step > 0 if below else step < 0
+
+
+def _same(x: float) -> float:
+    return x
+
+
+@dataclass
 class Claim:
     id: str
     claim: str
@@ -220,6 +282,10 @@ class Claim:
     thin: set[str] = field(default_factory=set)
     """Checks whose quantity rests on fewer than two seeds (no interval): they cannot decide
     a claim that other seeds' checks leave open."""
+    bounds: dict[str, Bounds] = field(default_factory=dict)
+    """Each check's :class:`Bounds`, where it was made by :meth:`check` (:meth:`compare` and
+    :meth:`within` too): a claim whose checks all have them can tell a curve moving away from
+    every flip (:meth:`movement`)."""
     missing: list[str] = field(default_factory=list)
     notes: list[str] = field(default_factory=list)
     """Lines under the claim (what the ablation says about it)."""
@@ -246,11 +312,28 @@ class Claim:
         self.paper[name] = paper
         self.units[name] = unit
 
+    def check(
+        self,
+        check: str,
+        holds: bool,
+        values: tuple[Final | Derived, ...],
+        of: Callable[..., float] = _same,
+        lo: float = -math.inf,
+        hi: float = math.inf,
+    ) -> None:
+        """Records ``check``'s outcome ``holds``, made on ``of`` the means of ``values`` lying
+        between ``lo`` and ``hi`` (its :class:`Bounds`)."""
+        self.checks[check] = bool(holds)
+        self.bounds[check] = Bounds(tuple(values), of, lo, hi)
+
     def compare(self, check: str, value: Derived, threshold: float, above: bool = True) -> None:
         """Checks ``value >= threshold`` (``above``) or ``value < threshold`` on its mean; where
         its t interval over seeds (:attr:`Derived.interval`) holds the threshold, the seeds
         do not decide it either way and the check is also :attr:`unsettled`."""
-        self.checks[check] = value.value >= threshold if above else value.value < threshold
+        if above:
+            self.check(check, value.value >= threshold, (value,), lo=threshold)
+        else:
+            self.check(check, value.value < threshold, (value,), hi=threshold)
         self._settle(check, value, (threshold,))
 
     def within(self, check: str, value: Final | Derived, lo: float, hi: float) -> None:
@@ -258,8 +341,9 @@ class Claim:
         :data:`RANGE_SLACK` (:func:`in_range`); where its t interval over seeds holds an end of
         that widened range, the seeds do not decide it either way and the check is also
         :attr:`unsettled`, as in :meth:`compare`."""
-        self.checks[check] = in_range(value.mean, lo, hi)
-        self._settle(check, value, (lo - RANGE_SLACK, hi + RANGE_SLACK))
+        widened = (lo - RANGE_SLACK, hi + RANGE_SLACK)
+        self.check(check, in_range(value.mean, lo, hi), (value,), lo=widened[0], hi=widened[1])
+        self._settle(check, value, widened)
 
     def _settle(self, check: str, value: Final | Derived, thresholds: tuple[float, ...]) -> None:
         """Marks ``check`` :attr:`thin` where ``value`` has no interval over seeds, else
@@ -282,8 +366,20 @@ class Claim:
         return {**out, **self.deciding}
 
     def movement(self) -> dict[str, Movement]:
-        """Each deciding quantity's change over the last 20% of its training, over seeds."""
-        return {k: Movement.of(v) for k, v in self.curves_deciding().items()}
+        """Each deciding quantity's change over the last 20% of its training, over seeds;
+        one still moving is :attr:`~Movement.away` where every check has its :attr:`bounds`,
+        some check uses the quantity, and continuing its change (the mean over seeds of its
+        change over the last 20%) brings none of the checks using it toward a flip."""
+        out = {}
+        for name, value in self.curves_deciding().items():
+            mv = out[name] = Movement.of(value)
+            if mv.moving and set(self.checks) <= set(self.bounds):
+                using = [k for k, b in self.bounds.items() if b.uses(value)]
+                by = _absolute_change(value)
+                mv.away = bool(using) and not any(
+                    self.bounds[k].toward_flip(self.checks[k], value, by) for k in using
+                )
+        return out
 
     @property
     def budget(self) -> int:
@@ -291,7 +387,7 @@ class Claim:
         deciding quantity reached, else that any deciding run reached (0 when none)."""
         deciding = self.curves_deciding()
         movement = self.movement()
-        moving = [deciding[k] for k, mv in movement.items() if mv.moving]
+        moving = [deciding[k] for k, mv in movement.items() if mv.unsettles]
         steps = [e for v in moving or deciding.values() for e in v.episodes]
         steps = steps or [e for v in self.values.values() for e in v.episodes]
         return min(steps, default=0)
@@ -302,7 +398,7 @@ class Claim:
         100,352"."""
         deciding = self.curves_deciding()
         movement = self.movement()
-        moving = {k: v for k, v in deciding.items() if movement[k].moving} or deciding
+        moving = {k: v for k, v in deciding.items() if movement[k].unsettles} or deciding
         per_game: dict[str, int] = {}
         for name, value in moving.items():
             game = name.split("/")[0] if name.split("/")[0] in GAMES else ""
@@ -361,6 +457,17 @@ class Claim:
         if self.table:
             out["ablation_table"] = _jsonable(self.table)
         return out
+
+
+def _absolute_change(value: Final) -> float:
+    """The mean over seeds of each run's change over its last 20%, in the quantity's own
+    units (:func:`~analysis.stats.end_change` times the run's final value's magnitude)."""
+    changes = [
+        ch * abs(c.final)
+        for ch, c in zip(value.end_changes(), value.curves, strict=True)
+        if math.isfinite(ch)
+    ]
+    return float(np.mean(changes)) if changes else math.nan
 
 
 def main_steps() -> str:

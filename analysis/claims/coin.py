@@ -22,6 +22,7 @@ from analysis.claims.base import (
     Measurements,
     derive,
     finals_of,
+    minus,
     rel_diff,
     rel_margin,
     som_beats_baselines,
@@ -62,7 +63,13 @@ def coin_claims(m: Measurements) -> list[Claim]:
     if "tog" in reward:
         for k in ("som", *BASELINES):
             if k in reward:
-                c.checks[f"TOG >= {LABEL[k]}"] = reward["tog"].mean >= reward[k].mean
+                c.check(
+                    f"TOG >= {LABEL[k]}",
+                    reward["tog"].mean >= reward[k].mean,
+                    (reward["tog"], reward[k]),
+                    minus,
+                    lo=0.0,
+                )
     claims.append(c)
 
     counts: dict[str, dict[str, Final]] = {}
@@ -88,7 +95,13 @@ def coin_claims(m: Measurements) -> list[Claim]:
     t = _add_counts(c, "tog", counts["tog"], count_missing["tog"], paper)
     if t is not None:
         _about_as_many(c, "tog", t, ("other", "self"), "0 (“just as many”)", "Other ≈ Self")
-        c.checks["few Neither"] = t["neither"].mean <= FEW * t["self"].mean
+        c.check(
+            "few Neither",
+            t["neither"].mean <= FEW * t["self"].mean,
+            (t["neither"], t["self"]),
+            lambda neither, own: neither - FEW * own,
+            hi=0.0,
+        )
     claims.append(c)
 
     c = Claim(

@@ -11,6 +11,7 @@ from analysis.claims.base import (
     Measurements,
     derive,
     finals_of,
+    minus,
     rel_margin,
     som_beats_baselines,
 )
@@ -73,11 +74,20 @@ def _door_margin_claim(m: Measurements) -> Claim:
             continue
         for game in ("coin", "recipe"):
             if b in margins[game]:
-                d.checks[f"margin over {LABEL[b]}: Door < {GAME_TITLE[game]}"] = (
-                    door.value < margins[game][b].value
+                d.check(
+                    f"margin over {LABEL[b]}: Door < {GAME_TITLE[game]}",
+                    door.value < margins[game][b].value,
+                    (door, margins[game][b]),
+                    minus,
+                    hi=0.0,
                 )
     if "spp" in margins["door"]:
-        d.checks["Door: SOM beats SPP only slightly"] = (
-            0 < margins["door"]["spp"].value < ABOUT_EQUAL
+        slight = margins["door"]["spp"]
+        d.check(
+            "Door: SOM beats SPP only slightly",
+            0 < slight.value < ABOUT_EQUAL,
+            (slight,),
+            lo=0.0,
+            hi=ABOUT_EQUAL,
         )
     return d

@@ -17,6 +17,7 @@ from analysis.claims.base import (
     Claim,
     Derived,
     Measurements,
+    minus,
 )
 from analysis.runs import (
     GAMES,
@@ -158,7 +159,7 @@ def _spread_claim(curves: dict[str, list[RunCurve]], missing: list[str]) -> Clai
     if door is not None:
         for name, s in spread.items():
             if not name.startswith("door/"):
-                c.checks[f"Door > {name}"] = door.value > s.value
+                c.check(f"Door > {name}", door.value > s.value, (door, s), minus, lo=0.0)
     return c
 
 
@@ -210,7 +211,9 @@ def _trace_claims(m: Measurements) -> list[Claim]:
     for game in ("coin", "recipe"):
         if game in within:
             c.add(f"{game}/within_5", within[game], "80%", "%")
-            c.checks[f"{game} within 5 steps"] = within[game].value >= WITHIN_5_TARGET - RANGE_SLACK
+            least = WITHIN_5_TARGET - RANGE_SLACK
+            share = within[game]
+            c.check(f"{game} within 5 steps", share.value >= least, (share,), lo=least)
     d = Claim(
         "inference-door-slower",
         "Door needs more steps to infer the other's goal than Coin and Recipe.",
@@ -224,5 +227,11 @@ def _trace_claims(m: Measurements) -> list[Claim]:
     if "door" in within:
         for game in ("coin", "recipe"):
             if game in within:
-                d.checks[f"door slower than {game}"] = within["door"].value < within[game].value
+                d.check(
+                    f"door slower than {game}",
+                    within["door"].value < within[game].value,
+                    (within["door"], within[game]),
+                    minus,
+                    hi=0.0,
+                )
     return [f, c, d]

@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from collections.abc import Callable
+import math
 
 from analysis.claims.base import (
     BASELINES,
@@ -68,7 +68,7 @@ def recipe_claims(m: Measurements) -> list[Claim]:
         m,
         ("nom", "spp"),
         ("recipe-spp-ties-nom", "Recipe: SPP ties NOM.", "§4.3: “SPP ties against NOM”."),
-        (f"|SPP − NOM| <= {TIE:.0%}", "|SPP − NOM| <= tie", lambda diff: abs(diff) <= TIE),
+        (f"|SPP − NOM| <= {TIE:.0%}", "|SPP − NOM| <= tie", (-TIE, TIE)),
         ("= SPP", "= NOM", "0 (a tie)"),
     )
     beats = _difference_claim(
@@ -82,7 +82,7 @@ def recipe_claims(m: Measurements) -> list[Claim]:
         (
             f"TOG − SOM >= {CLEAR_MARGIN:.0%}",
             "TOG − SOM >= clear margin",
-            lambda diff: diff >= CLEAR_MARGIN,
+            (CLEAR_MARGIN, math.inf),
         ),
         ("< TOG", "> SOM", "“a large margin”"),
     )
@@ -111,16 +111,17 @@ def _difference_claim(
     m: Measurements,
     pair: tuple[str, str],
     claim: tuple[str, str, str],
-    check: tuple[str, str, Callable[[float], bool]],
+    check: tuple[str, str, tuple[float, float]],
     paper: tuple[str, str, str],
 ) -> Claim:
     """Recipe: a claim on pairing a–b (``pair``) checked on b's final win fraction minus a's.
     ``claim``: its id, the paper's statement and quote; ``check``: the bound as the
-    measurement states it, the check's name and the test of the difference; ``paper``: the
+    measurement states it, the check's name and the range the difference must lie in (ends
+    included); ``paper``: the
     paper's words on a's and b's win fraction and on the difference."""
     a, b = pair
     claim_id, statement, quote = claim
-    bound, check_name, holds = check
+    bound, check_name, (lo, hi) = check
     first, second, miss = m.pair(a, b)
     c = Claim(
         claim_id,
@@ -134,7 +135,7 @@ def _difference_claim(
         c.add(f"{a}-vs-{b}/{b}", second, paper[1], "%")
         diff = derive(lambda x, y: y - x, first, second)
         c.add("difference", diff, paper[2], "%")
-        c.checks[check_name] = holds(diff.value)
+        c.check(check_name, lo <= diff.value <= hi, (diff,), lo=lo, hi=hi)
     return c
 
 
@@ -168,5 +169,6 @@ def _pretrain_claim(m: Measurements) -> Claim:
             c.missing.append(missing_metric("recipe", f"pair {model}-vs-{model}", a))
             continue
         c.add(f"{model}-vs-{model}/pre-training crafting", found, "∼90%", "%")
-        c.checks[f"{LABEL[model]} ≥ {0.90 - RANGE_SLACK:.0%}"] = found.mean >= 0.90 - RANGE_SLACK
+        least = 0.90 - RANGE_SLACK
+        c.check(f"{LABEL[model]} ≥ {least:.0%}", found.mean >= least, (found,), lo=least)
     return c

@@ -17,8 +17,9 @@ STILL_MOVING = 0.05
 """A curve that decides a claim "still moves" when, over the last 20% of its training, its
 fitted change exceeds 5% of its final value (:func:`analysis.stats.end_change`), as the mean
 over seeds whose t interval (:data:`analysis.stats.CONFIDENCE`) leaves out 0: the claim is
-then "not reached" at its budget, whatever its checks say so far. (On one seed: the change
-alone.) 5% is a third of :data:`~analysis.claims.base.ABOUT_EQUAL`: a curve moving less
+then "not reached" at its budget, whatever its checks say so far, unless the curve moves
+away from every flip of the checks it decides (:attr:`Movement.away`). (On one seed: the
+change alone.) 5% is a third of :data:`~analysis.claims.base.ABOUT_EQUAL`: a curve moving less
 would need more than the rest of a doubled budget to turn an "about as many" into a
 "clearly more"."""
 MIN_SEEDS = 2
@@ -34,6 +35,10 @@ class Movement:
     changes: list[float]
     mean: float
     interval: tuple[float, float]
+    away: bool = False
+    """Moving, but away from every flip of the checks it decides: further training in the
+    same direction keeps their outcome (:meth:`~analysis.claims.base.Claim.movement` judges
+    it from the checks' :class:`~analysis.claims.base.Bounds`)."""
 
     @classmethod
     def of(cls, value: Final) -> Movement:
@@ -55,6 +60,12 @@ class Movement:
         return not (math.isfinite(lo) and lo <= 0 <= hi)
 
     @property
+    def unsettles(self) -> bool:
+        """Keeps a claim from being decided: :attr:`moving`, and not :attr:`away` from every
+        flip it could cause."""
+        return self.moving and not self.away
+
+    @property
     def seeds(self) -> int:
         return len(self.changes)
 
@@ -64,6 +75,7 @@ class Movement:
             "mean": self.mean,
             "interval": list(self.interval),
             "moving": self.moving,
+            "away": self.away,
         }
 
 
@@ -80,8 +92,9 @@ def verdict(
     checks and the movement of the deciding curves:
 
     - no check could be made: "no data (missing: ...)";
-    - a deciding curve still moves (:attr:`Movement.moving`): "not reached at N episodes",
-      with how the checks fare so far;
+    - a deciding curve still moves (:attr:`Movement.moving`) and not only away from the
+      checks' flips (:attr:`Movement.unsettles`): "not reached at N episodes", with how the
+      checks fare so far;
     - every deciding quantity rests on fewer than :data:`MIN_SEEDS` seeds: "not evidence";
     - a check's interval over seeds holds its threshold (``unsettled``,
       :meth:`~analysis.claims.base.Claim.compare`) and no other check fails clear of its
@@ -92,7 +105,7 @@ def verdict(
     if not checks:
         return f"no data (missing: {'; '.join(missing) or 'everything'})"
     so_far = "holds so far" if all(checks.values()) else "fails so far"
-    if any(mv.moving for mv in movement.values()):
+    if any(mv.unsettles for mv in movement.values()):
         return f"not reached at {budget} episodes ({so_far})"
     if seeds < MIN_SEEDS:
         return f"not evidence (1 seed; {so_far})"

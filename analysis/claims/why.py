@@ -109,7 +109,7 @@ def explain(claim: Claim, bounds: Bounds | None = None) -> None:
     if verdict == "holds":
         claim.why = ""
     elif verdict.startswith("not reached"):
-        moving = [k for k, mv in claim.movement().items() if mv.moving]
+        moving = [k for k, mv in claim.movement().items() if mv.unsettles]
         claim.why = (
             f"{BUDGET}: {', '.join(moving) or 'a deciding curve'} still "
             f"{'moves' if len(moving) == 1 else 'move'} over the last 20% of training."

@@ -296,3 +296,89 @@ def test_a_check_on_one_seed_does_not_decide_a_claim_of_several():
     assert (
         alone.why == "the seeds' spread: SOM clearly > IPP on one seed, so no interval over seeds."
     )
+
+
+def test_a_run_logged_sparsely_is_fitted_on_its_last_three_points_within_its_second_half():
+    """Recipe's main phase: 50,176 episodes logged every 10,240 has 2 points in its last
+    20%; the slope comes from its last 3 points (from 30,720), which lie in its second half.
+    A curve whose last 3 points reach back past its half cannot show its end."""
+    steps = np.array([10_240, 20_480, 30_720, 40_960, 50_176])
+    falling = RunCurve("r", 0, steps, np.array([0.54, 0.52, 0.50, 0.48, 0.46]))
+    assert end_slope(falling) == pytest.approx(
+        np.polyfit(steps[2:], falling.values[2:], 1)[0] * 1e5
+    )
+    assert end_change(falling) == pytest.approx(end_slope(falling) * 0.2 * 50_176 / 1e5 / 0.46)
+    early = RunCurve("e", 0, np.array([10, 15, 20, 40]), np.array([1.0, 2.0, 3.0, 4.0]))
+    assert math.isnan(end_slope(early))  # its last 3 points start at 15, before half of 40
+    assert math.isnan(end_slope(RunCurve("t", 0, steps[-2:], np.array([1.0, 2.0]))))
+
+
+def beats(som_slope: float, nom_slope: float, som_level: float, nom_level: float = 10.0) -> Claim:
+    """SOM above NOM (margin > 0) on three seeds, each curve moving at its slope."""
+    som = finals([curve(s, som_slope, level=som_level + 0.2 * s) for s in range(3)])
+    nom = finals([curve(s, nom_slope, level=nom_level + 0.2 * s) for s in range(3)])
+    c = Claim("x", "SOM beats NOM", "margin > 0")
+    c.add("som", som, "—")
+    c.add("nom", nom, "—")
+    c.compare("SOM > NOM", derive(rel_margin, som, nom), 0.0)
+    return c
+
+
+def test_a_curve_moving_away_from_every_flip_does_not_keep_the_claim_open():
+    """SOM above NOM and still rising: the margin only grows, so the claim is decided;
+    NOM rising toward SOM could still flip it. A failing claim whose failing side keeps
+    running away is decided too; one whose curve climbs back toward the threshold is not."""
+    ahead = beats(2.0, 0.0, som_level=14.0)  # SOM +14% over its last 20%, away from a flip
+    assert ahead.movement()["som"].moving and ahead.movement()["som"].away
+    assert ahead.verdict == "holds"
+    assert ahead.movement()["som"].to_dict()["away"] is True
+    caught = beats(0.0, 2.0, som_level=14.0)  # NOM rising toward SOM
+    assert caught.movement()["nom"].moving and not caught.movement()["nom"].away
+    assert caught.verdict == "not reached at 500,000 episodes (holds so far)"
+    behind = beats(0.0, 2.0, som_level=6.0)  # NOM above SOM and pulling away
+    assert behind.movement()["nom"].away and behind.verdict == "does not hold"
+    back = beats(2.0, 0.0, som_level=6.0)  # SOM below NOM, climbing back
+    assert not back.movement()["som"].away
+    assert back.verdict == "not reached at 500,000 episodes (fails so far)"
+
+
+def test_a_range_check_counts_any_movement_inside_it_and_only_a_return_outside():
+    rising = finals([curve(s, 0.05, level=0.5 + 0.01 * s) for s in range(3)])  # +~10%
+    below = Claim("x", "about 75%", "in [70%, 80%]")
+    below.add("acc", rising, "75%", "%")
+    below.within("acc ≈ 75%", rising, 0.75, 0.75)
+    assert below.verdict.startswith("not reached")  # climbing toward the range
+    falling = finals([curve(s, -0.05, level=0.5 + 0.01 * s) for s in range(3)])
+    away = Claim("x", "about 75%", "in [70%, 80%]")
+    away.add("acc", falling, "75%", "%")
+    away.within("acc ≈ 75%", falling, 0.75, 0.75)
+    assert away.movement()["acc"].away and away.verdict == "does not hold"
+    inside = Claim("x", "about 50%", "in [45%, 55%]")
+    inside.add("acc", rising, "50%", "%")
+    inside.within("acc ≈ 50%", rising, 0.50, 0.50)
+    assert inside.verdict.startswith("not reached")  # rising toward 55% from inside
+
+
+def test_a_claim_with_a_check_of_unstated_bounds_keeps_every_movement():
+    """Where some check records no :class:`Bounds`, a moving curve may decide it in a way
+    the claim cannot see: every movement keeps the claim open, as before."""
+    c = beats(2.0, 0.0, som_level=14.0)
+    c.checks["SOM separates Other from Neither"] = True  # made without bounds
+    assert not c.movement()["som"].away
+    assert c.verdict == "not reached at 500,000 episodes (holds so far)"
+
+
+def test_bounds_move_a_two_sided_difference_the_way_its_inputs_move():
+    from analysis.claims.base import Bounds, minus
+
+    door = finals([curve(s, 0.0, level=0.3) for s in range(2)])
+    coin = finals([curve(s, 0.0, level=0.6) for s in range(2)])
+    b = Bounds((door, coin), minus, hi=0.0)  # "Door < Coin" holds at 0.3 − 0.6
+    assert b.number() == pytest.approx(-0.3)
+    assert b.number(door, 0.1) == pytest.approx(-0.2)
+    assert b.toward_flip(True, door, +0.1) and not b.toward_flip(True, door, -0.1)
+    assert b.toward_flip(True, coin, -0.1) and not b.toward_flip(True, coin, +0.1)
+    margin = derive(rel_margin, door, coin)
+    m = Bounds((margin,), lambda x: x, lo=0.0)  # fails: door is below coin
+    assert m.toward_flip(False, door, +0.1) and not m.toward_flip(False, coin, +0.1)
+    assert not m.uses(finals([curve(0, 0.0)]))  # another quantity moves nothing
