@@ -1,6 +1,7 @@
 """How long a reproduction took on its machine, summed over its sittings, from its runs.
 
     .venv/bin/python experiments/sittings.py STORE [--profile overnight] [--pauses F] [--workers N]
+        [--rates]
 
 A reproduction that outlasts a sitting is continued by re-running ``somlab reproduce``, so
 no single process saw its whole wall-clock. Its runs did. A training run logs a point every
@@ -28,6 +29,10 @@ is subtracted, overlapping pauses once.
 Runs brought in by ``somlab import`` (tag ``somlab.imported_from``) are left out, and their
 count is printed: an export keeps no metric timestamps, so their sittings are those measured
 in the store they were exported from (a reproduction that moved machines adds the two).
+
+``--rates`` adds, for each training run, the median of the training rates it logged
+(``perf/interval_episodes_per_s``, pre-training's too) in each sitting, and how many: the
+same run in a sitting shared with other work and in a quiet one shows what the sharing cost.
 
 A store is an MLflow tracking URI or a folder holding ``mlflow.db`` (a ``SOMLAB_HOME``).
 Exit status 2 (one line) when the store has no run of the profile or a pause is malformed.
@@ -101,6 +106,35 @@ def running_stretches(client: MlflowClient, run, gap_s: float, now: float) -> li
     return [(a, b) for a, b in zip(times, times[1:], strict=False) if b - a <= limit]
 
 
+RATE_KEYS = ("perf/interval_episodes_per_s", "pretrain/perf/interval_episodes_per_s")
+
+
+def run_rates(client: MlflowClient, profile: str) -> dict[str, list[tuple[float, float]]]:
+    """Each training run's logged interval rates (time, episodes/s), by ``game/run name``
+    (the run id's first 8 characters after it where two runs share a name); imported runs
+    and evaluations are left out."""
+    out: dict[str, list[tuple[float, float]]] = {}
+    for exp in client.search_experiments():
+        for run in client.search_runs(
+            [exp.experiment_id], f"tags.`somlab.profile` = '{profile}'", max_results=50_000
+        ):
+            tags = run.data.tags
+            if IMPORTED_TAG in tags or tags.get("somlab.type") == "eval":
+                continue
+            points = [
+                (m.timestamp / 1000, m.value)
+                for key in RATE_KEYS
+                for m in client.get_metric_history(run.info.run_id, key)
+            ]
+            if not points:
+                continue
+            name = f"{run.data.params.get('game', exp.name)}/{tags.get('mlflow.runName', '?')}"
+            if name in out:
+                name = f"{name} {run.info.run_id[:8]}"
+            out[name] = sorted(points)
+    return out
+
+
 def union(intervals: list[Interval], join_s: float = 0.0) -> list[Interval]:
     """The intervals merged where they overlap, touch or lie less than ``join_s`` apart, in
     order."""
@@ -158,6 +192,11 @@ def main(argv: list[str] | None = None) -> int:
         type=int,
         default=2,
         help="runs at once for the last line's time (default 2, the overnight plan's)",
+    )
+    parser.add_argument(
+        "--rates",
+        action="store_true",
+        help="also each training run's median logged rate in each sitting",
     )
     parser.add_argument(
         "--join",
@@ -220,7 +259,22 @@ def main(argv: list[str] | None = None) -> int:
         f"{hours(run_total)} of runs (run-hours, less the pauses): "
         f"{hours(run_total / args.workers)} with {args.workers} running at once throughout"
     )
+    if args.rates:
+        print_rates(run_rates(client_of(args.store), args.profile), sittings)
     return 0
+
+
+def print_rates(rates: dict[str, list[tuple[float, float]]], sittings: list[Interval]) -> None:
+    """One row per run: the median of its rates logged in each sitting (episodes/s) and, in
+    brackets, how many; "-" where it logged none there."""
+    print("\nepisodes/s: the median of each run's logged interval rates in each sitting (count)")
+    print(f"{'run':<34}" + "".join(f"{i:>12}" for i in range(1, len(sittings) + 1)))
+    for name, points in sorted(rates.items()):
+        cells = []
+        for a, b in sittings:
+            inside = [v for t, v in points if a <= t <= b]
+            cells.append(f"{statistics.median(inside):.0f} ({len(inside)})" if inside else "-")
+        print(f"{name:<34}" + "".join(f"{c:>12}" for c in cells))
 
 
 if __name__ == "__main__":

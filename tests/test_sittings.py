@@ -133,3 +133,35 @@ def iso(minutes: float, zone: str = "") -> str:
         return t.strftime("%Y-%m-%dT%H:%M:%S")
     hours = int(zone[1:3]) * (1 if zone[0] == "+" else -1)
     return t.astimezone(timezone(timedelta(hours=hours))).isoformat(timespec="seconds")
+
+
+def test_rates_show_each_run_s_median_logged_rate_in_each_sitting(tmp_path):
+    """A run that trained in two sittings, slower in the first (shared with other work):
+    its row gives the median of the rates it logged in each, and their count."""
+    client = MlflowClient(f"sqlite:///{tmp_path / 'mlflow.db'}")
+    exp = client.create_experiment("door")
+    run = client.create_run(
+        exp,
+        start_time=int(T0 * 1000),
+        tags={"somlab.profile": "overnight", "somlab.type": "train", "mlflow.runName": "spp-s0"},
+    )
+    client.log_param(run.info.run_id, "game", "door")
+    shared, quiet = [120.0, 126.0, 122.0], [182.0, 184.0]
+    times = [2, 4, 6, 200, 202]  # minutes: sitting 1 is 0..6, sitting 2 200..202
+    client.log_batch(
+        run.info.run_id,
+        metrics=[
+            Metric("perf/interval_episodes_per_s", v, int((T0 + t * MIN) * 1000), i)
+            for i, (t, v) in enumerate(zip(times, shared + quiet, strict=True))
+        ],
+    )
+    client.set_terminated(run.info.run_id, "FINISHED", end_time=int((T0 + 202 * MIN) * 1000))
+    add_run(client, exp, "overnight", 0, [1, 3], 5, kind="eval")  # logs no rates: no row
+
+    out = sittings(tmp_path, "--rates")
+    assert out.returncode == 0, out.stderr
+    assert "2 sitting(s)" in out.stdout
+    row = next(line for line in out.stdout.splitlines() if line.startswith("door/spp-s0"))
+    assert row.split()[1:] == ["122", "(3)", "183", "(2)"]
+    assert sum(line.startswith("door/") for line in out.stdout.splitlines()) == 1
+    assert "episodes/s" not in sittings(tmp_path).stdout  # only when asked

@@ -224,8 +224,20 @@ class Bounds:
 
     values: tuple[Final | Derived, ...]
     of: Callable[..., float]
+    """Moves one way with each input (a difference, a ratio, a relative margin; not an
+    absolute difference, which turns at 0: record that as the signed one between ±E)."""
     lo: float = -math.inf
     hi: float = math.inf
+
+    @property
+    def opaque(self) -> bool:
+        """A value computed otherwise than by :func:`derive` from measured quantities (no
+        ``fn``, or a derived input): how it moves with the curves cannot be told."""
+        return any(
+            isinstance(v, Derived)
+            and (v.fn is None or any(isinstance(x, Derived) for x in v.inputs))
+            for v in self.values
+        )
 
     def uses(self, which: Final) -> bool:
         """Whether ``which`` is one of the values, or an input of one."""
@@ -251,6 +263,8 @@ class Bounds:
             return not math.isfinite(step)
         if holds:
             return math.isfinite(self.lo) if step < 0 else math.isfinite(self.hi)
+        if self.lo < now < self.hi:  # fails on its seeds, inside at the means: any movement
+            return True
         below = not math.isfinite(self.hi) or (math.isfinite(self.lo) and now <= self.lo)
         return step > 0 if below else step < 0
 
@@ -367,19 +381,27 @@ class Claim:
 
     def movement(self) -> dict[str, Movement]:
         """Each deciding quantity's change over the last 20% of its training, over seeds;
-        one still moving is :attr:`~Movement.away` where every check has its :attr:`bounds`,
-        some check uses the quantity, and continuing its change (the mean over seeds of its
-        change over the last 20%) brings none of the checks using it toward a flip."""
+        one still moving is :attr:`~Movement.away` where the bounds can tell
+        (:meth:`_bounds_tell`), some check uses the quantity, and continuing its change
+        (the mean over seeds of its change over the last 20%) brings none of the checks
+        using it toward a flip."""
         out = {}
         for name, value in self.curves_deciding().items():
             mv = out[name] = Movement.of(value)
-            if mv.moving and set(self.checks) <= set(self.bounds):
+            if mv.moving and self._bounds_tell():
                 using = [k for k, b in self.bounds.items() if b.uses(value)]
                 by = _absolute_change(value)
                 mv.away = bool(using) and not any(
                     self.bounds[k].toward_flip(self.checks[k], value, by) for k in using
                 )
         return out
+
+    def _bounds_tell(self) -> bool:
+        """Whether the checks' bounds can tell where a moving curve takes them: every check
+        has bounds, none on an :attr:`~Bounds.opaque` value."""
+        return set(self.checks) <= set(self.bounds) and not any(
+            b.opaque for b in self.bounds.values()
+        )
 
     @property
     def budget(self) -> int:

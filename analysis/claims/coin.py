@@ -17,6 +17,7 @@ from analysis.claims.base import (
     LEVEL_FRACTION,
     PRED_KEY,
     RANGE_SLACK,
+    Bounds,
     Claim,
     Derived,
     Measurements,
@@ -182,6 +183,9 @@ def _about_as_many(
     diff = derive(rel_diff, counts[x], counts[y])
     c.add(f"{model}/|{x.title()} − {y.title()}| / larger", diff, paper, "%")
     c.compare(check, diff, ABOUT_EQUAL, above=False)
+    # |x − y| does not move one way with x (it falls to 0 as x nears y, then rises again):
+    # the check's bounds are on the signed margin, inside ±15%, where any movement counts
+    c.bounds[check] = Bounds((counts[x], counts[y]), rel_margin, -ABOUT_EQUAL, ABOUT_EQUAL)
 
 
 def _clearly_more(

@@ -51,7 +51,9 @@ class Movement:
     def moving(self) -> bool:
         """Still moving (:data:`STILL_MOVING`): the mean change beyond the tolerance and,
         over two seeds or more, its interval clear of 0. A curve too short to fit (fewer
-        than 3 points in its last 20%) counts as moving: it cannot show that it is level."""
+        than 3 points in its last 20%, and its last 3 reaching back before half its
+        episodes: :func:`~analysis.stats.end_slope`) counts as moving: it cannot show that
+        it is level."""
         if not math.isfinite(self.mean):
             return True
         if abs(self.mean) <= STILL_MOVING:

@@ -308,6 +308,8 @@ def test_a_run_logged_sparsely_is_fitted_on_its_last_three_points_within_its_sec
         np.polyfit(steps[2:], falling.values[2:], 1)[0] * 1e5
     )
     assert end_change(falling) == pytest.approx(end_slope(falling) * 0.2 * 50_176 / 1e5 / 0.46)
+    half = RunCurve("h", 0, np.array([10, 20, 30, 40]), np.array([1.0, 2.0, 3.0, 4.0]))
+    assert end_slope(half) == pytest.approx(1e4)  # its last 3 start at 20: half of 40 counts
     early = RunCurve("e", 0, np.array([10, 15, 20, 40]), np.array([1.0, 2.0, 3.0, 4.0]))
     assert math.isnan(end_slope(early))  # its last 3 points start at 15, before half of 40
     assert math.isnan(end_slope(RunCurve("t", 0, steps[-2:], np.array([1.0, 2.0]))))
@@ -368,7 +370,7 @@ def test_a_claim_with_a_check_of_unstated_bounds_keeps_every_movement():
     assert c.verdict == "not reached at 500,000 episodes (holds so far)"
 
 
-def test_bounds_move_a_two_sided_difference_the_way_its_inputs_move():
+def test_bounds_move_a_difference_of_two_quantities_the_way_its_inputs_move():
     from analysis.claims.base import Bounds, minus
 
     door = finals([curve(s, 0.0, level=0.3) for s in range(2)])
@@ -382,3 +384,40 @@ def test_bounds_move_a_two_sided_difference_the_way_its_inputs_move():
     m = Bounds((margin,), lambda x: x, lo=0.0)  # fails: door is below coin
     assert m.toward_flip(False, door, +0.1) and not m.toward_flip(False, coin, +0.1)
     assert not m.uses(finals([curve(0, 0.0)]))  # another quantity moves nothing
+
+
+def test_a_range_failed_above_is_left_behind_by_rising_and_approached_by_falling():
+    from analysis.claims.base import Bounds
+
+    acc = finals([curve(s, 0.0, level=0.9) for s in range(2)])
+    b = Bounds((acc,), lambda x: x, lo=0.55, hi=0.85)  # fails: 90% is above the range
+    assert b.toward_flip(False, acc, -0.05) and not b.toward_flip(False, acc, +0.05)
+    assert b.toward_flip(False, acc, math.nan)  # a change that cannot be fitted: toward
+
+
+def test_about_as_many_counts_a_curve_that_would_cross_the_other_and_leave_the_band():
+    """Other rising toward a level Self: |Other − Self| shrinks now, but the check is on
+    the signed margin inside ±15%, and Other rising through Self would leave it: the claim
+    stays open (an absolute difference, moving one step, would read "away")."""
+    from analysis.claims.coin import _about_as_many
+
+    counts = {
+        "other": finals([curve(s, 1.6, level=9.2 + 0.1 * s) for s in range(3)]),  # +~18%
+        "self": finals([curve(s, 0.0, level=10.0 + 0.1 * s) for s in range(3)]),
+    }
+    c = Claim("x", "Other about as many as Self", "|Other − Self| < 15%")
+    for k, v in counts.items():
+        c.add(k, v, "—")
+    _about_as_many(c, "tog", counts, ("other", "self"), "0", "Other ≈ Self")
+    assert c.checks["Other ≈ Self"] and c.movement()["other"].moving
+    assert not c.movement()["other"].away
+    assert c.verdict == "not reached at 500,000 episodes (holds so far)"
+
+
+def test_a_check_on_a_value_the_bounds_cannot_follow_keeps_every_movement():
+    from analysis.claims.base import Derived
+
+    c = beats(2.0, 0.0, som_level=14.0)
+    spread = Derived(0.3, [0, 1, 2], [500_000] * 3)  # computed without derive(): no inputs
+    c.check("spread > 0.1", True, (spread,), lo=0.1)
+    assert not c.movement()["som"].away and c.verdict.startswith("not reached")
