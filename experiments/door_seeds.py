@@ -1,6 +1,6 @@
-r"""Door's spread over seeds (issue #29, items 5 and 6): SOM and NOM at the Door budget on
-more seeds than the reproduction trains, and SOM's inference accuracy by the role the other
-took.
+r"""Door's spread over seeds (issue #29, items 5 and 6): SOM and NOM (or, with ``--models``,
+TOG, IPP and SPP) at the Door budget on more seeds than the reproduction trains, and SOM's
+inference accuracy by the role the other took.
 
 The overnight profile trains Door's SOM and NOM on seeds 0 and 1; their final success rates
 have been far apart from one seed to the next (SOM 0.38 ± 0.20 at 700k). This trains more
@@ -17,9 +17,10 @@ what was stopped (:mod:`experiments.driver`).
     .venv/bin/python experiments/door_seeds.py --home /tmp/ds --seeds 0 --episodes 64 \
         --log-every 32 --eval-episodes 16
 
-``--report`` trains nothing. It prints, over every Door main run of SOM and NOM at this
-budget in the store (the queue's and these), each seed's final ``door/success`` (the mean of
-the last 10% of its points) with the 95% t interval over seeds, SOM−NOM paired by seed,
+``--report`` trains nothing. It prints, over every Door main run at this budget in the store
+(the queue's and these), each model's final ``door/success`` per seed (the mean of the
+last 10% of its points) with the 95% t interval over seeds, SOM less each other model
+paired by seed,
 and, from SOM's evaluation traces, the accuracy of SOM's final estimate about a goer, a
 sitter and a partner that did neither (:func:`analysis.mechanism.door_accuracy_by_role`).
 
@@ -41,7 +42,8 @@ from analysis.stats import final_value  # noqa: E402
 from experiments.driver import Planned, cell, client_of, latest_run, somlab, train_all  # noqa: E402
 from somlab.reproduce import PROFILES  # noqa: E402
 
-MODELS = ("som", "nom")
+MODELS = ("som", "nom", "tog", "ipp", "spp")
+DEFAULT_MODELS = ("som", "nom")
 PROFILE = PROFILES["overnight"]
 
 
@@ -112,13 +114,17 @@ def report(args: argparse.Namespace) -> None:
         f"{args.episodes:,} episodes, {len(final)} runs; 95% t interval over seeds"
     )
     print(f"{'model':<10}{cols}{'mean':>9} {'interval':>17}")
-    for model in MODELS:
+    present = [m for m in MODELS if any(k[0] == m for k in final)]
+    for model in present:
         vals = [final.get((model, s), math.nan) for s in seeds]
         per = "".join(f"{v:>8.3f}" if math.isfinite(v) else f"{'-':>8}" for v in vals)
         print(f"{model:<10}{per}{cell(vals)}")
-    diffs = [final.get(("som", s), math.nan) - final.get(("nom", s), math.nan) for s in seeds]
-    per = "".join(f"{v:>+8.3f}" if math.isfinite(v) else f"{'-':>8}" for v in diffs)
-    print(f"{'SOM-NOM':<10}{per}{cell(diffs)}")
+    for other in present:
+        if other == "som":
+            continue
+        diffs = [final.get(("som", s), math.nan) - final.get((other, s), math.nan) for s in seeds]
+        per = "".join(f"{v:>+8.3f}" if math.isfinite(v) else f"{'-':>8}" for v in diffs)
+        print(f"{'SOM-' + other.upper():<10}{per}{cell(diffs)}")
 
     evals = tracking.runs_frame("door", run_type="eval", status="FINISHED")
     print("\nSOM's final estimate about the other, by the role the other took (eval traces):")
@@ -144,7 +150,11 @@ def main() -> int:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("--home", type=Path, required=True, help="the SOMLAB_HOME of the runs")
     p.add_argument("--seeds", default="2,3", help="comma-separated (default 2,3)")
-    p.add_argument("--models", default=",".join(MODELS), help="default som,nom")
+    p.add_argument(
+        "--models",
+        default=",".join(DEFAULT_MODELS),
+        help=f"comma-separated, of {', '.join(MODELS)} (default {','.join(DEFAULT_MODELS)})",
+    )
     p.add_argument(
         "--episodes",
         type=int,
