@@ -19,7 +19,7 @@ what was stopped (:mod:`experiments.driver`).
 
 ``--report`` trains nothing. It prints, over every Door main run at this budget in the store
 (the queue's and these), each model's final ``door/success`` per seed (the mean of the
-last 10% of its points) with the 95% t interval over seeds, SOM less each other model
+last 10% of its points) with the 90% t interval over seeds (the report's), SOM less each other model
 paired by seed,
 and, from SOM's evaluation traces, the accuracy of SOM's final estimate about a goer, a
 sitter and a partner that did neither (:func:`analysis.mechanism.door_accuracy_by_role`).
@@ -38,7 +38,7 @@ from pathlib import Path
 REPO = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(REPO))
 
-from analysis.stats import final_value  # noqa: E402
+from analysis.stats import CONFIDENCE, final_value  # noqa: E402
 from experiments.driver import Planned, cell, client_of, latest_run, somlab, train_all  # noqa: E402
 from somlab.reproduce import PROFILES  # noqa: E402
 
@@ -111,7 +111,7 @@ def report(args: argparse.Namespace) -> None:
     cols = "".join(f"{'s' + str(s):>8}" for s in seeds)
     print(
         f"\nDoor: final door/success (the mean of the last 10% of its points) at "
-        f"{args.episodes:,} episodes, {len(final)} runs; 95% t interval over seeds"
+        f"{args.episodes:,} episodes, {len(final)} runs; {CONFIDENCE:.0%} t interval over seeds"
     )
     print(f"{'model':<10}{cols}{'mean':>9} {'interval':>17}")
     present = [m for m in MODELS if any(k[0] == m for k in final)]

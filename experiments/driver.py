@@ -108,8 +108,9 @@ def train_all(home: Path, plan: list[Planned], logs: Path) -> None:
 
 
 def cell(values: list[float]) -> str:
-    """A table cell of the finite ``values``: their mean and the 95% t interval over seeds
-    (:func:`analysis.stats.interval`); "(one seed)" for one, "-" for none."""
+    """A table cell of the finite ``values``: their mean and the t interval over seeds at
+    the report's confidence (:func:`analysis.stats.interval`, :data:`~analysis.stats.CONFIDENCE`,
+    90%); "(one seed)" for one, "-" for none."""
     from analysis.stats import interval
 
     good = [v for v in values if math.isfinite(v)]

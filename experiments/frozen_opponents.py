@@ -46,7 +46,7 @@ from pathlib import Path
 REPO = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(REPO))
 
-from analysis.stats import final_value  # noqa: E402
+from analysis.stats import CONFIDENCE, final_value  # noqa: E402
 from experiments.driver import Planned, cell, client_of, latest_run, train_all  # noqa: E402
 from somlab.config import RunConfig, apply_overrides  # noqa: E402
 from somlab.reproduce import PROFILES  # noqa: E402
@@ -133,7 +133,8 @@ def report(jobs: list[Job], args: argparse.Namespace) -> None:
     print(
         f"\nslot 0's final win rate (recipe/win, the mean of the last 10% of its points) after "
         f"{args.episodes:,} adversarial episodes ({args.pretrain:,} of pre-training), "
-        f"{len(got)} of {len(jobs)} runs finished; the interval is the 95% t interval over seeds"
+        f"{len(got)} of {len(jobs)} runs finished; the interval is the {CONFIDENCE:.0%} t "
+        "interval over seeds"
     )
     seed_cols = "".join(f"{'s' + str(s):>8}" for s in seeds)
     print(
