@@ -4,19 +4,13 @@ seconds, so the measurement itself is run by hand: docs/PERFORMANCE.md)."""
 
 from __future__ import annotations
 
-import importlib.util
-from pathlib import Path
-
 import pytest
 
-SCRIPT = Path(__file__).resolve().parents[1] / "experiments" / "side_by_side.py"
+from tests.scripts import load_script
 
 
 def script():
-    spec = importlib.util.spec_from_file_location("side_by_side", SCRIPT)
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return module
+    return load_script("side_by_side")
 
 
 def test_a_cell_is_game_and_model_or_none():

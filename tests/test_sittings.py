@@ -5,7 +5,6 @@ logging, less the pauses it is told of."""
 from __future__ import annotations
 
 import contextlib
-import importlib.util
 import io
 import subprocess
 import sys
@@ -13,6 +12,8 @@ from pathlib import Path
 
 from mlflow.entities import Metric
 from mlflow.tracking import MlflowClient
+
+from tests.scripts import load_script
 
 ROOT = Path(__file__).resolve().parents[1]
 SCRIPT = ROOT / "experiments" / "sittings.py"
@@ -39,10 +40,7 @@ def add_run(
 
 
 def script():
-    spec = importlib.util.spec_from_file_location("sittings", SCRIPT)
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return module
+    return load_script("sittings")
 
 
 def sittings(home: Path, *args: str) -> subprocess.CompletedProcess:

@@ -3,18 +3,15 @@ claim, the verdict on each side and which way it moved; unreadable input is one 
 
 from __future__ import annotations
 
-import importlib.util
 from pathlib import Path
 
+from tests.scripts import load_script
+
 RESULTS = Path(__file__).resolve().parents[1] / "docs" / "results"
-SCRIPT = Path(__file__).resolve().parents[1] / "experiments" / "verdict_moves.py"
 
 
 def load():
-    spec = importlib.util.spec_from_file_location("verdict_moves", SCRIPT)
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return module
+    return load_script("verdict_moves")
 
 
 def test_each_claim_says_which_way_its_verdict_moved(capsys):
