@@ -59,12 +59,19 @@ def latest_run(client, planned: Planned):
     return runs[0] if runs else None
 
 
+def child_env(home: Path) -> dict[str, str]:
+    """The environment of a ``somlab`` child with its own store: ``SOMLAB_HOME=home``, one
+    OpenMP thread, and no ``MLFLOW_TRACKING_URI`` that would point it elsewhere."""
+    env = {k: v for k, v in os.environ.items() if k != "MLFLOW_TRACKING_URI"}
+    env.update(SOMLAB_HOME=str(home), OMP_NUM_THREADS="1")
+    return env
+
+
 def somlab(home: Path, argv: list[str], log: Path) -> int:
     """``somlab argv`` as a child process in ``home``, its output appended to ``log``; its
     exit status. Ctrl-C reaches the child too, which stops after its batch with a
     checkpoint (KILLED: a rerun resumes it), so this waits for it rather than kill it."""
-    env = {k: v for k, v in os.environ.items() if k != "MLFLOW_TRACKING_URI"}
-    env.update(SOMLAB_HOME=str(home), OMP_NUM_THREADS="1")
+    env = child_env(home)
     with log.open("a") as out:
         out.write(f"$ somlab {' '.join(argv)}\n")
         out.flush()

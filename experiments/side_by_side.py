@@ -23,7 +23,6 @@ end); exit status 2 with one line on bad input. Not a test: a cell takes 20-60 s
 from __future__ import annotations
 
 import argparse
-import os
 import signal
 import statistics
 import subprocess
@@ -31,6 +30,10 @@ import sys
 import tempfile
 import time
 from pathlib import Path
+
+sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
+
+from experiments.driver import child_env  # noqa: E402
 
 GAMES = ("coin", "recipe", "door")
 MODELS = ("som", "tog", "nom", "ipp", "spp")
@@ -62,8 +65,7 @@ def train_argv(game: str, model: str, episodes: int, log_every: int) -> list[str
 
 def start(argv: list[str], home: Path) -> subprocess.Popen:
     home.mkdir(parents=True, exist_ok=True)
-    env = {k: v for k, v in os.environ.items() if k != "MLFLOW_TRACKING_URI"}
-    env.update(SOMLAB_HOME=str(home), OMP_NUM_THREADS="1")
+    env = child_env(home)
     return subprocess.Popen(
         [sys.executable, "-m", "somlab.cli", *argv],
         cwd=home,
