@@ -51,11 +51,14 @@ def _signal(child: subprocess.Popen, signum: int, logs: Path) -> tuple[int, str]
 
 
 def _runs(home: Path) -> list[tuple[str, str]]:
-    """``(run name, status)`` of every MLflow run in ``home``'s store (none: no store)."""
+    """``(run name, status)`` of every MLflow run in ``home``'s store (none: no store yet,
+    or one whose tables MLflow is still creating: the file appears before its schema)."""
     db = home / "mlflow.db"
     if not db.exists():
         return []
     with sqlite3.connect(f"file:{db}?mode=ro", uri=True) as con:
+        if not con.execute("select 1 from sqlite_master where name = 'runs'").fetchone():
+            return []
         return con.execute("select name, status from runs").fetchall()
 
 
