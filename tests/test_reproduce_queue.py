@@ -314,3 +314,26 @@ def test_an_eval_whose_run_has_no_networks_fails_its_ticket_in_one_line_and_the_
         ev.key: TrialState.FAIL,
         after.key: TrialState.COMPLETE,
     }
+
+
+def test_a_stop_outside_a_job_prints_no_trial_failure(somlab_home, monkeypatch, capfd, caplog):
+    """A worker's signal between jobs raises at once (``_worker_process``): when it strikes
+    inside Optuna's trial but outside the job (here as the ticket is marked with its
+    worker), the worker stops with its one Stopped and Optuna prints no "Trial 0 failed
+    with ... KeyboardInterrupt" (stop 41's CI log of ``reproduce --workers 2`` had it)."""
+    from somlab.stop import Stopped
+
+    job = next(j for j in reproduce.plan("smoke") if j.model == "random")
+    monkeypatch.setattr(worker, "plan", lambda profile: [job])
+    url = str(somlab_home / "optuna.journal")
+    reproduce.sync_queue(worker._job_study(queue.open_storage(url), "smoke"), [job])
+
+    def signalled(trial):
+        raise KeyboardInterrupt("signal 15")
+
+    monkeypatch.setattr(queue, "mark_worker", signalled)
+    with pytest.raises(Stopped, match="worker stopped"):
+        reproduce.work("smoke", url, 1, False)
+    # Optuna's handler writes to the stderr it found, or its records reach pytest's
+    printed = capfd.readouterr().err + caplog.text
+    assert "failed with" not in printed and "Traceback" not in printed, printed

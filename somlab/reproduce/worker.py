@@ -393,6 +393,15 @@ def work(
 
     def objective(trial) -> float:
         optuna.logging.set_verbosity(optuna.logging.WARNING)  # after a NoNetworks ticket
+        try:
+            return run_ticket(trial)
+        except KeyboardInterrupt:
+            # Wherever it struck: inside the job, or in the storage calls around it (a
+            # worker's signal outside a job raises at once), Optuna would print its warning.
+            interrupted(raising=False)
+            raise
+
+    def run_ticket(trial) -> float:
         key = trial.user_attrs[JOB]
         if key not in jobs:
             raise RuntimeError(f"queued job {key!r} is not in the {profile!r} profile's plan")
@@ -438,9 +447,6 @@ def work(
             )
             optuna.logging.set_verbosity(optuna.logging.ERROR)  # not again, with a traceback
             raise NoNetworks(key) from None
-        except KeyboardInterrupt:
-            interrupted(raising=False)
-            raise
         finally:
             if on_job is not None:
                 on_job(False)
