@@ -36,7 +36,7 @@ from analysis.runs import (
     som_slot_curves,
     train_runs,
 )
-from analysis.stats import Final, finals
+from analysis.stats import Final, finals, up_to
 from somlab.config import NINF_STEPS
 
 NAME = "inference_steps"
@@ -59,7 +59,12 @@ Point = tuple[Final | None, Final | None]
 
 def sweep(game: str) -> tuple[dict[str, dict[int, Point]], list[str]]:
     """``({label: {num_steps: (score, accuracy)}}, missing)`` for the SOM runs of the sweep;
-    labels as :func:`analysis.runs.som_runs` (one per Recipe pairing)."""
+    labels as :func:`analysis.runs.som_runs` (one per Recipe pairing).
+
+    Every point of a series is read at the same episodes: the sweep's own runs may train to
+    a smaller budget than the main runs that are its default point (``overnight``'s Coin
+    sweep to 1.3M beside the 3M main runs), so each curve is cut at the shortest run's last
+    logged episode (:func:`analysis.stats.up_to`) before its final value is taken."""
     runs = train_runs(game, sweep=NINF_SWEEP)
     groups = som_runs(runs, game)
     if not groups:
@@ -70,6 +75,13 @@ def sweep(game: str) -> tuple[dict[str, dict[int, Point]], list[str]]:
     missing: list[str] = []
     for label, rows in groups.items():
         points: dict[int, Point] = {}
+        scores = som_slot_curves(rows, game, key, cache)
+        accuracies = curves_of(rows, ACC_KEY, cache)
+        common = min((c.last_step for c in [*scores, *accuracies]), default=0)
+        by_run = {
+            "score": {c.run_id: c for c in up_to(scores, common)},
+            "accuracy": {c.run_id: c for c in up_to(accuracies, common)},
+        }
         for n in sorted(set(NINF_STEPS) | set(rows["num_steps"])):
             sub = rows[rows["num_steps"] == n]
             if sub.empty:
@@ -79,9 +91,10 @@ def sweep(game: str) -> tuple[dict[str, dict[int, Point]], list[str]]:
                     + where
                 )
                 continue
+            ids = set(sub["run_id"])
             points[n] = (
-                finals(som_slot_curves(sub, game, key, cache)),
-                finals(curves_of(sub, ACC_KEY, cache)),
+                finals([c for r, c in by_run["score"].items() if r in ids]),
+                finals([c for r, c in by_run["accuracy"].items() if r in ids]),
             )
         out[label] = points
     return out, missing

@@ -64,6 +64,18 @@ class RunCurve:
         return final_value(self.values)
 
 
+def up_to(curves: Sequence[RunCurve], step: int) -> list[RunCurve]:
+    """``curves`` read as if each had stopped at ``step`` episodes: the points logged at
+    ``step`` or before (a curve with none is left out). Runs of one comparison that trained
+    to different budgets are compared at the shortest one this way."""
+    out = []
+    for c in curves:
+        keep = c.steps <= step
+        if keep.any():
+            out.append(RunCurve(c.run_id, c.seed, c.steps[keep], c.values[keep]))
+    return out
+
+
 def final_value(values: Sequence[float] | np.ndarray) -> float:
     """The mean of the last :data:`FINAL_FRACTION` of ``values`` (at least one point)."""
     values = np.asarray(values, dtype=float)

@@ -28,7 +28,8 @@ def _sweep_text() -> str:
     return (
         "Runs of the sweep (tag somlab.sweep=ninf): SOM's final score (Coin train/reward, "
         f"Recipe SOM's win fraction, Door door/success; {FINAL_TEXT}) and final {ACC_KEY} at "
-        "each inference.num_steps"
+        "each inference.num_steps, every run read up to the episodes of the series' shortest "
+        "(the main runs, at the game's default steps, may train longer than the sweep's)"
     )
 
 

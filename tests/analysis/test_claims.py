@@ -331,6 +331,27 @@ def test_inference_steps_gain_the_papers_six_point_nine_and_under_point_45_perce
     assert checks_verdict(c) == "does not hold"
 
 
+def test_a_sweep_point_of_the_main_runs_is_read_at_the_sweeps_budget(runs):
+    """The main runs (10 steps on Coin) train longer than the sweep's own points (overnight:
+    3M against 1.3M): read at their end they would pass their later gains off as the effect
+    of the steps; every point is read at the shortest run's episodes."""
+    for n, reward in ((1, 10.0), (5, 10.69), (20, 12.04)):
+        runs.log("coin", "som", num_steps=n, tags=NINF, train__reward=reward,
+                 som__inference_acc=0.6)  # fmt: skip
+    runs.log(
+        "coin", "som", tags=NINF, points=6, train__reward=[12.0] * 3 + [30.0] * 3,
+        som__inference_acc=[0.6] * 3 + [0.9] * 3,
+    )  # fmt: skip
+    c = claims_of(groups.ninf_claims)["ninf-threshold"]
+    ten = c.values["coin/score/10"]
+    assert ten.mean == pytest.approx(12.0)  # not 30: its points after 3 * STEP are left out
+    assert ten.episodes == [3 * STEP]
+    assert c.values["coin/gain/10-20"].value == pytest.approx(0.04 / 12)
+    assert checks_verdict(c) == "holds", c.checks
+    acc = claims_of(groups.ninf_claims)["ninf-accuracy-rises"]
+    assert acc.values["coin/accuracy/10"].mean == pytest.approx(0.6)
+
+
 def test_score_and_accuracy_rise_with_the_inference_steps(runs):
     sweep_store(runs, {1: 10.0, 5: 10.69, 10: 12.0, 20: 12.04})
     claims = claims_of(groups.ninf_claims)
