@@ -247,7 +247,8 @@ def _ablation_section(claims: list[Claim]) -> list[str]:
         "",
         f"SOM and NOM trained on Coin with {PAPER_SETTING} (tag `somlab.ablation` = "
         f"`{ABLATION}`), beside the main runs, which use {DEFAULT_SETTING}. Each row: one seed, "
-        "both models' train/reward at the episodes both reached (each run's final value, "
+        "both models' train/reward at the episodes both reached, the defaults' at most at "
+        "the ablation's (each run's final value, "
         f"the mean of its last {FINAL_FRACTION:.0%} of logged points, up to that count).",
         "",
     ]

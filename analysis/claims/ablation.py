@@ -38,21 +38,23 @@ def final_upto(curve: RunCurve, episodes: float) -> float:
     return final_value(curve.values[curve.steps <= episodes])
 
 
-def som_vs_nom(m: Measurements, setting: str) -> tuple[list[dict[str, Any]], list[str]]:
+def som_vs_nom(
+    m: Measurements, setting: str, cap: float = math.inf
+) -> tuple[list[dict[str, Any]], list[str]]:
     """Coin: SOM's and NOM's reward on each seed both trained, at the episodes both
-    reached (each run's final value up to that count)."""
+    reached, or at ``cap`` where that is fewer (each run's final value up to that count)."""
     runs, cache = m.runs["coin"], m.cache["coin"]
     som = {x.seed: x for x in curves_of(runs_of(runs, "som"), "train/reward", cache)}
     nom = {x.seed: x for x in curves_of(runs_of(runs, "nom"), "train/reward", cache)}
     rows = []
     for seed in sorted(set(som) & set(nom)):
-        episodes = min(som[seed].last_step, nom[seed].last_step)
+        episodes = min(som[seed].last_step, nom[seed].last_step, cap)
         s, n = final_upto(som[seed], episodes), final_upto(nom[seed], episodes)
         rows.append(
             {
                 "setting": setting,
                 "seed": seed,
-                "episodes": episodes,
+                "episodes": int(episodes),
                 "som": s,
                 "nom": n,
                 "som_minus_nom": s - n,
@@ -64,6 +66,13 @@ def som_vs_nom(m: Measurements, setting: str) -> tuple[list[dict[str, Any]], lis
     if not rows:
         missing.append(f"coin ({setting}): no seed with both SOM and NOM train/reward")
     return rows, missing
+
+
+def _coin_budget(m: Measurements) -> int:
+    """The most episodes of ``m``'s Coin SOM and NOM runs (0: none)."""
+    runs = m.runs["coin"]
+    both = pd.concat([runs_of(runs, "som"), runs_of(runs, "nom")])
+    return int(both["episodes"].max()) if len(both) else 0
 
 
 def seed_wins(rows: list[dict[str, Any]], setting: str) -> str:
@@ -83,11 +92,20 @@ def attach_ablation(
     check that could be made there, how that check fares with the paper's setting. The
     SOM-vs-NOM rows at equal episodes go to ``coin-som-beats-baselines``."""
     again = {c.id: c for group in groups for c in group(ablation)}
+    budgets = [_coin_budget(x) for x in (ablation, m)]
+    shorter = (
+        f"The ablation's runs trained {budgets[0]:,} Coin episodes, the main runs "
+        f"{budgets[1]:,}: a check that fails with {PAPER_SETTING} may also lack the episodes."
+        if budgets[0] < budgets[1]
+        else ""
+    )
     for c in claims:
         a = again.get(c.id)
         if a is None or not a.checks:
             continue
         c.ablation = a
+        if shorter:
+            c.notes.append(shorter)
         for name, ok in c.checks.items():
             if name not in a.checks:
                 continue
@@ -107,8 +125,12 @@ def attach_ablation(
     target = next((c for c in claims if c.id == "coin-som-beats-baselines"), None)
     if target is None:
         return
-    rows, _ = som_vs_nom(m, "defaults")
+    # The ablation may train fewer episodes than the main runs (overnight: 700k against
+    # Coin's 3M): the defaults' rows are read at the ablation's episodes, so that each seed
+    # compares the two settings at one budget.
     paper_rows, _ = som_vs_nom(ablation, "paper")
+    cap = max((r["episodes"] for r in paper_rows), default=math.inf)
+    rows, _ = som_vs_nom(m, "defaults", cap)
     target.table = rows + paper_rows
     if paper_rows:
         target.notes.append(

@@ -483,6 +483,22 @@ def test_a_claim_that_holds_only_under_the_deviations_says_so(runs, tmp_path):
     assert not any("only under" in note for note in c.notes)
 
 
+def test_an_ablation_shorter_than_the_main_runs_is_compared_at_its_episodes(runs):
+    """overnight trains the ablation to 700k beside Coin's 3M: each seed's defaults row is
+    read at the ablation's episodes, and the notes say the budgets differ."""
+    paper = {"somlab.ablation": ABLATION}
+    coin_pair(runs, [6.0, 8.0, 10.0, 30.0, 30.0], [5.0, 6.0, 7.0, 8.0, 8.0])
+    coin_pair(runs, [4.0, 5.0, 6.0], [5.0, 6.0, 9.0], tags=paper)
+    c = claims_of()["coin-som-beats-baselines"]
+    rows = {(r["setting"], r["seed"]): r for r in c.table}
+    assert rows[("defaults", 0)]["episodes"] == 3 * STEP
+    assert rows[("defaults", 0)]["som"] == pytest.approx(10.0)  # not 30, read at 3 * STEP
+    assert rows[("defaults", 0)]["som_minus_nom"] == pytest.approx(3.0)
+    assert c.values["reward/som"].mean == pytest.approx(30.5)  # the claim: the whole run
+    budgets = f"The ablation's runs trained {3 * STEP:,} Coin episodes, the main runs {5 * STEP:,}"
+    assert any(note.startswith(budgets) for note in c.notes), c.notes
+
+
 # --------------------------------------------------------------------------- every row
 
 
