@@ -8,8 +8,8 @@ PORT    := 5000
 DASHBOARD_PORT := 8080
 PG_PORT := 5433
 PG_ALLOW :=
-# make reproduce-paper: the overnight profile, Coin to the paper's 3M (22.1 worker-hours,
-# 11.0 h here idle with 2 workers, by its dry run; docs/DECISIONS.md); PROFILE=paper is the
+# make reproduce-paper: the overnight profile, Coin to the paper's 3M (23.9 worker-hours,
+# 12.0 h here idle with 2 workers, by its dry run; docs/DECISIONS.md); PROFILE=paper is the
 # paper's scale (its dry run says how many workers finish it in 24 h)
 PROFILE ?= overnight
 WORKERS ?= 2

@@ -1,7 +1,7 @@
 """Why two Coin claims about the baselines do not hold: what a trained Coin run's networks do
 when they play, measured in evaluation. Writes nothing; logs no run.
 
-    A=docs/results/overnight-3m/agents
+    A=docs/results/overnight/agents
     .venv/bin/python experiments/coin_baselines.py $A/coin-nom-s0.pt $A/coin-ipp-s0.pt
     .venv/bin/python experiments/coin_baselines.py RUN_ID --episodes 4096
 

@@ -2,8 +2,8 @@
 the one at the paper's 3M): one row per claim, with the verdicts and a deciding quantity's
 mean on each side. Reads two report.json files; writes nothing.
 
-    .venv/bin/python experiments/verdict_moves.py docs/results/overnight/report.json \\
-        docs/results/overnight-3m/report.json
+    .venv/bin/python experiments/verdict_moves.py docs/results/overnight-700k/report.json \\
+        docs/results/overnight/report.json
 """
 
 from __future__ import annotations

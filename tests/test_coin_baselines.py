@@ -88,7 +88,7 @@ def test_a_self_coin_or_no_coin_is_not_a_collection_of_other_or_neither():
 
 def test_the_script_on_a_shipped_network_prints_both_tables(capsys):
     cb = script()
-    ipp = ROOT / "docs" / "results" / "overnight-3m" / "agents" / "coin-ipp-s0.pt"
+    ipp = ROOT / "docs" / "results" / "overnight" / "agents" / "coin-ipp-s0.pt"
     assert cb.main([str(ipp), "--episodes", "32"]) == 0
     lines = capsys.readouterr().out.splitlines()
     assert lines[0].endswith("Other against Neither coins") and lines[2].startswith("ipp ")

@@ -103,9 +103,10 @@ REFERENCE_RATES: dict[tuple[str, str], float] = {
     ("door", "spp"): 117,
     ("door", "tog"): 210,
 }
-"""Episodes per second of the overnight reproduction's main runs (docs/results/overnight,
-its export: each run's median interval rate, the median over a model's runs), two workers
-of one thread on a 2-core machine: the rate of a (game, model) the probe had no time for."""
+"""Episodes per second of the 700k overnight reproduction's main runs
+(docs/results/overnight-700k, its export: each run's median interval rate, the median over
+a model's runs), two workers of one thread on a 2-core machine: the rate of a (game, model)
+the probe had no time for."""
 
 
 PROBE_BATCHES = 3

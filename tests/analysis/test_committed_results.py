@@ -23,9 +23,9 @@ def _without_date(text: str) -> list[str]:
     return [line for line in text.splitlines() if not line.startswith("Drawn on ")]
 
 
-@pytest.mark.parametrize("profile", ["quick", "overnight"])
+@pytest.mark.parametrize("profile", ["quick", "overnight", "overnight-700k"])
 def test_a_committed_report_is_what_its_export_gives(profile, tmp_path):
-    committed = RESULTS / profile
+    committed = RESULTS / profile  # a folder of docs/results, named for its profile
     draw_all(tmp_path, runs=ExportSource(committed / "export"))
     drawn = (tmp_path / "REPORT.md").read_text()
     assert _without_date(drawn) == _without_date((committed / "REPORT.md").read_text())
