@@ -78,10 +78,7 @@ def sweep(game: str) -> tuple[dict[str, dict[int, Point]], list[str]]:
         scores = som_slot_curves(rows, game, key, cache)
         accuracies = curves_of(rows, ACC_KEY, cache)
         common = min((c.last_step for c in [*scores, *accuracies]), default=0)
-        by_run = {
-            "score": {c.run_id: c for c in up_to(scores, common)},
-            "accuracy": {c.run_id: c for c in up_to(accuracies, common)},
-        }
+        scores, accuracies = up_to(scores, common), up_to(accuracies, common)
         for n in sorted(set(NINF_STEPS) | set(rows["num_steps"])):
             sub = rows[rows["num_steps"] == n]
             if sub.empty:
@@ -93,8 +90,8 @@ def sweep(game: str) -> tuple[dict[str, dict[int, Point]], list[str]]:
                 continue
             ids = set(sub["run_id"])
             points[n] = (
-                finals([c for r, c in by_run["score"].items() if r in ids]),
-                finals([c for r, c in by_run["accuracy"].items() if r in ids]),
+                finals([c for c in scores if c.run_id in ids]),
+                finals([c for c in accuracies if c.run_id in ids]),
             )
         out[label] = points
     return out, missing
