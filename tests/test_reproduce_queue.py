@@ -320,7 +320,7 @@ def test_a_stop_outside_a_job_prints_no_trial_failure(somlab_home, monkeypatch, 
     """A worker's signal between jobs raises at once (``_worker_process``): when it strikes
     inside Optuna's trial but outside the job (here as the ticket is marked with its
     worker), the worker stops with its one Stopped and Optuna prints no "Trial 0 failed
-    with ... KeyboardInterrupt" (stop 41's CI log of ``reproduce --workers 2`` had it)."""
+    with ... KeyboardInterrupt" (tests/test_reproduce_stop.py saw it once beside a busy queue)."""
     from somlab.stop import Stopped
 
     job = next(j for j in reproduce.plan("smoke") if j.model == "random")
